@@ -1,0 +1,39 @@
+# HyNN-Locate: every target creates/uses the local virtual environment .venv
+PYTHON ?= python3.11
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: help venv demo test lint typecheck format openapi clean
+
+help:  ## list the targets
+	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)  ## create .venv with every dependency (train, serve, sim, dev)
+
+demo: $(STAMP)  ## the main job: synthesise the default dataset (later: the full demo)
+	$(BIN)/hynn data synth --out data/ula-10mm
+	$(BIN)/hynn data stats data/ula-10mm
+
+lint: $(STAMP)  ## ruff lint + format check
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+typecheck: $(STAMP)  ## mypy over the packages
+	$(BIN)/mypy csi model_export service simulator_client hynn
+
+test: lint typecheck  ## install, lint, type-check and run the whole test suite
+	$(BIN)/python -m pytest
+
+format: $(STAMP)  ## apply ruff's formatting and safe fixes
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
+
+clean:  ## remove caches (not data/, models/ or results/)
+	rm -rf .pytest_cache .mypy_cache .ruff_cache build *.egg-info

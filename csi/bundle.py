@@ -1,0 +1,127 @@
+"""The model bundle: the only contract between training (model_export) and serving (service).
+
+A bundle is a directory such as ``models/ula-64/``::
+
+    model.onnx        fp32 graph: features float32 [B, F] -> position_mm float32 [B, 2]
+    model.int8.onnx   optional: the same with MatMul/Gemm dynamically quantised
+    manifest.json     everything a consumer needs to feed and trust the graph
+
+Scaling and the TINTO image are inside the graph, so a consumer only has to build the raw
+feature vector of :mod:`csi.features` in the manifest's layout. Loading verifies every file's
+sha256 and the declared shapes, and fails with :class:`BundleError` naming what is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from csi.features import FEATURE_LAYOUTS, FeatureLayout, n_features
+from csi.geometry import ARRAY_NAMES, N_SUBCARRIERS, ArrayName, antenna_indices
+from csi.store import sha256_file
+
+BUNDLE_SCHEMA_VERSION = 1
+MANIFEST_FILE = "manifest.json"
+INPUT_NAME = "features"
+OUTPUT_NAME = "position_mm"
+UNITS = "mm"
+FRAME = "KU Leuven dataset frame: x along the ULA (index 0 at +2205 mm), y away from the array"
+
+
+class BundleError(Exception):
+    """A bundle is missing, corrupted, or does not match what its manifest declares."""
+
+
+@dataclass
+class BundleManifest:
+    """What ``manifest.json`` of a bundle holds (schema version 1)."""
+
+    model_id: str
+    array: ArrayName
+    antenna_indices: list[int]
+    feature_layout: FeatureLayout
+    #: Validation error covariance of the position estimate, 2 x 2, mm^2 (the Kalman R).
+    validation_error_covariance_mm2: list[list[float]]
+    #: Variant name -> file name, e.g. {"fp32": "model.onnx", "int8": "model.int8.onnx"}.
+    variants: dict[str, str]
+    test_metrics: dict[str, Any] = field(default_factory=dict)
+    training: dict[str, Any] = field(default_factory=dict)
+    #: File name -> {"sha256": ..., "bytes": ...}; filled in by :meth:`write`.
+    files: dict[str, dict[str, Any]] = field(default_factory=dict)
+    schema_version: int = BUNDLE_SCHEMA_VERSION
+    n_subcarriers: int = N_SUBCARRIERS
+    input_name: str = INPUT_NAME
+    output_name: str = OUTPUT_NAME
+    units: str = UNITS
+    frame: str = FRAME
+
+    @property
+    def n_antennas(self) -> int:
+        return len(self.antenna_indices)
+
+    @property
+    def n_features(self) -> int:
+        return n_features(self.n_antennas)
+
+    def validate(self) -> None:
+        """Check the manifest's own consistency (not the files)."""
+        if self.schema_version != BUNDLE_SCHEMA_VERSION:
+            raise BundleError(
+                f"bundle schema version {self.schema_version}; "
+                f"this code reads {BUNDLE_SCHEMA_VERSION}"
+            )
+        if self.array not in ARRAY_NAMES:
+            raise BundleError(f"unknown array {self.array!r}")
+        if tuple(self.antenna_indices) != antenna_indices(self.array, self.n_antennas):
+            raise BundleError(
+                f"antenna indices {self.antenna_indices} are not the paper's {self.array} subset"
+            )
+        if self.feature_layout not in FEATURE_LAYOUTS:
+            raise BundleError(f"unknown feature layout {self.feature_layout!r}")
+        cov = self.validation_error_covariance_mm2
+        if len(cov) != 2 or any(len(row) != 2 for row in cov):
+            raise BundleError("validation_error_covariance_mm2 must be 2 x 2")
+        if "fp32" not in self.variants:
+            raise BundleError("a bundle needs an 'fp32' variant")
+
+    def write(self, bundle_dir: Path | str) -> None:
+        """Checksum the variant files and write ``manifest.json`` next to them."""
+        bundle_dir = Path(bundle_dir)
+        self.validate()
+        self.files = {}
+        for name in sorted(set(self.variants.values())):
+            path = bundle_dir / name
+            if not path.is_file():
+                raise BundleError(f"{path} does not exist")
+            self.files[name] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
+        (bundle_dir / MANIFEST_FILE).write_text(json.dumps(asdict(self), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, bundle_dir: Path | str, verify: bool = True) -> BundleManifest:
+        """Read and check a bundle's manifest (and, by default, every file's sha256)."""
+        bundle_dir = Path(bundle_dir)
+        path = bundle_dir / MANIFEST_FILE
+        try:
+            raw = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise BundleError(f"{bundle_dir} is not a model bundle: no {MANIFEST_FILE}") from None
+        except json.JSONDecodeError as exc:
+            raise BundleError(f"{path} is not valid JSON: {exc}") from None
+        try:
+            manifest = cls(**raw)
+        except TypeError as exc:
+            raise BundleError(f"{path}: {exc}") from None
+        manifest.validate()
+        if verify:
+            for name in manifest.variants.values():
+                entry = manifest.files.get(name)
+                file = bundle_dir / name
+                if entry is None:
+                    raise BundleError(f"{path} lists no checksum for {name}")
+                if not file.is_file():
+                    raise BundleError(f"{file} is missing")
+                if sha256_file(file) != entry["sha256"]:
+                    raise BundleError(f"{file}: sha256 does not match the manifest (corrupted?)")
+        return manifest

@@ -1,0 +1,310 @@
+"""A physically grounded synthetic channel in the KU Leuven dataset's frame, units and layout.
+
+The real dataset (62 GB) cannot be fetched here, so frames are synthesised from geometry:
+spherical-wave line of sight from the user antenna to every base-station element, image-method
+reflections of a box room up to second order, a fixed cloud of point scatterers for the diffuse
+part, a cos^q element pattern, fixed per-element gain and phase offsets (the real array is not
+phase-calibrated), a common delay offset, a band-edge taper, AWGN and the dataset's 1/256
+quantisation. The default parameters were fitted to the statistics of the real files (see
+``hynn data stats``); they are facts of the model, not of the dataset.
+
+The frequency response of P paths over K = 100 subcarriers is evaluated without K * P complex
+exponentials per element: with K = 10 k1 + k0 it is a batch of (10 x P) @ (P x 10) products of
+phasor powers, which keeps 10k positions x 64 elements under ~10 s on two cores.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from csi.geometry import (
+    N_SUBCARRIERS,
+    SPEED_OF_LIGHT_M_S,
+    SUBCARRIER_SPACING_HZ,
+    ArrayName,
+    array_geometry,
+    grid_positions_mm,
+    subcarrier_frequencies_hz,
+)
+from csi.store import CsiStore, StoreWriter
+
+#: Rows of noise drawn from one seeded generator: output does not depend on the chunk size.
+NOISE_BLOCK = 256
+
+
+@dataclass(frozen=True)
+class ChannelParams:
+    """Parameters of the synthetic channel; the defaults reproduce the real files' statistics."""
+
+    user_height_m: float = 0.5
+    room_x_m: tuple[float, float] = (-3.5, 3.5)
+    room_y_m: tuple[float, float] = (-0.6, 5.5)
+    room_z_m: tuple[float, float] = (0.0, 3.0)
+    #: Amplitude reflection coefficients: x walls, back (behind the array), front, floor, ceiling.
+    reflection_side: float = -0.6
+    reflection_back: float = -0.45
+    reflection_front: float = -0.6
+    reflection_floor: float = -0.75
+    reflection_ceiling: float = -0.6
+    reflection_order: int = 2
+    n_scatterers: int = 60
+    scatterer_amplitude: float = 0.6
+    scatterer_x_m: tuple[float, float] = (-8.0, 8.0)
+    scatterer_y_m: tuple[float, float] = (0.5, 12.0)
+    scatterer_z_m: tuple[float, float] = (0.0, 3.0)
+    #: Element amplitude pattern cos^q of the angle from broadside, floored at ``back_gain``.
+    pattern_exponent: float = 2.5
+    back_gain: float = 0.1
+    gain_offset_std_db: float = 1.4
+    common_delay_s: float = -13.4e-9
+    taper_depth: float = 0.3
+    taper_width: float = 3.0
+    #: Mean modulus over the four squares, as in the real data.
+    mean_modulus: float = 0.5
+    snr_db: float | None = 25.0
+    quantise: bool = True
+    #: Seed of the environment (scatterers, element offsets): the "room", fixed across runs.
+    environment_seed: int = 2021
+
+
+@dataclass
+class ChannelModel:
+    """Noise-free and noisy CSI at arbitrary user positions for one array configuration.
+
+    >>> model = ChannelModel()                      # ULA, default parameters
+    >>> h = model.csi(np.array([[-800.0, 3400.0]]))  # complex64 [1, 64, 100]
+    """
+
+    array: ArrayName = "ULA"
+    params: ChannelParams = field(default_factory=ChannelParams)
+
+    def __post_init__(self) -> None:
+        p = self.params
+        geometry = array_geometry(self.array)
+        self._antennas_m = geometry.positions_mm / 1000.0
+        self._normals = geometry.normals
+        env = np.random.default_rng(p.environment_seed)
+        lo = np.array([p.scatterer_x_m[0], p.scatterer_y_m[0], p.scatterer_z_m[0]])
+        hi = np.array([p.scatterer_x_m[1], p.scatterer_y_m[1], p.scatterer_z_m[1]])
+        self._scatterers_m = lo + (hi - lo) * env.random((p.n_scatterers, 3))
+        g = env.normal(size=p.n_scatterers) + 1j * env.normal(size=p.n_scatterers)
+        self._scatterer_gain = p.scatterer_amplitude * g / np.sqrt(2)
+        self._element_gain = 10 ** (env.normal(0.0, p.gain_offset_std_db, 64) / 20) * np.exp(
+            2j * np.pi * env.random(64)
+        )
+        self._images = _image_operators(p)
+        k = np.arange(N_SUBCARRIERS)
+        taper = (1 - p.taper_depth * np.exp(-k / p.taper_width)) * (
+            1 - p.taper_depth * np.exp(-(N_SUBCARRIERS - 1 - k) / p.taper_width)
+        )
+        delay_phase = np.exp(
+            -2j * np.pi * (k - (N_SUBCARRIERS - 1) / 2) * SUBCARRIER_SPACING_HZ * p.common_delay_s
+        )
+        self._per_subcarrier = taper * delay_phase  # [100]
+        # Scatterer -> element legs are fixed: precompute their length and element gain.
+        leg = self._antennas_m[:, None, :] - self._scatterers_m[None, :, :]  # [64, S, 3]
+        self._leg_m = np.linalg.norm(leg, axis=-1)
+        self._leg_pattern = self._pattern(-leg / self._leg_m[..., None])
+
+    def _pattern(self, direction: np.ndarray) -> np.ndarray:
+        """Element amplitude gain for unit directions [..., 64, P, 3] (element -> source)."""
+        cos = np.sum(direction * self._normals[:, None, :], axis=-1)
+        q = self.params.pattern_exponent
+        return np.maximum(np.clip(cos, 0.0, 1.0) ** q, self.params.back_gain)
+
+    def _paths(self, users_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Complex amplitudes and delays (s) of every path: [N, 64, P] each."""
+        scale, offset, coef = self._images  # images: u' = u * scale + offset
+        sources = users_m[:, None, :] * scale[None] + offset[None]  # [N, I, 3]
+        vec = sources[:, None, :, :] - self._antennas_m[None, :, None, :]  # [N, 64, I, 3]
+        dist = np.linalg.norm(vec, axis=-1)
+        amp_img = coef[None, None, :] * self._pattern(vec / dist[..., None]) / dist
+        d_user = np.linalg.norm(users_m[:, None, :] - self._scatterers_m[None], axis=-1)  # [N, S]
+        dist_sc = d_user[:, None, :] + self._leg_m[None]  # [N, 64, S]
+        amp_sc = self._scatterer_gain[None, None, :] * self._leg_pattern[None] / dist_sc
+        amp = np.concatenate([amp_img.astype(np.complex128), amp_sc], axis=-1)
+        delay = np.concatenate([dist, dist_sc], axis=-1) / SPEED_OF_LIGHT_M_S
+        return amp, delay
+
+    def _response(self, users_m: np.ndarray) -> np.ndarray:
+        """Noise-free, unscaled frequency response [N, 64, 100] (complex64)."""
+        amp, delay = self._paths(users_m)
+        f0 = subcarrier_frequencies_hz()[0]
+        # Carrier phase in float64 (hundreds of cycles), reduced to one cycle before float32.
+        carrier = (2 * np.pi * np.mod(f0 * delay, 1.0)).astype(np.float32)
+        slope = (2 * np.pi * SUBCARRIER_SPACING_HZ * delay).astype(np.float32)
+        k = np.arange(10, dtype=np.float32)
+        e0 = _unit_phasors(carrier[..., None] + slope[..., None] * k)  # [N, 64, P, k0]
+        e0 *= amp.astype(np.complex64)[..., None]
+        e1 = _unit_phasors(slope[..., None, :] * (10 * k)[:, None])  # [N, 64, k1, P]
+        n, m = amp.shape[:2]
+        h = np.matmul(e1, e0).reshape(n, m, N_SUBCARRIERS)  # [N, 64, k1 * 10 + k0]
+        h *= (self._element_gain[None, :, None] * self._per_subcarrier[None, None, :]).astype(
+            np.complex64
+        )
+        return h
+
+    @cached_property
+    def _reference_modulus(self) -> np.ndarray:
+        """Unscaled noise-free modulus over a 100 mm grid of the four squares."""
+        users = self._users_m(grid_positions_mm(100.0))
+        return np.abs(
+            np.concatenate([self._response(users[i : i + 64]) for i in range(0, len(users), 64)])
+        )
+
+    @property
+    def amplitude_scale(self) -> float:
+        """Scale that gives the configured mean modulus over the four squares."""
+        return float(self.params.mean_modulus / self._reference_modulus.mean())
+
+    @property
+    def noise_std(self) -> float:
+        """Per-component AWGN standard deviation for the configured SNR (0 when disabled)."""
+        if self.params.snr_db is None:
+            return 0.0
+        power = float(np.mean((self._reference_modulus * self.amplitude_scale) ** 2))
+        return float(np.sqrt(power / 10 ** (self.params.snr_db / 10) / 2))
+
+    def _users_m(self, positions_mm: np.ndarray) -> np.ndarray:
+        pos = np.asarray(positions_mm, dtype=np.float64)
+        if pos.ndim != 2 or pos.shape[1] not in (2, 3):
+            raise ValueError(f"positions must be [N, 2] or [N, 3] in mm, got {pos.shape}")
+        if not np.isfinite(pos).all():
+            raise ValueError("positions contain NaN or Inf")
+        users = np.empty((len(pos), 3))
+        users[:, :2] = pos[:, :2] / 1000.0
+        users[:, 2] = pos[:, 2] / 1000.0 if pos.shape[1] == 3 else self.params.user_height_m
+        return users
+
+    def csi(self, positions_mm: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """CSI [N, 64, 100] complex64 at (x, y[, z]) positions in mm.
+
+        With ``rng`` the frame carries the measurement's AWGN and quantisation; without it, the
+        noise-free (and unquantised) channel.
+        """
+        users = self._users_m(positions_mm)
+        out = np.empty((len(users), 64, N_SUBCARRIERS), dtype=np.complex64)
+        step = 64  # rows per evaluation: bounds the [rows, 64, P, 10] phasor tables
+        for start in range(0, len(users), step):
+            out[start : start + step] = self._response(users[start : start + step])
+        out *= np.float32(self.amplitude_scale)
+        if rng is not None:
+            self._measure(out, rng)
+        return out
+
+    def _measure(self, h: np.ndarray, rng: np.random.Generator) -> None:
+        """Add AWGN and quantise, in place."""
+        if self.noise_std > 0:
+            noise = rng.normal(0.0, self.noise_std, (*h.shape, 2)).astype(np.float32)
+            h += noise[..., 0] + 1j * noise[..., 1]
+        if self.params.quantise:
+            h.real = np.round(h.real * 256) / 256
+            h.imag = np.round(h.imag * 256) / 256
+
+    def with_params(self, **changes: object) -> ChannelModel:
+        return ChannelModel(self.array, replace(self.params, **changes))  # type: ignore[arg-type]
+
+
+def _unit_phasors(phase: np.ndarray) -> np.ndarray:
+    """exp(-j phase) as complex64, through float32 cos/sin (much faster than complex exp)."""
+    pairs = np.empty((*phase.shape, 2), dtype=np.float32)
+    np.cos(phase, out=pairs[..., 0])
+    np.sin(phase, out=pairs[..., 1])
+    np.negative(pairs[..., 1], out=pairs[..., 1])
+    return pairs.view(np.complex64)[..., 0]
+
+
+def _image_operators(p: ChannelParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Image sources of a box room as affine maps u -> u * scale + offset, with coefficients.
+
+    Index 0 is the line of sight. Reflections off perpendicular walls commute, so a second-order
+    image is kept once per unordered pair; off two parallel walls, once per order.
+    """
+    walls = [  # (axis, plane coordinate, coefficient)
+        (0, p.room_x_m[0], p.reflection_side),
+        (0, p.room_x_m[1], p.reflection_side),
+        (1, p.room_y_m[0], p.reflection_back),
+        (1, p.room_y_m[1], p.reflection_front),
+        (2, p.room_z_m[0], p.reflection_floor),
+        (2, p.room_z_m[1], p.reflection_ceiling),
+    ]
+
+    def reflect(
+        scale: np.ndarray, offset: np.ndarray, wall: tuple[int, float, float]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        axis, plane, _ = wall
+        scale, offset = scale.copy(), offset.copy()
+        scale[axis] = -scale[axis]
+        offset[axis] = 2 * plane - offset[axis]
+        return scale, offset
+
+    ops = [(np.ones(3), np.zeros(3), 1.0)]
+    if p.reflection_order >= 1:
+        for w in walls:
+            s, o = reflect(np.ones(3), np.zeros(3), w)
+            ops.append((s, o, w[2]))
+    if p.reflection_order >= 2:
+        for i, j in itertools.permutations(range(6), 2):
+            if walls[i][0] != walls[j][0] and i > j:
+                continue  # perpendicular walls: (i, j) and (j, i) give the same image
+            s, o = reflect(*reflect(np.ones(3), np.zeros(3), walls[i]), wall=walls[j])
+            ops.append((s, o, walls[i][2] * walls[j][2]))
+    if p.reflection_order > 2:
+        raise ValueError("reflection_order above 2 is not supported")
+    scale = np.array([op[0] for op in ops])
+    offset = np.array([op[1] for op in ops])
+    coef = np.array([op[2] for op in ops])
+    return scale, offset, coef
+
+
+def synthesise_store(
+    out: Path | str,
+    *,
+    pitch_mm: float = 10.0,
+    array: ArrayName = "ULA",
+    params: ChannelParams | None = None,
+    seed: int = 0,
+    chunk: int = 1024,
+    overwrite: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> CsiStore:
+    """Synthesise the CSI of a grid over the four squares into a store (resumable, chunked).
+
+    Memory is bounded by ``chunk`` rows, never by the grid; the result depends only on the
+    parameters and ``seed``, not on ``chunk``.
+    """
+    params = params or ChannelParams()
+    model = ChannelModel(array, params)
+    positions = grid_positions_mm(pitch_mm)
+    chunk = max(NOISE_BLOCK, chunk // NOISE_BLOCK * NOISE_BLOCK)
+    writer = StoreWriter(
+        out,
+        positions,
+        array=array,
+        antennas=range(64),
+        source="synthetic",
+        extra={
+            "grid": {"pitch_mm": pitch_mm, "squares": "KU Leuven four 1.25 m squares"},
+            "seed": seed,
+            "generator": {k: v for k, v in vars(params).items()},
+        },
+        overwrite=overwrite,
+    )
+    if progress and writer.rows_done:
+        progress(writer.rows_done)
+    for start in range(writer.rows_done, len(positions), chunk):
+        rows = positions[start : start + chunk]
+        h = model.csi(rows)
+        for b in range(0, len(rows), NOISE_BLOCK):
+            block_rng = np.random.default_rng([seed, (start + b) // NOISE_BLOCK])
+            model._measure(h[b : b + NOISE_BLOCK], block_rng)
+        writer.write(start, h)
+        if progress:
+            progress(len(rows))
+    return writer.commit()

@@ -1,0 +1,60 @@
+"""The paper's measurement-noise model for simulated robot frames.
+
+Gaussian noise whose standard deviation is a percentage of each feature kind's range -- the
+modulus range seen in the training data, and 2 pi for the argument -- added to polar features
+and clipped back into the valid range. Levels none / low / medium / high are 0 / 10 / 20 / 30 %.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+NOISE_LEVELS: dict[str, float] = {"none": 0.0, "low": 0.10, "medium": 0.20, "high": 0.30}
+
+
+def noise_fraction(level: str | float) -> float:
+    """A level name (``none``, ``low``, ...) or a fraction in [0, 1] -> the fraction."""
+    if isinstance(level, str):
+        try:
+            return NOISE_LEVELS[level]
+        except KeyError:
+            raise ValueError(
+                f"unknown noise level {level!r}; expected one of {', '.join(NOISE_LEVELS)}"
+            ) from None
+    fraction = float(level)
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"noise fraction must be in [0, 1], got {fraction}")
+    return fraction
+
+
+@dataclass(frozen=True)
+class PolarNoise:
+    """Adds the paper's noise to polar feature vectors (``A1S1Mod, A1S1Arg, ...`` order).
+
+    ``modulus_range`` is (min, max) of the modulus over the training data (see
+    :meth:`fit`); noisy moduli are clipped to it, noisy arguments to [-pi, pi].
+    """
+
+    modulus_range: tuple[float, float]
+    level: str | float = "none"
+
+    @classmethod
+    def fit(cls, polar_features: np.ndarray, level: str | float = "none") -> PolarNoise:
+        """Take the modulus range from training features."""
+        modulus = np.asarray(polar_features)[..., 0::2]
+        return cls((float(modulus.min()), float(modulus.max())), level)
+
+    def __call__(self, polar_features: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        x = np.array(polar_features, dtype=np.float32, copy=True)
+        fraction = noise_fraction(self.level)
+        if fraction == 0.0:
+            return x
+        lo, hi = self.modulus_range
+        modulus, argument = x[..., 0::2], x[..., 1::2]
+        modulus += rng.normal(0.0, fraction * (hi - lo), modulus.shape).astype(np.float32)
+        argument += rng.normal(0.0, fraction * 2 * np.pi, argument.shape).astype(np.float32)
+        np.clip(modulus, lo, hi, out=modulus)
+        np.clip(argument, -np.pi, np.pi, out=argument)
+        return x

@@ -1,0 +1,1 @@
+"""The composition root: the ``hynn`` command that ties the four packages together."""

@@ -1,0 +1,5 @@
+import sys
+
+from hynn.cli import main
+
+sys.exit(main())
