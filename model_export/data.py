@@ -1,0 +1,132 @@
+"""Splits and scalers: everything fitted here sees the training split only.
+
+Two splits: the paper's random 85/10/5, and a spatial one that holds out whole blocks of the
+grid, because on a 5-20 mm grid a random test point almost always has a training point a few
+millimetres away, which flatters any fingerprinting method.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from csi.features import FeatureLayout
+from csi.geometry import SQUARES_MM
+from csi.store import CsiStore
+
+SplitName = Literal["random", "spatial"]
+SPLITS: tuple[SplitName, ...] = ("random", "spatial")
+#: Fractions of (train, validation, test) rows, as in the paper.
+FRACTIONS = (0.85, 0.10, 0.05)
+#: Side of the square blocks the spatial split holds out (a fifth of a 1.25 m square).
+BLOCK_MM = 250.0
+
+
+@dataclass(frozen=True)
+class Split:
+    """Row indices of a store for training, validation (early stopping, k, R) and test."""
+
+    name: SplitName
+    seed: int
+    train: np.ndarray
+    val: np.ndarray
+    test: np.ndarray
+
+    def sizes(self) -> dict[str, int]:
+        return {"train": len(self.train), "val": len(self.val), "test": len(self.test)}
+
+
+def _block_ids(xy_mm: np.ndarray, block_mm: float) -> np.ndarray:
+    """An id per row: which square it lies in and which block of that square."""
+    ids = np.full(len(xy_mm), -1, dtype=np.int64)
+    per_side = int(np.ceil(1250.0 / block_mm)) + 1
+    for s, ((x0, _), (y0, _)) in enumerate(SQUARES_MM):
+        bx = np.floor((xy_mm[:, 0] - x0) / block_mm).astype(np.int64)
+        by = np.floor((xy_mm[:, 1] - y0) / block_mm).astype(np.int64)
+        inside = (bx >= 0) & (by >= 0) & (bx < per_side) & (by < per_side) & (ids < 0)
+        ids[inside] = (s * per_side + bx[inside]) * per_side + by[inside]
+    outside = ids < 0  # positions outside the squares: blocks of a plain grid
+    if outside.any():
+        g = np.floor(xy_mm[outside] / block_mm).astype(np.int64)
+        ids[outside] = 1_000_000 + (g[:, 0] + 10_000) * 100_000 + g[:, 1] + 10_000
+    return ids
+
+
+def make_split(
+    xy_mm: np.ndarray,
+    kind: SplitName = "random",
+    seed: int = 0,
+    fractions: tuple[float, float, float] = FRACTIONS,
+    block_mm: float = BLOCK_MM,
+) -> Split:
+    """Seeded split of rows; ``spatial`` assigns whole ``block_mm`` blocks to test, then val."""
+    n = len(xy_mm)
+    rng = np.random.default_rng(seed)
+    if kind == "random":
+        order = rng.permutation(n)
+        n_test = max(1, round(fractions[2] * n))
+        n_val = max(1, round(fractions[1] * n))
+        test, val, train = order[:n_test], order[n_test : n_test + n_val], order[n_test + n_val :]
+    elif kind == "spatial":
+        ids = _block_ids(np.asarray(xy_mm, dtype=np.float64), block_mm)
+        blocks, counts = np.unique(ids, return_counts=True)
+        order = rng.permutation(len(blocks))
+        cum = np.cumsum(counts[order])
+        n_test = int(np.searchsorted(cum, fractions[2] * n)) + 1
+        n_val = int(np.searchsorted(cum, (fractions[1] + fractions[2]) * n)) + 1 - n_test
+        test_b = blocks[order[:n_test]]
+        val_b = blocks[order[n_test : n_test + n_val]]
+        test = np.flatnonzero(np.isin(ids, test_b))
+        val = np.flatnonzero(np.isin(ids, val_b))
+        train = np.flatnonzero(~np.isin(ids, np.concatenate([test_b, val_b])))
+    else:
+        raise ValueError(f"unknown split {kind!r}; expected one of {', '.join(SPLITS)}")
+    if min(len(train), len(val), len(test)) == 0:
+        raise ValueError(f"the {kind} split of {n} rows left an empty part; use more positions")
+    return Split(kind, seed, np.sort(train), np.sort(val), np.sort(test))
+
+
+@dataclass(frozen=True)
+class MinMaxFit:
+    """A min-max scaler as ``x * scale + offset`` (sklearn's ``scale_``/``min_``, no clipping)."""
+
+    scale: np.ndarray
+    offset: np.ndarray
+
+    @classmethod
+    def fit(cls, x: np.ndarray) -> MinMaxFit:
+        lo = x.min(axis=0).astype(np.float64)
+        span = x.max(axis=0).astype(np.float64) - lo
+        span[span == 0.0] = 1.0  # constant columns map to 0, like sklearn
+        scale = 1.0 / span
+        return cls(scale=scale, offset=-lo * scale)
+
+    def transform(self, x: np.ndarray) -> np.ndarray:
+        return (x * self.scale.astype(np.float32) + self.offset.astype(np.float32)).astype(
+            np.float32
+        )
+
+    def inverse(self) -> MinMaxFit:
+        return MinMaxFit(scale=1.0 / self.scale, offset=-self.offset / self.scale)
+
+
+def load_features(
+    store: CsiStore,
+    n_antennas: int,
+    layout: FeatureLayout = "polar",
+    chunk: int = 2048,
+    progress: bool = False,
+) -> np.ndarray:
+    """All feature rows of a store (float32 [N, F]), read in chunks from the memory map."""
+    n = len(store)
+    first = store.features(slice(0, min(chunk, n)), n_antennas, layout)
+    out = np.empty((n, first.shape[1]), dtype=np.float32)
+    out[: len(first)] = first
+    starts = range(len(first), n, chunk)
+    for start in tqdm(starts, desc="reading features", disable=not progress, leave=False):
+        rows = slice(start, min(start + chunk, n))
+        out[rows] = store.features(rows, n_antennas, layout)
+    return out

@@ -1,0 +1,121 @@
+"""ONNX export of a :class:`LocaliserNet`, its int8 variant, and ONNX Runtime inference."""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from csi.bundle import INPUT_NAME, OUTPUT_NAME, BundleError, BundleManifest
+from model_export.hynn import LocaliserNet
+
+OPSET = 17
+
+
+def export_onnx(model: LocaliserNet, n_features: int, path: Path) -> Path:
+    """One self-contained graph, dynamic batch axis: raw features [B, F] -> mm [B, 2]."""
+    model = model.cpu().eval()
+    dummy = torch.zeros(2, n_features, dtype=torch.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            model,
+            (dummy,),
+            str(path),
+            dynamo=False,  # the TorchScript exporter needs no onnxscript
+            opset_version=OPSET,
+            input_names=[INPUT_NAME],
+            output_names=[OUTPUT_NAME],
+            dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}},
+            do_constant_folding=True,
+        )
+    return path
+
+
+def _tinto_matmuls(model_path: Path) -> list[str]:
+    """MatMul nodes of the TINTO painting (constant stamps): keep them exact, in fp32."""
+    import onnx
+
+    graph = onnx.load(str(model_path), load_external_data=False).graph
+    stamps = {init.name for init in graph.initializer if "tinto" in init.name}
+    return [n.name for n in graph.node if n.op_type == "MatMul" and stamps & set(n.input)]
+
+
+def quantise_int8(fp32_path: Path, int8_path: Path) -> Path:
+    """Dynamic int8 quantisation of MatMul/Gemm weights only.
+
+    Convolutions stay fp32: quantised Conv becomes ConvInteger, which the CPU provider lacks.
+    The TINTO layer's constant matrices stay fp32 too, so the image is still exact.
+    """
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)  # it advises "pre-processing" on every call, via the root logger
+    try:
+        quantize_dynamic(
+            str(fp32_path),
+            str(int8_path),
+            op_types_to_quantize=["MatMul", "Gemm"],
+            weight_type=QuantType.QInt8,
+            nodes_to_exclude=_tinto_matmuls(fp32_path),
+        )
+    finally:
+        root.setLevel(level)
+    return int8_path
+
+
+def ort_session(path: Path, threads: int | None = None) -> Any:
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    if threads:
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def ort_predict(session: Any, features: np.ndarray, batch: int = 512) -> np.ndarray:
+    """Positions (mm, float64 [N, 2]) from an ONNX session, in chunks."""
+    x = np.ascontiguousarray(features, dtype=np.float32)
+    outs = [
+        session.run([OUTPUT_NAME], {INPUT_NAME: x[i : i + batch]})[0]
+        for i in range(0, len(x), batch)
+    ]
+    return np.concatenate(outs).astype(np.float64)
+
+
+def verify_bundle(bundle_dir: Path) -> BundleManifest:
+    """Checksums (via the manifest) and graph signatures of every variant of a bundle.
+
+    Raises :class:`BundleError` when a file is corrupted or a graph's input/output does not
+    have the names and shapes the manifest declares ([B, F] -> [B, 2], dynamic batch).
+    """
+    import onnx
+
+    manifest = BundleManifest.load(bundle_dir)
+    for variant, name in manifest.variants.items():
+        path = Path(bundle_dir) / name
+        try:
+            graph = onnx.load(str(path), load_external_data=False).graph
+        except Exception as exc:  # onnx raises several types on malformed protobufs
+            raise BundleError(f"{path}: not a readable ONNX model ({exc})") from None
+        expected = {manifest.input_name: manifest.n_features, manifest.output_name: 2}
+        for value in [*graph.input, *graph.output]:
+            if value.name not in expected:
+                raise BundleError(f"{path}: unexpected graph input/output {value.name!r}")
+            dims = value.type.tensor_type.shape.dim
+            shape = [d.dim_value if d.HasField("dim_value") else d.dim_param for d in dims]
+            if len(shape) != 2 or shape[1] != expected[value.name] or isinstance(shape[0], int):
+                raise BundleError(
+                    f"{path} ({variant}): {value.name} has shape {shape}, "
+                    f"the manifest needs [batch, {expected[value.name]}]"
+                )
+            expected.pop(value.name)
+        if expected:
+            raise BundleError(f"{path}: graph lacks {', '.join(expected)}")
+    return manifest

@@ -1,0 +1,213 @@
+"""The HyNN: an MLP on the feature vector and a CNN on its TINTO image, one (x, y) head.
+
+The whole path from raw features to millimetres is one module (:class:`LocaliserNet`) so that
+the ONNX export is self-contained: min-max scaling, the TINTO image, the network, and the
+un-scaling of the output to the dataset frame. The paper trained one model per coordinate; one
+two-output model halves the serving cost, and the ``paper`` profile keeps its layer widths.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from model_export.tinto import TintoLayer, TintoMap, TintoMode
+
+Branches = Literal["hybrid", "mlp", "cnn"]
+BRANCHES: tuple[Branches, ...] = ("hybrid", "mlp", "cnn")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Layer widths of a HyNN; ``paper`` is the published network."""
+
+    name: str
+    mlp_widths: tuple[int, ...]
+    conv_filters: tuple[int, ...]
+    cnn_dense: tuple[int, ...]
+    head: tuple[int, ...]
+    mlp_dropout: float = 0.3
+    conv_dropout: float = 0.25
+    dense_dropout: float = 0.3
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+PROFILES: dict[str, Profile] = {
+    "paper": Profile(
+        "paper",
+        mlp_widths=(1024, 512, 256, 128, 64, 32, 16),
+        conv_filters=(16, 32, 64, 64),
+        cnn_dense=(256, 128, 64, 32),
+        head=(64, 32, 16, 8),
+    ),
+    "compact": Profile(
+        "compact",
+        mlp_widths=(256, 128, 64, 32, 16),
+        conv_filters=(8, 16, 32, 32),
+        cnn_dense=(128, 64, 32),
+        head=(64, 32, 16, 8),
+    ),
+    # For tests and smoke runs: trains in seconds, predicts nonsense-but-finite positions.
+    "tiny": Profile(
+        "tiny",
+        mlp_widths=(16, 8),
+        conv_filters=(4, 4, 8, 8),
+        cnn_dense=(16,),
+        head=(8,),
+    ),
+}
+
+
+def get_profile(name: str) -> Profile:
+    try:
+        return PROFILES[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown profile {name!r}; expected one of {', '.join(PROFILES)}"
+        ) from None
+
+
+def _mlp_tower(n_in: int, widths: Sequence[int], dropout: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for width in widths:
+        layers += [nn.Linear(n_in, width), nn.ReLU(), nn.BatchNorm1d(width), nn.Dropout(dropout)]
+        n_in = width
+    return nn.Sequential(*layers)
+
+
+def _conv_tower(
+    filters: Sequence[int], kernel: int, pool: type[nn.Module], dropout: float
+) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    n_in = 1
+    for n_out in filters:
+        layers += [
+            nn.Conv2d(n_in, n_out, kernel, padding="same"),
+            nn.BatchNorm2d(n_out),
+            nn.ReLU(),
+            pool(2),
+            nn.Dropout(dropout),
+        ]
+        n_in = n_out
+    return nn.Sequential(*layers)
+
+
+def _dense(n_in: int, widths: Sequence[int], act: type[nn.Module], dropout: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for width in widths:
+        layers += [nn.Linear(n_in, width), act()]
+        if dropout:
+            layers.append(nn.Dropout(dropout))
+        n_in = width
+    return nn.Sequential(*layers)
+
+
+class MlpBranch(nn.Module):
+    """Two identical dense towers on the scaled feature vector, concatenated."""
+
+    def __init__(self, n_features: int, profile: Profile) -> None:
+        super().__init__()
+        self.tower1 = _mlp_tower(n_features, profile.mlp_widths, profile.mlp_dropout)
+        self.tower2 = _mlp_tower(n_features, profile.mlp_widths, profile.mlp_dropout)
+        self.n_out = 2 * profile.mlp_widths[-1]
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.tower1(v), self.tower2(v)], dim=1)
+
+
+class CnnBranch(nn.Module):
+    """3x3/max-pool and 5x5/avg-pool towers on the TINTO image, then sigmoid dense layers."""
+
+    def __init__(self, pixels: int, profile: Profile) -> None:
+        super().__init__()
+        f, p = profile.conv_filters, profile.conv_dropout
+        self.tower1 = _conv_tower(f, 3, nn.MaxPool2d, p)
+        self.tower2 = _conv_tower(f, 5, nn.AvgPool2d, p)
+        side = pixels
+        for _ in f:
+            side //= 2
+        flat = 2 * f[-1] * side * side
+        self.dense = _dense(flat, profile.cnn_dense, nn.Sigmoid, profile.dense_dropout)
+        self.n_out = profile.cnn_dense[-1]
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        both = torch.cat([self.tower1(image), self.tower2(image)], dim=1)
+        return self.dense(torch.flatten(both, 1))
+
+
+class HyNN(nn.Module):
+    """Scaled features -> scaled (x, y); ``branches`` selects the hybrid or one branch alone."""
+
+    def __init__(
+        self,
+        n_features: int,
+        tinto_map: TintoMap,
+        profile: Profile,
+        branches: Branches = "hybrid",
+        tinto_mode: TintoMode = "scatter",
+    ) -> None:
+        super().__init__()
+        if branches not in BRANCHES:
+            raise ValueError(f"unknown branches {branches!r}; expected one of {BRANCHES}")
+        self.branches = branches
+        n_joined = 0
+        self.mlp: MlpBranch | None = None
+        self.cnn: CnnBranch | None = None
+        self.tinto: TintoLayer | None = None
+        if branches in ("hybrid", "mlp"):
+            self.mlp = MlpBranch(n_features, profile)
+            n_joined += self.mlp.n_out
+        if branches in ("hybrid", "cnn"):
+            self.tinto = TintoLayer(tinto_map, tinto_mode)
+            self.cnn = CnnBranch(tinto_map.pixels, profile)
+            n_joined += self.cnn.n_out
+        self.head = _dense(n_joined, profile.head, nn.ReLU, 0.0)
+        self.out = nn.Linear(profile.head[-1], 2)
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        parts = []
+        if self.mlp is not None:
+            parts.append(self.mlp(v))
+        if self.cnn is not None and self.tinto is not None:
+            parts.append(self.cnn(self.tinto(v)))
+        joined = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+        return self.out(self.head(joined))
+
+
+class MinMax(nn.Module):
+    """``x * scale + offset`` with fixed buffers (a fitted min-max scaler, or its inverse)."""
+
+    scale: torch.Tensor
+    offset: torch.Tensor
+
+    def __init__(self, scale: np.ndarray, offset: np.ndarray) -> None:
+        super().__init__()
+        self.register_buffer("scale", torch.as_tensor(np.asarray(scale, dtype=np.float32)))
+        self.register_buffer("offset", torch.as_tensor(np.asarray(offset, dtype=np.float32)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.scale + self.offset
+
+
+class LocaliserNet(nn.Module):
+    """Raw features [B, F] -> position [B, 2] in mm: what the ONNX bundle contains."""
+
+    def __init__(self, feature_scaler: MinMax, net: HyNN, target_unscaler: MinMax) -> None:
+        super().__init__()
+        self.feature_scaler = feature_scaler
+        self.net = net
+        self.target_unscaler = target_unscaler
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.target_unscaler(self.net(self.feature_scaler(features)))
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())

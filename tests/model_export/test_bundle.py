@@ -1,0 +1,80 @@
+"""A trained bundle: ONNX parity with PyTorch, int8 variant, manifest and its checks."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from csi.bundle import INPUT_NAME, OUTPUT_NAME, BundleError, BundleManifest
+from csi.geometry import antenna_indices
+from csi.store import CsiStore
+from model_export.data import make_split
+from model_export.export import ort_predict, ort_session, verify_bundle
+from model_export.pipeline import CHECKPOINT_FILE, load_checkpoint
+
+
+def test_manifest_describes_the_bundle(tiny_bundle: Path, tiny_store: CsiStore) -> None:
+    m = verify_bundle(tiny_bundle)
+    assert tiny_bundle.name == "ula-8"
+    assert m.array == "ULA" and m.antenna_indices == list(antenna_indices("ULA", 8))
+    assert m.feature_layout == "polar" and m.n_features == 1600
+    assert set(m.variants) == {"fp32", "int8"}
+    cov = np.array(m.validation_error_covariance_mm2)
+    assert cov.shape == (2, 2) and np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert m.test_metrics["fp32"]["mean_error_mm"] > 0
+    assert m.training["seed"] == 0 and m.training["store"]["manifest"] == tiny_store.manifest
+    assert len(m.training["code"]["commit"]) in (7, 40) or m.training["code"]["commit"] == "unknown"
+    assert m.training["split"]["name"] == "random"
+
+
+def test_onnx_matches_pytorch_on_the_test_split(tiny_bundle: Path, tiny_store: CsiStore) -> None:
+    split = make_split(tiny_store.xy_mm, "random", 0)
+    raw = tiny_store.features(split.test, 8)
+    model, _ = load_checkpoint(tiny_bundle / CHECKPOINT_FILE)
+    with torch.no_grad():
+        expected = model(torch.from_numpy(raw)).numpy()
+    got = ort_predict(ort_session(tiny_bundle / "model.onnx"), raw, batch=37)  # odd batch size
+    assert got.shape == (len(split.test), 2)
+    assert np.abs(got - expected).max() <= 0.1
+    int8 = ort_predict(ort_session(tiny_bundle / "model.int8.onnx"), raw)
+    assert np.isfinite(int8).all() and np.abs(int8 - expected).max() < 500.0
+
+
+def test_single_row_batch_runs(tiny_bundle: Path, tiny_store: CsiStore) -> None:
+    sess = ort_session(tiny_bundle / "model.onnx")
+    out = sess.run([OUTPUT_NAME], {INPUT_NAME: tiny_store.features(slice(0, 1), 8)})[0]
+    assert out.shape == (1, 2) and out.dtype == np.float32
+
+
+@pytest.fixture
+def bundle_copy(tiny_bundle: Path, tmp_path: Path) -> Path:
+    return Path(shutil.copytree(tiny_bundle, tmp_path / "ula-8"))
+
+
+def test_corrupted_model_is_rejected(bundle_copy: Path) -> None:
+    path = bundle_copy / "model.onnx"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="sha256"):
+        BundleManifest.load(bundle_copy)
+
+
+def test_missing_variant_is_rejected(bundle_copy: Path) -> None:
+    (bundle_copy / "model.int8.onnx").unlink()
+    with pytest.raises(BundleError, match="missing"):
+        verify_bundle(bundle_copy)
+
+
+def test_shape_mismatch_is_rejected(bundle_copy: Path) -> None:
+    """A manifest claiming 16 antennas for an 8-antenna graph (checksums still valid)."""
+    raw = json.loads((bundle_copy / "manifest.json").read_text())
+    raw["antenna_indices"] = list(antenna_indices("ULA", 16))
+    (bundle_copy / "manifest.json").write_text(json.dumps(raw))
+    with pytest.raises(BundleError, match="shape"):
+        verify_bundle(bundle_copy)
