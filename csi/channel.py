@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
@@ -54,12 +54,12 @@ class ChannelParams:
     reflection_ceiling: float = -0.6
     reflection_order: int = 2
     n_scatterers: int = 60
-    scatterer_amplitude: float = 0.6
+    scatterer_amplitude: float = 0.15
     scatterer_x_m: tuple[float, float] = (-8.0, 8.0)
-    scatterer_y_m: tuple[float, float] = (0.5, 12.0)
+    scatterer_y_m: tuple[float, float] = (0.5, 6.0)
     scatterer_z_m: tuple[float, float] = (0.0, 3.0)
     #: Element amplitude pattern cos^q of the angle from broadside, floored at ``back_gain``.
-    pattern_exponent: float = 2.5
+    pattern_exponent: float = 4.5
     back_gain: float = 0.1
     gain_offset_std_db: float = 1.4
     common_delay_s: float = -13.4e-9
@@ -71,6 +71,14 @@ class ChannelParams:
     quantise: bool = True
     #: Seed of the environment (scatterers, element offsets): the "room", fixed across runs.
     environment_seed: int = 2021
+
+    def to_dict(self) -> dict[str, object]:
+        return dict(vars(self))
+
+    @classmethod
+    def from_dict(cls, values: dict[str, object]) -> ChannelParams:
+        """Inverse of :meth:`to_dict` (JSON turns tuples into lists)."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})  # type: ignore[arg-type]
 
 
 @dataclass
@@ -207,9 +215,6 @@ class ChannelModel:
             h.real = np.round(h.real * 256) / 256
             h.imag = np.round(h.imag * 256) / 256
 
-    def with_params(self, **changes: object) -> ChannelModel:
-        return ChannelModel(self.array, replace(self.params, **changes))  # type: ignore[arg-type]
-
 
 def _unit_phasors(phase: np.ndarray) -> np.ndarray:
     """exp(-j phase) as complex64, through float32 cos/sin (much faster than complex exp)."""
@@ -266,7 +271,8 @@ def _image_operators(p: ChannelParams) -> tuple[np.ndarray, np.ndarray, np.ndarr
 def synthesise_store(
     out: Path | str,
     *,
-    pitch_mm: float = 10.0,
+    pitch_mm: float = 20.0,
+    positions_mm: np.ndarray | None = None,
     array: ArrayName = "ULA",
     params: ChannelParams | None = None,
     seed: int = 0,
@@ -276,12 +282,13 @@ def synthesise_store(
 ) -> CsiStore:
     """Synthesise the CSI of a grid over the four squares into a store (resumable, chunked).
 
-    Memory is bounded by ``chunk`` rows, never by the grid; the result depends only on the
-    parameters and ``seed``, not on ``chunk``.
+    ``positions_mm`` replaces the grid by any set of positions. Memory is bounded by ``chunk``
+    rows, never by the grid; the result depends only on the parameters and ``seed``, not on
+    ``chunk``.
     """
     params = params or ChannelParams()
     model = ChannelModel(array, params)
-    positions = grid_positions_mm(pitch_mm)
+    positions = grid_positions_mm(pitch_mm) if positions_mm is None else positions_mm
     chunk = max(NOISE_BLOCK, chunk // NOISE_BLOCK * NOISE_BLOCK)
     writer = StoreWriter(
         out,
@@ -290,9 +297,9 @@ def synthesise_store(
         antennas=range(64),
         source="synthetic",
         extra={
-            "grid": {"pitch_mm": pitch_mm, "squares": "KU Leuven four 1.25 m squares"},
+            "grid": {"pitch_mm": pitch_mm if positions_mm is None else None},
             "seed": seed,
-            "generator": {k: v for k, v in vars(params).items()},
+            "generator": params.to_dict(),
         },
         overwrite=overwrite,
     )

@@ -67,7 +67,8 @@ def from_features(features: np.ndarray, layout: FeatureLayout = "polar") -> np.n
         )
     pairs = x.reshape(*x.shape[:-1], -1, N_SUBCARRIERS, 2)
     if layout == "polar":
-        h = pairs[..., 0] * np.exp(1j * pairs[..., 1])
+        # float32(pi) > pi: clip first, so an argument of +-pi keeps its sign through the sine.
+        h = pairs[..., 0] * np.exp(1j * np.clip(pairs[..., 1], -np.pi, np.pi))
     else:
         h = pairs[..., 0] + 1j * pairs[..., 1]
     return h.astype(np.complex64)

@@ -234,11 +234,10 @@ class CsiStore:
     def frames(self, rows: np.ndarray | slice, n_antennas: int | None = None) -> np.ndarray:
         """Complex CSI of some rows, optionally cut to the paper's ``n_antennas`` subset."""
         h = np.asarray(self.csi[rows])
-        if n_antennas is not None and n_antennas != h.shape[1]:
-            h = h[:, self.columns_for(n_antennas)]
-        elif n_antennas is not None:
-            self.columns_for(n_antennas)  # validates that the store holds that subset
-        return h
+        if n_antennas is None:
+            return h
+        columns = self.columns_for(n_antennas)
+        return h if np.array_equal(columns, np.arange(h.shape[1])) else h[:, columns]
 
     def features(
         self, rows: np.ndarray | slice, n_antennas: int, layout: FeatureLayout = "polar"

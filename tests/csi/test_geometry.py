@@ -4,8 +4,8 @@ import pytest
 from csi.geometry import (
     ANTENNA_SUBSETS,
     DATASET_N_POSITIONS,
-    array_geometry,
     antenna_indices,
+    array_geometry,
     grid_positions_mm,
     in_squares,
     subcarrier_frequencies_hz,

@@ -1,0 +1,237 @@
+"""``hynn data ...``: make, import, export and inspect CSI stores.
+
+Only argparse is imported at load time; each handler imports what it needs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+_FMT = argparse.ArgumentDefaultsHelpFormatter
+
+
+def register(subparsers: Any) -> None:
+    data = subparsers.add_parser(
+        "data",
+        help="make, import, export and inspect CSI stores",
+        description="Make, import, export and inspect CSI stores (the dataset layer).",
+        formatter_class=_FMT,
+    )
+    sub = data.add_subparsers(dest="data_command", metavar="ACTION", required=True)
+
+    p = sub.add_parser(
+        "synth",
+        help="synthesise a store on a grid over the four squares",
+        description="Synthesise physically modelled CSI (KU Leuven frame, units and layout) on a "
+        "regular grid over the dataset's four 1.25 m squares. Resumes an interrupted run.",
+        formatter_class=_FMT,
+    )
+    p.add_argument("--out", type=Path, required=True, help="store directory to create")
+    p.add_argument(
+        "--grid-mm",
+        type=float,
+        default=20.0,
+        help="grid pitch in mm (5 reproduces the dataset's 252,004 positions)",
+    )
+    p.add_argument("--array", choices=["ULA", "URA", "DIS"], default="ULA", help="array layout")
+    p.add_argument("--seed", type=int, default=0, help="seed of the measurement noise")
+    p.add_argument("--snr-db", type=float, default=25.0, help="SNR of the AWGN (mean power)")
+    p.add_argument("--no-quantise", action="store_true", help="skip the 1/256 quantisation")
+    p.add_argument("--chunk", type=int, default=1024, help="positions generated per chunk")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    p.set_defaults(func=_synth)
+
+    p = sub.add_parser(
+        "stats",
+        help="print the realism statistics of a store beside the real data's",
+        description="Modulus statistics (all 64 and the 8 central antennas), strongest/weakest "
+        "antenna ratio, band-edge ratio and spatial correlation at 5/10/20/50 mm along +y, "
+        "measured on the dataset's first track (x = -1437 mm, y from 1155 mm), beside the "
+        "figures of the real ULA data.",
+        formatter_class=_FMT,
+    )
+    p.add_argument("store", type=Path, help="store directory")
+    p.add_argument(
+        "--real",
+        type=Path,
+        default=None,
+        help="a real KU Leuven scenario folder (samples/...) to measure as well",
+    )
+    p.set_defaults(func=_stats)
+
+    p = sub.add_parser(
+        "import-kuleuven",
+        help="stream a KU Leuven scenario folder into a store",
+        description="Import <SCEN>_lab_LoS/{antenna_positions.npy, user_positions.npy, "
+        "samples/channel_measurement_NNNNNN.npy} into one compact store. Re-running the same "
+        "command after an interruption resumes where it stopped.",
+        formatter_class=_FMT,
+    )
+    p.add_argument("scenario", type=Path, help="scenario folder, e.g. ULA_lab_LoS")
+    p.add_argument("--out", type=Path, required=True, help="store directory to create")
+    p.add_argument("--limit", type=int, default=None, help="import only the first N positions")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    p.set_defaults(func=_import_kuleuven)
+
+    p = sub.add_parser(
+        "export-csv",
+        help="write a store as the paper's tidy CSV",
+        description="Write A1S1Mod, A1S1Arg, ..., PositionX, PositionY for the paper's antenna "
+        "subset (modulus, argument in radians, positions in mm).",
+        formatter_class=_FMT,
+    )
+    p.add_argument("store", type=Path, help="store directory")
+    p.add_argument(
+        "--antennas",
+        type=int,
+        choices=[8, 16, 32, 64],
+        default=8,
+        help="the paper's antenna subset",
+    )
+    p.add_argument("--out", type=Path, required=True, help="CSV file to write")
+    p.set_defaults(func=_export_csv)
+
+    p = sub.add_parser(
+        "import-csv",
+        help="read the paper's tidy CSV into a store",
+        description="Read a tidy CSV (A1S1Mod, ..., PositionX, PositionY) into a store holding the "
+        "paper's subset of that many antennas.",
+        formatter_class=_FMT,
+    )
+    p.add_argument("csv", type=Path, help="tidy CSV file")
+    p.add_argument("--out", type=Path, required=True, help="store directory to create")
+    p.add_argument(
+        "--array",
+        choices=["ULA", "URA", "DIS"],
+        default="ULA",
+        help="array whose paper subset the A1..An columns are",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    p.set_defaults(func=_import_csv)
+
+    p = sub.add_parser("info", help="print a store's manifest", formatter_class=_FMT)
+    p.add_argument("store", type=Path, help="store directory")
+    p.add_argument("--verify", action="store_true", help="recompute and check the checksums")
+    p.set_defaults(func=_info)
+
+
+def _fail(message: str) -> int:
+    print(f"hynn data: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _bar(total: int, unit: str = "pos", desc: str = "") -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True)
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from csi.channel import ChannelParams, synthesise_store
+    from csi.geometry import grid_positions_mm
+    from csi.store import StoreError
+
+    try:
+        n = len(grid_positions_mm(args.grid_mm))
+        params = ChannelParams(snr_db=args.snr_db, quantise=not args.no_quantise)
+        with _bar(n, desc="synthesising") as bar:
+            store = synthesise_store(
+                args.out,
+                pitch_mm=args.grid_mm,
+                array=args.array,
+                params=params,
+                seed=args.seed,
+                chunk=args.chunk,
+                overwrite=args.overwrite,
+                progress=bar.update,
+            )
+    except (StoreError, ValueError) as exc:
+        return _fail(str(exc))
+    size_gb = store.csi.nbytes / 1e9
+    print(
+        f"wrote {len(store)} positions x 64 antennas x 100 subcarriers ({size_gb:.2f} GB) "
+        f"to {store.path}"
+    )
+    return 0
+
+
+def _stats(args: argparse.Namespace) -> int:
+    from csi.stats import real_samples_report, store_report
+    from csi.store import CsiStore, StoreError
+
+    try:
+        print(store_report(CsiStore.open(args.store)))
+        if args.real is not None:
+            print()
+            print(real_samples_report(args.real))
+    except (StoreError, ValueError) as exc:
+        return _fail(str(exc))
+    return 0
+
+
+def _import_kuleuven(args: argparse.Namespace) -> int:
+    from csi.kuleuven import Scenario, import_scenario
+    from csi.store import StoreError
+
+    try:
+        n = len(Scenario.open(args.scenario).user_positions_mm)
+        n = n if args.limit is None else min(n, args.limit)
+        with _bar(n, desc="importing") as bar:
+            store = import_scenario(
+                args.scenario,
+                args.out,
+                limit=args.limit,
+                overwrite=args.overwrite,
+                progress=bar.update,
+            )
+    except StoreError as exc:
+        return _fail(str(exc))
+    print(f"imported {len(store)} positions ({store.array}) into {store.path}")
+    return 0
+
+
+def _export_csv(args: argparse.Namespace) -> int:
+    from csi.store import CsiStore, StoreError
+    from csi.tidy import write_tidy_csv
+
+    try:
+        store = CsiStore.open(args.store)
+        store.columns_for(args.antennas)
+        with _bar(len(store), unit="row", desc="writing CSV") as bar:
+            write_tidy_csv(args.out, store, args.antennas, progress=bar.update)
+    except StoreError as exc:
+        return _fail(str(exc))
+    print(f"wrote {len(store)} rows x {args.antennas} antennas to {args.out}")
+    return 0
+
+
+def _import_csv(args: argparse.Namespace) -> int:
+    from csi.store import StoreError
+    from csi.tidy import import_tidy_csv
+
+    try:
+        store = import_tidy_csv(args.csv, args.out, array=args.array, overwrite=args.overwrite)
+    except (StoreError, ValueError) as exc:
+        return _fail(str(exc))
+    print(f"imported {len(store)} rows x {len(store.antenna_indices)} antennas into {store.path}")
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    import json
+
+    from csi.store import CsiStore, StoreError
+
+    try:
+        store = CsiStore.open(args.store)
+        if args.verify:
+            store.verify()
+    except StoreError as exc:
+        return _fail(str(exc))
+    print(json.dumps(store.manifest, indent=2))
+    if args.verify:
+        print("checksums OK")
+    return 0
