@@ -1,0 +1,1074 @@
+openapi: 3.1.0
+info:
+  title: HyNN-Locate
+  summary: Indoor robot localisation from Massive-MIMO CSI, with per-robot Kalman filtering.
+  version: 0.1.0
+paths:
+  /sessions:
+    post:
+      summary: Create Session
+      description: 'Start a robot session: which model, how to filter, optionally where it starts.'
+      operationId: create_session_sessions_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/SessionCreate'
+        required: true
+      responses:
+        '201':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/SessionInfo'
+        '401':
+          description: Missing or wrong API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: The session belongs to another API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Unknown session or model.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Out-of-order frame.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Body over the limit.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unsupported Content-Type.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - APIKeyHeader: []
+  /sessions/{session_id}:
+    get:
+      summary: Get Session
+      operationId: get_session_sessions__session_id__get
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: session_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Session Id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/SessionInfo'
+        '401':
+          description: Missing or wrong API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: The session belongs to another API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Unknown session or model.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Out-of-order frame.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Body over the limit.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unsupported Content-Type.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+    delete:
+      summary: Delete Session
+      operationId: delete_session_sessions__session_id__delete
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: session_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Session Id
+      responses:
+        '204':
+          description: Successful Response
+        '401':
+          description: Missing or wrong API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: The session belongs to another API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Unknown session or model.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Out-of-order frame.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Body over the limit.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unsupported Content-Type.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /sessions/{session_id}/reset:
+    post:
+      summary: Reset Session
+      description: 'Re-initialise the filter at a pose, or at the next frame (like robot_localization''s
+
+        set_pose).'
+      operationId: reset_session_sessions__session_id__reset_post
+      security:
+      - APIKeyHeader: []
+      parameters:
+      - name: session_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Session Id
+      requestBody:
+        content:
+          application/json:
+            schema:
+              anyOf:
+              - $ref: '#/components/schemas/SessionReset'
+              - type: 'null'
+              title: Body
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/SessionInfo'
+        '401':
+          description: Missing or wrong API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: The session belongs to another API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Unknown session or model.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Out-of-order frame.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Body over the limit.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unsupported Content-Type.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /locate:
+    post:
+      summary: Locate
+      description: 'Locate one frame. JSON or msgpack body (see LocateRequest), or raw little-endian float32
+
+        features with ``session_id``, ``model``, ``array``, ``timestamp`` and ``layout`` in the
+
+        query.'
+      operationId: locate_locate_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/LocateRequest'
+          application/msgpack:
+            schema:
+              $ref: '#/components/schemas/LocateRequest'
+          application/octet-stream:
+            schema:
+              type: string
+              format: binary
+        required: true
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/LocateResponse'
+        '401':
+          description: Missing or wrong API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: The session belongs to another API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Unknown session or model.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Out-of-order frame.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Body over the limit.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unsupported Content-Type.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - APIKeyHeader: []
+  /locate/batch:
+    post:
+      summary: Locate Batch
+      description: 'Locate many frames at once: stateless, or one session''s frames in timestamp order.
+
+        Raw float32 bodies hold the frames back to back, with ``?timestamps=t1,t2,...``.'
+      operationId: locate_batch_locate_batch_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/LocateBatchRequest'
+          application/msgpack:
+            schema:
+              $ref: '#/components/schemas/LocateBatchRequest'
+          application/octet-stream:
+            schema:
+              type: string
+              format: binary
+        required: true
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/LocateBatchResponse'
+        '401':
+          description: Missing or wrong API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: The session belongs to another API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Unknown session or model.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Out-of-order frame.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Body over the limit.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unsupported Content-Type.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - APIKeyHeader: []
+  /models:
+    get:
+      summary: List Models
+      description: The loaded bundles with their manifest figures (validation covariance, test metrics).
+      operationId: list_models_models_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                items:
+                  $ref: '#/components/schemas/ModelInfo'
+                type: array
+                title: Response List Models Models Get
+        '401':
+          description: Missing or wrong API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: The session belongs to another API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Unknown session or model.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Out-of-order frame.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Body over the limit.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unsupported Content-Type.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - APIKeyHeader: []
+  /healthz:
+    get:
+      summary: Healthz
+      description: 'Liveness: the process answers.'
+      operationId: healthz_healthz_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                additionalProperties:
+                  type: string
+                type: object
+                title: Response Healthz Healthz Get
+  /readyz:
+    get:
+      summary: Readyz
+      description: 'Readiness: every bundle loaded and warmed up, and the session store reachable.'
+      operationId: readyz_readyz_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema: {}
+        '503':
+          description: Not ready yet.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /metrics:
+    get:
+      summary: Metrics
+      description: Prometheus exposition.
+      operationId: metrics_metrics_get
+      responses:
+        '200':
+          description: Successful Response
+components:
+  schemas:
+    FilteredState:
+      properties:
+        x:
+          type: number
+          title: X
+        y:
+          type: number
+          title: Y
+        vx:
+          type: number
+          title: Vx
+        vy:
+          type: number
+          title: Vy
+      type: object
+      required:
+      - x
+      - y
+      - vx
+      - vy
+      title: FilteredState
+    KalmanOptions:
+      properties:
+        enabled:
+          type: boolean
+          title: Enabled
+          description: 'Filter the estimates (false: raw estimates only).'
+          default: true
+        mode:
+          type: string
+          enum:
+          - tuned
+          - paper
+          title: Mode
+          description: '''tuned'' (gated) or ''paper'' (the paper''s).'
+          default: tuned
+        process_noise:
+          type: number
+          maximum: 1000000.0
+          exclusiveMinimum: 0.0
+          title: Process Noise
+          description: White-noise acceleration variance, (m/s^2)^2.
+          default: 0.5
+        gate_chi2:
+          type: number
+          maximum: 1000000000.0
+          exclusiveMinimum: 0.0
+          title: Gate Chi2
+          description: 'Mahalanobis gate, chi-square with 2 dof (99 %: 9.21).'
+          default: 9.21
+        reinit_after:
+          type: integer
+          maximum: 1000.0
+          minimum: 1.0
+          title: Reinit After
+          description: Re-initialise after this many consecutive rejections.
+          default: 3
+      additionalProperties: false
+      type: object
+      title: KalmanOptions
+    LocateBatchResponse:
+      properties:
+        model_id:
+          type: string
+          title: Model Id
+        session_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Session Id
+        results:
+          items:
+            $ref: '#/components/schemas/LocateResult'
+          type: array
+          title: Results
+        latency_ms:
+          type: number
+          title: Latency Ms
+      type: object
+      required:
+      - model_id
+      - session_id
+      - results
+      - latency_ms
+      title: LocateBatchResponse
+    LocateResponse:
+      properties:
+        timestamp:
+          type: number
+          title: Timestamp
+        raw:
+          $ref: '#/components/schemas/Position'
+          description: The HyNN estimate, m.
+        filtered:
+          anyOf:
+          - $ref: '#/components/schemas/FilteredState'
+          - type: 'null'
+          description: Kalman state (sessions with a filter).
+        covariance:
+          anyOf:
+          - items:
+              items:
+                type: number
+              type: array
+            type: array
+          - type: 'null'
+          title: Covariance
+          description: 2 x 2 position covariance, m^2.
+        accepted:
+          anyOf:
+          - type: boolean
+          - type: 'null'
+          title: Accepted
+          description: Did the gate accept the measurement?
+        reinitialised:
+          type: boolean
+          title: Reinitialised
+          default: false
+        mahalanobis2:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Mahalanobis2
+        model_id:
+          type: string
+          title: Model Id
+        session_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Session Id
+        latency_ms:
+          type: number
+          title: Latency Ms
+          description: Server-side time for this request.
+      type: object
+      required:
+      - timestamp
+      - raw
+      - filtered
+      - covariance
+      - accepted
+      - model_id
+      - session_id
+      - latency_ms
+      title: LocateResponse
+    LocateResult:
+      properties:
+        timestamp:
+          type: number
+          title: Timestamp
+        raw:
+          $ref: '#/components/schemas/Position'
+          description: The HyNN estimate, m.
+        filtered:
+          anyOf:
+          - $ref: '#/components/schemas/FilteredState'
+          - type: 'null'
+          description: Kalman state (sessions with a filter).
+        covariance:
+          anyOf:
+          - items:
+              items:
+                type: number
+              type: array
+            type: array
+          - type: 'null'
+          title: Covariance
+          description: 2 x 2 position covariance, m^2.
+        accepted:
+          anyOf:
+          - type: boolean
+          - type: 'null'
+          title: Accepted
+          description: Did the gate accept the measurement?
+        reinitialised:
+          type: boolean
+          title: Reinitialised
+          default: false
+        mahalanobis2:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Mahalanobis2
+      type: object
+      required:
+      - timestamp
+      - raw
+      - filtered
+      - covariance
+      - accepted
+      title: LocateResult
+    ModelInfo:
+      properties:
+        model_id:
+          type: string
+          title: Model Id
+        array:
+          type: string
+          title: Array
+        n_antennas:
+          type: integer
+          title: N Antennas
+        feature_layout:
+          type: string
+          title: Feature Layout
+        variant:
+          type: string
+          title: Variant
+        variants:
+          items:
+            type: string
+          type: array
+          title: Variants
+        validation_error_covariance_mm2:
+          items:
+            items:
+              type: number
+            type: array
+          type: array
+          title: Validation Error Covariance Mm2
+        test_metrics:
+          additionalProperties: true
+          type: object
+          title: Test Metrics
+        training:
+          additionalProperties: true
+          type: object
+          title: Training
+      type: object
+      required:
+      - model_id
+      - array
+      - n_antennas
+      - feature_layout
+      - variant
+      - variants
+      - validation_error_covariance_mm2
+      - test_metrics
+      - training
+      title: ModelInfo
+    Pose:
+      properties:
+        x:
+          type: number
+          title: X
+          description: m
+        y:
+          type: number
+          title: Y
+          description: m
+        vx:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Vx
+          description: m/s (with vy)
+        vy:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Vy
+          description: m/s (with vx)
+      additionalProperties: false
+      type: object
+      required:
+      - x
+      - y
+      title: Pose
+    Position:
+      properties:
+        x:
+          type: number
+          title: X
+        y:
+          type: number
+          title: Y
+      type: object
+      required:
+      - x
+      - y
+      title: Position
+    Problem:
+      properties:
+        detail:
+          type: string
+          title: Detail
+      type: object
+      required:
+      - detail
+      title: Problem
+      description: 'Every error: what is wrong and what to fix.'
+    SessionCreate:
+      properties:
+        model:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          title: Model
+          description: Model id (see GET /models).
+        array:
+          anyOf:
+          - type: string
+            enum:
+            - ULA
+            - URA
+            - DIS
+          - type: 'null'
+          title: Array
+          description: Array configuration.
+        n_antennas:
+          anyOf:
+          - type: integer
+            maximum: 64.0
+            minimum: 1.0
+          - type: 'null'
+          title: N Antennas
+          description: Antennas the robot sends.
+        kalman:
+          $ref: '#/components/schemas/KalmanOptions'
+        initial_pose:
+          anyOf:
+          - $ref: '#/components/schemas/Pose'
+          - type: 'null'
+          description: Start pose, taken as exact.
+      additionalProperties: false
+      type: object
+      title: SessionCreate
+    SessionInfo:
+      properties:
+        session_id:
+          type: string
+          title: Session Id
+        model_id:
+          type: string
+          title: Model Id
+        n_antennas:
+          type: integer
+          title: N Antennas
+        kalman:
+          $ref: '#/components/schemas/KalmanOptions'
+        created_at:
+          type: number
+          title: Created At
+          description: Unix time, s.
+        last_timestamp:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Last Timestamp
+          description: Timestamp of the last frame, s.
+        frames:
+          type: integer
+          title: Frames
+        accepted:
+          type: integer
+          title: Accepted
+        rejected:
+          type: integer
+          title: Rejected
+        state:
+          anyOf:
+          - $ref: '#/components/schemas/FilteredState'
+          - type: 'null'
+        covariance:
+          anyOf:
+          - items:
+              items:
+                type: number
+              type: array
+            type: array
+          - type: 'null'
+          title: Covariance
+          description: 2 x 2 position covariance, m^2.
+      type: object
+      required:
+      - session_id
+      - model_id
+      - n_antennas
+      - kalman
+      - created_at
+      - last_timestamp
+      - frames
+      - accepted
+      - rejected
+      - state
+      - covariance
+      title: SessionInfo
+    SessionReset:
+      properties:
+        pose:
+          anyOf:
+          - $ref: '#/components/schemas/Pose'
+          - type: 'null'
+          description: 'Re-initialise here; none: at the next frame.'
+      additionalProperties: false
+      type: object
+      title: SessionReset
+    CsiFrame:
+      additionalProperties: false
+      description: 'One frame''s CSI: give modulus+argument or real+imag, each [A][100].'
+      properties:
+        modulus:
+          anyOf:
+          - items:
+              items:
+                type: number
+              maxItems: 100
+              minItems: 100
+              type: array
+            maxItems: 64
+            minItems: 1
+            type: array
+          - type: 'null'
+          default: null
+          title: Modulus
+        argument:
+          anyOf:
+          - items:
+              items:
+                type: number
+              maxItems: 100
+              minItems: 100
+              type: array
+            maxItems: 64
+            minItems: 1
+            type: array
+          - type: 'null'
+          default: null
+          description: radians
+          title: Argument
+        real:
+          anyOf:
+          - items:
+              items:
+                type: number
+              maxItems: 100
+              minItems: 100
+              type: array
+            maxItems: 64
+            minItems: 1
+            type: array
+          - type: 'null'
+          default: null
+          title: Real
+        imag:
+          anyOf:
+          - items:
+              items:
+                type: number
+              maxItems: 100
+              minItems: 100
+              type: array
+            maxItems: 64
+            minItems: 1
+            type: array
+          - type: 'null'
+          default: null
+          title: Imag
+      title: CsiFrame
+      type: object
+    LocateBatchRequest:
+      additionalProperties: false
+      description: 'Many frames: stateless, or one session''s frames in timestamp order.'
+      properties:
+        session_id:
+          anyOf:
+          - maxLength: 200
+            type: string
+          - type: 'null'
+          default: null
+          description: Session (omit for a stateless raw estimate).
+          title: Session Id
+        model:
+          anyOf:
+          - maxLength: 200
+            type: string
+          - type: 'null'
+          default: null
+          description: Model id (stateless calls).
+          title: Model
+        array:
+          anyOf:
+          - enum:
+            - ULA
+            - URA
+            - DIS
+            type: string
+          - type: 'null'
+          default: null
+          description: Array (stateless).
+          title: Array
+        frames:
+          items:
+            $ref: '#/components/schemas/LocateFrame'
+          minItems: 1
+          title: Frames
+          type: array
+      required:
+      - frames
+      title: LocateBatchRequest
+      type: object
+    LocateFrame:
+      additionalProperties: false
+      properties:
+        timestamp:
+          default: 0.0
+          description: Frame time, s.
+          maximum: 1000000000000.0
+          minimum: 0.0
+          title: Timestamp
+          type: number
+        csi:
+          $ref: '#/components/schemas/CsiFrame'
+      required:
+      - csi
+      title: LocateFrame
+      type: object
+    LocateRequest:
+      additionalProperties: false
+      description: One frame (``application/json`` or ``application/msgpack``).
+      properties:
+        timestamp:
+          default: 0.0
+          description: Frame time, s.
+          maximum: 1000000000000.0
+          minimum: 0.0
+          title: Timestamp
+          type: number
+        csi:
+          $ref: '#/components/schemas/CsiFrame'
+        session_id:
+          anyOf:
+          - maxLength: 200
+            type: string
+          - type: 'null'
+          default: null
+          description: Session (omit for a stateless raw estimate).
+          title: Session Id
+        model:
+          anyOf:
+          - maxLength: 200
+            type: string
+          - type: 'null'
+          default: null
+          description: Model id (stateless calls).
+          title: Model
+        array:
+          anyOf:
+          - enum:
+            - ULA
+            - URA
+            - DIS
+            type: string
+          - type: 'null'
+          default: null
+          description: Array (stateless).
+          title: Array
+      required:
+      - csi
+      title: LocateRequest
+      type: object
+  securitySchemes:
+    APIKeyHeader:
+      type: apiKey
+      description: When configured.
+      in: header
+      name: X-API-Key

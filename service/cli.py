@@ -1,0 +1,140 @@
+"""``hynn serve`` and ``hynn openapi``; argparse only at import time (heavy imports in handlers)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+_HELP = argparse.ArgumentDefaultsHelpFormatter
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    serve = subparsers.add_parser(
+        "serve",
+        help="run the localisation service (FastAPI on uvicorn, ONNX Runtime)",
+        description="Serve /locate over HTTP. Flags override HYNN_* environment variables.",
+        formatter_class=_HELP,
+    )
+    env = os.environ.get
+    serve.add_argument(
+        "--models",
+        type=Path,
+        default=Path(env("HYNN_MODELS", "models")),
+        help="directory of model bundles (or one bundle)",
+    )
+    serve.add_argument("--host", default="127.0.0.1", help="address to bind")
+    serve.add_argument("--port", type=int, default=8000, help="TCP port")
+    serve.add_argument(
+        "--workers", type=int, default=1, help="uvicorn worker processes (>1 needs Redis)"
+    )
+    serve.add_argument(
+        "--session-store",
+        default=env("HYNN_SESSION_STORE", "memory"),
+        help="'memory' or a redis:// URL shared by workers and replicas",
+    )
+    serve.add_argument(
+        "--variant",
+        choices=("fp32", "int8"),
+        default=env("HYNN_VARIANT", "fp32"),
+        help="ONNX variant",
+    )
+    serve.add_argument(
+        "--no-batching", action="store_true", help="run every request alone (no micro-batching)"
+    )
+    serve.add_argument("--max-batch", type=int, default=32, help="largest micro-batch, frames")
+    serve.add_argument(
+        "--max-wait-ms", type=float, default=2.0, help="longest wait to fill a micro-batch"
+    )
+    serve.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads")
+    serve.add_argument(
+        "--api-key",
+        action="append",
+        default=None,
+        help="accepted X-API-Key (repeatable; default: HYNN_API_KEYS or no auth)",
+    )
+    serve.add_argument(
+        "--log-level",
+        choices=("debug", "info", "warning", "error"),
+        default="info",
+        help="log level of the JSON-lines logs",
+    )
+    serve.set_defaults(func=serve_command)
+
+    openapi = subparsers.add_parser(
+        "openapi",
+        help="write or check openapi.yaml (the service's generated schema)",
+        formatter_class=_HELP,
+    )
+    add_openapi_arguments(openapi)
+    openapi.set_defaults(func=openapi_command)
+
+
+def add_openapi_arguments(parser: argparse.ArgumentParser) -> None:
+    root = Path(__file__).resolve().parents[1]
+    parser.add_argument("--out", type=Path, default=root / "openapi.yaml", help="file to write")
+    parser.add_argument(
+        "--check", action="store_true", help="do not write; exit 1 when the file has drifted"
+    )
+
+
+def _fail(message: str) -> int:
+    print(f"hynn serve: error: {message}", file=sys.stderr)
+    return 2
+
+
+def serve_command(args: argparse.Namespace) -> int:
+    if args.workers < 1:
+        return _fail("--workers must be at least 1")
+    if args.workers > 1 and not args.session_store.startswith(("redis://", "rediss://", "unix://")):
+        return _fail(
+            "--workers > 1 needs a shared session store: --session-store redis://HOST:PORT"
+        )
+    if not args.models.exists():
+        return _fail(f"models directory {args.models} does not exist")
+    if not 0 < args.port < 65536:
+        return _fail(f"--port {args.port} is not a TCP port")
+    env = {
+        "HYNN_MODELS": str(args.models.resolve()),
+        "HYNN_SESSION_STORE": args.session_store,
+        "HYNN_VARIANT": args.variant,
+        "HYNN_BATCHING": "false" if args.no_batching else "true",
+        "HYNN_MAX_BATCH": str(args.max_batch),
+        "HYNN_MAX_WAIT_MS": str(args.max_wait_ms),
+        "HYNN_INTRA_OP_THREADS": str(args.threads),
+        "HYNN_LOG_LEVEL": args.log_level,
+    }
+    if args.api_key:
+        import json
+
+        env["HYNN_API_KEYS"] = json.dumps(args.api_key)
+    os.environ.update(env)  # worker processes build their Settings from the environment
+
+    import uvicorn
+    from pydantic import ValidationError
+
+    from service.observability import log_config
+    from service.settings import Settings
+
+    try:
+        Settings()
+    except ValidationError as exc:
+        return _fail(str(exc))
+    uvicorn.run(
+        "service.app:create_app_from_env",
+        factory=True,
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        log_config=log_config(args.log_level),
+        access_log=False,
+        timeout_graceful_shutdown=5,
+    )
+    return 0
+
+
+def openapi_command(args: argparse.Namespace) -> int:
+    from service.openapi import run
+
+    return run(args)

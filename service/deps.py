@@ -1,0 +1,53 @@
+"""Dependencies the routes receive: the app's shared state and the caller's identity."""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+from dataclasses import dataclass, field
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request
+from fastapi.security import APIKeyHeader
+
+from service.inference import MicroBatcher, Model
+from service.observability import Metrics
+from service.sessions import SessionStore
+from service.settings import Settings
+
+API_KEY_HEADER = "X-API-Key"
+
+
+@dataclass
+class AppState:
+    """What the routes share: configuration, models, sessions and metrics."""
+
+    settings: Settings
+    store: SessionStore
+    metrics: Metrics = field(default_factory=Metrics)
+    models: dict[str, Model] = field(default_factory=dict)
+    batchers: dict[str, MicroBatcher] = field(default_factory=dict)
+    ready: bool = False
+    load_error: str | None = None
+
+
+def get_state(request: Request) -> AppState:
+    state: AppState = request.app.state.hynn
+    return state
+
+
+State = Annotated[AppState, Depends(get_state)]
+_api_key = APIKeyHeader(name=API_KEY_HEADER, auto_error=False, description="When configured.")
+
+
+def get_caller(state: State, key: Annotated[str | None, Depends(_api_key)]) -> str | None:
+    """The caller's identity (a digest of its API key), or None when keys are not configured."""
+    keys = state.settings.api_keys
+    if not keys:
+        return None
+    if key is None or not any(secrets.compare_digest(key, k) for k in keys):
+        raise HTTPException(401, f"a valid {API_KEY_HEADER} header is required")
+    return hashlib.sha256(key.encode()).hexdigest()[:32]
+
+
+Caller = Annotated[str | None, Depends(get_caller)]

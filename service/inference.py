@@ -1,0 +1,191 @@
+"""ONNX Runtime models and the micro-batcher that feeds them.
+
+Each bundle becomes a :class:`Model` (one ``InferenceSession`` with tuned options). Inference runs
+in a dedicated thread per model so it never blocks the event loop, and a :class:`MicroBatcher`
+gathers concurrent requests for the same model into one ``run`` call: at batch 1 a frame streams
+every weight once, at batch 32 the weights are shared by 32 frames.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from csi.bundle import MANIFEST_FILE, BundleError, BundleManifest
+
+log = logging.getLogger("service.inference")
+
+#: Called after every ``run``: (model id, batch size, seconds).
+InferenceObserver = Callable[[str, int, float], None]
+
+
+@dataclass
+class Model:
+    """One loaded bundle: its manifest and an ONNX Runtime session of the chosen variant."""
+
+    manifest: BundleManifest
+    path: Path
+    variant: str
+    session: ort.InferenceSession
+    executor: ThreadPoolExecutor = field(repr=False)
+
+    @property
+    def model_id(self) -> str:
+        return self.manifest.model_id
+
+    @property
+    def r_m2(self) -> np.ndarray:
+        """Measurement covariance for the Kalman filter, m^2."""
+        return np.asarray(self.manifest.validation_error_covariance_mm2, dtype=float) / 1e6
+
+    @classmethod
+    def load(cls, bundle_dir: Path, variant: str = "fp32", threads: int = 2) -> Model:
+        manifest = BundleManifest.load(bundle_dir)
+        if variant not in manifest.variants:
+            log.warning(
+                "bundle has no variant, serving fp32",
+                extra={"model": manifest.model_id, "variant": variant},
+            )
+            variant = "fp32"
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        session = ort.InferenceSession(
+            str(bundle_dir / manifest.variants[variant]),
+            sess_options=options,
+            providers=["CPUExecutionProvider"],
+        )
+        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"ort-{manifest.model_id}")
+        return cls(manifest, bundle_dir, variant, session, executor)
+
+    def run(self, features: np.ndarray) -> np.ndarray:
+        """features float32 [B, F] -> positions mm [B, 2] (blocking)."""
+        out = self.session.run([self.manifest.output_name], {self.manifest.input_name: features})[0]
+        return np.asarray(out, dtype=np.float32)
+
+    def warm_up(self) -> None:
+        """One dummy run so the first real request does not pay for allocation and planning."""
+        self.run(np.zeros((1, self.manifest.n_features), dtype=np.float32))
+
+    def describe(self) -> dict[str, Any]:
+        m = self.manifest
+        return {
+            "model_id": m.model_id,
+            "array": m.array,
+            "n_antennas": m.n_antennas,
+            "feature_layout": m.feature_layout,
+            "variant": self.variant,
+            "variants": sorted(m.variants),
+            "validation_error_covariance_mm2": m.validation_error_covariance_mm2,
+            "test_metrics": m.test_metrics,
+            "training": m.training,
+        }
+
+
+def discover_bundles(models: Path) -> list[Path]:
+    """``models`` itself when it is a bundle, else its sub-directories that are bundles."""
+    if (models / MANIFEST_FILE).is_file():
+        return [models]
+    if not models.is_dir():
+        raise BundleError(f"models directory {models} does not exist")
+    return sorted(p for p in models.iterdir() if (p / MANIFEST_FILE).is_file())
+
+
+class MicroBatcher:
+    """Collects concurrent requests for one model and runs them as one batch.
+
+    A request waits at most ``max_wait_s`` for companions, and a batch holds at most
+    ``max_batch`` frames; while a batch runs, the next one fills up, so under load the wait is
+    spent doing useful work. With ``enabled=False`` every request runs alone (the baseline).
+    """
+
+    def __init__(
+        self,
+        model: Model,
+        max_batch: int = 32,
+        max_wait_s: float = 0.002,
+        enabled: bool = True,
+        observer: InferenceObserver | None = None,
+    ) -> None:
+        self.model = model
+        self.max_batch = max_batch
+        self.max_wait_s = max_wait_s
+        self.enabled = enabled
+        self.observer = observer
+        self._queue: asyncio.Queue[tuple[np.ndarray, asyncio.Future[np.ndarray]]] = asyncio.Queue()
+        self._task: asyncio.Task[None] | None = None
+
+    def start(self) -> None:
+        if self.enabled and self._task is None:
+            self._task = asyncio.get_running_loop().create_task(self._loop())
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+
+    async def predict(self, features: np.ndarray) -> np.ndarray:
+        """features [n, F] -> positions mm [n, 2], batched with whatever else is waiting."""
+        if not self.enabled or features.shape[0] >= self.max_batch:
+            return await self._run(features)
+        future: asyncio.Future[np.ndarray] = asyncio.get_running_loop().create_future()
+        await self._queue.put((features, future))
+        return await future
+
+    async def _run(self, features: np.ndarray) -> np.ndarray:
+        loop = asyncio.get_running_loop()
+        start = time.perf_counter()
+        out = await loop.run_in_executor(self.model.executor, self.model.run, features)
+        if self.observer is not None:
+            self.observer(self.model.model_id, features.shape[0], time.perf_counter() - start)
+        return out
+
+    async def _loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            items = [await self._queue.get()]
+            rows = items[0][0].shape[0]
+            deadline = loop.time() + self.max_wait_s
+            while rows < self.max_batch:
+                try:
+                    item = self._queue.get_nowait()
+                except asyncio.QueueEmpty:
+                    remaining = deadline - loop.time()
+                    if remaining <= 0:
+                        break
+                    try:
+                        item = await asyncio.wait_for(self._queue.get(), remaining)
+                    except TimeoutError:
+                        break
+                items.append(item)
+                rows += item[0].shape[0]
+            await self._dispatch(items)
+
+    async def _dispatch(self, items: list[tuple[np.ndarray, asyncio.Future[np.ndarray]]]) -> None:
+        try:
+            out = await self._run(np.concatenate([f for f, _ in items], axis=0))
+        except Exception as exc:  # the model failed: every waiter hears about it
+            for _, future in items:
+                if not future.done():
+                    future.set_exception(exc)
+            return
+        start = 0
+        for features, future in items:
+            n = features.shape[0]
+            if not future.done():  # the client may have gone away
+                future.set_result(out[start : start + n])
+            start += n

@@ -1,0 +1,109 @@
+"""Prometheus metrics and structured (JSON-lines) logs.
+
+Each app has its own ``CollectorRegistry`` so several apps (tests) never collide; with several
+uvicorn workers each worker exposes its own counters (scrape them per worker or aggregate).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from typing import Any
+
+import orjson
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    disable_created_metrics,
+)
+
+_LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+_BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
+
+
+class Metrics:
+    """The service's metrics, by route and model."""
+
+    def __init__(self) -> None:
+        disable_created_metrics()  # the *_created series only double the scrape
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter(
+            "hynn_http_requests",
+            "HTTP requests by route, method, status and model.",
+            ["route", "method", "status", "model"],
+            registry=r,
+        )
+        self.latency = Histogram(
+            "hynn_http_request_duration_seconds",
+            "Server-side request latency by route and model.",
+            ["route", "model"],
+            buckets=_LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.batch_size = Histogram(
+            "hynn_inference_batch_size",
+            "Frames per ONNX Runtime run.",
+            ["model"],
+            buckets=_BATCH_BUCKETS,
+            registry=r,
+        )
+        self.inference = Histogram(
+            "hynn_inference_duration_seconds",
+            "Time of one ONNX Runtime run (a whole micro-batch).",
+            ["model"],
+            buckets=_LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.frames = Counter("hynn_frames", "Frames located.", ["model"], registry=r)
+        self.rejected = Counter(
+            "hynn_measurements_rejected",
+            "Measurements rejected by the Kalman gate.",
+            ["model"],
+            registry=r,
+        )
+        self.sessions = Gauge("hynn_sessions_live", "Live robot sessions.", registry=r)
+
+    def observe_inference(self, model_id: str, batch: int, seconds: float) -> None:
+        self.batch_size.labels(model_id).observe(batch)
+        self.inference.labels(model_id).observe(seconds)
+
+
+_RESERVED = set(vars(logging.makeLogRecord({}))) | {"message", "asctime", "color_message"}
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object a line: time, level, logger, message and any ``extra=`` fields."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        out: dict[str, Any] = {
+            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
+            + f".{int(record.msecs):03d}Z",
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "msg": record.getMessage(),
+        }
+        out.update({k: v for k, v in vars(record).items() if k not in _RESERVED})
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return orjson.dumps(out, default=str).decode()
+
+
+def log_config(level: str) -> dict[str, Any]:
+    """A ``logging.config.dictConfig`` for our loggers and uvicorn's, all as JSON lines."""
+    handler = {"class": "logging.StreamHandler", "formatter": "json", "stream": sys.stderr}
+    lvl = level.upper()
+    return {
+        "version": 1,
+        "disable_existing_loggers": False,
+        "formatters": {"json": {"()": JsonFormatter}},
+        "handlers": {"default": handler},
+        "loggers": {
+            "service": {"handlers": ["default"], "level": lvl, "propagate": False},
+            "uvicorn": {"handlers": ["default"], "level": lvl, "propagate": False},
+            "uvicorn.access": {"handlers": [], "level": "WARNING", "propagate": False},
+        },
+    }

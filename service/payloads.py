@@ -1,0 +1,258 @@
+"""Request bodies -> validated numpy frames, for the three body formats of ``/locate``.
+
+- ``application/json``: parsed by orjson; the CSI arrays go straight to numpy (pydantic on 12,800
+  floats would cost more than the model), metadata through the pydantic models.
+- ``application/msgpack``: the same fields; each CSI array may also be ``bin`` bytes of
+  little-endian float32 (``A * 100`` values).
+- ``application/octet-stream``: little-endian float32 feature vectors (``A * 200`` values per frame,
+  in the query's ``layout``), metadata in the query string.
+
+Everything wrong raises :class:`PayloadError` with a message that says what to fix (HTTP 422, or
+415 for an unknown content type).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+import orjson
+from pydantic import ValidationError
+
+from csi.features import FEATURE_LAYOUTS, FeatureLayout, convert_layout, to_features
+from csi.geometry import N_ANTENNAS, N_SUBCARRIERS
+from service.schemas import FrameMeta, LocateMeta
+
+JSON = "application/json"
+MSGPACK = ("application/msgpack", "application/x-msgpack")
+OCTET = "application/octet-stream"
+CONTENT_TYPES = (JSON, *MSGPACK, OCTET)
+_PAIRS = (("modulus", "argument"), ("real", "imag"))
+_BYTES_PER_ANTENNA = 2 * N_SUBCARRIERS * 4  # one antenna's float32 features
+
+
+class PayloadError(ValueError):
+    """The body cannot be turned into frames; ``status`` is the HTTP status to answer."""
+
+    def __init__(self, message: str, status: int = 422) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One frame as received: complex CSI [A, 100], or features already in ``layout``."""
+
+    timestamp: float
+    csi: np.ndarray | None = None
+    features: np.ndarray | None = None
+    layout: FeatureLayout = "polar"
+
+    @property
+    def n_antennas(self) -> int:
+        if self.csi is not None:
+            return int(self.csi.shape[0])
+        assert self.features is not None
+        return int(self.features.shape[-1] // (2 * N_SUBCARRIERS))
+
+    def to_features(self, layout: FeatureLayout) -> np.ndarray:
+        """float32 [A * 200] in the bundle's layout."""
+        if self.csi is not None:
+            return to_features(self.csi, layout)
+        assert self.features is not None
+        return convert_layout(self.features, self.layout, layout)
+
+
+def _errors(exc: ValidationError, where: str = "") -> str:
+    parts = []
+    for e in exc.errors():
+        loc = ".".join(str(p) for p in (where, *e["loc"]) if p != "")
+        parts.append(f"{loc}: {e['msg']}" if loc else e["msg"])
+    return "; ".join(parts)
+
+
+def _array(value: Any, name: str) -> np.ndarray:
+    """A [A][100] nested list, or float32 LE bytes, -> float64 [A, 100], checked."""
+    if isinstance(value, bytes | bytearray):
+        if len(value) % (4 * N_SUBCARRIERS):
+            raise PayloadError(
+                f"csi.{name}: {len(value)} bytes is not a whole number of float32 rows of "
+                f"{N_SUBCARRIERS} subcarriers"
+            )
+        arr = np.frombuffer(value, dtype="<f4").reshape(-1, N_SUBCARRIERS).astype(np.float64)
+    else:
+        if not isinstance(value, list):
+            raise PayloadError(f"csi.{name} must be an array [antennas][{N_SUBCARRIERS}]")
+        try:
+            arr = np.asarray(value)
+        except ValueError:
+            raise PayloadError(
+                f"csi.{name} must be a rectangular array [antennas][{N_SUBCARRIERS}]"
+            ) from None
+        if arr.dtype.kind not in "iuf" or arr.ndim != 2 or arr.size == 0:
+            raise PayloadError(
+                f"csi.{name} must be a rectangular array of numbers [antennas][{N_SUBCARRIERS}], "
+                f"got shape {list(arr.shape)} of {arr.dtype.name}"
+            )
+    if arr.ndim != 2 or arr.shape[1] != N_SUBCARRIERS or not 1 <= arr.shape[0] <= N_ANTENNAS:
+        raise PayloadError(
+            f"csi.{name} must have shape [antennas (1..{N_ANTENNAS})][{N_SUBCARRIERS}], "
+            f"got {list(arr.shape)}"
+        )
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        a, s = np.argwhere(bad)[0]
+        raise PayloadError(f"csi.{name} has NaN or Inf (antenna {a + 1}, subcarrier {s + 1})")
+    return arr
+
+
+def _csi(value: Any) -> np.ndarray:
+    if not isinstance(value, Mapping):
+        raise PayloadError("csi must be an object with modulus+argument or real+imag")
+    keys = set(value)
+    for first, second in _PAIRS:
+        if keys == {first, second}:
+            a, b = _array(value[first], first), _array(value[second], second)
+            if a.shape != b.shape:
+                raise PayloadError(
+                    f"csi.{first} and csi.{second} differ in shape: "
+                    f"{list(a.shape)} vs {list(b.shape)}"
+                )
+            if first == "modulus":
+                if (a < 0).any():
+                    raise PayloadError("csi.modulus must not be negative")
+                return (a * np.exp(1j * b)).astype(np.complex64)
+            return (a + 1j * b).astype(np.complex64)
+    raise PayloadError(
+        f"csi must hold exactly modulus+argument or real+imag, got {sorted(map(str, keys))}"
+    )
+
+
+def _frame(obj: Any, where: str) -> Frame:
+    if not isinstance(obj, Mapping):
+        raise PayloadError(f"{where or 'body'} must be an object")
+    if "csi" not in obj:
+        raise PayloadError(f"{where}{'.' if where else ''}csi is required")
+    rest = {k: v for k, v in obj.items() if k != "csi"}
+    try:
+        meta = FrameMeta.model_validate(rest)
+    except ValidationError as exc:
+        raise PayloadError(_errors(exc, where)) from None
+    return Frame(timestamp=meta.timestamp, csi=_csi(obj["csi"]))
+
+
+def _decode(body: bytes, content_type: str) -> Any:
+    if not body:
+        raise PayloadError("the request body is empty")
+    try:
+        if content_type == JSON:
+            return orjson.loads(body)
+        return msgpack.unpackb(body, raw=False)
+    except (orjson.JSONDecodeError, ValueError, msgpack.UnpackException) as exc:
+        raise PayloadError(f"the body is not valid {content_type}: {exc}") from None
+
+
+def media_type(header: str | None) -> str:
+    """The bare media type of a Content-Type header, or 415 for what we do not read."""
+    value = (header or JSON).split(";")[0].strip().lower()
+    if value not in CONTENT_TYPES:
+        raise PayloadError(
+            f"unsupported Content-Type {value!r}; use one of {', '.join(CONTENT_TYPES)}", 415
+        )
+    return value
+
+
+def _meta(obj: Mapping[str, Any], keys: tuple[str, ...]) -> LocateMeta:
+    try:
+        return LocateMeta.model_validate({k: obj[k] for k in keys if k in obj})
+    except ValidationError as exc:
+        raise PayloadError(_errors(exc)) from None
+
+
+def _unknown(obj: Mapping[str, Any], allowed: set[str]) -> None:
+    extra = set(obj) - allowed
+    if extra:
+        raise PayloadError(f"unknown fields: {sorted(map(str, extra))}")
+
+
+_META_KEYS = tuple(LocateMeta.model_fields)
+
+
+def _binary_frames(body: bytes, query: Mapping[str, str], timestamps: list[float]) -> list[Frame]:
+    layout = query.get("layout", "polar")
+    if layout not in FEATURE_LAYOUTS:
+        raise PayloadError(f"layout must be one of {', '.join(FEATURE_LAYOUTS)}, got {layout!r}")
+    n = len(timestamps)
+    if not body or len(body) % (n * _BYTES_PER_ANTENNA):
+        raise PayloadError(
+            f"an octet-stream body holds {n} frame(s) of A * {2 * N_SUBCARRIERS} little-endian "
+            f"float32 features ({_BYTES_PER_ANTENNA} bytes per antenna); got {len(body)} bytes"
+        )
+    feats = np.frombuffer(body, dtype="<f4").reshape(n, -1)
+    if feats.shape[1] > N_ANTENNAS * 2 * N_SUBCARRIERS:
+        raise PayloadError(f"at most {N_ANTENNAS} antennas per frame")
+    if not np.isfinite(feats).all():
+        raise PayloadError("the features contain NaN or Inf")
+    return [
+        Frame(timestamp=t, features=f.astype(np.float32), layout=layout)
+        for t, f in zip(timestamps, feats, strict=True)
+    ]
+
+
+def _float(value: str, name: str) -> float:
+    try:
+        out = float(value)
+    except ValueError:
+        raise PayloadError(f"{name} must be a number, got {value!r}") from None
+    try:
+        return FrameMeta(timestamp=out).timestamp
+    except ValidationError as exc:
+        raise PayloadError(_errors(exc).replace("timestamp", name)) from None
+
+
+def parse_locate(
+    body: bytes, content_type: str, query: Mapping[str, str]
+) -> tuple[LocateMeta, Frame]:
+    """The body of ``POST /locate`` -> metadata and one frame."""
+    if content_type == OCTET:
+        meta = _meta(query, _META_KEYS)
+        ts = _float(query.get("timestamp", "0"), "timestamp")
+        return meta, _binary_frames(body, query, [ts])[0]
+    obj = _decode(body, content_type)
+    if not isinstance(obj, Mapping):
+        raise PayloadError("the body must be an object")
+    _unknown(obj, {*_META_KEYS, "timestamp", "csi"})
+    return _meta(obj, _META_KEYS), _frame({k: obj[k] for k in ("timestamp", "csi") if k in obj}, "")
+
+
+def parse_batch(
+    body: bytes, content_type: str, query: Mapping[str, str], max_frames: int
+) -> tuple[LocateMeta, list[Frame]]:
+    """The body of ``POST /locate/batch`` -> metadata and its frames (at most ``max_frames``)."""
+    if content_type == OCTET:
+        meta = _meta(query, _META_KEYS)
+        raw = query.get("timestamps")
+        if not raw:
+            raise PayloadError("an octet-stream batch needs ?timestamps=t1,t2,... (one a frame)")
+        ts = [_float(v, "timestamps") for v in raw.split(",")]
+        if len(ts) > max_frames:
+            raise PayloadError(f"at most {max_frames} frames per batch, got {len(ts)}", 413)
+        return meta, _binary_frames(body, query, ts)
+    obj = _decode(body, content_type)
+    if not isinstance(obj, Mapping):
+        raise PayloadError("the body must be an object")
+    _unknown(obj, {*_META_KEYS, "frames"})
+    frames = obj.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise PayloadError("frames must be a non-empty array of {timestamp, csi}")
+    if len(frames) > max_frames:
+        raise PayloadError(f"at most {max_frames} frames per batch, got {len(frames)}", 413)
+    for i, f in enumerate(frames):
+        if isinstance(f, Mapping):
+            _unknown(f, {"timestamp", "csi"})
+        else:
+            raise PayloadError(f"frames.{i} must be an object")
+    return _meta(obj, _META_KEYS), [_frame(f, f"frames.{i}") for i, f in enumerate(frames)]

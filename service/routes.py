@@ -1,0 +1,368 @@
+"""HTTP routes: sessions, ``/locate`` (JSON, msgpack or raw float32), models, health, metrics."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import orjson
+from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from service.deps import AppState, Caller, State
+from service.inference import Model
+from service.kalman import KalmanConfig, OutOfOrderError, StepResult, TrackFilter
+from service.payloads import (
+    JSON,
+    MSGPACK,
+    OCTET,
+    Frame,
+    PayloadError,
+    media_type,
+    parse_batch,
+    parse_locate,
+)
+from service.schemas import (
+    FilteredState,
+    KalmanOptions,
+    LocateBatchRequest,
+    LocateBatchResponse,
+    LocateMeta,
+    LocateRequest,
+    LocateResponse,
+    ModelInfo,
+    Problem,
+    SessionCreate,
+    SessionInfo,
+    SessionReset,
+)
+from service.sessions import SessionNotFound, SessionRecord
+
+router = APIRouter()
+
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    code: {"model": Problem, "description": text}
+    for code, text in {
+        401: "Missing or wrong API key.",
+        403: "The session belongs to another API key.",
+        404: "Unknown session or model.",
+        409: "Out-of-order frame.",
+        413: "Body over the limit.",
+        415: "Unsupported Content-Type.",
+        422: "Invalid request: the message says what to fix.",
+    }.items()
+}
+
+
+def _body_schema(model: type[Any], ref: str) -> dict[str, Any]:
+    """requestBody of a route that parses its body itself: JSON, msgpack or raw float32."""
+    schema = {"$ref": f"#/components/schemas/{ref}"}
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {
+                JSON: {"schema": schema},
+                MSGPACK[0]: {"schema": schema},
+                OCTET: {"schema": {"type": "string", "format": "binary"}},
+            },
+        }
+    }
+
+
+# --- helpers ----------------------------------------------------------------------------------
+
+
+def _resolve_model(
+    state: AppState, model_id: str | None, array: str | None, n_antennas: int | None
+) -> Model:
+    if not state.ready:
+        raise HTTPException(503, state.load_error or "models are still loading; retry shortly")
+    if model_id is not None:
+        model = state.models.get(model_id)
+        if model is None:
+            raise HTTPException(404, f"unknown model {model_id!r}; known: {sorted(state.models)}")
+        return model
+    found = [
+        m
+        for m in state.models.values()
+        if (array is None or m.manifest.array == array)
+        and (n_antennas is None or m.manifest.n_antennas == n_antennas)
+    ]
+    if len(found) != 1:
+        what = f"array={array}, antennas={n_antennas}"
+        known = [
+            (m.model_id, m.manifest.array, m.manifest.n_antennas) for m in state.models.values()
+        ]
+        reason = "no model" if not found else "several models"
+        raise HTTPException(422, f"{reason} for {what}; name one with 'model' (known: {known})")
+    return found[0]
+
+
+async def _session(state: AppState, session_id: str, caller: str | None) -> SessionRecord:
+    try:
+        record = await state.store.get(session_id)
+    except SessionNotFound:
+        raise HTTPException(404, f"unknown session {session_id!r} (expired or deleted?)") from None
+    if record.owner != caller:
+        raise HTTPException(403, "this session belongs to another API key")
+    return record
+
+
+def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
+    model = state.models.get(record.model_id)
+    f = record.filter
+    x = f.x if record.kalman_enabled else None
+    return SessionInfo(
+        session_id=record.session_id,
+        model_id=record.model_id,
+        n_antennas=model.manifest.n_antennas if model else 0,
+        kalman=KalmanOptions(
+            enabled=record.kalman_enabled,
+            mode=record.kalman.mode,
+            process_noise=record.kalman.process_noise,
+            gate_chi2=record.kalman.gate_chi2,
+            reinit_after=record.kalman.reinit_after,
+        ),
+        created_at=record.created_at,
+        last_timestamp=f.t,
+        frames=record.frames,
+        accepted=record.accepted,
+        rejected=record.rejected,
+        state=FilteredState(x=x[0], y=x[1], vx=x[2], vy=x[3]) if x else None,
+        covariance=[row[:2] for row in f.P[:2]] if x and f.P else None,
+    )
+
+
+def _json(payload: dict[str, Any], status: int = 200) -> Response:
+    body = orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY)
+    return Response(body, status_code=status, media_type=JSON)
+
+
+def _result(t: float, raw_m: np.ndarray, step: StepResult | None) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "timestamp": t,
+        "raw": {"x": float(raw_m[0]), "y": float(raw_m[1])},
+        "filtered": None,
+        "covariance": None,
+        "accepted": None,
+        "reinitialised": False,
+        "mahalanobis2": None,
+    }
+    if step is not None:
+        x = step.x
+        out["filtered"] = dict(zip(("x", "y", "vx", "vy"), map(float, x), strict=True))
+        out["covariance"] = step.P[:2, :2].tolist()
+        out["accepted"] = step.accepted
+        out["reinitialised"] = step.reinitialised
+        out["mahalanobis2"] = step.mahalanobis2
+    return out
+
+
+async def _locate_frames(
+    request: Request, state: AppState, caller: str | None, meta: LocateMeta, frames: list[Frame]
+) -> tuple[Model, list[dict[str, Any]]]:
+    """Infer all frames in one batch, then run them through the session's filter, in order."""
+    record = None
+    if meta.session_id is not None:
+        record = await _session(state, meta.session_id, caller)
+        if meta.model is not None and meta.model != record.model_id:
+            raise PayloadError(f"session uses model {record.model_id!r}, not {meta.model!r}")
+        model = _resolve_model(state, record.model_id, None, None)
+    else:
+        model = _resolve_model(state, meta.model, meta.array, frames[0].n_antennas)
+    request.state.model_id = model.model_id
+    m = model.manifest
+    for i, frame in enumerate(frames):
+        if frame.n_antennas != m.n_antennas:
+            raise PayloadError(
+                f"frame {i} has {frame.n_antennas} antennas; model {m.model_id!r} needs "
+                f"{m.n_antennas} (antennas {m.antenna_indices[:4]}... of the {m.array})"
+            )
+    times = [f.timestamp for f in frames]
+    if any(b < a for a, b in zip(times, times[1:], strict=False)):
+        raise PayloadError("frames must be in timestamp order")
+    feats = np.stack([f.to_features(m.feature_layout) for f in frames]).astype(np.float32)
+    raw_m = (await state.batchers[model.model_id].predict(feats)).astype(float) / 1000.0
+    state.metrics.frames.labels(model.model_id).inc(len(frames))
+    if record is None:
+        return model, [_result(t, z, None) for t, z in zip(times, raw_m, strict=True)]
+
+    def apply(rec: SessionRecord) -> list[StepResult | None]:
+        f = TrackFilter(rec.kalman, model.r_m2, rec.filter)
+        steps: list[StepResult | None] = []
+        for t, z in zip(times, raw_m, strict=True):
+            if rec.kalman_enabled:
+                steps.append(f.step(z, t))
+            elif rec.filter.t is not None and t < rec.filter.t:
+                raise OutOfOrderError(
+                    f"frame timestamp {t} s is older than the last, {rec.filter.t} s"
+                )
+            else:
+                rec.filter.t = t
+                steps.append(None)
+        rec.filter = f.state if rec.kalman_enabled else rec.filter
+        rec.frames += len(times)
+        rec.accepted += sum(1 for s in steps if s is not None and s.accepted)
+        rec.rejected += sum(1 for s in steps if s is not None and not s.accepted)
+        return steps
+
+    try:
+        steps = await state.store.update(record.session_id, apply)
+    except OutOfOrderError as exc:
+        raise HTTPException(409, str(exc)) from None
+    except SessionNotFound:
+        raise HTTPException(404, f"session {record.session_id!r} ended meanwhile") from None
+    rejected = sum(1 for s in steps if s is not None and not s.accepted)
+    if rejected:
+        state.metrics.rejected.labels(model.model_id).inc(rejected)
+    return model, [_result(t, z, s) for t, z, s in zip(times, raw_m, steps, strict=True)]
+
+
+# --- sessions ---------------------------------------------------------------------------------
+
+
+@router.post("/sessions", status_code=201, response_model=SessionInfo, responses=_ERRORS)
+async def create_session(body: SessionCreate, state: State, caller: Caller) -> SessionInfo:
+    """Start a robot session: which model, how to filter, optionally where it starts."""
+    model = _resolve_model(state, body.model, body.array, body.n_antennas)
+    k = body.kalman
+    record = SessionRecord(
+        model_id=model.model_id,
+        owner=caller,
+        kalman_enabled=k.enabled,
+        kalman=KalmanConfig(
+            mode=k.mode,
+            process_noise=k.process_noise,
+            gate_chi2=k.gate_chi2,
+            reinit_after=k.reinit_after,
+        ),
+    )
+    if body.initial_pose is not None:
+        f = TrackFilter(record.kalman, model.r_m2, record.filter)
+        f.set_pose(body.initial_pose.as_list())
+        record.filter = f.state
+    await state.store.create(record)
+    return _session_info(record, state)
+
+
+@router.get("/sessions/{session_id}", response_model=SessionInfo, responses=_ERRORS)
+async def get_session(session_id: str, state: State, caller: Caller) -> SessionInfo:
+    return _session_info(await _session(state, session_id, caller), state)
+
+
+@router.delete("/sessions/{session_id}", status_code=204, responses=_ERRORS)
+async def delete_session(session_id: str, state: State, caller: Caller) -> Response:
+    await _session(state, session_id, caller)
+    await state.store.delete(session_id)
+    return Response(status_code=204)
+
+
+@router.post("/sessions/{session_id}/reset", response_model=SessionInfo, responses=_ERRORS)
+async def reset_session(
+    session_id: str, state: State, caller: Caller, body: SessionReset | None = None
+) -> SessionInfo:
+    """Re-initialise the filter at a pose, or at the next frame (like robot_localization's
+    set_pose)."""
+    record = await _session(state, session_id, caller)
+    model = _resolve_model(state, record.model_id, None, None)
+    pose = body.pose.as_list() if body is not None and body.pose is not None else None
+
+    def apply(rec: SessionRecord) -> SessionRecord:
+        f = TrackFilter(rec.kalman, model.r_m2, rec.filter)
+        f.set_pose(pose)
+        rec.filter = f.state
+        return rec
+
+    try:
+        return _session_info(await state.store.update(session_id, apply), state)
+    except SessionNotFound:
+        raise HTTPException(404, f"session {session_id!r} ended meanwhile") from None
+
+
+# --- locate -----------------------------------------------------------------------------------
+
+
+@router.post(
+    "/locate",
+    response_model=LocateResponse,
+    responses=_ERRORS,
+    openapi_extra=_body_schema(LocateRequest, "LocateRequest"),
+)
+async def locate(request: Request, state: State, caller: Caller) -> Response:
+    """Locate one frame. JSON or msgpack body (see LocateRequest), or raw little-endian float32
+    features with ``session_id``, ``model``, ``array``, ``timestamp`` and ``layout`` in the
+    query."""
+    start = time.perf_counter()
+    ctype = media_type(request.headers.get("content-type"))
+    meta, frame = parse_locate(await request.body(), ctype, request.query_params)
+    model, results = await _locate_frames(request, state, caller, meta, [frame])
+    out = results[0]
+    out.update(
+        model_id=model.model_id,
+        session_id=meta.session_id,
+        latency_ms=(time.perf_counter() - start) * 1000.0,
+    )
+    return _json(out)
+
+
+@router.post(
+    "/locate/batch",
+    response_model=LocateBatchResponse,
+    responses=_ERRORS,
+    openapi_extra=_body_schema(LocateBatchRequest, "LocateBatchRequest"),
+)
+async def locate_batch(request: Request, state: State, caller: Caller) -> Response:
+    """Locate many frames at once: stateless, or one session's frames in timestamp order.
+    Raw float32 bodies hold the frames back to back, with ``?timestamps=t1,t2,...``."""
+    start = time.perf_counter()
+    ctype = media_type(request.headers.get("content-type"))
+    meta, frames = parse_batch(
+        await request.body(), ctype, request.query_params, state.settings.max_batch_frames
+    )
+    model, results = await _locate_frames(request, state, caller, meta, frames)
+    return _json(
+        {
+            "model_id": model.model_id,
+            "session_id": meta.session_id,
+            "results": results,
+            "latency_ms": (time.perf_counter() - start) * 1000.0,
+        }
+    )
+
+
+# --- models, health, metrics ------------------------------------------------------------------
+
+
+@router.get("/models", response_model=list[ModelInfo], responses=_ERRORS)
+async def list_models(state: State, caller: Caller) -> list[dict[str, Any]]:
+    """The loaded bundles with their manifest figures (validation covariance, test metrics)."""
+    return [m.describe() for m in state.models.values()]
+
+
+@router.get("/healthz")
+async def healthz() -> dict[str, str]:
+    """Liveness: the process answers."""
+    return {"status": "ok"}
+
+
+@router.get("/readyz", responses={503: {"model": Problem, "description": "Not ready yet."}})
+async def readyz(state: State) -> Response:
+    """Readiness: every bundle loaded and warmed up, and the session store reachable."""
+    if not state.ready:
+        return JSONResponse(
+            {"detail": state.load_error or "models are still loading"}, status_code=503
+        )
+    try:
+        await state.store.ping()
+    except Exception as exc:
+        return JSONResponse({"detail": f"session store unreachable: {exc}"}, status_code=503)
+    return JSONResponse({"status": "ready", "models": sorted(state.models)})
+
+
+@router.get("/metrics", response_class=Response)
+async def metrics(state: State) -> Response:
+    """Prometheus exposition."""
+    state.metrics.sessions.set(await state.store.count())
+    return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)

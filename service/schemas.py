@@ -1,0 +1,208 @@
+"""Request and response models of the HTTP API (pydantic v2), in metres and seconds.
+
+Positions are in the KU Leuven dataset frame (x along the ULA, y away from it), REP-103 style
+units. The CSI of a frame is ``[A][100]`` per component, either modulus + argument (radians) or
+real + imaginary. For speed the CSI arrays of ``/locate`` are not validated by pydantic (12,800
+Python floats cost more than the model): :mod:`service.payloads` turns them into numpy arrays and
+checks shape and finiteness itself; these models still describe them for the OpenAPI schema.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from service.kalman import KalmanMode
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Matrix = list[list[float]]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# --- sessions ---------------------------------------------------------------------------------
+
+
+class KalmanOptions(Strict):
+    enabled: bool = Field(
+        default=True, description="Filter the estimates (false: raw estimates only)."
+    )
+    mode: KalmanMode = Field(
+        default="tuned", description="'tuned' (gated) or 'paper' (the paper's)."
+    )
+    process_noise: FiniteFloat = Field(
+        default=0.5, gt=0.0, le=1e6, description="White-noise acceleration variance, (m/s^2)^2."
+    )
+    gate_chi2: FiniteFloat = Field(
+        default=9.21,
+        gt=0.0,
+        le=1e9,
+        description="Mahalanobis gate, chi-square with 2 dof (99 %: 9.21).",
+    )
+    reinit_after: int = Field(
+        default=3,
+        ge=1,
+        le=1000,
+        description="Re-initialise after this many consecutive rejections.",
+    )
+
+
+class Pose(Strict):
+    x: FiniteFloat = Field(description="m")
+    y: FiniteFloat = Field(description="m")
+    vx: FiniteFloat | None = Field(default=None, description="m/s (with vy)")
+    vy: FiniteFloat | None = Field(default=None, description="m/s (with vx)")
+
+    def as_list(self) -> list[float]:
+        if self.vx is not None and self.vy is not None:
+            return [self.x, self.y, self.vx, self.vy]
+        return [self.x, self.y]
+
+
+class SessionCreate(Strict):
+    model: str | None = Field(
+        default=None, max_length=200, description="Model id (see GET /models)."
+    )
+    array: Literal["ULA", "URA", "DIS"] | None = Field(
+        default=None, description="Array configuration."
+    )
+    n_antennas: int | None = Field(
+        default=None, ge=1, le=64, description="Antennas the robot sends."
+    )
+    kalman: KalmanOptions = Field(default_factory=KalmanOptions)
+    initial_pose: Pose | None = Field(default=None, description="Start pose, taken as exact.")
+
+
+class SessionReset(Strict):
+    pose: Pose | None = Field(
+        default=None, description="Re-initialise here; none: at the next frame."
+    )
+
+
+class FilteredState(BaseModel):
+    x: float
+    y: float
+    vx: float
+    vy: float
+
+
+class SessionInfo(BaseModel):
+    session_id: str
+    model_id: str
+    n_antennas: int
+    kalman: KalmanOptions
+    created_at: float = Field(description="Unix time, s.")
+    last_timestamp: float | None = Field(description="Timestamp of the last frame, s.")
+    frames: int
+    accepted: int
+    rejected: int
+    state: FilteredState | None
+    covariance: Matrix | None = Field(description="2 x 2 position covariance, m^2.")
+
+
+# --- locate -----------------------------------------------------------------------------------
+
+CsiRows = Annotated[
+    list[Annotated[list[float], Field(min_length=100, max_length=100)]],
+    Field(min_length=1, max_length=64),
+]
+
+
+class CsiFrame(Strict):
+    """One frame's CSI: give modulus+argument or real+imag, each [A][100]."""
+
+    modulus: CsiRows | None = None
+    argument: CsiRows | None = Field(default=None, description="radians")
+    real: CsiRows | None = None
+    imag: CsiRows | None = None
+
+
+class LocateMeta(Strict):
+    session_id: str | None = Field(
+        default=None, max_length=200, description="Session (omit for a stateless raw estimate)."
+    )
+    model: str | None = Field(
+        default=None, max_length=200, description="Model id (stateless calls)."
+    )
+    array: Literal["ULA", "URA", "DIS"] | None = Field(
+        default=None, description="Array (stateless)."
+    )
+
+    @field_validator("session_id", "model")
+    @classmethod
+    def _not_blank(cls, value: str | None) -> str | None:
+        if value is not None and not value.strip():
+            raise ValueError("must not be blank")
+        return value
+
+
+class FrameMeta(Strict):
+    timestamp: FiniteFloat = Field(default=0.0, ge=0.0, le=1e12, description="Frame time, s.")
+
+
+class LocateFrame(FrameMeta):
+    csi: CsiFrame
+
+
+class LocateRequest(LocateMeta, LocateFrame):
+    """One frame (``application/json`` or ``application/msgpack``)."""
+
+
+class LocateBatchRequest(LocateMeta):
+    """Many frames: stateless, or one session's frames in timestamp order."""
+
+    frames: list[LocateFrame] = Field(min_length=1)
+
+
+class Position(BaseModel):
+    x: float
+    y: float
+
+
+class LocateResult(BaseModel):
+    timestamp: float
+    raw: Position = Field(description="The HyNN estimate, m.")
+    filtered: FilteredState | None = Field(description="Kalman state (sessions with a filter).")
+    covariance: Matrix | None = Field(description="2 x 2 position covariance, m^2.")
+    accepted: bool | None = Field(description="Did the gate accept the measurement?")
+    reinitialised: bool = False
+    mahalanobis2: float | None = None
+
+
+class LocateResponse(LocateResult):
+    model_id: str
+    session_id: str | None
+    latency_ms: float = Field(description="Server-side time for this request.")
+
+
+class LocateBatchResponse(BaseModel):
+    model_id: str
+    session_id: str | None
+    results: list[LocateResult]
+    latency_ms: float
+
+
+class ModelInfo(BaseModel):
+    model_id: str
+    array: str
+    n_antennas: int
+    feature_layout: str
+    variant: str
+    variants: list[str]
+    validation_error_covariance_mm2: Matrix
+    test_metrics: dict[str, object]
+    training: dict[str, object]
+
+
+class Problem(BaseModel):
+    """Every error: what is wrong and what to fix."""
+
+    detail: str
+
+
+def finite_or_none(value: float | None) -> float | None:
+    return None if value is None or not math.isfinite(value) else value

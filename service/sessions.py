@@ -1,0 +1,223 @@
+"""Robot sessions and where they live: in this process, or in Redis for several workers.
+
+A session is a small JSON-serialisable record (the filter state is plain lists), so both stores
+hold the same thing. Every store bounds its memory: at most ``max_sessions`` records (the least
+recently used is evicted) and none idle for longer than ``idle_s``. Frames of one session are
+applied with an atomic read-modify-write (a lock-free section of the event loop in memory, a
+``WATCH``/``MULTI`` transaction in Redis), so two workers never interleave one robot's frames.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import secrets
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any, Protocol, TypeVar
+
+from pydantic import BaseModel, Field
+
+from service.kalman import FilterState, KalmanConfig
+
+log = logging.getLogger("service.sessions")
+T = TypeVar("T")
+
+
+class SessionRecord(BaseModel):
+    """One robot's session as stored."""
+
+    session_id: str = Field(default_factory=lambda: secrets.token_urlsafe(24))
+    model_id: str
+    owner: str | None = None  # a digest of the API key that created it
+    kalman_enabled: bool = True
+    kalman: KalmanConfig = Field(default_factory=KalmanConfig)
+    filter: FilterState = Field(default_factory=FilterState)
+    created_at: float = Field(default_factory=time.time)
+    frames: int = 0
+    accepted: int = 0
+    rejected: int = 0
+
+
+class SessionNotFound(KeyError):
+    """No such session (never created, deleted, expired or evicted)."""
+
+
+class SessionStore(Protocol):
+    """What the app needs from a session store."""
+
+    async def create(self, record: SessionRecord) -> None: ...
+    async def get(self, session_id: str) -> SessionRecord: ...
+    async def delete(self, session_id: str) -> bool: ...
+    async def update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
+        """Apply ``change`` (which mutates the record) atomically; an exception aborts it."""
+        ...
+
+    async def count(self) -> int: ...
+    async def ping(self) -> None: ...
+    async def close(self) -> None: ...
+
+
+class MemorySessionStore:
+    """In-process store: an LRU ordered dict with idle expiry (single worker only)."""
+
+    def __init__(
+        self,
+        max_sessions: int = 10_000,
+        idle_s: float = 3600.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.max_sessions = max_sessions
+        self.idle_s = idle_s
+        self.clock = clock
+        self._records: OrderedDict[str, tuple[float, SessionRecord]] = OrderedDict()
+
+    def _expire(self) -> None:
+        now = self.clock()
+        while self._records:
+            sid, (seen, _) = next(iter(self._records.items()))
+            if now - seen <= self.idle_s:
+                break
+            del self._records[sid]
+            log.info("session expired", extra={"session_id": sid})
+
+    def _take(self, session_id: str) -> SessionRecord:
+        self._expire()
+        entry = self._records.get(session_id)
+        if entry is None:
+            raise SessionNotFound(session_id)
+        self._records[session_id] = (self.clock(), entry[1])
+        self._records.move_to_end(session_id)
+        return entry[1]
+
+    async def create(self, record: SessionRecord) -> None:
+        self._expire()
+        self._records[record.session_id] = (self.clock(), record)
+        while len(self._records) > self.max_sessions:
+            sid, _ = self._records.popitem(last=False)
+            log.info("session evicted (LRU)", extra={"session_id": sid})
+
+    async def get(self, session_id: str) -> SessionRecord:
+        return self._take(session_id).model_copy(deep=True)
+
+    async def delete(self, session_id: str) -> bool:
+        return self._records.pop(session_id, None) is not None
+
+    async def update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
+        # No await between read and write: atomic on the event loop. Work on a copy so that an
+        # exception in ``change`` leaves the stored record untouched.
+        record = self._take(session_id).model_copy(deep=True)
+        result = change(record)
+        self._records[session_id] = (self.clock(), record)
+        return result
+
+    async def count(self) -> int:
+        self._expire()
+        return len(self._records)
+
+    async def ping(self) -> None:
+        return None
+
+    async def close(self) -> None:
+        self._records.clear()
+
+
+class RedisSessionStore:
+    """Redis store: one key per session with an idle TTL, and a sorted set for the LRU cap."""
+
+    def __init__(
+        self, url: str, max_sessions: int = 10_000, idle_s: float = 3600.0, prefix: str = "hynn"
+    ) -> None:
+        import redis.asyncio as aioredis
+
+        self.url = url
+        self.max_sessions = max_sessions
+        self.idle_s = idle_s
+        self.prefix = prefix
+        self._redis = aioredis.Redis.from_url(url, decode_responses=False)
+        self._index = f"{prefix}:sessions"
+
+    def _key(self, session_id: str) -> str:
+        return f"{self.prefix}:session:{session_id}"
+
+    @property
+    def _ttl_ms(self) -> int:
+        return max(1, int(self.idle_s * 1000))
+
+    async def create(self, record: SessionRecord) -> None:
+        now = time.time()
+        async with self._redis.pipeline(transaction=True) as pipe:
+            pipe.set(self._key(record.session_id), record.model_dump_json(), px=self._ttl_ms)
+            pipe.zadd(self._index, {record.session_id: now})
+            pipe.zremrangebyscore(self._index, "-inf", now - self.idle_s)
+            pipe.zcard(self._index)
+            *_, size = await pipe.execute()
+        excess = int(size) - self.max_sessions
+        if excess > 0:
+            evicted: list[Any] = await self._redis.zpopmin(self._index, excess)
+            if evicted:
+                await self._redis.delete(*(self._key(sid.decode()) for sid, _ in evicted))
+                log.info("sessions evicted (LRU)", extra={"count": len(evicted)})
+
+    async def get(self, session_id: str) -> SessionRecord:
+        raw = await self._redis.get(self._key(session_id))
+        if raw is None:
+            raise SessionNotFound(session_id)
+        async with self._redis.pipeline(transaction=True) as pipe:
+            pipe.pexpire(self._key(session_id), self._ttl_ms)
+            pipe.zadd(self._index, {session_id: time.time()}, xx=True)
+            await pipe.execute()
+        return SessionRecord.model_validate_json(raw)
+
+    async def delete(self, session_id: str) -> bool:
+        async with self._redis.pipeline(transaction=True) as pipe:
+            pipe.delete(self._key(session_id))
+            pipe.zrem(self._index, session_id)
+            removed, _ = await pipe.execute()
+        return bool(removed)
+
+    async def update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
+        import redis.exceptions
+
+        key = self._key(session_id)
+        for _ in range(50):
+            async with self._redis.pipeline(transaction=True) as pipe:
+                try:
+                    await pipe.watch(key)
+                    raw = await pipe.get(key)
+                    if raw is None:
+                        raise SessionNotFound(session_id)
+                    record = SessionRecord.model_validate_json(raw)
+                    result = change(record)
+                    pipe.multi()
+                    pipe.set(key, record.model_dump_json(), px=self._ttl_ms)
+                    pipe.zadd(self._index, {session_id: time.time()})
+                    await pipe.execute()
+                    return result
+                except redis.exceptions.WatchError:
+                    await asyncio.sleep(0)  # another worker wrote it first: read again
+        raise RuntimeError(f"session {session_id} is under too much contention")
+
+    async def count(self) -> int:
+        now = time.time()
+        async with self._redis.pipeline(transaction=True) as pipe:
+            pipe.zremrangebyscore(self._index, "-inf", now - self.idle_s)
+            pipe.zcard(self._index)
+            _, size = await pipe.execute()
+        return int(size)
+
+    async def ping(self) -> None:
+        await self._redis.ping()
+
+    async def close(self) -> None:
+        await self._redis.aclose()
+
+
+def open_store(url: str, max_sessions: int, idle_s: float) -> SessionStore:
+    """``memory`` or a ``redis://`` / ``rediss://`` / ``unix://`` URL -> a store."""
+    if url == "memory":
+        return MemorySessionStore(max_sessions, idle_s)
+    if url.startswith(("redis://", "rediss://", "unix://")):
+        return RedisSessionStore(url, max_sessions, idle_s)
+    raise ValueError(f"session store must be 'memory' or a redis:// URL, got {url!r}")

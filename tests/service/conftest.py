@@ -1,0 +1,159 @@
+"""Service test fixtures: real bundles, a real uvicorn on loopback (``hynn serve``), real Redis."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+
+from csi.store import CsiStore
+from tests.service.bundles import write_knn_bundle
+
+ROOT = Path(__file__).resolve().parents[2]
+STARTUP_S = 60.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="session")
+def models_dir(tiny_store: CsiStore, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two bundles: 8 and 16 ULA antennas, both k-NN fingerprinting in the cartesian layout."""
+    root = tmp_path_factory.mktemp("models")
+    for n in (8, 16):
+        write_knn_bundle(tiny_store, n, root / f"ula-{n}")
+    return root
+
+
+@dataclass
+class Server:
+    url: str
+    process: subprocess.Popen[bytes]
+    log: Path
+
+    def client(self, **kw: object) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=30.0, **kw)  # type: ignore[arg-type]
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(5)
+
+
+def start_server(models: Path, log: Path, *args: str, env: dict[str, str] | None = None) -> Server:
+    """``hynn serve`` on a free loopback port; returns once /readyz says ready."""
+    port = free_port()
+    cmd = [sys.executable, "-m", "hynn.cli", "serve", "--models", str(models)]
+    cmd += ["--host", "127.0.0.1", "--port", str(port), "--threads", "1", *args]
+    full_env = {**os.environ, **(env or {})}
+    with log.open("ab") as out:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=full_env)
+    server = Server(f"http://127.0.0.1:{port}", proc, log)
+    deadline = time.monotonic() + STARTUP_S
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited {proc.returncode}: {log.read_text()[-3000:]}")
+        try:
+            if httpx.get(f"{server.url}/readyz", timeout=2.0).status_code == 200:
+                return server
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    server.stop()
+    raise RuntimeError(f"server not ready in {STARTUP_S} s: {log.read_text()[-3000:]}")
+
+
+ServerFactory = Callable[..., Server]
+
+
+@pytest.fixture
+def server_factory(models_dir: Path, tmp_path: Path) -> Iterator[ServerFactory]:
+    """Start servers with extra flags; all stopped at the end of the test."""
+    started: list[Server] = []
+
+    def make(*args: str, models: Path | None = None, env: dict[str, str] | None = None) -> Server:
+        s = start_server(
+            models or models_dir, tmp_path / f"server-{len(started)}.log", *args, env=env
+        )
+        started.append(s)
+        return s
+
+    yield make
+    for s in started:
+        s.stop()
+
+
+@pytest.fixture(scope="module")
+def server(models_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """One default server (memory sessions, micro-batching) shared by a module's tests."""
+    s = start_server(models_dir, tmp_path_factory.mktemp("logs") / "server.log")
+    yield s
+    s.stop()
+
+
+@dataclass
+class Redis:
+    url: str
+    process: subprocess.Popen[bytes]
+
+
+def _start_redis(tmp: Path) -> Redis:
+    exe = shutil.which("redis-server")
+    if exe is None:
+        if os.environ.get("CI"):
+            pytest.fail("redis-server is not installed, and CI must not skip the Redis tests")
+        pytest.skip("redis-server is not installed (apt-get install -y redis-server)")
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            exe,
+            "--port",
+            str(port),
+            "--bind",
+            "127.0.0.1",
+            "--save",
+            "",
+            "--appendonly",
+            "no",
+            "--dir",
+            str(tmp),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5) as s:
+                s.sendall(b"PING\r\n")
+                if s.recv(16).startswith(b"+PONG"):
+                    return Redis(f"redis://127.0.0.1:{port}/0", proc)
+        except OSError:
+            time.sleep(0.05)
+    proc.kill()
+    raise RuntimeError("redis-server did not start")
+
+
+@pytest.fixture
+def redis_server(tmp_path: Path) -> Iterator[Redis]:
+    """A private redis-server on a free loopback port, stopped after the test."""
+    r = _start_redis(tmp_path)
+    yield r
+    r.process.terminate()
+    r.process.wait(10)
