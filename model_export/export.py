@@ -37,12 +37,14 @@ def export_onnx(model: LocaliserNet, n_features: int, path: Path) -> Path:
 
 
 def _tinto_matmuls(model_path: Path) -> list[str]:
-    """MatMul nodes of the TINTO painting (constant stamps): keep them exact, in fp32."""
+    """MatMul nodes of the TINTO painting (constant stamps): keep them exact, in fp32.
+
+    The exporter names nodes after the module path, so they are the ``/net/tinto/`` ones.
+    """
     import onnx
 
     graph = onnx.load(str(model_path), load_external_data=False).graph
-    stamps = {init.name for init in graph.initializer if "tinto" in init.name}
-    return [n.name for n in graph.node if n.op_type == "MatMul" and stamps & set(n.input)]
+    return [n.name for n in graph.node if n.op_type == "MatMul" and "/tinto/" in n.name]
 
 
 def quantise_int8(fp32_path: Path, int8_path: Path) -> Path:

@@ -312,3 +312,47 @@ def train_bundle(
     )
     manifest.write(bundle)
     return bundle
+
+
+#: Largest ONNX-vs-PyTorch difference (mm) a re-export accepts.
+PARITY_TOLERANCE_MM = 0.1
+
+
+def reexport_bundle(bundle: Path, out: Path | None = None, *, int8: bool = True) -> Path:
+    """Rebuild a bundle's graphs from its checkpoint, check parity, rewrite the manifest."""
+    import shutil
+    from dataclasses import replace
+
+    from csi.bundle import BundleError
+
+    bundle = Path(bundle)
+    manifest = BundleManifest.load(bundle, verify=False)
+    ckpt_path = bundle / CHECKPOINT_FILE
+    if not ckpt_path.is_file():
+        raise BundleError(f"{bundle} has no {CHECKPOINT_FILE} to export from")
+    model, _ = load_checkpoint(ckpt_path)
+    target = Path(out) if out is not None else bundle
+    target.mkdir(parents=True, exist_ok=True)
+    if target.resolve() != bundle.resolve():
+        shutil.copy2(ckpt_path, target / CHECKPOINT_FILE)
+    export_onnx(model, manifest.n_features, target / FP32_FILE)
+    variants = {"fp32": FP32_FILE}
+    if int8:
+        quantise_int8(target / FP32_FILE, target / INT8_FILE)
+        variants["int8"] = INT8_FILE
+    elif (target / INT8_FILE).exists() and target.resolve() == bundle.resolve():
+        (target / INT8_FILE).unlink()
+    # Parity on inputs spread over the training range of every feature.
+    scaler = model.feature_scaler
+    u = torch.rand(64, manifest.n_features, generator=torch.Generator().manual_seed(0))
+    raw = ((u - scaler.offset) / scaler.scale).numpy()
+    with torch.no_grad():
+        expected = model(torch.from_numpy(raw)).numpy()
+    got = ort_predict(ort_session(target / FP32_FILE), raw)
+    worst = float(np.abs(got - expected).max())
+    if worst > PARITY_TOLERANCE_MM:
+        raise BundleError(f"ONNX differs from PyTorch by {worst:.3f} mm (> 0.1 mm)")
+    training = dict(manifest.training)
+    training["reexport"] = {"from": str(bundle), "parity_max_diff_mm": worst, "code": git_commit()}
+    replace(manifest, variants=variants, training=training, files={}).write(target)
+    return target

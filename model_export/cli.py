@@ -1,0 +1,218 @@
+"""``hynn train``, ``hynn evaluate``, ``hynn export``: from a CSI store to model bundles.
+
+Only argparse and the standard library at load time; torch is imported by the handlers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+_FMT = argparse.ArgumentDefaultsHelpFormatter
+_ANTENNAS = (8, 16, 32, 64)
+#: Kept in sync with model_export.hynn.PROFILES / data.SPLITS (not imported: they pull torch).
+_PROFILES = ("paper", "compact", "tiny")
+_SPLITS = ("random", "spatial")
+_METHODS = ("hynn", "knn", "mlp", "cnn")
+DEFAULT_PROFILE = "compact"
+DEFAULT_EPOCHS = 100
+
+
+def _training_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, required=True, help="CSI store directory (hynn data ...)")
+    p.add_argument(
+        "--antennas",
+        type=int,
+        nargs="+",
+        choices=_ANTENNAS,
+        default=list(_ANTENNAS),
+        help="antenna counts (the paper's ULA subsets), one model each",
+    )
+    p.add_argument(
+        "--profile",
+        choices=_PROFILES,
+        default=DEFAULT_PROFILE,
+        help="layer widths: 'paper' = the published HyNN, 'compact' = narrower for CPUs, "
+        "'tiny' = smoke tests only",
+    )
+    p.add_argument(
+        "--epochs",
+        type=int,
+        default=DEFAULT_EPOCHS,
+        help="maximum epochs (early stopping, patience 10, usually stops sooner)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the split, weights and batches")
+    p.add_argument(
+        "--layout",
+        choices=("polar", "cartesian"),
+        default="polar",
+        help="feature layout: modulus/argument (the paper) or real/imaginary",
+    )
+    p.add_argument("--device", default="auto", help="'auto' (GPU when present), 'cpu', 'cuda:0'")
+    p.add_argument("--batch-size", type=int, default=128, help="training batch size")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train HyNN models and write one ONNX bundle per antenna count",
+        description="Train the HyNN (MLP on the features + CNN on their TINTO image) for each "
+        "antenna count, export model.onnx and model.int8.onnx with scaling and TINTO inside the "
+        "graph, and write manifest.json (checksums, validation covariance, test metrics, "
+        "provenance). Bundles go to OUT/<array>-<antennas>/.",
+        formatter_class=_FMT,
+    )
+    _training_options(p)
+    p.add_argument("--out", type=Path, default=Path("models"), help="directory of the bundles")
+    p.add_argument(
+        "--split",
+        choices=_SPLITS,
+        default="random",
+        help="'random' 85/10/5 (the paper) or 'spatial' (whole 250 mm blocks held out)",
+    )
+    p.add_argument("--no-int8", action="store_true", help="skip the int8 variant")
+    p.set_defaults(func=_train)
+
+    p = subparsers.add_parser(
+        "evaluate",
+        help="compare HyNN, k-NN, MLP-only and CNN-only; write a Markdown table and plots",
+        description="Score every method on the test split of each split kind and antenna "
+        "count. HyNN bundles in --models are reused when they were trained on the same store, "
+        "split, seed and layout; anything else is trained here. Writes evaluation.md, "
+        "evaluation.json, error CDF and error map PNGs.",
+        formatter_class=_FMT,
+    )
+    _training_options(p)
+    p.add_argument("--models", type=Path, default=Path("models"), help="bundles to reuse")
+    p.add_argument("--out", type=Path, default=Path("results"), help="directory for the results")
+    p.add_argument(
+        "--splits", nargs="+", choices=_SPLITS, default=list(_SPLITS), help="split kinds"
+    )
+    p.add_argument(
+        "--methods", nargs="+", choices=_METHODS, default=list(_METHODS), help="methods to run"
+    )
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.set_defaults(func=_evaluate)
+
+    p = subparsers.add_parser(
+        "export",
+        help="re-export a bundle's ONNX graphs from its checkpoint and re-verify it",
+        description="Rebuild model.onnx (and model.int8.onnx) from BUNDLE/checkpoint.pt, check "
+        "ONNX Runtime against PyTorch on random inputs, and rewrite the manifest's checksums. "
+        "With --out, writes a new bundle there and leaves BUNDLE untouched.",
+        formatter_class=_FMT,
+    )
+    p.add_argument("bundle", type=Path, help="bundle directory written by hynn train")
+    p.add_argument("--out", type=Path, default=None, help="write the bundle here instead")
+    p.add_argument("--no-int8", action="store_true", help="skip the int8 variant")
+    p.set_defaults(func=_export)
+
+
+def _fail(command: str, message: str) -> int:
+    print(f"hynn {command}: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from model_export.training import TrainConfig, resolve_device
+
+    if args.epochs < 1 or args.batch_size < 2 or args.lr <= 0:
+        raise ValueError("--epochs must be >= 1, --batch-size >= 2 and --lr > 0")
+    resolve_device(args.device)
+    return TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        learning_rate=args.lr,
+        seed=args.seed,
+        device=args.device,
+        progress=not args.no_progress,
+    )
+
+
+def _train(args: argparse.Namespace) -> int:
+    import json
+
+    from csi.store import CsiStore, StoreError
+
+    try:
+        store = CsiStore.open(args.data)
+        config = _config(args)
+    except (StoreError, ValueError) as exc:
+        return _fail("train", str(exc))
+    from model_export.pipeline import train_bundle
+
+    for n in args.antennas:
+        try:
+            bundle = train_bundle(
+                store,
+                n,
+                args.out,
+                profile=args.profile,
+                epochs=config.epochs,
+                split=args.split,
+                seed=args.seed,
+                layout=args.layout,
+                device=args.device,
+                progress=config.progress,
+                int8=not args.no_int8,
+                batch_size=config.batch_size,
+                learning_rate=config.learning_rate,
+            )
+        except (StoreError, ValueError) as exc:
+            return _fail("train", str(exc))
+        manifest = json.loads((bundle / "manifest.json").read_text())
+        fp32 = manifest["test_metrics"]["fp32"]
+        timings = manifest["training"]["timings_s"]
+        print(
+            f"{bundle}: test mean error {fp32['mean_error_mm']:.1f} mm "
+            f"(median {fp32['median_error_mm']:.1f}, p95 {fp32['p95_error_mm']:.1f}); "
+            f"trained {manifest['training']['epochs_run']} epochs in {timings['train']:.0f} s"
+        )
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from csi.bundle import BundleError
+    from csi.store import CsiStore, StoreError
+
+    try:
+        store = CsiStore.open(args.data)
+        config = _config(args)
+    except (StoreError, ValueError) as exc:
+        return _fail("evaluate", str(exc))
+    from model_export.evaluation import evaluate
+
+    try:
+        evaluate(
+            store,
+            args.antennas,
+            args.out,
+            splits=args.splits,
+            methods=args.methods,
+            profile=args.profile,
+            models_dir=args.models if args.models.is_dir() else None,
+            config=config,
+            layout=args.layout,
+            plots=not args.no_plots,
+        )
+    except (StoreError, BundleError, ValueError) as exc:
+        return _fail("evaluate", str(exc))
+    print((args.out / "evaluation.md").read_text())
+    print(f"wrote {args.out}/evaluation.md, evaluation.json and plots")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from csi.bundle import BundleError
+    from model_export.pipeline import reexport_bundle
+
+    try:
+        out = reexport_bundle(args.bundle, args.out, int8=not args.no_int8)
+    except (BundleError, FileNotFoundError, ValueError) as exc:
+        return _fail("export", str(exc))
+    print(f"exported and verified {out}")
+    return 0

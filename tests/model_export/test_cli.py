@@ -1,0 +1,69 @@
+"""``hynn train / evaluate / export``: real runs on the tiny store, and clear errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from csi.bundle import BundleManifest
+from csi.store import CsiStore
+from hynn.cli import main
+from model_export.export import verify_bundle
+
+
+def test_train_writes_a_bundle(tiny_store: CsiStore, tmp_path: Path) -> None:
+    argv = ["train", "--data", str(tiny_store.path), "--antennas", "8", "--profile", "tiny"]
+    argv += ["--epochs", "1", "--out", str(tmp_path), "--no-progress", "--no-int8"]
+    assert main(argv) == 0
+    m = verify_bundle(tmp_path / "ula-8")
+    assert m.variants == {"fp32": "model.onnx"} and m.training["epochs_run"] == 1
+
+
+def test_evaluate_reuses_the_bundle_and_writes_the_table(
+    tiny_store: CsiStore, tiny_bundle: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "results"
+    argv = ["evaluate", "--data", str(tiny_store.path), "--antennas", "8", "--profile", "tiny"]
+    argv += ["--models", str(tiny_bundle.parent), "--out", str(out), "--splits", "random"]
+    argv += ["--methods", "hynn", "knn", "--no-progress"]
+    assert main(argv) == 0
+    table = (out / "evaluation.md").read_text()
+    assert "| 8 |" in table and "164.98" in table and "REAL data" in table
+    results = json.loads((out / "evaluation.json").read_text())["results"]
+    by_method = {r["method"]: r for r in results}
+    assert by_method["hynn"]["detail"]["source"] == str(tiny_bundle)
+    expected = BundleManifest.load(tiny_bundle).test_metrics["fp32"]["mean_error_mm"]
+    assert by_method["hynn"]["metrics"]["mean_error_mm"] == pytest.approx(expected)
+    assert by_method["knn"]["detail"]["k"] >= 1
+    assert (out / "cdf-random-8.png").stat().st_size > 0
+    assert (out / "error-map-random-8-hynn.png").stat().st_size > 0
+
+
+def test_export_rebuilds_and_verifies(tiny_bundle: Path, tmp_path: Path) -> None:
+    out = tmp_path / "re"
+    assert main(["export", str(tiny_bundle), "--out", str(out)]) == 0
+    m = verify_bundle(out)
+    assert m.training["reexport"]["parity_max_diff_mm"] <= 0.1
+    assert set(m.variants) == {"fp32", "int8"}
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train", "--data", "/nonexistent/store", "--antennas", "8"],
+        ["evaluate", "--data", "/nonexistent/store"],
+        ["export", "/nonexistent/bundle"],
+    ],
+)
+def test_bad_input_exits_2_with_a_message(
+    argv: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(argv) == 2
+    assert "error:" in capsys.readouterr().err
+
+
+def test_bad_epochs_exit_2(tiny_store: CsiStore, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["train", "--data", str(tiny_store.path), "--epochs", "0"]) == 2
+    assert "--epochs" in capsys.readouterr().err
