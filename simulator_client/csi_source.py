@@ -15,26 +15,28 @@ Then :func:`route_frames` subsamples to a prediction rate and adds the paper's p
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
 from csi.channel import ChannelModel
 from csi.features import to_features
-from csi.geometry import ANTENNA_COUNTS, ArrayName, antenna_indices
+from csi.geometry import ANTENNA_COUNTS, ArrayName, antenna_indices, grid_positions_mm
 from csi.noise import PolarNoise
 from csi.store import CsiStore
+from csi.tidy import header
+from simulator_client.paper import RATES_HZ as PAPER_RATES_HZ
 from simulator_client.route import Route
-
-#: The paper's prediction rates (frames/s) per antenna count, from its latency box plot.
-PAPER_RATES_HZ: dict[int, float] = {8: 5.0, 16: 4.0, 32: 4.0, 64: 3.0}
 
 
 class CsiSource(Protocol):
     """Anything that gives complex CSI [N, A, 100] at positions [N, 2] (mm)."""
 
-    array: ArrayName
+    @property
+    def array(self) -> ArrayName: ...
 
     def csi(self, xy_mm: np.ndarray, n_antennas: int, rng: np.random.Generator) -> np.ndarray: ...
 
@@ -163,18 +165,96 @@ def route_frames(
     noise: PolarNoise | None,
     rate_hz: float | None,
     rng: np.random.Generator,
+    noise_rng: np.random.Generator | None = None,
 ) -> RouteFrames:
-    """Subsample the route, take each frame's CSI from ``source`` and add the polar noise."""
+    """Subsample the route, take each frame's CSI from ``source`` and add the polar noise.
+
+    ``rng`` draws the CSI's own measurement noise (channel mode), ``noise_rng`` (default: the
+    same generator) the polar noise: separate generators keep the clean frames identical
+    across noise levels.
+    """
     if n_antennas not in ANTENNA_COUNTS:
         raise ValueError(f"antenna count must be one of {ANTENNA_COUNTS}, got {n_antennas}")
     steps = frame_steps(route, rate_hz)
     features = to_features(source.csi(route.xy_mm[steps], n_antennas, rng), "polar")
     if noise is not None:
-        features = noise(features, rng)
+        features = noise(features, rng if noise_rng is None else noise_rng)
     return RouteFrames(
         steps=steps,
         t_s=route.t_s[steps],
         xy_m=route.xy_m[steps],
         features=features,
         n_antennas=n_antennas,
+    )
+
+
+@dataclass(frozen=True)
+class SourceSetup:
+    """What a run needs from the CLI's choices: a CSI source and a noise model per cell."""
+
+    source: CsiSource
+    noise: Callable[[int, str], PolarNoise]
+    description: str
+    range_description: str
+
+
+def open_source(
+    kind: str, store_path: Path | None, array: ArrayName = "ULA", seed: int = 0
+) -> SourceSetup:
+    """``channel`` or ``dataset`` CSI; the noise's modulus range from the store when given.
+
+    Without a store, channel frames over the four squares (100 mm grid, with the measurement's
+    noise) stand in for the training data the range is fitted on.
+    """
+    store = CsiStore.open(store_path) if store_path is not None else None
+    if store is not None and store.array != array:
+        raise ValueError(f"store {store_path} holds the {store.array} array, not the {array}")
+    ranges: dict[int, tuple[float, float]] = {}
+
+    def modulus_range(n_antennas: int) -> tuple[float, float]:
+        if n_antennas not in ranges:
+            if store is not None:
+                ranges[n_antennas] = fit_noise(store, n_antennas, "none", seed=seed).modulus_range
+            else:
+                model = ChannelModel(array)
+                grid = grid_positions_mm(100.0)
+                h = ChannelCsi(model).csi(grid, n_antennas, np.random.default_rng(seed))
+                ranges[n_antennas] = PolarNoise.fit(to_features(h)).modulus_range
+        return ranges[n_antennas]
+
+    def noise(n_antennas: int, level: str) -> PolarNoise:
+        return PolarNoise(modulus_range(n_antennas), level)
+
+    if kind == "dataset":
+        if store is None:
+            raise ValueError("--csi dataset needs --store: the grid the route's CSI comes from")
+        source: CsiSource = DatasetCsi(store)
+        what = (
+            f"the paper's procedure: complex mean of the >= 9 nearest grid positions of the "
+            f"store {store.path} ({store.manifest.get('source', '?')} data, {len(store):,} "
+            f"positions)"
+        )
+    elif kind == "channel":
+        source = ChannelCsi(ChannelModel(array))
+        what = (
+            "SYNTHETIC: the csi channel model evaluated exactly at each continuous route "
+            "position (never on the training grid), with its measurement noise and quantisation"
+        )
+    else:
+        raise ValueError(f"unknown CSI source {kind!r}; expected 'channel' or 'dataset'")
+    where = f"the store {store.path}" if store is not None else "channel frames (100 mm grid)"
+    return SourceSetup(source, noise, what, f"fitted on {where} per antenna count")
+
+
+def write_route_csv(path: Path, frames: RouteFrames) -> None:
+    """A route's frames as the paper's tidy table (``A1S1Mod, ..., PositionX, PositionY`` mm)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    table = np.concatenate([frames.features, 1000.0 * frames.xy_m], axis=1)
+    np.savetxt(
+        path,
+        table,
+        fmt="%.9g",
+        delimiter=",",
+        header=",".join(header(frames.n_antennas)),
+        comments="",
     )

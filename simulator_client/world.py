@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from functools import cache
-from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -137,7 +137,8 @@ def _box_entry_distance(box: Box, o: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 
 def _read(name: str) -> dict[str, Any]:
-    text = resources.files("simulator_client").joinpath("worlds", name).read_text()
+    # Next to this module (package data in a wheel, the source tree in an editable install).
+    text = (Path(__file__).resolve().parent / "worlds" / name).read_text()
     data: dict[str, Any] = json.loads(text)
     return data
 

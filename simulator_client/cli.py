@@ -1,0 +1,283 @@
+"""``hynn simulate``, ``hynn replay`` and ``hynn route``: argparse only at import time."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+_HELP = argparse.ArgumentDefaultsHelpFormatter
+_CASES = ("TC1", "TC2", "TC3")
+_NOISE = ("none", "low", "medium", "high")
+_ANTENNAS = (8, 16, 32, 64)
+_KALMAN = ("off", "paper", "tuned")
+
+
+def _rate(value: str) -> str | float:
+    if value in ("paper", "every"):
+        return value
+    try:
+        rate = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"rate must be 'paper', 'every' or frames per second, got {value!r}"
+        ) from None
+    if not rate > 0:
+        raise argparse.ArgumentTypeError(f"rate must be positive, got {value}")
+    return rate
+
+
+def _service_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="base URL of the service")
+    p.add_argument("--api-key", default=None, help="X-API-Key, when the service wants one")
+    p.add_argument(
+        "--encoding",
+        choices=("binary", "json"),
+        default="binary",
+        help="/locate body: raw float32 features or JSON modulus+argument arrays",
+    )
+    p.add_argument("--timeout", type=float, default=30.0, help="HTTP timeout per request, s")
+    p.add_argument("--array", default="ULA", choices=("ULA", "URA", "DIS"), help="array")
+
+
+def _source_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--csi",
+        choices=("channel", "dataset"),
+        default="channel",
+        help="CSI along the route: the synthetic channel at the exact position (channel) or the "
+        "mean of the nine nearest store positions, the paper's procedure (dataset)",
+    )
+    p.add_argument(
+        "--store",
+        type=Path,
+        default=None,
+        help="CSI store: the grid for --csi dataset, and the training data the noise's modulus "
+        "range is fitted on (without it, channel frames over the four squares stand in)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    sim = subparsers.add_parser(
+        "simulate",
+        help="run the paper's experiments in the kinematic simulator against the service",
+        description="Drive the e-puck2 through the test cases, stream noisy CSI to the service, "
+        "and write a CSV of every frame plus a Markdown report with plots.",
+        formatter_class=_HELP,
+    )
+    _service_arguments(sim)
+    _source_arguments(sim)
+    sim.add_argument("--cases", nargs="+", choices=_CASES, default=list(_CASES), help="cases")
+    sim.add_argument(
+        "--noise", nargs="+", choices=_NOISE, default=list(_NOISE), help="noise levels"
+    )
+    sim.add_argument(
+        "--antennas",
+        nargs="+",
+        type=int,
+        choices=_ANTENNAS,
+        default=list(_ANTENNAS),
+        help="antenna counts (one bundle each on the service)",
+    )
+    sim.add_argument(
+        "--kalman",
+        nargs="+",
+        choices=_KALMAN,
+        default=list(_KALMAN),
+        help="Kalman options: off (raw), the paper's filter, our tuned filter",
+    )
+    sim.add_argument(
+        "--rate",
+        type=_rate,
+        default="paper",
+        help="frames/s: 'paper' (5/4/4/3 for 8/16/32/64 antennas), 'every' step, or a number",
+    )
+    sim.add_argument(
+        "--no-initial-pose",
+        action="store_true",
+        help="do not give the filters the true start pose (the paper's filter had it)",
+    )
+    sim.add_argument(
+        "--process-noise",
+        type=float,
+        default=None,
+        help="tuned filter's white-noise acceleration variance (default: the service's)",
+    )
+    sim.add_argument("--out", type=Path, default=Path("results"), help="output directory")
+    sim.set_defaults(func=simulate_command)
+
+    replay = subparsers.add_parser(
+        "replay",
+        help="stream the rows of a tidy CSV (A1S1Mod..., PositionX, PositionY) to the service",
+        formatter_class=_HELP,
+    )
+    replay.add_argument("--csv", type=Path, required=True, help="tidy CSV, positions in mm")
+    _service_arguments(replay)
+    replay.add_argument("--kalman", choices=_KALMAN, default="tuned", help="Kalman option")
+    replay.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help="frames/s for the timestamps (default: the paper's rate for the antenna count)",
+    )
+    replay.add_argument("--out", type=Path, default=None, help="write every frame to this CSV")
+    replay.set_defaults(func=replay_command)
+
+    route = subparsers.add_parser(
+        "route",
+        help="write a simulated route's frames as a tidy CSV (for hynn replay)",
+        formatter_class=_HELP,
+    )
+    _source_arguments(route)
+    route.add_argument("--case", choices=_CASES, default="TC1", help="test case")
+    route.add_argument("--antennas", type=int, choices=_ANTENNAS, default=8, help="antennas")
+    route.add_argument("--noise", choices=_NOISE, default="none", help="noise level")
+    route.add_argument("--rate", type=_rate, default="paper", help="frames/s, as for simulate")
+    route.add_argument("--array", default="ULA", choices=("ULA", "URA", "DIS"), help="array")
+    route.add_argument("--out", type=Path, required=True, help="CSV file to write")
+    route.set_defaults(func=route_command)
+
+
+def _fail(command: str, message: str, code: int = 2) -> int:
+    print(f"hynn {command}: error: {message}", file=sys.stderr)
+    return code
+
+
+def simulate_command(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from simulator_client.client import KalmanSpec, LocateClient, ServiceError
+    from simulator_client.csi_source import open_source
+    from simulator_client.experiment import ExperimentConfig, run_experiment, write_frames_csv
+    from simulator_client.report import describe_models, machine, write_report
+
+    try:
+        setup = open_source(args.csi, args.store, args.array, args.seed)
+        overrides = {}
+        if args.process_noise is not None:
+            overrides["tuned"] = KalmanSpec(True, "tuned", process_noise=args.process_noise)
+        config = ExperimentConfig(
+            cases=args.cases,
+            noise_levels=args.noise,
+            antennas=args.antennas,
+            kalman=args.kalman,
+            rate=args.rate,
+            seed=args.seed,
+            array=args.array,
+            initial_pose=not args.no_initial_pose,
+            kalman_overrides=overrides,
+        )
+    except (ValueError, OSError) as exc:
+        return _fail("simulate", str(exc))
+    try:
+        with LocateClient(
+            args.url, api_key=args.api_key, timeout_s=args.timeout, encoding=args.encoding
+        ) as client:
+            client.wait_ready(timeout_s=args.timeout)
+            models = client.models()
+            with tqdm(total=config.total_frames(), unit="frame", desc="simulate") as bar:
+                records = run_experiment(
+                    client,
+                    config,
+                    setup.source,
+                    setup.noise,
+                    progress=lambda key, n: bar.update(n),
+                )
+    except ServiceError as exc:
+        return _fail("simulate", str(exc), 1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_frames_csv(records, args.out / "frames.csv")
+    context: dict[str, Any] = {
+        "csi": setup.description,
+        "models": describe_models(models, args.antennas, args.array),
+        "url": args.url,
+        "encoding": args.encoding,
+        "machine": machine(),
+        "rate": "the paper's 5/4/4/3 frames/s for 8/16/32/64 antennas"
+        if args.rate == "paper"
+        else f"{args.rate} frames/s",
+        "noise_range": setup.range_description,
+        "seed": args.seed,
+    }
+    report = write_report(records, args.out, context)
+    print(f"wrote {args.out / 'frames.csv'} ({sum(len(r.t_s) for r in records)} frames), {report}")
+    return 0
+
+
+def replay_command(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from csi.features import N_SUBCARRIERS
+    from csi.store import StoreError
+    from csi.tidy import read_tidy_csv
+    from simulator_client.client import KalmanSpec, LocateClient, ServiceError
+    from simulator_client.csi_source import RouteFrames, rate_for
+    from simulator_client.experiment import RunKey, run_frames, write_frames_csv
+
+    try:
+        features, xy_mm = read_tidy_csv(args.csv)
+    except StoreError as exc:
+        return _fail("replay", str(exc))
+    n_antennas = features.shape[1] // (2 * N_SUBCARRIERS)
+    try:
+        rate = args.rate if args.rate is not None else rate_for(n_antennas, "paper")
+    except ValueError as exc:
+        return _fail("replay", f"{exc}; pass --rate")
+    if rate is None or not rate > 0:
+        return _fail("replay", "--rate must be positive")
+    frames = RouteFrames(
+        steps=np.arange(len(features)),
+        t_s=np.arange(len(features)) / rate,
+        xy_m=xy_mm / 1000.0,
+        features=features,
+        n_antennas=n_antennas,
+    )
+    key = RunKey(args.csv.stem, "recorded", n_antennas, args.kalman)
+    try:
+        with LocateClient(
+            args.url, api_key=args.api_key, timeout_s=args.timeout, encoding=args.encoding
+        ) as client:
+            record = run_frames(
+                client, frames, key, KalmanSpec.named(args.kalman), array=args.array
+            )
+    except ServiceError as exc:
+        return _fail("replay", str(exc), 1)
+    raw = record.errors_mm("raw")
+    print(f"{len(frames)} frames of {n_antennas} antennas at {rate:g} frames/s")
+    print(f"raw error:      mean {raw.mean():.1f} mm, p90 {np.percentile(raw, 90):.1f} mm")
+    if record.filtered:
+        est = record.errors_mm()
+        print(f"filtered error: mean {est.mean():.1f} mm, p90 {np.percentile(est, 90):.1f} mm")
+    lat = record.server_latency_ms
+    print(
+        f"server latency: p50 {np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms"
+    )
+    if args.out is not None:
+        write_frames_csv([record], args.out)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def route_command(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from simulator_client.csi_source import open_source, rate_for, route_frames, write_route_csv
+    from simulator_client.route import simulate
+
+    try:
+        setup = open_source(args.csi, args.store, args.array, args.seed)
+        frames = route_frames(
+            simulate(args.case),
+            setup.source,
+            args.antennas,
+            setup.noise(args.antennas, args.noise),
+            rate_for(args.antennas, args.rate),
+            np.random.default_rng(args.seed),
+        )
+    except (ValueError, OSError) as exc:
+        return _fail("route", str(exc))
+    write_route_csv(args.out, frames)
+    print(f"wrote {args.out}: {len(frames)} frames of {args.antennas} antennas ({args.case})")
+    return 0

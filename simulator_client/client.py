@@ -1,0 +1,214 @@
+"""A small synchronous httpx client of the localisation service, as a robot would use it.
+
+It speaks HTTP only (never imports ``service``): sessions with Kalman options, and ``/locate``
+with either a JSON body (modulus + argument arrays) or the compact binary body (little-endian
+float32 features, metadata in the query), which costs far less to encode and parse.
+Positions are metres in the dataset frame, timestamps seconds, as the API defines them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import httpx
+import numpy as np
+import orjson
+
+from csi.geometry import N_SUBCARRIERS
+
+Encoding = Literal["binary", "json"]
+KALMAN_CHOICES: tuple[str, ...] = ("off", "paper", "tuned")
+
+
+class ServiceError(RuntimeError):
+    """The service answered with an error; ``detail`` is its message."""
+
+    def __init__(self, status: int, detail: str, route: str) -> None:
+        super().__init__(f"{route}: HTTP {status}: {detail}")
+        self.status = status
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class KalmanSpec:
+    """The Kalman options of a session; ``None`` leaves a field at the server's default."""
+
+    enabled: bool
+    mode: str = "tuned"
+    process_noise: float | None = None
+    gate_chi2: float | None = None
+    reinit_after: int | None = None
+
+    @classmethod
+    def named(cls, name: str) -> KalmanSpec:
+        """``off`` (raw estimates only), ``paper`` (the paper's filter) or ``tuned``."""
+        if name not in KALMAN_CHOICES:
+            raise ValueError(f"unknown Kalman choice {name!r}; expected one of {KALMAN_CHOICES}")
+        return cls(enabled=False) if name == "off" else cls(enabled=True, mode=name)
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"enabled": self.enabled, "mode": self.mode}
+        for key in ("process_noise", "gate_chi2", "reinit_after"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
+        return out
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One answer of ``/locate``: positions in m, covariance in m^2, latencies in ms."""
+
+    timestamp: float
+    raw_xy: tuple[float, float]
+    filtered: tuple[float, float, float, float] | None
+    covariance: list[list[float]] | None
+    accepted: bool | None
+    reinitialised: bool
+    server_latency_ms: float
+    round_trip_ms: float
+
+
+class LocateClient:
+    """``with LocateClient(url) as c: sid = c.create_session(64, kalman); c.locate(f, t, sid)``."""
+
+    def __init__(
+        self,
+        base_url: str,
+        *,
+        api_key: str | None = None,
+        timeout_s: float = 30.0,
+        encoding: Encoding = "binary",
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        if encoding not in ("binary", "json"):
+            raise ValueError(f"encoding must be 'binary' or 'json', got {encoding!r}")
+        headers = {"X-API-Key": api_key} if api_key else {}
+        self.encoding = encoding
+        self._http = httpx.Client(
+            base_url=base_url.rstrip("/"), timeout=timeout_s, headers=headers, transport=transport
+        )
+
+    def __enter__(self) -> LocateClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    # --- plumbing -------------------------------------------------------------------------
+
+    def _request(self, method: str, route: str, **kwargs: Any) -> httpx.Response:
+        try:
+            response = self._http.request(method, route, **kwargs)
+        except httpx.HTTPError as exc:
+            raise ServiceError(0, f"cannot reach {self._http.base_url}: {exc}", route) from None
+        if response.status_code >= 400:
+            try:
+                detail = str(response.json().get("detail", response.text))
+            except ValueError:
+                detail = response.text
+            raise ServiceError(response.status_code, detail, route)
+        return response
+
+    # --- service --------------------------------------------------------------------------
+
+    def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.2) -> None:
+        """Block until ``/readyz`` answers 200 (models loaded and warmed up)."""
+        deadline = time.monotonic() + timeout_s
+        last = "no answer"
+        while time.monotonic() < deadline:
+            try:
+                response = self._http.get("/readyz")
+                if response.status_code == 200:
+                    return
+                last = f"HTTP {response.status_code}: {response.text[:200]}"
+            except httpx.HTTPError as exc:
+                last = str(exc)
+            time.sleep(poll_s)
+        raise ServiceError(503, f"not ready after {timeout_s:.0f} s ({last})", "/readyz")
+
+    def models(self) -> list[dict[str, Any]]:
+        data: list[dict[str, Any]] = self._request("GET", "/models").json()
+        return data
+
+    def create_session(
+        self,
+        n_antennas: int,
+        kalman: KalmanSpec,
+        *,
+        array: str = "ULA",
+        model: str | None = None,
+        initial_pose: tuple[float, float] | None = None,
+    ) -> str:
+        """A new robot session; returns its server-made id."""
+        body: dict[str, Any] = {"kalman": kalman.to_json()}
+        if model is not None:
+            body["model"] = model
+        else:
+            body.update(array=array, n_antennas=n_antennas)
+        if initial_pose is not None:
+            body["initial_pose"] = {"x": initial_pose[0], "y": initial_pose[1]}
+        session_id: str = self._request("POST", "/sessions", json=body).json()["session_id"]
+        return session_id
+
+    def session(self, session_id: str) -> dict[str, Any]:
+        data: dict[str, Any] = self._request("GET", f"/sessions/{session_id}").json()
+        return data
+
+    def delete_session(self, session_id: str) -> None:
+        self._request("DELETE", f"/sessions/{session_id}")
+
+    def locate(
+        self, polar_features: np.ndarray, timestamp: float, session_id: str | None = None
+    ) -> Estimate:
+        """Post one frame (polar features ``A1S1Mod, A1S1Arg, ...``) and parse the answer."""
+        f = np.ascontiguousarray(polar_features, dtype="<f4").reshape(-1)
+        if f.size == 0 or f.size % (2 * N_SUBCARRIERS):
+            raise ValueError(f"a frame has A * {2 * N_SUBCARRIERS} features, got {f.size}")
+        start = time.perf_counter()
+        if self.encoding == "binary":
+            params: dict[str, Any] = {"timestamp": repr(float(timestamp)), "layout": "polar"}
+            if session_id is not None:
+                params["session_id"] = session_id
+            response = self._request(
+                "POST",
+                "/locate",
+                content=f.tobytes(),
+                params=params,
+                headers={"Content-Type": "application/octet-stream"},
+            )
+        else:
+            pairs = f.reshape(-1, N_SUBCARRIERS, 2)
+            body: dict[str, Any] = {
+                "timestamp": float(timestamp),
+                "csi": {"modulus": pairs[..., 0], "argument": pairs[..., 1]},
+            }
+            if session_id is not None:
+                body["session_id"] = session_id
+            response = self._request(
+                "POST",
+                "/locate",
+                content=orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY),
+                headers={"Content-Type": "application/json"},
+            )
+        round_trip_ms = (time.perf_counter() - start) * 1000.0
+        data = orjson.loads(response.content)
+        filt = data.get("filtered")
+        return Estimate(
+            timestamp=float(data["timestamp"]),
+            raw_xy=(float(data["raw"]["x"]), float(data["raw"]["y"])),
+            filtered=(
+                None
+                if filt is None
+                else (float(filt["x"]), float(filt["y"]), float(filt["vx"]), float(filt["vy"]))
+            ),
+            covariance=data.get("covariance"),
+            accepted=data.get("accepted"),
+            reinitialised=bool(data.get("reinitialised", False)),
+            server_latency_ms=float(data["latency_ms"]),
+            round_trip_ms=round_trip_ms,
+        )

@@ -1,0 +1,305 @@
+"""The experiment grid: test case x noise level x antenna count x Kalman option, over HTTP.
+
+For each (case, antennas) the clean frames are made once and each noise level draws its own
+noise from a generator seeded by (seed, case, antennas, noise), so every Kalman option sees the
+very same frames (common random numbers: the filters are compared on equal terms). Every frame
+is recorded: truth, raw and filtered estimates, the gate's verdict, server and round-trip
+latency. Records go to a tidy CSV and come back from it, so a report can be redrawn offline.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from csi.noise import NOISE_LEVELS, PolarNoise
+from simulator_client.client import KALMAN_CHOICES, KalmanSpec, LocateClient
+from simulator_client.csi_source import (
+    CsiSource,
+    RouteFrames,
+    frame_steps,
+    rate_for,
+    route_frames,
+)
+from simulator_client.route import Route, simulate
+from simulator_client.world import CASE_NAMES, load_case
+
+#: Builds the noise model of one (antennas, level), e.g. fitted on the training store.
+NoiseFactory = Callable[[int, str], PolarNoise | None]
+
+
+@dataclass(frozen=True)
+class RunKey:
+    case: str
+    noise: str
+    n_antennas: int
+    kalman: str
+
+
+@dataclass
+class RunRecord:
+    """Every frame of one run (one session)."""
+
+    key: RunKey
+    t_s: np.ndarray  # [F]
+    true_xy_m: np.ndarray  # [F, 2]
+    raw_xy_m: np.ndarray  # [F, 2]
+    filtered_xy_m: np.ndarray  # [F, 2], NaN without a filter
+    accepted: np.ndarray  # [F] int8: 1 accepted, 0 rejected, -1 no filter
+    reinitialised: np.ndarray  # [F] bool
+    server_latency_ms: np.ndarray  # [F]
+    round_trip_ms: np.ndarray  # [F]
+    kidnap_t_s: float | None = None
+
+    @property
+    def filtered(self) -> bool:
+        return self.key.kalman != "off"
+
+    def estimate_xy_m(self, which: str = "estimate") -> np.ndarray:
+        """``raw``, ``filtered``, or ``estimate`` (the run's output: filtered when it has one)."""
+        if which == "raw" or (which == "estimate" and not self.filtered):
+            return self.raw_xy_m
+        return self.filtered_xy_m
+
+    def errors_mm(self, which: str = "estimate") -> np.ndarray:
+        return 1000.0 * np.linalg.norm(self.estimate_xy_m(which) - self.true_xy_m, axis=1)
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    cases: Sequence[str] = CASE_NAMES
+    noise_levels: Sequence[str] = tuple(NOISE_LEVELS)
+    antennas: Sequence[int] = (8, 16, 32, 64)
+    kalman: Sequence[str] = KALMAN_CHOICES
+    #: ``"paper"`` (5/4/4/3 frames/s), ``"every"`` step, or frames/s.
+    rate: str | float = "paper"
+    seed: int = 0
+    array: str = "ULA"
+    #: Give the filter the true start pose, as the paper's filter had it (P0 = 0 on position).
+    initial_pose: bool = True
+    kalman_overrides: dict[str, KalmanSpec] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in self.cases:
+            load_case(name)
+        for level in self.noise_levels:
+            if level not in NOISE_LEVELS:
+                raise ValueError(f"unknown noise level {level!r}; expected {list(NOISE_LEVELS)}")
+        for k in self.kalman:
+            KalmanSpec.named(k)
+        for n in self.antennas:
+            rate_for(n, self.rate)
+
+    def run_keys(self) -> list[RunKey]:
+        return [
+            RunKey(load_case(c).name, noise, n, k)
+            for c in self.cases
+            for n in self.antennas
+            for noise in self.noise_levels
+            for k in self.kalman
+        ]
+
+    def total_frames(self) -> int:
+        """Frames the whole grid will post (for a progress bar)."""
+        routes = {c: simulate(c) for c in {k.case for k in self.run_keys()}}
+        return sum(
+            len(frame_steps(routes[k.case], rate_for(k.n_antennas, self.rate)))
+            for k in self.run_keys()
+        )
+
+    def kalman_spec(self, name: str) -> KalmanSpec:
+        return self.kalman_overrides.get(name) or KalmanSpec.named(name)
+
+
+def make_frames(
+    route: Route,
+    source: CsiSource,
+    config: ExperimentConfig,
+    n_antennas: int,
+    noise: str,
+    noise_factory: NoiseFactory,
+) -> RouteFrames:
+    """The frames of one (case, antennas, noise): seeded so that they are reproducible."""
+    case_index = CASE_NAMES.index(route.case)
+    noise_index = list(NOISE_LEVELS).index(noise)
+    return route_frames(
+        route,
+        source,
+        n_antennas,
+        noise_factory(n_antennas, noise),
+        rate_for(n_antennas, config.rate),
+        rng=np.random.default_rng([config.seed, case_index, n_antennas]),
+        noise_rng=np.random.default_rng([config.seed, case_index, n_antennas, 1 + noise_index]),
+    )
+
+
+def run_frames(
+    client: LocateClient,
+    frames: RouteFrames,
+    key: RunKey,
+    spec: KalmanSpec,
+    *,
+    array: str = "ULA",
+    initial_pose: tuple[float, float] | None = None,
+    kidnap_t_s: float | None = None,
+) -> RunRecord:
+    """Stream one run's frames through a fresh session, in timestamp order."""
+    session = client.create_session(frames.n_antennas, spec, array=array, initial_pose=initial_pose)
+    n = len(frames)
+    raw = np.empty((n, 2))
+    filt = np.full((n, 2), np.nan)
+    accepted = np.full(n, -1, dtype=np.int8)
+    reinit = np.zeros(n, dtype=bool)
+    server = np.empty(n)
+    rtt = np.empty(n)
+    try:
+        for i in range(n):
+            est = client.locate(frames.features[i], float(frames.t_s[i]), session)
+            raw[i] = est.raw_xy
+            if est.filtered is not None:
+                filt[i] = est.filtered[:2]
+            if est.accepted is not None:
+                accepted[i] = int(est.accepted)
+            reinit[i] = est.reinitialised
+            server[i], rtt[i] = est.server_latency_ms, est.round_trip_ms
+    finally:
+        client.delete_session(session)
+    return RunRecord(
+        key=key,
+        t_s=frames.t_s.copy(),
+        true_xy_m=frames.xy_m.copy(),
+        raw_xy_m=raw,
+        filtered_xy_m=filt,
+        accepted=accepted,
+        reinitialised=reinit,
+        server_latency_ms=server,
+        round_trip_ms=rtt,
+        kidnap_t_s=kidnap_t_s,
+    )
+
+
+def run_experiment(
+    client: LocateClient,
+    config: ExperimentConfig,
+    source: CsiSource,
+    noise_factory: NoiseFactory,
+    progress: Callable[[RunKey, int], None] | None = None,
+) -> list[RunRecord]:
+    """Run the whole grid; ``progress(key, frames)`` is called after each run."""
+    routes = {name: simulate(name) for name in {k.case for k in config.run_keys()}}
+    frames_cache: dict[tuple[str, int, str], RouteFrames] = {}
+    records = []
+    for key in config.run_keys():
+        route, case = routes[key.case], load_case(key.case)
+        fk = (key.case, key.n_antennas, key.noise)
+        if fk not in frames_cache:
+            frames_cache.clear()  # grid order: all Kalman options of a cell run back to back
+            frames_cache[fk] = make_frames(
+                route, source, config, key.n_antennas, key.noise, noise_factory
+            )
+        frames = frames_cache[fk]
+        start = (case.start.x, case.start.y) if config.initial_pose else None
+        record = run_frames(
+            client,
+            frames,
+            key,
+            config.kalman_spec(key.kalman),
+            array=config.array,
+            initial_pose=start if key.kalman != "off" else None,
+            kidnap_t_s=case.kidnap_t_s,
+        )
+        records.append(record)
+        if progress:
+            progress(key, len(frames))
+    return records
+
+
+# --- CSV ----------------------------------------------------------------------------------------
+
+CSV_COLUMNS = (
+    "case",
+    "noise",
+    "antennas",
+    "kalman",
+    "t_s",
+    "true_x_m",
+    "true_y_m",
+    "raw_x_m",
+    "raw_y_m",
+    "filtered_x_m",
+    "filtered_y_m",
+    "accepted",
+    "reinitialised",
+    "server_latency_ms",
+    "round_trip_ms",
+    "kidnap_t_s",
+)
+
+
+def write_frames_csv(records: Iterable[RunRecord], path: Path) -> None:
+    """One row per frame, every run, in the order they ran."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(CSV_COLUMNS)
+        for r in records:
+            k = r.key
+            kidnap = "" if r.kidnap_t_s is None else repr(r.kidnap_t_s)
+            for i in range(len(r.t_s)):
+                w.writerow(
+                    [
+                        k.case,
+                        k.noise,
+                        k.n_antennas,
+                        k.kalman,
+                        repr(float(r.t_s[i])),
+                        *(repr(float(v)) for v in r.true_xy_m[i]),
+                        *(repr(float(v)) for v in r.raw_xy_m[i]),
+                        *("" if np.isnan(v) else repr(float(v)) for v in r.filtered_xy_m[i]),
+                        "" if r.accepted[i] < 0 else int(r.accepted[i]),
+                        int(r.reinitialised[i]),
+                        f"{r.server_latency_ms[i]:.4f}",
+                        f"{r.round_trip_ms[i]:.4f}",
+                        kidnap,
+                    ]
+                )
+
+
+def read_frames_csv(path: Path) -> list[RunRecord]:
+    """The records of :func:`write_frames_csv` back, run by run."""
+    groups: dict[RunKey, list[dict[str, str]]] = {}
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        missing = set(CSV_COLUMNS) - set(reader.fieldnames or ())
+        if missing:
+            raise ValueError(f"{path} is not a frames CSV of hynn simulate: no {sorted(missing)}")
+        for row in reader:
+            key = RunKey(row["case"], row["noise"], int(row["antennas"]), row["kalman"])
+            groups.setdefault(key, []).append(row)
+
+    def col(rows: list[dict[str, str]], name: str) -> np.ndarray:
+        return np.array([float(r[name]) if r[name] != "" else np.nan for r in rows])
+
+    records = []
+    for key, rows in groups.items():
+        acc = col(rows, "accepted")
+        kidnap = rows[0]["kidnap_t_s"]
+        records.append(
+            RunRecord(
+                key=key,
+                t_s=col(rows, "t_s"),
+                true_xy_m=np.stack([col(rows, "true_x_m"), col(rows, "true_y_m")], 1),
+                raw_xy_m=np.stack([col(rows, "raw_x_m"), col(rows, "raw_y_m")], 1),
+                filtered_xy_m=np.stack([col(rows, "filtered_x_m"), col(rows, "filtered_y_m")], 1),
+                accepted=np.where(np.isnan(acc), -1, acc).astype(np.int8),
+                reinitialised=col(rows, "reinitialised").astype(bool),
+                server_latency_ms=col(rows, "server_latency_ms"),
+                round_trip_ms=col(rows, "round_trip_ms"),
+                kidnap_t_s=float(kidnap) if kidnap else None,
+            )
+        )
+    return records
