@@ -185,7 +185,10 @@ class LocateClient:
             pairs = f.reshape(-1, N_SUBCARRIERS, 2)
             body: dict[str, Any] = {
                 "timestamp": float(timestamp),
-                "csi": {"modulus": pairs[..., 0], "argument": pairs[..., 1]},
+                "csi": {
+                    "modulus": np.ascontiguousarray(pairs[..., 0]),
+                    "argument": np.ascontiguousarray(pairs[..., 1]),
+                },
             }
             if session_id is not None:
                 body["session_id"] = session_id

@@ -1,0 +1,250 @@
+"""A lean HTTP/1.1 load generator: pre-built requests on raw keep-alive sockets, one event loop.
+
+On a 2-core machine the client shares the CPU with the server, so it must cost far less than
+the server per request: one async httpx process saturates its own core near 800 requests/s, while
+a raw keep-alive client drives uvicorn past 3,000/s. Each request here is a prepared byte string;
+a response is read by its Content-Length only. Two modes:
+
+- closed loop: ``concurrency`` connections, each sends the next request when its answer arrives;
+- open loop: requests are due at a fixed rate whatever the server does, and latency is counted
+  from the moment each was due (no coordinated omission); a request waits for a free connection.
+
+Only loopback addresses are accepted: load is never sent anywhere else.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import selectors
+import socket
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from urllib.parse import urlsplit
+
+import numpy as np
+
+
+class LoadError(Exception):
+    """The target refused the load test (not loopback, unreachable, or broke the protocol)."""
+
+
+@dataclass(frozen=True)
+class Target:
+    host: str
+    port: int
+
+    @classmethod
+    def from_url(cls, url: str) -> Target:
+        parts = urlsplit(url)
+        if parts.scheme != "http" or not parts.hostname:
+            raise LoadError(f"load tests need an http:// URL, got {url!r}")
+        host = parts.hostname
+        address = "127.0.0.1" if host == "localhost" else host
+        try:
+            loopback = ipaddress.ip_address(address).is_loopback
+        except ValueError:
+            loopback = False
+        if not loopback:
+            raise LoadError(f"load tests target loopback addresses only, not {host!r}")
+        return cls(address, parts.port or 80)
+
+
+def build_request(
+    target: Target,
+    method: str,
+    path: str,
+    body: bytes,
+    content_type: str,
+    headers: dict[str, str] | None = None,
+) -> bytes:
+    """The exact bytes of one keep-alive HTTP/1.1 request."""
+    lines = [
+        f"{method} {path} HTTP/1.1",
+        f"Host: {target.host}:{target.port}",
+        f"Content-Type: {content_type}",
+        f"Content-Length: {len(body)}",
+        *(f"{k}: {v}" for k, v in (headers or {}).items()),
+        "",
+        "",
+    ]
+    return "\r\n".join(lines).encode() + body
+
+
+@dataclass
+class LoadResult:
+    """Latencies (s) of completed requests, with counts and the client's own CPU time."""
+
+    mode: str
+    latencies_s: list[float] = field(default_factory=list)
+    errors: int = 0
+    status_counts: dict[int, int] = field(default_factory=dict)
+    wall_s: float = 0.0
+    client_cpu_s: float = 0.0
+    offered_rate: float | None = None
+    concurrency: int = 0
+    #: Open loop: requests that fell due but found no free connection before the end.
+    unsent: int = 0
+
+    @property
+    def completed(self) -> int:
+        return len(self.latencies_s)
+
+    @property
+    def throughput(self) -> float:
+        return self.completed / self.wall_s if self.wall_s else 0.0
+
+    @property
+    def client_cpu_share(self) -> float:
+        """Fraction of one core the generator itself used."""
+        return self.client_cpu_s / self.wall_s if self.wall_s else 0.0
+
+    def percentile_ms(self, q: float) -> float:
+        if not self.latencies_s:
+            return float("nan")
+        return float(np.percentile(np.asarray(self.latencies_s), q) * 1000.0)
+
+    def summary(self) -> dict[str, float | int | str | None]:
+        return {
+            "mode": self.mode,
+            "concurrency": self.concurrency,
+            "offered_rate": self.offered_rate,
+            "completed": self.completed,
+            "errors": self.errors,
+            "unsent": self.unsent,
+            "frames_per_s": round(self.throughput, 1),
+            "p50_ms": round(self.percentile_ms(50), 2),
+            "p95_ms": round(self.percentile_ms(95), 2),
+            "p99_ms": round(self.percentile_ms(99), 2),
+            "max_ms": round(self.percentile_ms(100), 2),
+            "client_cpu_share": round(self.client_cpu_share, 3),
+        }
+
+
+class _Connection:
+    """One keep-alive socket with at most one request in flight."""
+
+    def __init__(self, target: Target) -> None:
+        self.sock = socket.create_connection((target.host, target.port), timeout=5)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock.setblocking(False)
+        self.buffer = b""
+        self.outgoing = memoryview(b"")
+        self.started = 0.0  # when the request in flight was due
+
+    def send(self, request: bytes, due: float) -> None:
+        self.started = due
+        self.outgoing = memoryview(request)
+        self.flush()
+
+    def flush(self) -> None:
+        while self.outgoing:
+            try:
+                sent = self.sock.send(self.outgoing)
+            except BlockingIOError:
+                return
+            self.outgoing = self.outgoing[sent:]
+
+    def read_response(self) -> int | None:
+        """Read what is there; the status once a whole response has arrived, else None."""
+        while True:
+            try:
+                chunk = self.sock.recv(1 << 16)
+            except BlockingIOError:
+                break
+            if not chunk:
+                raise LoadError("the server closed a keep-alive connection")
+            self.buffer += chunk
+            if len(chunk) < (1 << 16):
+                break
+        head_end = self.buffer.find(b"\r\n\r\n")
+        if head_end < 0:
+            return None
+        head = self.buffer[:head_end].decode("latin-1").split("\r\n")
+        length = 0
+        for line in head[1:]:
+            name, _, value = line.partition(":")
+            if name.strip().lower() == "content-length":
+                length = int(value)
+        total = head_end + 4 + length
+        if len(self.buffer) < total:
+            return None
+        self.buffer = self.buffer[total:]
+        return int(head[0].split()[1])
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def run_load(
+    target: Target,
+    requests: list[bytes],
+    *,
+    duration_s: float,
+    concurrency: int = 8,
+    rate: float | None = None,
+    max_requests: int = 200_000,
+) -> LoadResult:
+    """Closed loop (``rate`` None) or open loop at ``rate`` requests/s; bounded in time and count.
+
+    ``requests`` are sent round robin (e.g. frames of different positions).
+    """
+    if duration_s <= 0 or concurrency < 1:
+        raise ValueError("duration and concurrency must be positive")
+    result = LoadResult(
+        mode="closed" if rate is None else "open", offered_rate=rate, concurrency=concurrency
+    )
+    try:
+        connections = [_Connection(target) for _ in range(concurrency)]
+    except OSError as exc:
+        raise LoadError(f"cannot connect to {target.host}:{target.port}: {exc}") from None
+    selector = selectors.DefaultSelector()
+    for c in connections:
+        selector.register(c.sock, selectors.EVENT_READ, c)
+    idle: deque[_Connection] = deque(connections)
+    cpu0, t0 = time.process_time(), time.perf_counter()
+    end = t0 + duration_s
+    sent = 0
+    next_due = t0
+    in_flight = 0
+    try:
+        while True:
+            now = time.perf_counter()
+            # Launch what is due on free connections.
+            while idle and sent < max_requests and now < end and (rate is None or next_due <= now):
+                c = idle.popleft()
+                due = now if rate is None else next_due
+                c.send(requests[sent % len(requests)], due)
+                sent += 1
+                in_flight += 1
+                if rate is not None:
+                    next_due += 1.0 / rate
+            if in_flight == 0 and (now >= end or sent >= max_requests):
+                break
+            timeout = 0.05 if rate is None else max(0.0, min(0.05, next_due - now))
+            for key, _ in selector.select(timeout):
+                c = key.data
+                c.flush()
+                status = c.read_response()
+                if status is None:
+                    continue
+                done = time.perf_counter()
+                in_flight -= 1
+                result.status_counts[status] = result.status_counts.get(status, 0) + 1
+                if 200 <= status < 300:
+                    result.latencies_s.append(done - c.started)
+                else:
+                    result.errors += 1
+                idle.append(c)
+            if time.perf_counter() > end + 30:  # answers that never come are errors
+                result.errors += in_flight
+                break
+        if rate is not None:
+            result.unsent = max(0, min(max_requests, int(duration_s * rate)) - sent)
+    finally:
+        result.wall_s = time.perf_counter() - t0
+        result.client_cpu_s = time.process_time() - cpu0
+        for c in connections:
+            c.close()
+        selector.close()
+    return result

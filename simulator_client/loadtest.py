@@ -1,0 +1,295 @@
+"""``hynn loadtest``: frames/s and latency of ``/locate`` per antenna count, over loopback HTTP.
+
+For each antenna count served, a closed-loop run at several concurrencies and an open-loop run
+at a fixed arrival rate, with binary (raw float32) and JSON bodies, driven by the lean generator
+of :mod:`simulator_client.loadgen`. Against ``--url`` it measures the server as it runs; with
+``--spawn MODELS`` it starts ``hynn serve`` itself for each server configuration (fp32 or int8,
+with or without micro-batching), so that one command fills the whole table, and reads the
+server's CPU time from /proc. The paper's 5/4/4/3 predictions/s stand beside every figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+_FMT = argparse.ArgumentDefaultsHelpFormatter
+#: The paper's measured prediction rates (Webots + ROS 2, one PNG per frame), per antenna count.
+PAPER_RATE = {8: 5, 16: 4, 32: 4, 64: 3}
+CONFIGS = ("fp32-batched", "fp32-unbatched", "int8-batched")
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "loadtest",
+        help="measure frames/s and latency of /locate per antenna count (loopback only)",
+        description="Closed-loop runs at several concurrencies and an open-loop run at a fixed "
+        "rate, for binary and JSON bodies, per antenna count. Bounded in time and requests; "
+        "targets 127.0.0.1 only. Writes loadtest.json, loadtest.md and loadtest.png.",
+        formatter_class=_FMT,
+    )
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--url",
+        default="http://127.0.0.1:8000",
+        help="a running service (its configuration as it is)",
+    )
+    where.add_argument(
+        "--spawn",
+        type=Path,
+        default=None,
+        metavar="MODELS",
+        help="start `hynn serve --models MODELS` per configuration instead",
+    )
+    p.add_argument(
+        "--configs",
+        nargs="+",
+        choices=CONFIGS,
+        default=list(CONFIGS),
+        help="server configurations with --spawn",
+    )
+    p.add_argument(
+        "--antennas",
+        nargs="+",
+        type=int,
+        choices=[8, 16, 32, 64],
+        default=[8, 16, 32, 64],
+        help="antenna counts (one bundle each)",
+    )
+    p.add_argument(
+        "--encodings",
+        nargs="+",
+        choices=["binary", "json"],
+        default=["binary", "json"],
+        help="request bodies",
+    )
+    p.add_argument(
+        "--concurrency",
+        nargs="+",
+        type=int,
+        default=[1, 8, 32],
+        help="closed-loop connection counts",
+    )
+    p.add_argument(
+        "--open-fraction",
+        type=float,
+        default=0.7,
+        help="open-loop rate as a fraction of the best closed-loop throughput",
+    )
+    p.add_argument("--duration", type=float, default=5.0, help="seconds per measurement")
+    p.add_argument(
+        "--max-requests", type=int, default=100_000, help="most requests per measurement"
+    )
+    p.add_argument("--out", type=Path, default=Path("results/loadtest"), help="output directory")
+    p.set_defaults(func=_command)
+
+
+@dataclass(frozen=True)
+class Point:
+    """One measurement: where, what and how it was loaded, and what came back."""
+
+    config: str
+    n_antennas: int
+    encoding: str
+    summary: dict[str, Any]
+    server_cpu_share: float | None
+
+
+def _bodies(
+    model_id: str, n_antennas: int, layout: str, encoding: str, n: int = 16
+) -> tuple[str, str, list[bytes]]:
+    """(path, content type, bodies) of ``n`` stateless frames at random positions."""
+    import numpy as np
+    import orjson
+
+    from csi.channel import ChannelModel
+    from csi.features import to_features
+    from csi.geometry import antenna_indices, grid_positions_mm
+
+    rng = np.random.default_rng(0)
+    grid = grid_positions_mm(50.0)
+    positions = grid[rng.choice(len(grid), n, replace=False)] + rng.uniform(-20, 20, (n, 2))
+    csi = ChannelModel().csi(positions, rng)[:, list(antenna_indices("ULA", n_antennas))]
+    if encoding == "binary":
+        feats = to_features(csi, layout)  # type: ignore[arg-type]
+        bodies = [f.astype("<f4").tobytes() for f in feats]
+        return f"/locate?model={model_id}&layout={layout}", "application/octet-stream", bodies
+    bodies = [
+        orjson.dumps(
+            {"model": model_id, "csi": {"modulus": np.abs(h), "argument": np.angle(h)}},
+            option=orjson.OPT_SERIALIZE_NUMPY,
+        )
+        for h in csi
+    ]
+    return "/locate", "application/json", bodies
+
+
+def _models(url: str) -> dict[int, dict[str, Any]]:
+    import httpx
+
+    response = httpx.get(url + "/models", timeout=10)
+    response.raise_for_status()
+    return {int(m["n_antennas"]): m for m in response.json()}
+
+
+def _cpu_seconds(pid: int) -> float:
+    """utime + stime of a process and its reaped children, from /proc (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    ticks = sum(int(x) for x in fields[11:15])
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+def _spawn_args(config: str) -> list[str]:
+    variant, batching = config.split("-")
+    args = ["--variant", variant, "--log-level", "warning"]
+    return [*args, "--no-batching"] if batching == "unbatched" else args
+
+
+def measure(
+    url: str, config: str, args: argparse.Namespace, server_pid: int | None, progress: Any
+) -> list[Point]:
+    """Every point of one server configuration."""
+    from simulator_client.loadgen import Target, build_request, run_load
+
+    target = Target.from_url(url)
+    models = _models(url)
+    points = []
+    for n in args.antennas:
+        if n not in models:
+            raise SystemExit(
+                f"hynn loadtest: the service has no {n}-antenna model (it has {sorted(models)})"
+            )
+        model = models[n]
+        for encoding in args.encodings:
+            path, ctype, bodies = _bodies(model["model_id"], n, model["feature_layout"], encoding)
+            requests = [build_request(target, "POST", path, b, ctype) for b in bodies]
+            run_load(target, requests, duration_s=0.5, concurrency=4)  # warm-up
+            best = 0.0
+            runs: list[tuple[int | None, float | None]] = [(c, None) for c in args.concurrency]
+            runs.append((max(args.concurrency), -1.0))  # the open-loop point, rate set below
+            for concurrency, rate in runs:
+                if rate is not None:
+                    rate = max(1.0, args.open_fraction * best)
+                cpu0 = _cpu_seconds(server_pid) if server_pid else None
+                result = run_load(
+                    target,
+                    requests,
+                    duration_s=args.duration,
+                    concurrency=concurrency or 1,
+                    rate=rate,
+                    max_requests=args.max_requests,
+                )
+                share = None
+                if server_pid and cpu0 is not None:
+                    share = (_cpu_seconds(server_pid) - cpu0) / result.wall_s
+                best = max(best, result.throughput)
+                points.append(Point(config, n, encoding, result.summary(), share))
+                progress.update(1)
+    return points
+
+
+def _markdown(points: list[Point], generator: str) -> str:
+    lines = [
+        "| config | antennas | body | mode | conc. | offered /s | frames/s | p50 ms | p95 ms "
+        "| p99 ms | max ms | errors | client CPU | server CPU | paper /s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for p in points:
+        s = p.summary
+        offered = f"{s['offered_rate']:.0f}" if s["offered_rate"] else ""
+        server = f"{p.server_cpu_share:.2f}" if p.server_cpu_share is not None else "n/a"
+        lines.append(
+            f"| {p.config} | {p.n_antennas} | {p.encoding} | {s['mode']} | {s['concurrency']} "
+            f"| {offered} | {s['frames_per_s']:.0f} | {s['p50_ms']:.2f} | {s['p95_ms']:.2f} "
+            f"| {s['p99_ms']:.2f} | {s['max_ms']:.2f} | {s['errors'] + s['unsent']} "
+            f"| {s['client_cpu_share']:.2f} | {server} | {PAPER_RATE[p.n_antennas]} |"
+        )
+    lines += [
+        "",
+        f"Generator: {generator}. Client and server share this machine's CPU; 'client CPU' and "
+        "'server CPU' are the fraction of one core each used during the measurement. "
+        "'paper /s' is the paper's measured prediction rate (Webots + ROS 2, one PNG per frame).",
+    ]
+    return "\n".join(lines)
+
+
+def _plot(points: list[Point], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    for ax, encoding in zip(axes, ("binary", "json"), strict=True):
+        for key in sorted({(p.config, p.n_antennas) for p in points if p.encoding == encoding}):
+            sel = [
+                p
+                for p in points
+                if (p.config, p.n_antennas) == key
+                and p.encoding == encoding
+                and p.summary["mode"] == "closed"
+            ]
+            xs = [p.summary["frames_per_s"] for p in sel]
+            ys = [p.summary["p99_ms"] for p in sel]
+            ax.plot(xs, ys, marker="o", label=f"{key[1]} ant., {key[0]}")
+        ax.set_title(f"{encoding} bodies (closed loop, concurrency 1..N)")
+        ax.set_xlabel("frames/s")
+        ax.set_yscale("log")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("p99 latency (ms)")
+    fig.suptitle("/locate throughput vs tail latency (paper: 3-5 predictions/s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _command(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from simulator_client.loadgen import LoadError, Target
+    from simulator_client.local_server import ServerError, local_service
+
+    generator = "simulator_client.loadgen (raw keep-alive HTTP/1.1 sockets, one process)"
+    per_config = len(args.antennas) * len(args.encodings) * (len(args.concurrency) + 1)
+    configs = args.configs if args.spawn else ["as-running"]
+    points: list[Point] = []
+    try:
+        if not args.spawn:
+            Target.from_url(args.url)
+        with tqdm(total=per_config * len(configs), unit="run", desc="load test") as bar:
+            for config in configs:
+                if args.spawn:
+                    with local_service(args.spawn, extra_args=_spawn_args(config)) as (url, pid):
+                        points += measure(url, config, args, pid, bar)
+                else:
+                    points += measure(args.url, config, args, None, bar)
+    except (LoadError, ServerError) as exc:
+        print(f"hynn loadtest: error: {exc}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "loadtest.json").write_text(
+        json.dumps(
+            {
+                "generator": generator,
+                "measured_at": time.strftime("%Y-%m-%d %H:%M:%S"),
+                "cpu_count": os.cpu_count(),
+                "points": [p.__dict__ for p in points],
+                "paper_predictions_per_s": PAPER_RATE,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    table = _markdown(points, generator)
+    (args.out / "loadtest.md").write_text(table + "\n\n![throughput vs latency](loadtest.png)\n")
+    _plot(points, args.out / "loadtest.png")
+    print(table)
+    print(f"\nwrote {args.out}/loadtest.json, loadtest.md, loadtest.png")
+    return 0

@@ -1,0 +1,157 @@
+"""End to end on loopback: a tiny trained bundle, the real service (``hynn serve``) in a
+subprocess, and our HTTP client, CLI and report on top. Nothing of ``service`` is imported."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from csi.store import CsiStore
+from hynn.cli import main
+from simulator_client.client import KalmanSpec, LocateClient, ServiceError
+from simulator_client.experiment import read_frames_csv
+
+pytestmark = pytest.mark.slow
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def service_url(tiny_store: CsiStore, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """``hynn serve`` on a free loopback port with one tiny 8-antenna bundle (2 epochs)."""
+    train = pytest.importorskip("model_export.pipeline")
+    models = tmp_path_factory.mktemp("models")
+    train.train_bundle(tiny_store, 8, models, profile="tiny", epochs=2, progress=False, int8=False)
+    port = _free_port()
+    log = models / "serve.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "hynn", "serve", "--models", str(models), "--port", str(port)],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"the service did not come up:\n{log.read_text()[-3000:]}")
+            time.sleep(0.2)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def test_simulate_writes_frames_report_and_plots(
+    service_url: str, tiny_store: CsiStore, tmp_path: Path
+) -> None:
+    out = tmp_path / "results"
+    argv = ["simulate", "--url", service_url, "--cases", "TC1", "TC3", "--antennas", "8"]
+    argv += ["--noise", "none", "high", "--rate", "2", "--store", str(tiny_store.path)]
+    argv += ["--out", str(out)]
+    assert main(argv) == 0
+    records = read_frames_csv(out / "frames.csv")
+    assert len(records) == 2 * 2 * 3  # cases x noise x Kalman options
+    by_key = {r.key: r for r in records}
+    for r in records:
+        assert len(r.t_s) == {"TC1": 48, "TC3": 80}[r.key.case]  # 2 frames/s for 24 s / 40 s
+        assert (np.diff(r.t_s) > 0).all()
+        assert np.isfinite(r.raw_xy_m).all() and (r.server_latency_ms > 0).all()
+        assert (r.round_trip_ms >= r.server_latency_ms).all()
+        if r.key.kalman == "off":
+            assert np.isnan(r.filtered_xy_m).all() and (r.accepted == -1).all()
+        else:
+            assert np.isfinite(r.filtered_xy_m).all() and (r.accepted >= 0).all()
+        # Every Kalman option saw the very same frames: the raw estimates agree.
+        same = by_key[type(r.key)(r.key.case, r.key.noise, 8, "off")]
+        np.testing.assert_allclose(r.raw_xy_m, same.raw_xy_m, atol=1e-4)
+        np.testing.assert_allclose(r.true_xy_m, same.true_xy_m)
+    tc3 = by_key[type(records[0].key)("TC3", "none", 8, "tuned")]
+    assert tc3.kidnap_t_s == 20.0
+    report = (out / "report.md").read_text()
+    for text in ("Experiment 1 (TC1)", "Experiment 3 (TC3)", "162.32", "156.40", "Recovery time"):
+        assert text in report
+    assert "SYNTHETIC" in report and "never the paper's" in report
+    for name in ("route_TC1.png", "route_TC3.png", "error_TC1.png", "latency.png"):
+        assert (out / name).stat().st_size > 10_000
+        assert f"]({name})" in report
+
+
+def test_route_then_replay(
+    service_url: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    csv = tmp_path / "tc1.csv"
+    assert (
+        main(["route", "--case", "TC1", "--antennas", "8", "--rate", "1", "--out", str(csv)]) == 0
+    )
+    replayed = tmp_path / "replayed.csv"
+    argv = [
+        "replay",
+        "--csv",
+        str(csv),
+        "--url",
+        service_url,
+        "--rate",
+        "1",
+        "--out",
+        str(replayed),
+    ]
+    assert main(argv) == 0
+    assert "raw error:" in capsys.readouterr().out
+    (record,) = read_frames_csv(replayed)
+    assert len(record.t_s) == 24
+    np.testing.assert_allclose(record.t_s, np.arange(24.0))
+
+
+def test_json_and_binary_bodies_agree(service_url: str, tiny_store: CsiStore) -> None:
+    # A frame without an argument of exactly +-pi: the quantised store has many (imag = +-0),
+    # and modulus * exp(j argument) can land on the other branch, a 2 pi change of one feature.
+    features = tiny_store.features(np.arange(200), 8)
+    clean = np.flatnonzero((np.abs(features[:, 1::2]) < np.float32(np.pi)).all(axis=1))
+    frame = features[clean[0]]
+    with (
+        LocateClient(service_url, encoding="binary") as b,
+        LocateClient(service_url, encoding="json") as j,
+    ):
+        raw_b = b.locate(frame, 0.0).raw_xy
+        raw_j = j.locate(frame, 0.0).raw_xy
+    assert raw_b == pytest.approx(raw_j, abs=1e-5)
+
+
+def test_service_errors_reach_the_caller(service_url: str, tiny_store: CsiStore) -> None:
+    with LocateClient(service_url) as client:
+        with pytest.raises(ServiceError) as wrong:
+            client.locate(tiny_store.features(np.array([0]), 16)[0], 0.0)
+        assert wrong.value.status == 422 and "antennas" in wrong.value.detail
+        sid = client.create_session(8, KalmanSpec.named("tuned"))
+        client.locate(tiny_store.features(np.array([0]), 8)[0], 5.0, sid)
+        with pytest.raises(ServiceError) as late:
+            client.locate(tiny_store.features(np.array([1]), 8)[0], 4.0, sid)
+        assert late.value.status == 409
+        assert client.session(sid)["frames"] == 1
+        client.delete_session(sid)
+        with pytest.raises(ServiceError) as gone:
+            client.session(sid)
+        assert gone.value.status == 404
+    assert main(["replay", "--csv", "/no/such.csv", "--url", service_url]) == 2
