@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "model_export.cli",
     "service.cli",
     "simulator_client.cli",
+    "simulator_client.loadtest",
     "hynn.demo",
 )
 

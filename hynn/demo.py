@@ -1,0 +1,215 @@
+"""``hynn demo``: the whole system end to end on one machine, with caching.
+
+Each stage is the same ``hynn`` command a user would type, run as a child process, so the demo
+is also a worked example of the CLI. Stages whose output already exists (a complete store, a
+verified bundle) are skipped; stores and bundles are written atomically by their commands, so an
+interrupted run never leaves a cache that looks complete. The service runs only for the stages
+that need it and is stopped on every exit path, Ctrl-C included.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+STAGES = ("prepare", "evaluate", "simulate", "loadtest", "report")
+ANTENNAS = ("8", "16", "32", "64")
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "demo",
+        help="run the whole system: data, training, service, experiments, load test, report",
+        description="Synthesise the default store and train the default bundles when absent "
+        "(both cached), start the service on loopback, run the simulator's experiment grid and "
+        "a short load test, stop the service and write REPORT/report.md.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--data", type=Path, default=Path("data/ula-20mm"), help="CSI store (cached)")
+    p.add_argument("--grid-mm", type=float, default=20.0, help="grid pitch of a new store")
+    p.add_argument("--models", type=Path, default=Path("models"), help="bundles (cached)")
+    p.add_argument("--profile", default="compact", help="HyNN profile of new bundles")
+    p.add_argument("--epochs", type=int, default=100, help="maximum training epochs")
+    p.add_argument("--out", type=Path, default=Path("results"), help="results directory")
+    p.add_argument("--port", type=int, default=0, help="service port on 127.0.0.1 (0: any free)")
+    p.add_argument(
+        "--loadtest-duration", type=float, default=5.0, help="seconds per load-test point"
+    )
+    p.add_argument(
+        "--stages",
+        nargs="+",
+        choices=STAGES,
+        default=list(STAGES),
+        help="stages to run, in this order",
+    )
+    p.set_defaults(func=run_demo)
+
+
+def _hynn(*args: str) -> list[str]:
+    return [sys.executable, "-m", "hynn", *args]
+
+
+def _step(title: str) -> None:
+    print(f"\n==> {title}", flush=True)
+
+
+def _run(command: Sequence[str]) -> None:
+    print("$ hynn " + " ".join(command[3:]), flush=True)
+    subprocess.run(command, check=True)
+
+
+def _store_ready(path: Path) -> bool:
+    from csi.store import CsiStore, StoreError
+
+    try:
+        CsiStore.open(path)
+    except StoreError:
+        return False
+    return True
+
+
+def _bundle_ready(path: Path) -> bool:
+    from csi.bundle import BundleError, BundleManifest
+
+    try:
+        BundleManifest.load(path)
+    except BundleError:
+        return False
+    return True
+
+
+def _prepare(args: argparse.Namespace) -> None:
+    _step("1/5 data: the default synthetic store")
+    if _store_ready(args.data):
+        print(f"cached: {args.data}")
+    else:
+        _run(_hynn("data", "synth", "--grid-mm", str(args.grid_mm), "--out", str(args.data)))
+    _step("2/5 models: one HyNN bundle per antenna count")
+    missing = [a for a in ANTENNAS if not _bundle_ready(args.models / f"ula-{a}")]
+    if not missing:
+        print(f"cached: {args.models}/ula-{{{','.join(ANTENNAS)}}}")
+    else:
+        _run(
+            _hynn(
+                "train",
+                "--data",
+                str(args.data),
+                "--antennas",
+                *missing,
+                "--out",
+                str(args.models),
+                "--profile",
+                args.profile,
+                "--epochs",
+                str(args.epochs),
+            )
+        )
+
+
+def _report(args: argparse.Namespace, seconds: float) -> Path:
+    parts = [
+        "# HyNN-Locate demo report",
+        "",
+        "Everything below was measured on this machine on synthetic CSI (the physical channel "
+        "model of `csi.channel`), not on the real KU Leuven data; the paper's figures, where "
+        "shown, were measured on the real data and are quoted for comparison only.",
+        "",
+        f"Demo wall time: {seconds / 60:.1f} min.",
+    ]
+    for title, rel in (
+        ("Accuracy of the bundles", "evaluation/evaluation.md"),
+        ("The paper's three experiments", "experiments/report.md"),
+        ("Load test", "loadtest/loadtest.md"),
+    ):
+        path = args.out / rel
+        if path.is_file():
+            body = path.read_text().replace("](", f"]({Path(rel).parent}/")
+            parts += ["", f"## {title}", "", f"(from [{rel}]({rel}))", "", body]
+    report = args.out / "report.md"
+    report.write_text("\n".join(parts) + "\n")
+    return report
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from simulator_client.local_server import ServerError, local_service
+
+    started = time.monotonic()
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    try:
+        if "prepare" in args.stages:
+            _prepare(args)
+        if "evaluate" in args.stages:
+            _step("3/5 evaluation: HyNN against the baselines on held-out data")
+            # The random split with HyNN and k-NN reuses the bundles; `hynn evaluate` with its
+            # defaults adds the spatial split and the single-branch baselines (much longer).
+            _run(
+                _hynn(
+                    "evaluate",
+                    "--data",
+                    str(args.data),
+                    "--models",
+                    str(args.models),
+                    "--splits",
+                    "random",
+                    "--methods",
+                    "hynn",
+                    "knn",
+                    "--profile",
+                    args.profile,
+                    "--epochs",
+                    str(args.epochs),
+                    "--out",
+                    str(args.out / "evaluation"),
+                )
+            )
+        if {"simulate", "loadtest"} & set(args.stages):
+            log = args.out / "service.log"
+            print(f"$ hynn serve --models {args.models} --host 127.0.0.1   (log: {log})")
+            with local_service(args.models, port=args.port, log=log) as (url, _):
+                print(f"service ready at {url}", flush=True)
+                if "simulate" in args.stages:
+                    _step("4/5 experiments: TC1-TC3 x noise x antennas x Kalman over HTTP")
+                    _run(
+                        _hynn(
+                            "simulate",
+                            "--url",
+                            url,
+                            "--store",
+                            str(args.data),
+                            "--out",
+                            str(args.out / "experiments"),
+                        )
+                    )
+                if "loadtest" in args.stages:
+                    _step("5/5 load test: frames/s and latency per antenna count")
+                    _run(
+                        _hynn(
+                            "loadtest",
+                            "--url",
+                            url,
+                            "--duration",
+                            str(args.loadtest_duration),
+                            "--out",
+                            str(args.out / "loadtest"),
+                        )
+                    )
+    except subprocess.CalledProcessError as exc:
+        print(
+            f"hynn demo: a stage failed (exit {exc.returncode}): {' '.join(exc.cmd[3:])}",
+            file=sys.stderr,
+        )
+        return 1
+    except ServerError as exc:
+        print(f"hynn demo: {exc}", file=sys.stderr)
+        return 1
+    if "report" in args.stages:
+        report = _report(args, time.monotonic() - started)
+        print(f"\nreport: {report}")
+    print(f"demo finished in {(time.monotonic() - started) / 60:.1f} min")
+    return 0
