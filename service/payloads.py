@@ -15,14 +15,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import msgpack
 import numpy as np
 import orjson
 from pydantic import ValidationError
 
-from csi.features import FEATURE_LAYOUTS, FeatureLayout, convert_layout, to_features
+from csi.features import FEATURE_LAYOUTS, FeatureLayout, convert_layout
 from csi.geometry import N_ANTENNAS, N_SUBCARRIERS
 from service.schemas import FrameMeta, LocateMeta
 
@@ -30,7 +30,7 @@ JSON = "application/json"
 MSGPACK = ("application/msgpack", "application/x-msgpack")
 OCTET = "application/octet-stream"
 CONTENT_TYPES = (JSON, *MSGPACK, OCTET)
-_PAIRS = (("modulus", "argument"), ("real", "imag"))
+_PAIRS = (("modulus", "argument"), ("real", "imag"))  # in the order of FEATURE_LAYOUTS
 _BYTES_PER_ANTENNA = 2 * N_SUBCARRIERS * 4  # one antenna's float32 features
 
 
@@ -44,25 +44,18 @@ class PayloadError(ValueError):
 
 @dataclass(frozen=True)
 class Frame:
-    """One frame as received: complex CSI [A, 100], or features already in ``layout``."""
+    """One frame as received: features [A * 200] in ``layout`` (the pair the client sent)."""
 
     timestamp: float
-    csi: np.ndarray | None = None
-    features: np.ndarray | None = None
+    features: np.ndarray
     layout: FeatureLayout = "polar"
 
     @property
     def n_antennas(self) -> int:
-        if self.csi is not None:
-            return int(self.csi.shape[0])
-        assert self.features is not None
         return int(self.features.shape[-1] // (2 * N_SUBCARRIERS))
 
     def to_features(self, layout: FeatureLayout) -> np.ndarray:
-        """float32 [A * 200] in the bundle's layout."""
-        if self.csi is not None:
-            return to_features(self.csi, layout)
-        assert self.features is not None
+        """float32 [A * 200] in the bundle's layout (no conversion when the layouts match)."""
         return convert_layout(self.features, self.layout, layout)
 
 
@@ -109,11 +102,12 @@ def _array(value: Any, name: str) -> np.ndarray:
     return arr
 
 
-def _csi(value: Any) -> np.ndarray:
+def _csi(value: Any) -> tuple[np.ndarray, FeatureLayout]:
+    """The ``csi`` object -> features in the layout of the pair it holds."""
     if not isinstance(value, Mapping):
         raise PayloadError("csi must be an object with modulus+argument or real+imag")
     keys = set(value)
-    for first, second in _PAIRS:
+    for (first, second), layout in zip(_PAIRS, FEATURE_LAYOUTS, strict=True):
         if keys == {first, second}:
             a, b = _array(value[first], first), _array(value[second], second)
             if a.shape != b.shape:
@@ -121,11 +115,10 @@ def _csi(value: Any) -> np.ndarray:
                     f"csi.{first} and csi.{second} differ in shape: "
                     f"{list(a.shape)} vs {list(b.shape)}"
                 )
-            if first == "modulus":
-                if (a < 0).any():
-                    raise PayloadError("csi.modulus must not be negative")
-                return (a * np.exp(1j * b)).astype(np.complex64)
-            return (a + 1j * b).astype(np.complex64)
+            if first == "modulus" and (a < 0).any():
+                raise PayloadError("csi.modulus must not be negative")
+            # [A, 100, 2] flattened is exactly csi.features' order (antenna, subcarrier, pair)
+            return np.stack([a, b], axis=-1).reshape(-1).astype(np.float32), layout
     raise PayloadError(
         f"csi must hold exactly modulus+argument or real+imag, got {sorted(map(str, keys))}"
     )
@@ -141,7 +134,8 @@ def _frame(obj: Any, where: str) -> Frame:
         meta = FrameMeta.model_validate(rest)
     except ValidationError as exc:
         raise PayloadError(_errors(exc, where)) from None
-    return Frame(timestamp=meta.timestamp, csi=_csi(obj["csi"]))
+    features, layout = _csi(obj["csi"])
+    return Frame(timestamp=meta.timestamp, features=features, layout=layout)
 
 
 def _decode(body: bytes, content_type: str) -> Any:
@@ -182,9 +176,10 @@ _META_KEYS = tuple(LocateMeta.model_fields)
 
 
 def _binary_frames(body: bytes, query: Mapping[str, str], timestamps: list[float]) -> list[Frame]:
-    layout = query.get("layout", "polar")
-    if layout not in FEATURE_LAYOUTS:
-        raise PayloadError(f"layout must be one of {', '.join(FEATURE_LAYOUTS)}, got {layout!r}")
+    name = query.get("layout", "polar")
+    if name not in FEATURE_LAYOUTS:
+        raise PayloadError(f"layout must be one of {', '.join(FEATURE_LAYOUTS)}, got {name!r}")
+    layout = cast(FeatureLayout, name)
     n = len(timestamps)
     if not body or len(body) % (n * _BYTES_PER_ANTENNA):
         raise PayloadError(

@@ -30,10 +30,15 @@ def free_port() -> int:
 
 @pytest.fixture(scope="session")
 def models_dir(tiny_store: CsiStore, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Two bundles: 8 and 16 ULA antennas, both k-NN fingerprinting in the cartesian layout."""
+    """Three bundles: a real tiny HyNN (8 ULA antennas, polar, fp32 + int8, 2 epochs) and two
+    k-NN fingerprinting graphs (8 and 16 antennas, cartesian) accurate enough for route tests.
+    """
+    from model_export.pipeline import train_bundle
+
     root = tmp_path_factory.mktemp("models")
+    train_bundle(tiny_store, 8, root, profile="tiny", epochs=2, progress=False)  # -> root/ula-8
     for n in (8, 16):
-        write_knn_bundle(tiny_store, n, root / f"ula-{n}")
+        write_knn_bundle(tiny_store, n, root / f"ula-{n}-knn")
     return root
 
 
