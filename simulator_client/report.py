@@ -202,6 +202,68 @@ def _segments(xy: np.ndarray, t: np.ndarray, kidnap_t: float | None) -> list[np.
     return [xy[:cut], xy[cut:]]
 
 
+#: Estimates are shown up to this far outside the arena (m); beyond, the view would be all void.
+_VIEW_MARGIN_M = 1.0
+
+
+def _view(world: Any, runs: Sequence[RunRecord]) -> tuple[tuple[float, float], ...]:
+    """Axis limits: the arena, widened to hold the bulk (2..98 %) of the estimates."""
+    (x0, x1), (y0, y1) = world.arena.free_x, world.arena.free_y
+    pts = [r.raw_xy_m for r in runs] + [r.filtered_xy_m for r in runs if r.filtered]
+    if pts:
+        xy = np.concatenate(pts)
+        xy = xy[np.isfinite(xy).all(axis=1)]
+        if len(xy):
+            lo, hi = np.percentile(xy, [2, 98], axis=0)
+            x0, y0 = (
+                max(min(x0, lo[0]), x0 - _VIEW_MARGIN_M),
+                max(min(y0, lo[1]), y0 - _VIEW_MARGIN_M),
+            )
+            x1, y1 = (
+                min(max(x1, hi[0]), x1 + _VIEW_MARGIN_M),
+                min(max(y1, hi[1]), y1 + _VIEW_MARGIN_M),
+            )
+    return (x0 - 0.05, x1 + 0.05), (y0 - 0.05, y1 + 0.05)
+
+
+def plot_cases(cases: Sequence[str], out: Path) -> Path:
+    """The worlds and our true routes (start marked, kidnapping jump dotted)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(cases), figsize=(4.2 * len(cases), 4.4), squeeze=False)
+    for ax, case in zip(axes[0], cases, strict=True):
+        world, route = load_case(case), simulate(case)
+        (x0, x1), (y0, y1) = world.arena.free_x, world.arena.free_y
+        ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="black", lw=1)
+        for box in world.obstacles:
+            c = box.corners()
+            ax.fill(c[:, 0], c[:, 1], color="0.6")
+        segments = _segments(route.xy_m, route.t_s, world.kidnap_t_s)
+        for seg in segments:
+            ax.plot(seg[:, 0], seg[:, 1], color=_COLOURS["true"], lw=2)
+        if len(segments) == 2:
+            jump = np.stack([segments[0][-1], segments[1][0]])
+            ax.plot(jump[:, 0], jump[:, 1], ":", color="black", lw=1, label="kidnapping")
+            ax.legend(loc="lower left", fontsize=8)
+        ax.plot(*route.xy_m[0], "o", color="tab:green")
+        ax.plot(*route.xy_m[-1], "s", color="tab:red")
+        ax.set_aspect("equal")
+        ax.set_title(
+            f"{case}: {1000 * route.path_length_m():.0f} mm in {world.duration_s:.0f} s "
+            f"(paper {paper.PATH_LENGTH_MM[case]:.0f})",
+            fontsize=9,
+        )
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
+    path = out / "routes.png"
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
 def plot_routes(records: Sequence[RunRecord], case: str, out: Path) -> Path:
     """True path, raw estimates dashed, filtered solid: one panel per noise and antenna count."""
     import matplotlib
@@ -241,8 +303,9 @@ def plot_routes(records: Sequence[RunRecord], case: str, out: Path) -> Path:
                             lw=1.2,
                             label=f"Kalman {r.key.kalman}",
                         )
-            ax.set_xlim(x0 - 0.05, x1 + 0.05)
-            ax.set_ylim(y0 - 0.05, y1 + 0.05)
+            (ax_x0, ax_x1), (ax_y0, ax_y1) = _view(world, runs)
+            ax.set_xlim(ax_x0, ax_x1)
+            ax.set_ylim(ax_y0, ax_y1)
             ax.set_aspect("equal")
             ax.set_title(f"{case}, {n} antennas, noise {noise}", fontsize=9)
             ax.tick_params(labelsize=7)
@@ -457,7 +520,8 @@ def write_report(records: Sequence[RunRecord], out_dir: Path, context: dict[str,
     """Plots and ``report.md`` into ``out_dir``; returns the report's path."""
     out_dir.mkdir(parents=True, exist_ok=True)
     cases = _axes(records)[0]
-    plots = [plot_routes(records, c, out_dir) for c in cases]
+    plots = [plot_cases(cases, out_dir)]
+    plots += [plot_routes(records, c, out_dir) for c in cases]
     plots += [plot_errors(records, c, out_dir) for c in cases]
     plots.append(plot_latency(records, out_dir))
     path = out_dir / "report.md"

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, cached_property
 from pathlib import Path
 from typing import Any
 
@@ -89,20 +89,37 @@ class Case:
     avoidance: bool
     path_length_mm_in_paper: float
 
+    @cached_property
+    def _boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Obstacles as arrays: centres [B, 2], cos and sin of their yaw [B], half sides [B]."""
+        b = self.obstacles
+        return (
+            np.array([(o.x, o.y) for o in b]).reshape(-1, 2),
+            np.cos([o.yaw for o in b]),
+            np.sin([o.yaw for o in b]),
+            np.array([o.size / 2 for o in b]),
+        )
+
     def disc_is_free(self, x: float, y: float, radius: float) -> bool:
         """True when a disc at (x, y) lies inside the walls and touches no box."""
         if not self.arena.contains_disc(x, y, radius):
             return False
-        point = np.array([x, y])
-        return all(float(box.distance(point)) >= radius for box in self.obstacles)
+        if not self.obstacles:
+            return True
+        centre, c, s, h = self._boxes
+        dx, dy = x - centre[:, 0], y - centre[:, 1]
+        lx = np.maximum(np.abs(c * dx + s * dy) - h, 0.0)
+        ly = np.maximum(np.abs(-s * dx + c * dy) - h, 0.0)
+        return bool((np.hypot(lx, ly) >= radius).all())
 
     def ray_distances(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """Distance along each ray (origins, unit directions [R, 2]) to the first wall or box."""
         o = np.asarray(origins, dtype=float)
         d = np.asarray(directions, dtype=float)
-        hits = [_exit_distance(o, d, self.arena.free_x, self.arena.free_y)]
-        hits += [_box_entry_distance(box, o, d) for box in self.obstacles]
-        return np.min(np.stack(hits), axis=0)
+        walls = _exit_distance(o, d, self.arena.free_x, self.arena.free_y)
+        if not self.obstacles:
+            return walls
+        return np.minimum(walls, _box_entry_distances(self._boxes, o, d).min(axis=1))
 
 
 def _exit_distance(
@@ -118,20 +135,26 @@ def _exit_distance(
     return np.maximum(out, 0.0)  # an origin already outside the walls reads zero
 
 
-def _box_entry_distance(box: Box, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Slab test in the box's frame: distance to entry, 0 from inside, inf on a miss."""
-    lo = box.to_local(o)
-    c, s = np.cos(box.yaw), np.sin(box.yaw)
-    ld = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)
-    h = box.size / 2
+def _box_entry_distances(
+    boxes: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], o: np.ndarray, d: np.ndarray
+) -> np.ndarray:
+    """Slab test of every ray against every box in the box's frame: [R, B] distances to
+    entry, 0 from inside, inf on a miss."""
+    centre, c, s, h = boxes
+    rel = o[:, None, :] - centre[None]  # [R, B, 2]
+    lo = np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
+    ld = np.stack(
+        [c * d[:, None, 0] + s * d[:, None, 1], -s * d[:, None, 0] + c * d[:, None, 1]], -1
+    )
+    hh = h[None, :, None]
     with np.errstate(divide="ignore", invalid="ignore"):
-        t1 = (-h - lo) / ld
-        t2 = (h - lo) / ld
+        t1 = (-hh - lo) / ld
+        t2 = (hh - lo) / ld
     parallel = ld == 0
-    inside_slab = np.abs(lo) <= h
+    inside_slab = np.abs(lo) <= hh
     near = np.where(parallel, np.where(inside_slab, -np.inf, np.inf), np.minimum(t1, t2))
     far = np.where(parallel, np.where(inside_slab, np.inf, -np.inf), np.maximum(t1, t2))
-    t_in, t_out = near.max(axis=1), far.min(axis=1)
+    t_in, t_out = near.max(axis=-1), far.min(axis=-1)
     hit = (t_out >= t_in) & (t_out >= 0)
     return np.where(hit, np.maximum(t_in, 0.0), np.inf)
 
