@@ -53,6 +53,12 @@ def _training_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="'auto' (GPU when present), 'cpu', 'cuda:0'")
     p.add_argument("--batch-size", type=int, default=128, help="training batch size")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="CPU threads for training (0 = torch's default); 1 is fastest on a shared CPU",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -130,6 +136,7 @@ def _config(args: argparse.Namespace) -> Any:
         seed=args.seed,
         device=args.device,
         progress=not args.no_progress,
+        threads=args.threads,
     )
 
 
@@ -161,6 +168,7 @@ def _train(args: argparse.Namespace) -> int:
                 int8=not args.no_int8,
                 batch_size=config.batch_size,
                 learning_rate=config.learning_rate,
+                threads=config.threads,
             )
         except (StoreError, ValueError) as exc:
             return _fail("train", str(exc))

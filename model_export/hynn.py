@@ -47,12 +47,14 @@ PROFILES: dict[str, Profile] = {
         cnn_dense=(256, 128, 64, 32),
         head=(64, 32, 16, 8),
     ),
+    # Chosen by measurement for a 2-core CPU (see the README): the first dense layer (F wide)
+    # and the first conv block (35 x 35) dominate the cost, so those are the narrowed ones.
     "compact": Profile(
         "compact",
-        mlp_widths=(256, 128, 64, 32, 16),
-        conv_filters=(8, 16, 32, 32),
-        cnn_dense=(128, 64, 32),
-        head=(64, 32, 16, 8),
+        mlp_widths=(128, 64, 32, 16),
+        conv_filters=(4, 8, 16, 16),
+        cnn_dense=(64, 32),
+        head=(32, 16, 8),
     ),
     # For tests and smoke runs: trains in seconds, predicts nonsense-but-finite positions.
     "tiny": Profile(

@@ -235,6 +235,7 @@ def train_bundle(
     int8: bool = True,
     batch_size: int = 128,
     learning_rate: float = 1e-3,
+    threads: int = 1,
 ) -> Path:
     """Train a HyNN on ``store`` and write the bundle ``out_dir/<array>-<n_antennas>/``.
 
@@ -250,6 +251,7 @@ def train_bundle(
         seed=seed,
         device=device,
         progress=progress,
+        threads=threads,
     )
     model, result = train_model(prep, profile, config)
     bundle = Path(out_dir) / bundle_name(store.array, n_antennas)
@@ -296,6 +298,7 @@ def train_bundle(
             "batch_size": batch_size,
             "learning_rate": learning_rate,
             "device": result.device,
+            "threads": threads,
             "history": result.history,
             "tinto": {"fit_rows": TINTO_FIT_ROWS, "pixels": prep.tinto_map.pixels},
             "feature_order": f"{feature_names(n_antennas, layout)[0]}, "

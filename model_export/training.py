@@ -22,6 +22,9 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     progress: bool = True
+    #: CPU threads for torch. One by default: on a shared 2-core box two OpenMP threads that
+    #: spin while the other core is busy ran 8x slower per row than one (measured).
+    threads: int = 1
 
 
 @dataclass
@@ -78,6 +81,8 @@ def fit(
     """
     seed_everything(config.seed)
     device = resolve_device(config.device)
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
     net.to(device)
     xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
     yt = torch.from_numpy(np.ascontiguousarray(y, dtype=np.float32))
