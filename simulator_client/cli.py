@@ -148,6 +148,7 @@ def _fail(command: str, message: str, code: int = 2) -> int:
 def simulate_command(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from csi.store import StoreError
     from simulator_client.client import KalmanSpec, LocateClient, ServiceError
     from simulator_client.csi_source import open_source
     from simulator_client.experiment import ExperimentConfig, run_experiment, write_frames_csv
@@ -169,7 +170,7 @@ def simulate_command(args: argparse.Namespace) -> int:
             initial_pose=not args.no_initial_pose,
             kalman_overrides=overrides,
         )
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, StoreError) as exc:
         return _fail("simulate", str(exc))
     try:
         with LocateClient(
@@ -263,6 +264,7 @@ def replay_command(args: argparse.Namespace) -> int:
 def route_command(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from csi.store import StoreError
     from simulator_client.csi_source import open_source, rate_for, route_frames, write_route_csv
     from simulator_client.route import simulate
 
@@ -276,7 +278,7 @@ def route_command(args: argparse.Namespace) -> int:
             rate_for(args.antennas, args.rate),
             np.random.default_rng(args.seed),
         )
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, StoreError) as exc:
         return _fail("route", str(exc))
     write_route_csv(args.out, frames)
     print(f"wrote {args.out}: {len(frames)} frames of {args.antennas} antennas ({args.case})")

@@ -225,8 +225,11 @@ def _plot(points: list[Point], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
-    for ax, encoding in zip(axes, ("binary", "json"), strict=True):
+    encodings = [e for e in ("binary", "json") if any(p.encoding == e for p in points)]
+    fig, axes = plt.subplots(
+        1, len(encodings), figsize=(5.5 * len(encodings), 4.2), sharey=True, squeeze=False
+    )
+    for ax, encoding in zip(axes[0], encodings, strict=True):
         for key in sorted({(p.config, p.n_antennas) for p in points if p.encoding == encoding}):
             sel = [
                 p
@@ -243,7 +246,7 @@ def _plot(points: list[Point], path: Path) -> None:
         ax.set_yscale("log")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
-    axes[0].set_ylabel("p99 latency (ms)")
+    axes[0][0].set_ylabel("p99 latency (ms)")
     fig.suptitle("/locate throughput vs tail latency (paper: 3-5 predictions/s)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -269,7 +272,7 @@ def _command(args: argparse.Namespace) -> int:
                     with local_service(args.spawn, extra_args=_spawn_args(config)) as (url, pid):
                         points += measure(url, config, args, pid, bar)
                 else:
-                    points += measure(args.url, config, args, None, bar)
+                    points += measure(args.url, config, args, args.server_pid, bar)
     except (LoadError, ServerError) as exc:
         print(f"hynn loadtest: error: {exc}", file=sys.stderr)
         return 2
