@@ -446,18 +446,28 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
         "",
         "## Routes",
         "",
-        "| case | duration s | frames/run | our path mm | paper's path mm |",
-        "|---|---|---|---|---|",
+        "| case | duration s | frames/run | our path mm | paper's path mm | turning on the spot "
+        "| steps in contact |",
+        "|---|---|---|---|---|---|---|",
     ]
     for case in cases:
         route = simulate(case)
         frames = [r for r in records if r.key.case == case]
         per_run = sorted({len(r.t_s) for r in frames})
+        spinning = float(np.mean(route.wheels_rad_s[:, 0] == -route.wheels_rad_s[:, 1]))
         out.append(
             f"| {case} | {load_case(case).duration_s:.0f} | "
             f"{', '.join(map(str, per_run))} | {1000 * route.path_length_m():.0f} | "
-            f"{paper.PATH_LENGTH_MM[case]:.0f} |"
+            f"{paper.PATH_LENGTH_MM[case]:.0f} | {100 * spinning:.0f} % of steps | "
+            f"{int(route.contact.sum())} |"
         )
+    out += [
+        "",
+        "Where our path is shorter than the paper's, the robot spent longer turning on the spot: "
+        "the reactive rule, exact kinematics and no wheel slip or sensor noise make a narrow gap "
+        "(e.g. between the top wall and the boxes of TC2) a place it turns in rather than "
+        "pushes through. The routes are shown in `routes.png`.",
+    ]
     for case in cases:
         out += [
             "",
