@@ -17,7 +17,7 @@ _PROFILES = ("paper", "compact", "tiny")
 _SPLITS = ("random", "spatial")
 _METHODS = ("hynn", "knn", "mlp", "cnn")
 DEFAULT_PROFILE = "compact"
-DEFAULT_EPOCHS = 100
+DEFAULT_EPOCHS = 20
 
 
 def _training_options(p: argparse.ArgumentParser) -> None:
@@ -41,7 +41,7 @@ def _training_options(p: argparse.ArgumentParser) -> None:
         "--epochs",
         type=int,
         default=DEFAULT_EPOCHS,
-        help="maximum epochs (early stopping, patience 10, usually stops sooner)",
+        help="maximum epochs (early stopping with patience 10 may stop sooner); the default fits the laptop budget of the compact profile",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the split, weights and batches")
     p.add_argument(

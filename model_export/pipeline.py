@@ -42,7 +42,7 @@ INT8_FILE = "model.int8.onnx"
 CHECKPOINT_FILE = "checkpoint.pt"
 #: Training rows TINTOlib sees to place the features (PCA of a [F, rows] table).
 TINTO_FIT_ROWS = 500
-DEFAULT_EPOCHS = 100
+DEFAULT_EPOCHS = 20
 
 
 @dataclass
