@@ -41,7 +41,8 @@ def _training_options(p: argparse.ArgumentParser) -> None:
         "--epochs",
         type=int,
         default=DEFAULT_EPOCHS,
-        help="maximum epochs (early stopping with patience 10 may stop sooner); the default fits the laptop budget of the compact profile",
+        help="maximum epochs (early stopping, patience 10, may stop sooner); the default "
+        "keeps the compact profile near the laptop budget",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the split, weights and batches")
     p.add_argument(
