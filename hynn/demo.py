@@ -19,7 +19,9 @@ from pathlib import Path
 from typing import Any
 
 STAGES = ("prepare", "evaluate", "simulate", "loadtest", "report")
-ANTENNAS = ("8", "16", "32", "64")
+#: --quick: a smoke run of every stage (a corner of the experiment grid, a short load test).
+QUICK_SIMULATE = ("--cases", "TC1", "TC3", "--noise", "none", "high", "--kalman", "off", "tuned")
+QUICK_LOADTEST = ("--encodings", "binary", "--concurrency", "1", "8")
 
 
 def register(subparsers: Any) -> None:
@@ -31,10 +33,26 @@ def register(subparsers: Any) -> None:
         "a short load test, stop the service and write REPORT/report.md.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--data", type=Path, default=Path("data/ula-20mm"), help="CSI store (cached)")
+    p.add_argument(
+        "--data", type=Path, default=None, help="CSI store, cached (default: data/ula-<grid>mm)"
+    )
+    p.add_argument(
+        "--antennas",
+        nargs="+",
+        choices=["8", "16", "32", "64"],
+        default=["8", "16", "32", "64"],
+        help="antenna counts (one bundle each)",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke run: a corner of the experiment grid and a short load test",
+    )
     p.add_argument("--grid-mm", type=float, default=20.0, help="grid pitch of a new store")
     p.add_argument("--models", type=Path, default=Path("models"), help="bundles (cached)")
-    p.add_argument("--profile", default="compact", help="HyNN profile of new bundles")
+    p.add_argument(
+        "--profile", default=None, help="HyNN profile of new bundles (default: hynn train's)"
+    )
     p.add_argument("--epochs", type=int, default=100, help="maximum training epochs")
     p.add_argument("--out", type=Path, default=Path("results"), help="results directory")
     p.add_argument("--port", type=int, default=0, help="service port on 127.0.0.1 (0: any free)")
@@ -64,6 +82,10 @@ def _run(command: Sequence[str]) -> None:
     subprocess.run(command, check=True)
 
 
+def _profile(args: argparse.Namespace) -> list[str]:
+    return [] if args.profile is None else ["--profile", args.profile]
+
+
 def _store_ready(path: Path) -> bool:
     from csi.store import CsiStore, StoreError
 
@@ -91,25 +113,12 @@ def _prepare(args: argparse.Namespace) -> None:
     else:
         _run(_hynn("data", "synth", "--grid-mm", str(args.grid_mm), "--out", str(args.data)))
     _step("2/5 models: one HyNN bundle per antenna count")
-    missing = [a for a in ANTENNAS if not _bundle_ready(args.models / f"ula-{a}")]
+    missing = [a for a in args.antennas if not _bundle_ready(args.models / f"ula-{a}")]
     if not missing:
-        print(f"cached: {args.models}/ula-{{{','.join(ANTENNAS)}}}")
+        print(f"cached: {args.models}/ula-{{{','.join(args.antennas)}}}")
     else:
-        _run(
-            _hynn(
-                "train",
-                "--data",
-                str(args.data),
-                "--antennas",
-                *missing,
-                "--out",
-                str(args.models),
-                "--profile",
-                args.profile,
-                "--epochs",
-                str(args.epochs),
-            )
-        )
+        options = ["--antennas", *missing, "--epochs", str(args.epochs), *_profile(args)]
+        _run(_hynn("train", "--data", str(args.data), *options, "--out", str(args.models)))
 
 
 def _report(args: argparse.Namespace, seconds: float) -> Path:
@@ -130,10 +139,42 @@ def _report(args: argparse.Namespace, seconds: float) -> Path:
         path = args.out / rel
         if path.is_file():
             body = path.read_text().replace("](", f"]({Path(rel).parent}/")
+            body = "\n".join(
+                "#" + line if line.startswith("#") else line for line in body.splitlines()
+            )
             parts += ["", f"## {title}", "", f"(from [{rel}]({rel}))", "", body]
     report = args.out / "report.md"
     report.write_text("\n".join(parts) + "\n")
     return report
+
+
+def _evaluate_command(args: argparse.Namespace) -> list[str]:
+    # The random split with HyNN and k-NN reuses the bundles; `hynn evaluate` with its defaults
+    # adds the spatial split and the single-branch baselines (much longer).
+    options = ["--splits", "random", "--methods", "hynn", "knn", "--epochs", str(args.epochs)]
+    where = ["--data", str(args.data), "--models", str(args.models)]
+    out = ["--out", str(args.out / "evaluation")]
+    return _hynn("evaluate", *where, "--antennas", *args.antennas, *options, *_profile(args), *out)
+
+
+def _simulate_command(args: argparse.Namespace, url: str) -> list[str]:
+    quick = QUICK_SIMULATE if args.quick else ()
+    out = ["--out", str(args.out / "experiments")]
+    where = ["--url", url, "--store", str(args.data)]
+    return _hynn("simulate", *where, "--antennas", *args.antennas, *quick, *out)
+
+
+def _loadtest_command(args: argparse.Namespace, url: str, pid: int) -> list[str]:
+    quick = QUICK_LOADTEST if args.quick else ()
+    options = [
+        "--duration",
+        str(args.loadtest_duration),
+        "--antennas",
+        *args.antennas,
+        "--server-pid",
+        str(pid),
+    ]
+    return _hynn("loadtest", "--url", url, *options, *quick, "--out", str(args.out / "loadtest"))
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -141,69 +182,28 @@ def run_demo(args: argparse.Namespace) -> int:
 
     started = time.monotonic()
     os.environ.setdefault("MPLBACKEND", "Agg")
+    if args.data is None:
+        args.data = Path(f"data/ula-{args.grid_mm:g}mm")
     try:
         if "prepare" in args.stages:
             _prepare(args)
         if "evaluate" in args.stages:
-            _step("3/5 evaluation: HyNN against the baselines on held-out data")
-            # The random split with HyNN and k-NN reuses the bundles; `hynn evaluate` with its
-            # defaults adds the spatial split and the single-branch baselines (much longer).
-            _run(
-                _hynn(
-                    "evaluate",
-                    "--data",
-                    str(args.data),
-                    "--models",
-                    str(args.models),
-                    "--splits",
-                    "random",
-                    "--methods",
-                    "hynn",
-                    "knn",
-                    "--profile",
-                    args.profile,
-                    "--epochs",
-                    str(args.epochs),
-                    "--out",
-                    str(args.out / "evaluation"),
-                )
-            )
+            _step("3/5 evaluation: HyNN against k-NN on held-out positions")
+            _run(_evaluate_command(args))
         if {"simulate", "loadtest"} & set(args.stages):
             log = args.out / "service.log"
             print(f"$ hynn serve --models {args.models} --host 127.0.0.1   (log: {log})")
-            with local_service(args.models, port=args.port, log=log) as (url, _):
+            with local_service(args.models, port=args.port, log=log) as (url, pid):
                 print(f"service ready at {url}", flush=True)
                 if "simulate" in args.stages:
                     _step("4/5 experiments: TC1-TC3 x noise x antennas x Kalman over HTTP")
-                    _run(
-                        _hynn(
-                            "simulate",
-                            "--url",
-                            url,
-                            "--store",
-                            str(args.data),
-                            "--out",
-                            str(args.out / "experiments"),
-                        )
-                    )
+                    _run(_simulate_command(args, url))
                 if "loadtest" in args.stages:
                     _step("5/5 load test: frames/s and latency per antenna count")
-                    _run(
-                        _hynn(
-                            "loadtest",
-                            "--url",
-                            url,
-                            "--duration",
-                            str(args.loadtest_duration),
-                            "--out",
-                            str(args.out / "loadtest"),
-                        )
-                    )
+                    _run(_loadtest_command(args, url, pid))
     except subprocess.CalledProcessError as exc:
-        print(
-            f"hynn demo: a stage failed (exit {exc.returncode}): {' '.join(exc.cmd[3:])}",
-            file=sys.stderr,
-        )
+        failed = " ".join(exc.cmd[3:])
+        print(f"hynn demo: a stage failed (exit {exc.returncode}): hynn {failed}", file=sys.stderr)
         return 1
     except ServerError as exc:
         print(f"hynn demo: {exc}", file=sys.stderr)

@@ -48,6 +48,12 @@ def register(subparsers: Any) -> None:
         help="start `hynn serve --models MODELS` per configuration instead",
     )
     p.add_argument(
+        "--server-pid",
+        type=int,
+        default=None,
+        help="with --url: the server's process id, to report its CPU share",
+    )
+    p.add_argument(
         "--configs",
         nargs="+",
         choices=CONFIGS,
