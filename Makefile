@@ -17,9 +17,8 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)  ## create .venv with every dependency (train, serve, sim, dev)
 
-demo: $(STAMP)  ## the main job: synthesise the default dataset (later: the full demo)
-	$(BIN)/hynn data synth --out data/ula-10mm
-	$(BIN)/hynn data stats data/ula-10mm
+demo: $(STAMP)  ## the whole system: data, training, service, experiments, load test, report
+	$(BIN)/hynn demo
 
 lint: $(STAMP)  ## ruff lint + format check
 	$(BIN)/ruff check .
