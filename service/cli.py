@@ -138,3 +138,15 @@ def openapi_command(args: argparse.Namespace) -> int:
     from service.openapi import run
 
     return run(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m service.cli serve ...``: the service's commands without the rest of ``hynn``."""
+    parser = argparse.ArgumentParser(prog="python -m service.cli", formatter_class=_HELP)
+    register(parser.add_subparsers(dest="command", metavar="COMMAND", required=True))
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -7,7 +7,6 @@ uvicorn workers each worker exposes its own counters (scrape them per worker or 
 from __future__ import annotations
 
 import logging
-import sys
 import time
 from typing import Any
 
@@ -94,7 +93,7 @@ class JsonFormatter(logging.Formatter):
 
 def log_config(level: str) -> dict[str, Any]:
     """A ``logging.config.dictConfig`` for our loggers and uvicorn's, all as JSON lines."""
-    handler = {"class": "logging.StreamHandler", "formatter": "json", "stream": sys.stderr}
+    handler = {"class": "logging.StreamHandler", "formatter": "json", "stream": "ext://sys.stderr"}
     lvl = level.upper()
     return {
         "version": 1,

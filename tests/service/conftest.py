@@ -61,10 +61,16 @@ class Server:
                 self.process.wait(5)
 
 
-def start_server(models: Path, log: Path, *args: str, env: dict[str, str] | None = None) -> Server:
-    """``hynn serve`` on a free loopback port; returns once /readyz says ready."""
+def start_server(
+    models: Path,
+    log: Path,
+    *args: str,
+    env: dict[str, str] | None = None,
+    probe: str = "/readyz",
+) -> Server:
+    """``hynn serve`` on a free loopback port; returns once ``probe`` (/readyz) answers 200."""
     port = free_port()
-    cmd = [sys.executable, "-m", "hynn.cli", "serve", "--models", str(models)]
+    cmd = [sys.executable, "-m", "service.cli", "serve", "--models", str(models)]
     cmd += ["--host", "127.0.0.1", "--port", str(port), "--threads", "1", *args]
     full_env = {**os.environ, **(env or {})}
     with log.open("ab") as out:
@@ -75,7 +81,7 @@ def start_server(models: Path, log: Path, *args: str, env: dict[str, str] | None
         if proc.poll() is not None:
             raise RuntimeError(f"server exited {proc.returncode}: {log.read_text()[-3000:]}")
         try:
-            if httpx.get(f"{server.url}/readyz", timeout=2.0).status_code == 200:
+            if httpx.get(f"{server.url}{probe}", timeout=2.0).status_code == 200:
                 return server
         except httpx.TransportError:
             pass
@@ -92,10 +98,9 @@ def server_factory(models_dir: Path, tmp_path: Path) -> Iterator[ServerFactory]:
     """Start servers with extra flags; all stopped at the end of the test."""
     started: list[Server] = []
 
-    def make(*args: str, models: Path | None = None, env: dict[str, str] | None = None) -> Server:
-        s = start_server(
-            models or models_dir, tmp_path / f"server-{len(started)}.log", *args, env=env
-        )
+    def make(*args: str, models: Path | None = None, probe: str = "/readyz") -> Server:
+        log = tmp_path / f"server-{len(started)}.log"
+        s = start_server(models or models_dir, log, *args, probe=probe)
         started.append(s)
         return s
 

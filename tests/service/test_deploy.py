@@ -1,0 +1,130 @@
+"""Deployment shapes: Redis shared by servers and workers, restarts, API keys, CLI refusals."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.service.conftest import ROOT, Redis, ServerFactory
+from tests.service.frames import csi_json, frames_at, straight_route_mm
+
+MODEL = "ula-16-knn"
+
+
+@pytest.fixture(scope="module")
+def one_bundle(models_dir: Path) -> Path:
+    return models_dir / MODEL  # a bundle directory is also a valid --models
+
+
+def _frames(n: int) -> list[dict[str, object]]:
+    h = frames_at(straight_route_mm((-1300.0, 1400.0), (30.0, 20.0), n), 16, seed=2)
+    return [{"timestamp": 0.1 * i, "csi": csi_json(f)} for i, f in enumerate(h)]
+
+
+def test_two_servers_share_sessions_through_redis_and_survive_restart(
+    server_factory: ServerFactory, redis_server: Redis, one_bundle: Path
+) -> None:
+    a = server_factory("--session-store", redis_server.url, models=one_bundle)
+    b = server_factory("--session-store", redis_server.url, models=one_bundle)
+    frames = _frames(6)
+    with a.client() as ca, b.client() as cb:
+        sid = ca.post("/sessions", json={"model": MODEL}).json()["session_id"]
+        for i, f in enumerate(frames[:4]):
+            c = ca if i % 2 else cb  # alternate servers frame by frame
+            r = c.post("/locate", json={"session_id": sid, **f})
+            assert r.status_code == 200, r.text
+        stale = ca.post("/locate", json={"session_id": sid, **frames[1]})
+        assert stale.status_code == 409  # b's frames are visible to a
+        assert cb.get(f"/sessions/{sid}").json()["frames"] == 4
+        state = cb.get(f"/sessions/{sid}").json()["state"]
+    a.stop()
+    b.stop()
+    c2 = server_factory("--session-store", redis_server.url, models=one_bundle)
+    with c2.client() as c:
+        info = c.get(f"/sessions/{sid}").json()
+        assert info["frames"] == 4 and info["state"] == state  # survived the restart
+        assert c.post("/locate", json={"session_id": sid, **frames[4]}).status_code == 200
+
+
+def test_two_workers_share_one_redis(
+    server_factory: ServerFactory, redis_server: Redis, one_bundle: Path
+) -> None:
+    s = server_factory("--workers", "2", "--session-store", redis_server.url, models=one_bundle)
+    ok = 0
+    for _ in range(300):  # each worker loads its own models: wait until fresh connections agree
+        ok = ok + 1 if httpx.get(f"{s.url}/readyz").status_code == 200 else 0
+        if ok == 10:
+            break
+        time.sleep(0.05)
+    frames = _frames(8)
+    sid = httpx.post(f"{s.url}/sessions", json={"model": MODEL}).json()["session_id"]
+    for f in frames:  # a new connection per frame: the kernel spreads them over the workers
+        r = httpx.post(f"{s.url}/locate", json={"session_id": sid, **f}, timeout=30)
+        assert r.status_code == 200, r.text
+    info = httpx.get(f"{s.url}/sessions/{sid}").json()
+    assert info["frames"] == 8 and info["last_timestamp"] == pytest.approx(0.7)
+
+
+def test_api_keys_guard_routes_and_sessions(
+    server_factory: ServerFactory, one_bundle: Path
+) -> None:
+    s = server_factory("--api-key", "alpha", "--api-key", "beta", models=one_bundle)
+    with s.client() as c:
+        assert c.get("/models").status_code == 401
+        assert c.get("/models", headers={"X-API-Key": "wrong"}).status_code == 401
+        assert c.get("/healthz").status_code == 200  # probes stay open
+        r = c.post("/sessions", json={"model": MODEL}, headers={"X-API-Key": "alpha"})
+        assert r.status_code == 201
+        sid = r.json()["session_id"]
+        h = frames_at(np.array([[-800.0, 1800.0]]), 16)[0]
+        body = {"session_id": sid, "csi": csi_json(h)}
+        assert c.post("/locate", json=body, headers={"X-API-Key": "alpha"}).status_code == 200
+        other = c.post("/locate", json=body, headers={"X-API-Key": "beta"})
+        assert other.status_code == 403 and "another API key" in other.json()["detail"]
+        assert c.delete(f"/sessions/{sid}", headers={"X-API-Key": "beta"}).status_code == 403
+
+
+def _serve(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", "serve", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+def test_cli_refuses_bad_configurations(one_bundle: Path, tmp_path: Path) -> None:
+    r = _serve("--models", str(one_bundle), "--workers", "2")
+    assert r.returncode == 2 and "redis://" in r.stderr
+    r = _serve("--models", str(tmp_path / "missing"))
+    assert r.returncode == 2 and "does not exist" in r.stderr
+    r = _serve("--models", str(one_bundle), "--port", "70000")
+    assert r.returncode == 2 and "port" in r.stderr
+    r = _serve("--models", str(one_bundle), "--max-batch", "0")
+    assert r.returncode == 2 and "max_batch" in r.stderr
+
+
+def test_broken_bundle_keeps_service_alive_but_not_ready(
+    server_factory: ServerFactory, tmp_path: Path, one_bundle: Path
+) -> None:
+    broken = tmp_path / "broken"
+    shutil.copytree(one_bundle, broken)
+    (broken / "model.onnx").write_bytes(b"not a model")
+    s = server_factory(models=broken, probe="/healthz")
+    for _ in range(100):
+        r = httpx.get(f"{s.url}/readyz")
+        if "sha256" in r.text:
+            break
+        time.sleep(0.1)
+    assert r.status_code == 503 and "sha256 does not match" in r.json()["detail"]
+    h = frames_at(np.array([[-800.0, 1800.0]]), 16)[0]
+    r = httpx.post(f"{s.url}/locate", json={"csi": csi_json(h)})
+    assert r.status_code == 503 and "BundleError" in r.json()["detail"]

@@ -1,0 +1,77 @@
+"""ONNX Runtime models and the micro-batcher, without HTTP."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from csi.bundle import BundleError
+from service.inference import MicroBatcher, Model, discover_bundles
+
+
+@pytest.fixture(scope="module")
+def model(models_dir: Path) -> Model:
+    return Model.load(models_dir / "ula-16-knn", threads=1)
+
+
+def test_discover_bundles(models_dir: Path, tmp_path: Path) -> None:
+    names = [p.name for p in discover_bundles(models_dir)]
+    assert names == ["ula-16-knn", "ula-8", "ula-8-knn"]
+    assert discover_bundles(models_dir / "ula-8") == [models_dir / "ula-8"]
+    with pytest.raises(BundleError, match="does not exist"):
+        discover_bundles(tmp_path / "none")
+
+
+def test_int8_variant_loads_and_agrees_with_fp32(models_dir: Path) -> None:
+    fp32 = Model.load(models_dir / "ula-8", "fp32", threads=1)
+    int8 = Model.load(models_dir / "ula-8", "int8", threads=1)
+    x = np.random.default_rng(0).normal(0, 1, (4, fp32.manifest.n_features)).astype(np.float32)
+    x[:, 1::2] = np.clip(x[:, 1::2], -np.pi, np.pi)
+    assert int8.variant == "int8"
+    assert np.abs(fp32.run(x) - int8.run(x)).max() < 200.0  # mm, dynamic quantisation
+
+
+def test_micro_batcher_batches_concurrent_requests_and_keeps_their_order(model: Model) -> None:
+    rng = np.random.default_rng(1)
+    x = rng.normal(0, 1, (40, model.manifest.n_features)).astype(np.float32)
+    expected = model.run(x)
+    sizes: list[int] = []
+
+    async def go(enabled: bool) -> np.ndarray:
+        b = MicroBatcher(
+            model,
+            max_batch=16,
+            max_wait_s=0.02,
+            enabled=enabled,
+            observer=lambda _m, n, _s: sizes.append(n),
+        )
+        b.start()
+        try:
+            out = await asyncio.gather(*(b.predict(x[i : i + 1]) for i in range(40)))
+        finally:
+            await b.stop()
+        return np.concatenate(out)
+
+    batched = asyncio.run(go(True))
+    assert np.allclose(batched, expected, atol=1e-2)
+    assert sum(sizes) == 40 and max(sizes) == 16 and len(sizes) <= 4
+    sizes.clear()
+    alone = asyncio.run(go(False))
+    assert np.allclose(alone, expected, atol=1e-2) and sizes == [1] * 40
+
+
+def test_micro_batcher_reports_model_failures_to_every_waiter(model: Model) -> None:
+    async def go() -> list[BaseException | np.ndarray]:
+        b = MicroBatcher(model, max_batch=8, max_wait_s=0.01)
+        b.start()
+        bad = np.zeros((1, 7), dtype=np.float32)  # wrong width: ORT refuses
+        try:
+            return await asyncio.gather(*(b.predict(bad) for _ in range(3)), return_exceptions=True)
+        finally:
+            await b.stop()
+
+    results = asyncio.run(go())
+    assert all(isinstance(r, Exception) for r in results)

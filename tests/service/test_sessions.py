@@ -1,0 +1,115 @@
+"""Session stores: bounded memory (LRU cap, idle expiry), atomic updates; in-process and Redis."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from service.kalman import OutOfOrderError
+from service.sessions import (
+    MemorySessionStore,
+    RedisSessionStore,
+    SessionNotFound,
+    SessionRecord,
+    SessionStore,
+    open_store,
+)
+from tests.service.conftest import Redis
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def _bump(rec: SessionRecord) -> int:
+    rec.frames += 1
+    return rec.frames
+
+
+def _refuse(rec: SessionRecord) -> None:
+    rec.frames += 100
+    raise OutOfOrderError("older")
+
+
+async def _common_contract(store: SessionStore) -> None:
+    a, b = SessionRecord(model_id="m"), SessionRecord(model_id="m")
+    await store.create(a)
+    await store.create(b)
+    assert a.session_id != b.session_id and await store.count() == 2
+    assert await store.update(a.session_id, _bump) == 1
+    with pytest.raises(OutOfOrderError):
+        await store.update(a.session_id, _refuse)
+    assert (await store.get(a.session_id)).frames == 1  # the failed change left no trace
+    assert await store.delete(b.session_id)
+    with pytest.raises(SessionNotFound):
+        await store.get(b.session_id)
+    with pytest.raises(SessionNotFound):
+        await store.update(b.session_id, _bump)
+
+
+def test_memory_store_contract_lru_and_expiry() -> None:
+    async def go() -> None:
+        await _common_contract(MemorySessionStore())
+        clock = Clock()
+        store = MemorySessionStore(max_sessions=2, idle_s=10.0, clock=clock)
+        recs = [SessionRecord(model_id="m") for _ in range(3)]
+        await store.create(recs[0])
+        await store.create(recs[1])
+        await store.get(recs[0].session_id)  # 0 is now the most recently used
+        await store.create(recs[2])  # evicts 1, the least recently used
+        assert await store.count() == 2
+        with pytest.raises(SessionNotFound):
+            await store.get(recs[1].session_id)
+        clock.now = 5.0
+        await store.get(recs[2].session_id)
+        clock.now = 12.0  # recs[0] idle 12 s > 10 s; recs[2] idle 7 s
+        assert await store.count() == 1
+        with pytest.raises(SessionNotFound):
+            await store.get(recs[0].session_id)
+
+    asyncio.run(go())
+
+
+def test_open_store_refuses_unknown_urls() -> None:
+    with pytest.raises(ValueError, match="redis://"):
+        open_store("postgres://x", 10, 1.0)
+
+
+def test_redis_store_contract_cap_expiry_and_concurrent_updates(redis_server: Redis) -> None:
+    async def go() -> None:
+        store = RedisSessionStore(redis_server.url, prefix="t1")
+        await _common_contract(store)
+        # concurrent read-modify-writes of one session by many clients never lose an update
+        rec = SessionRecord(model_id="m")
+        await store.create(rec)
+        others = [RedisSessionStore(redis_server.url, prefix="t1") for _ in range(4)]
+        await asyncio.gather(*(s.update(rec.session_id, _bump) for s in others for _ in range(10)))
+        assert (await store.get(rec.session_id)).frames == 40
+        for s in (store, *others):
+            await s.close()
+
+        capped = RedisSessionStore(redis_server.url, max_sessions=3, prefix="t2")
+        recs = [SessionRecord(model_id="m") for _ in range(5)]
+        for r in recs:
+            await capped.create(r)
+            await asyncio.sleep(0.01)
+        assert await capped.count() == 3
+        with pytest.raises(SessionNotFound):
+            await capped.get(recs[0].session_id)  # the oldest went first
+        await capped.close()
+
+        short = RedisSessionStore(redis_server.url, idle_s=0.3, prefix="t3")
+        r = SessionRecord(model_id="m")
+        await short.create(r)
+        await asyncio.sleep(0.6)
+        with pytest.raises(SessionNotFound):
+            await short.get(r.session_id)
+        assert await short.count() == 0
+        await short.close()
+
+    asyncio.run(go())
