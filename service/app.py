@@ -14,13 +14,13 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from csi.bundle import BundleError
-from service.deps import AppState, get_state
+from service.deps import AppState
 from service.inference import MicroBatcher, Model, discover_bundles
 from service.observability import Metrics
 from service.openapi import openapi_schema
@@ -32,8 +32,11 @@ from service.settings import Settings
 log = logging.getLogger("service.app")
 
 
-class BodyTooLarge(Exception):
-    pass
+class BodyTooLarge(HTTPException):
+    """An HTTPException, so FastAPI's own body parsing passes it through as a 413."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, f"request body over {limit} bytes")
 
 
 class BodyLimitMiddleware:
@@ -58,7 +61,7 @@ class BodyLimitMiddleware:
             message = await receive()
             seen += len(message.get("body", b""))
             if seen > self.limit:
-                raise BodyTooLarge()
+                raise BodyTooLarge(self.limit)
             return message
 
         await self.app(scope, limited, send)
@@ -74,9 +77,10 @@ async def _send_problem(send: Send, status: int, detail: str) -> None:
 class MetricsMiddleware:
     """Count and time every request by route template, method, status and model."""
 
-    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+    def __init__(self, app: ASGIApp, metrics: Metrics, access_log: bool = False) -> None:
         self.app = app
         self.metrics = metrics
+        self.access_log = access_log
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -96,8 +100,21 @@ class MetricsMiddleware:
         finally:
             route = getattr(scope.get("route"), "path", "unmatched")
             model = str(scope.get("state", {}).get("model_id", ""))
+            seconds = time.perf_counter() - start
             self.metrics.requests.labels(route, scope["method"], str(status), model).inc()
-            self.metrics.latency.labels(route, model).observe(time.perf_counter() - start)
+            self.metrics.latency.labels(route, model).observe(seconds)
+            if self.access_log:
+                log.info(
+                    "request",
+                    extra={
+                        "method": scope["method"],
+                        "path": scope["path"],
+                        "route": route,
+                        "status": status,
+                        "model": model,
+                        "ms": round(seconds * 1000.0, 3),
+                    },
+                )
 
 
 async def _load_models(state: AppState) -> None:
@@ -165,7 +182,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.openapi = lambda: openapi_schema(app)  # type: ignore[method-assign]
     app.include_router(router)
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
-    app.add_middleware(MetricsMiddleware, metrics=state.metrics)
+    app.add_middleware(MetricsMiddleware, metrics=state.metrics, access_log=settings.access_log)
     _install_error_handlers(app)
     return app
 
@@ -198,11 +215,6 @@ def _install_error_handlers(app: FastAPI) -> None:
     async def payload(_: Request, exc: PayloadError) -> JSONResponse:
         return _problem(exc.status, str(exc))
 
-    async def too_large(request: Request, _: BodyTooLarge) -> JSONResponse:
-        return _problem(
-            413, f"request body over {get_state(request).settings.max_body_bytes} bytes"
-        )
-
     async def unexpected(_: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error", exc_info=exc)
         return _problem(500, "internal error (logged)")
@@ -210,7 +222,6 @@ def _install_error_handlers(app: FastAPI) -> None:
     handlers: dict[type[Exception], Handler] = {
         RequestValidationError: validation,
         PayloadError: payload,
-        BodyTooLarge: too_large,
         Exception: unexpected,
     }
     for exc_type, handler in handlers.items():

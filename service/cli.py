@@ -60,6 +60,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         default="info",
         help="log level of the JSON-lines logs",
     )
+    serve.add_argument("--access-log", action="store_true", help="log every request (JSON)")
     serve.set_defaults(func=serve_command)
 
     openapi = subparsers.add_parser(
@@ -104,6 +105,7 @@ def serve_command(args: argparse.Namespace) -> int:
         "HYNN_MAX_WAIT_MS": str(args.max_wait_ms),
         "HYNN_INTRA_OP_THREADS": str(args.threads),
         "HYNN_LOG_LEVEL": args.log_level,
+        "HYNN_ACCESS_LOG": "true" if args.access_log else "false",
     }
     if args.api_key:
         import json

@@ -159,20 +159,14 @@ class MicroBatcher:
         while True:
             items = [await self._queue.get()]
             rows = items[0][0].shape[0]
-            deadline = loop.time() + self.max_wait_s
-            while rows < self.max_batch:
-                try:
-                    item = self._queue.get_nowait()
-                except asyncio.QueueEmpty:
-                    remaining = deadline - loop.time()
-                    if remaining <= 0:
-                        break
-                    try:
-                        item = await asyncio.wait_for(self._queue.get(), remaining)
-                    except TimeoutError:
-                        break
-                items.append(item)
-                rows += item[0].shape[0]
+            # Queue.get returns at once while items are waiting and is cancellation-safe, so
+            # the deadline only bites when the queue runs dry before the batch is full.
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout_at(loop.time() + self.max_wait_s):
+                    while rows < self.max_batch:
+                        item = await self._queue.get()
+                        items.append(item)
+                        rows += item[0].shape[0]
             await self._dispatch(items)
 
     async def _dispatch(self, items: list[tuple[np.ndarray, asyncio.Future[np.ndarray]]]) -> None:

@@ -9,7 +9,6 @@ checks shape and finiteness itself; these models still describe them for the Ope
 
 from __future__ import annotations
 
-import math
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -202,7 +201,3 @@ class Problem(BaseModel):
     """Every error: what is wrong and what to fix."""
 
     detail: str
-
-
-def finite_or_none(value: float | None) -> float | None:
-    return None if value is None or not math.isfinite(value) else value

@@ -161,13 +161,13 @@ class RedisSessionStore:
                 log.info("sessions evicted (LRU)", extra={"count": len(evicted)})
 
     async def get(self, session_id: str) -> SessionRecord:
-        raw = await self._redis.get(self._key(session_id))
-        if raw is None:
-            raise SessionNotFound(session_id)
-        async with self._redis.pipeline(transaction=True) as pipe:
-            pipe.pexpire(self._key(session_id), self._ttl_ms)
+        async with self._redis.pipeline(transaction=True) as pipe:  # one round trip
+            pipe.getex(self._key(session_id), px=self._ttl_ms)
             pipe.zadd(self._index, {session_id: time.time()}, xx=True)
-            await pipe.execute()
+            raw, _ = await pipe.execute()
+        if raw is None:
+            await self._redis.zrem(self._index, session_id)  # expired: drop it from the index
+            raise SessionNotFound(session_id)
         return SessionRecord.model_validate_json(raw)
 
     async def delete(self, session_id: str) -> bool:
