@@ -65,16 +65,55 @@ def paper_bundles(antennas: list[int], profile: str, out: Path) -> Path:
     return out
 
 
-def requests_for(model_id: str, n_antennas: int) -> dict[str, bytes]:
-    """One pre-encoded HTTP/1.1 request per body format, for a frame of realistic values."""
+def bodies(model_id: str, n_antennas: int) -> dict[str, bytes]:
+    """One frame of realistic values as a JSON, a msgpack and a raw float32 body."""
+    import msgpack
+
     rng = np.random.default_rng(0)
     mod = rng.uniform(0.0, 1.0, (n_antennas, 100)).astype(np.float32)
     arg = rng.uniform(-np.pi, np.pi, (n_antennas, 100)).astype(np.float32)
-    body_json = orjson.dumps(
-        {"model": model_id, "timestamp": 1.0, "csi": {"modulus": mod, "argument": arg}},
-        option=orjson.OPT_SERIALIZE_NUMPY,
-    )
-    feats = np.stack([mod, arg], axis=-1).reshape(-1).astype("<f4").tobytes()
+    meta = {"model": model_id, "timestamp": 1.0}
+    return {
+        "json": orjson.dumps(
+            {**meta, "csi": {"modulus": mod, "argument": arg}}, option=orjson.OPT_SERIALIZE_NUMPY
+        ),
+        "msgpack": msgpack.packb(
+            {
+                **meta,
+                "csi": {
+                    "modulus": mod.astype("<f4").tobytes(),
+                    "argument": arg.astype("<f4").tobytes(),
+                },
+            }
+        ),  # fmt: skip
+        "binary": np.stack([mod, arg], axis=-1).reshape(-1).astype("<f4").tobytes(),
+    }
+
+
+def parse_costs(antennas: list[int]) -> list[dict]:
+    """Server-side cost of turning each body format into features (in process, no HTTP)."""
+    from service.payloads import JSON, MSGPACK, OCTET, parse_locate
+
+    rows = []
+    print("\nparsing one /locate body into features (service.payloads, best of 5 x 50):")
+    for a in antennas:
+        b = bodies("m", a)
+        for fmt, ctype in (("json", JSON), ("msgpack", MSGPACK[0]), ("binary", OCTET)):
+            best = np.inf
+            for _ in range(5):
+                t = time.perf_counter()
+                for _ in range(50):
+                    parse_locate(b[fmt], ctype, {"model": "m"})
+                best = min(best, (time.perf_counter() - t) / 50)
+            rows.append({"antennas": a, "body": fmt, "bytes": len(b[fmt]), "parse_ms": best * 1e3})
+            print(f"  A={a:2d} {fmt:7s} {len(b[fmt]) / 1e3:6.1f} kB  {best * 1e3:8.3f} ms")
+    return rows
+
+
+def requests_for(model_id: str, n_antennas: int) -> dict[str, bytes]:
+    """One pre-encoded HTTP/1.1 request per body format of the load test."""
+    b = bodies(model_id, n_antennas)
+    body_json, feats = b["json"], b["binary"]
     out = {}
     for fmt, path, ctype, body in (
         ("json", "/locate", "application/json", body_json),
@@ -190,8 +229,12 @@ def main() -> int:
     p.add_argument("--variant", choices=("fp32", "int8"), default="fp32")
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
+    p.add_argument("--parse-only", action="store_true", help="only the in-process parse costs")
     args = p.parse_args()
 
+    parse_rows = parse_costs(args.antennas)
+    if args.parse_only:
+        return 0
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         models = args.models or paper_bundles(args.antennas, args.profile, Path(tmp) / "m")
@@ -228,7 +271,7 @@ def main() -> int:
         f"{os.cpu_count()} CPUs shared by client and server"
     )
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+        args.json.write_text(json.dumps({"load": rows, "parse": parse_rows}, indent=2) + "\n")
     return 0
 
 
