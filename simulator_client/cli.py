@@ -103,7 +103,19 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--process-noise",
         type=float,
         default=None,
-        help="tuned filter's white-noise acceleration variance (default: the service's)",
+        help="tuned filter's white-noise acceleration variance, (m/s^2)^2 (unset: the service's)",
+    )
+    sim.add_argument(
+        "--gate-chi2",
+        type=float,
+        default=None,
+        help="tuned filter's Mahalanobis gate, chi-square 2 dof (unset: the service's)",
+    )
+    sim.add_argument(
+        "--reinit-after",
+        type=int,
+        default=None,
+        help="tuned filter re-initialises after this many rejections (unset: the service's)",
     )
     sim.add_argument("--out", type=Path, default=Path("results"), help="output directory")
     sim.set_defaults(func=simulate_command)
@@ -156,9 +168,14 @@ def simulate_command(args: argparse.Namespace) -> int:
 
     try:
         setup = open_source(args.csi, args.store, args.array, args.seed)
-        overrides = {}
-        if args.process_noise is not None:
-            overrides["tuned"] = KalmanSpec(True, "tuned", process_noise=args.process_noise)
+        tuned = KalmanSpec(
+            True,
+            "tuned",
+            process_noise=args.process_noise,
+            gate_chi2=args.gate_chi2,
+            reinit_after=args.reinit_after,
+        )
+        overrides = {"tuned": tuned} if tuned != KalmanSpec.named("tuned") else {}
         config = ExperimentConfig(
             cases=args.cases,
             noise_levels=args.noise,
@@ -201,6 +218,7 @@ def simulate_command(args: argparse.Namespace) -> int:
         else f"{args.rate} frames/s",
         "noise_range": setup.range_description,
         "seed": args.seed,
+        "tuned": tuned.to_json(),
     }
     report = write_report(records, args.out, context)
     print(f"wrote {args.out / 'frames.csv'} ({sum(len(r.t_s) for r in records)} frames), {report}")

@@ -173,13 +173,20 @@ def describe_models(models: Sequence[dict[str, Any]], antennas: Sequence[int], a
             continue
         fp32 = (m.get("test_metrics") or {}).get("fp32") or {}
         training = m.get("training") or {}
-        data = training.get("data") or training.get("store") or {}
-        source = data.get("source") if isinstance(data, dict) else data
-        me = fp32.get("mean_error_mm")
+        store = (training.get("store") or {}).get("manifest") or {}
+        grid = store.get("grid") or {}
+        data = (
+            f"{store.get('source', '?')} store of {store.get('n_positions', '?')} positions "
+            f"({grid.get('pitch_mm', '?')} mm grid, {grid.get('squares', '?')})"
+            if store
+            else "an unrecorded store"
+        )
+        split = training.get("split") or {}
         parts.append(
-            f"{m['model_id']} ({training.get('method', '?')}, profile "
-            f"{(training.get('profile') or {}).get('name', '?')}, trained on "
-            f"{source or 'a store'}; its test ME {_fmt(me)} mm)"
+            f"{m['model_id']} ({training.get('method', '?')} served as {m.get('variant', '?')}, profile "
+            f"{(training.get('profile') or {}).get('name', '?')}, "
+            f"{training.get('epochs_run', '?')} epochs on {split.get('train', '?')} rows of a "
+            f"{data}; its own test ME {_fmt(fp32.get('mean_error_mm'))} mm)"
         )
     return "; ".join(parts) or "none matching"
 
@@ -442,7 +449,8 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
         f"{context.get('seed', '?')}.",
         "- Kalman 'off' = the raw HyNN estimate (the paper's 'no' rows); 'paper' = the service's "
         "reproduction of the paper's filter (its 'yes' rows); 'tuned' = our gated filter (no "
-        "counterpart in the paper).",
+        f"counterpart in the paper), options {context.get('tuned', 'the service defaults')}. "
+        "The filters are given the true start pose, as the paper's was, unless stated.",
         "",
         "## Routes",
         "",
