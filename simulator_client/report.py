@@ -183,7 +183,8 @@ def describe_models(models: Sequence[dict[str, Any]], antennas: Sequence[int], a
         )
         split = training.get("split") or {}
         parts.append(
-            f"{m['model_id']} ({training.get('method', '?')} served as {m.get('variant', '?')}, profile "
+            f"{m['model_id']} ({training.get('method', '?')}, served {m.get('variant', '?')}, "
+            f"profile "
             f"{(training.get('profile') or {}).get('name', '?')}, "
             f"{training.get('epochs_run', '?')} epochs on {split.get('train', '?')} rows of a "
             f"{data}; its own test ME {_fmt(fp32.get('mean_error_mm'))} mm)"
