@@ -17,7 +17,7 @@ import pytest
 from csi.store import CsiStore
 from hynn.cli import main
 from simulator_client.client import KalmanSpec, LocateClient, ServiceError
-from simulator_client.experiment import read_frames_csv
+from simulator_client.experiment import RunKey, read_frames_csv
 
 pytestmark = pytest.mark.slow
 
@@ -84,10 +84,10 @@ def test_simulate_writes_frames_report_and_plots(
         else:
             assert np.isfinite(r.filtered_xy_m).all() and (r.accepted >= 0).all()
         # Every Kalman option saw the very same frames: the raw estimates agree.
-        same = by_key[type(r.key)(r.key.case, r.key.noise, 8, "off")]
+        same = by_key[RunKey(r.key.case, r.key.noise, 8, "off")]
         np.testing.assert_allclose(r.raw_xy_m, same.raw_xy_m, atol=1e-4)
         np.testing.assert_allclose(r.true_xy_m, same.true_xy_m)
-    tc3 = by_key[type(records[0].key)("TC3", "none", 8, "tuned")]
+    tc3 = by_key[RunKey("TC3", "none", 8, "tuned")]
     assert tc3.kidnap_t_s == 20.0
     report = (out / "report.md").read_text()
     for text in ("Experiment 1 (TC1)", "Experiment 3 (TC3)", "162.32", "156.40", "Recovery time"):
