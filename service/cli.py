@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -17,12 +18,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         description="Serve /locate over HTTP. Flags override HYNN_* environment variables.",
         formatter_class=_HELP,
     )
-    env = os.environ.get
+    # Options left out fall back to HYNN_* variables, then to service.settings' defaults.
     serve.add_argument(
         "--models",
         type=Path,
-        default=Path(env("HYNN_MODELS", "models")),
-        help="directory of model bundles (or one bundle)",
+        default=None,
+        help="directory of model bundles, or one bundle (HYNN_MODELS; else ./models)",
     )
     serve.add_argument("--host", default="127.0.0.1", help="address to bind")
     serve.add_argument("--port", type=int, default=8000, help="TCP port")
@@ -31,34 +32,39 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     serve.add_argument(
         "--session-store",
-        default=env("HYNN_SESSION_STORE", "memory"),
-        help="'memory' or a redis:// URL shared by workers and replicas",
+        default=None,
+        help="'memory' or a redis:// URL shared by workers and replicas (HYNN_SESSION_STORE; "
+        "else memory)",
     )
     serve.add_argument(
-        "--variant",
-        choices=("fp32", "int8"),
-        default=env("HYNN_VARIANT", "fp32"),
-        help="ONNX variant",
+        "--variant", choices=("fp32", "int8"), default=None, help="ONNX variant (else fp32)"
     )
     serve.add_argument(
         "--no-batching", action="store_true", help="run every request alone (no micro-batching)"
     )
-    serve.add_argument("--max-batch", type=int, default=32, help="largest micro-batch, frames")
     serve.add_argument(
-        "--max-wait-ms", type=float, default=2.0, help="longest wait to fill a micro-batch"
+        "--max-batch", type=int, default=None, help="largest micro-batch, frames (else 32)"
     )
-    serve.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads")
+    serve.add_argument(
+        "--max-wait-ms",
+        type=float,
+        default=None,
+        help="longest wait to fill a micro-batch, ms (else 2)",
+    )
+    serve.add_argument(
+        "--threads", type=int, default=None, help="ONNX Runtime intra-op threads (else 2)"
+    )
     serve.add_argument(
         "--api-key",
         action="append",
         default=None,
-        help="accepted X-API-Key (repeatable; default: HYNN_API_KEYS or no auth)",
+        help="accepted X-API-Key, repeatable (HYNN_API_KEYS; else no auth)",
     )
     serve.add_argument(
         "--log-level",
         choices=("debug", "info", "warning", "error"),
-        default="info",
-        help="log level of the JSON-lines logs",
+        default=None,
+        help="level of the JSON-lines logs (else info)",
     )
     serve.add_argument("--access-log", action="store_true", help="log every request (JSON)")
     serve.set_defaults(func=serve_command)
@@ -86,32 +92,32 @@ def _fail(message: str) -> int:
 
 
 def serve_command(args: argparse.Namespace) -> int:
+    store = args.session_store or os.environ.get("HYNN_SESSION_STORE", "memory")
+    models = args.models or Path(os.environ.get("HYNN_MODELS", "models"))
     if args.workers < 1:
         return _fail("--workers must be at least 1")
-    if args.workers > 1 and not args.session_store.startswith(("redis://", "rediss://", "unix://")):
+    if args.workers > 1 and not store.startswith(("redis://", "rediss://", "unix://")):
         return _fail(
             "--workers > 1 needs a shared session store: --session-store redis://HOST:PORT"
         )
-    if not args.models.exists():
-        return _fail(f"models directory {args.models} does not exist")
+    if not models.exists():
+        return _fail(f"models directory {models} does not exist")
     if not 0 < args.port < 65536:
         return _fail(f"--port {args.port} is not a TCP port")
-    env = {
-        "HYNN_MODELS": str(args.models.resolve()),
-        "HYNN_SESSION_STORE": args.session_store,
+    flags = {
+        "HYNN_MODELS": str(models.resolve()),
+        "HYNN_SESSION_STORE": store,
         "HYNN_VARIANT": args.variant,
-        "HYNN_BATCHING": "false" if args.no_batching else "true",
-        "HYNN_MAX_BATCH": str(args.max_batch),
-        "HYNN_MAX_WAIT_MS": str(args.max_wait_ms),
-        "HYNN_INTRA_OP_THREADS": str(args.threads),
+        "HYNN_BATCHING": "false" if args.no_batching else None,
+        "HYNN_MAX_BATCH": args.max_batch,
+        "HYNN_MAX_WAIT_MS": args.max_wait_ms,
+        "HYNN_INTRA_OP_THREADS": args.threads,
         "HYNN_LOG_LEVEL": args.log_level,
-        "HYNN_ACCESS_LOG": "true" if args.access_log else "false",
+        "HYNN_ACCESS_LOG": "true" if args.access_log else None,
+        "HYNN_API_KEYS": json.dumps(args.api_key) if args.api_key else None,
     }
-    if args.api_key:
-        import json
-
-        env["HYNN_API_KEYS"] = json.dumps(args.api_key)
-    os.environ.update(env)  # worker processes build their Settings from the environment
+    # worker processes build their Settings from the environment
+    os.environ.update({k: str(v) for k, v in flags.items() if v is not None})
 
     import uvicorn
     from pydantic import ValidationError
@@ -120,7 +126,7 @@ def serve_command(args: argparse.Namespace) -> int:
     from service.settings import Settings
 
     try:
-        Settings()
+        settings = Settings()
     except ValidationError as exc:
         return _fail(str(exc))
     uvicorn.run(
@@ -129,7 +135,7 @@ def serve_command(args: argparse.Namespace) -> int:
         host=args.host,
         port=args.port,
         workers=args.workers,
-        log_config=log_config(args.log_level),
+        log_config=log_config(settings.log_level),
         access_log=False,
         timeout_graceful_shutdown=5,
     )

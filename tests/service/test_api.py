@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import httpx
+import msgpack
 import numpy as np
 import pytest
 
@@ -215,6 +216,9 @@ def test_bad_input_gets_a_clear_4xx(client: httpx.Client, server: Server) -> Non
         content=str(nan).replace("'", '"'),
         headers={"content-type": "application/json"},
     )  # NaN is not JSON at all
+    packed_nan = msgpack.packb({"model": HYNN, "csi": nan})  # msgpack carries NaN as a float
+    _bad(client, 422, "NaN or Inf (antenna 3, subcarrier 6)", content=packed_nan,
+         headers={"content-type": "application/msgpack"})  # fmt: skip
     inf = np.abs(h8)
     _bad(
         client,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -91,9 +92,10 @@ def test_api_keys_guard_routes_and_sessions(
         assert c.delete(f"/sessions/{sid}", headers={"X-API-Key": "beta"}).status_code == 403
 
 
-def _serve(*args: str) -> subprocess.CompletedProcess[str]:
+def _serve(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "service.cli", "serve", *args],
+        env={**os.environ, **(env or {})},
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -110,6 +112,8 @@ def test_cli_refuses_bad_configurations(one_bundle: Path, tmp_path: Path) -> Non
     assert r.returncode == 2 and "port" in r.stderr
     r = _serve("--models", str(one_bundle), "--max-batch", "0")
     assert r.returncode == 2 and "max_batch" in r.stderr
+    r = _serve("--models", str(one_bundle), env={"HYNN_MAX_WAIT_MS": "-1"})  # env is read too
+    assert r.returncode == 2 and "max_wait_ms" in r.stderr
 
 
 def test_broken_bundle_keeps_service_alive_but_not_ready(
