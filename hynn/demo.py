@@ -53,7 +53,9 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--profile", default=None, help="HyNN profile of new bundles (default: hynn train's)"
     )
-    p.add_argument("--epochs", type=int, default=100, help="maximum training epochs")
+    p.add_argument(
+        "--epochs", type=int, default=None, help="maximum training epochs (default: hynn train's)"
+    )
     p.add_argument("--out", type=Path, default=Path("results"), help="results directory")
     p.add_argument("--port", type=int, default=0, help="service port on 127.0.0.1 (0: any free)")
     p.add_argument(
@@ -83,7 +85,9 @@ def _run(command: Sequence[str]) -> None:
 
 
 def _profile(args: argparse.Namespace) -> list[str]:
-    return [] if args.profile is None else ["--profile", args.profile]
+    """Training options the user gave; the others are left to `hynn train`'s defaults."""
+    given = [("--profile", args.profile), ("--epochs", args.epochs)]
+    return [flag for name, value in given if value is not None for flag in (name, str(value))]
 
 
 def _store_ready(path: Path) -> bool:
@@ -117,7 +121,7 @@ def _prepare(args: argparse.Namespace) -> None:
     if not missing:
         print(f"cached: {args.models}/ula-{{{','.join(args.antennas)}}}")
     else:
-        options = ["--antennas", *missing, "--epochs", str(args.epochs), *_profile(args)]
+        options = ["--antennas", *missing, *_profile(args)]
         _run(_hynn("train", "--data", str(args.data), *options, "--out", str(args.models)))
 
 
@@ -151,7 +155,7 @@ def _report(args: argparse.Namespace, seconds: float) -> Path:
 def _evaluate_command(args: argparse.Namespace) -> list[str]:
     # The random split with HyNN and k-NN reuses the bundles; `hynn evaluate` with its defaults
     # adds the spatial split and the single-branch baselines (much longer).
-    options = ["--splits", "random", "--methods", "hynn", "knn", "--epochs", str(args.epochs)]
+    options = ["--splits", "random", "--methods", "hynn", "knn"]
     where = ["--data", str(args.data), "--models", str(args.models)]
     out = ["--out", str(args.out / "evaluation")]
     return _hynn("evaluate", *where, "--antennas", *args.antennas, *options, *_profile(args), *out)
