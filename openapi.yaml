@@ -560,6 +560,20 @@ components:
           title: Reinit After
           description: Re-initialise after this many consecutive rejections.
           default: 3
+        initial_speed_std:
+          type: number
+          maximum: 1000.0
+          exclusiveMinimum: 0.0
+          title: Initial Speed Std
+          description: Velocity std at a (re)start, m/s.
+          default: 1.0
+        max_gap_s:
+          type: number
+          maximum: 1000000000.0
+          exclusiveMinimum: 0.0
+          title: Max Gap S
+          description: Restart after a silence longer than this, s.
+          default: 60.0
       additionalProperties: false
       type: object
       title: KalmanOptions

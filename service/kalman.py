@@ -49,6 +49,8 @@ class KalmanConfig:
     reinit_after: int = 3
     #: Initial velocity standard deviation, m/s, when the filter starts from a measurement.
     initial_speed_std: float = 1.0
+    #: After a silence longer than this (s) the prediction means nothing: restart at the frame.
+    max_gap_s: float = 60.0
 
 
 @dataclass
@@ -145,7 +147,7 @@ class TrackFilter:
             raise OutOfOrderError(f"frame timestamp {t} s is older than the last one, {last} s")
         dt = 0.0 if last is None else t - last
         self.state.t = t
-        if not self.state.initialised:
+        if not self.state.initialised or dt > self.config.max_gap_s:
             self._initialise(z)
             return self._result(accepted=True, reinitialised=True, d2=None)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -118,13 +119,7 @@ def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
         session_id=record.session_id,
         model_id=record.model_id,
         n_antennas=model.manifest.n_antennas if model else 0,
-        kalman=KalmanOptions(
-            enabled=record.kalman_enabled,
-            mode=record.kalman.mode,
-            process_noise=record.kalman.process_noise,
-            gate_chi2=record.kalman.gate_chi2,
-            reinit_after=record.kalman.reinit_after,
-        ),
+        kalman=KalmanOptions(enabled=record.kalman_enabled, **asdict(record.kalman)),
         created_at=record.created_at,
         last_timestamp=f.t,
         frames=record.frames,
@@ -185,6 +180,12 @@ async def _locate_frames(
         raise PayloadError("frames must be in timestamp order")
     feats = np.stack([f.to_features(m.feature_layout) for f in frames]).astype(np.float32)
     raw_m = (await state.batchers[model.model_id].predict(feats)).astype(float) / 1000.0
+    bad = ~np.isfinite(raw_m).all(axis=1)
+    if bad.any():  # never feed the filter (or the client) a NaN
+        raise PayloadError(
+            f"the model gave no finite estimate for frame {int(np.argmax(bad))}: "
+            "are the CSI values in the range of the training data?"
+        )
     state.metrics.frames.labels(model.model_id).inc(len(frames))
     if record is None:
         return model, [_result(t, z, None) for t, z in zip(times, raw_m, strict=True)]
@@ -232,12 +233,7 @@ async def create_session(body: SessionCreate, state: State, caller: Caller) -> S
         model_id=model.model_id,
         owner=caller,
         kalman_enabled=k.enabled,
-        kalman=KalmanConfig(
-            mode=k.mode,
-            process_noise=k.process_noise,
-            gate_chi2=k.gate_chi2,
-            reinit_after=k.reinit_after,
-        ),
+        kalman=KalmanConfig(**k.model_dump(exclude={"enabled"})),
     )
     if body.initial_pose is not None:
         f = TrackFilter(record.kalman, model.r_m2, record.filter)

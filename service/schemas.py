@@ -48,6 +48,12 @@ class KalmanOptions(Strict):
         le=1000,
         description="Re-initialise after this many consecutive rejections.",
     )
+    initial_speed_std: FiniteFloat = Field(
+        default=1.0, gt=0.0, le=1e3, description="Velocity std at a (re)start, m/s."
+    )
+    max_gap_s: FiniteFloat = Field(
+        default=60.0, gt=0.0, le=1e9, description="Restart after a silence longer than this, s."
+    )
 
 
 class Pose(Strict):

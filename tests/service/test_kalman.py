@@ -92,3 +92,20 @@ def test_set_pose_none_restarts_at_next_measurement() -> None:
     f.set_pose(None)
     r = f.step(np.array([5.0, 5.0]), 0.1)
     assert r.reinitialised and np.allclose(r.x[:2], [5.0, 5.0])
+
+
+def test_long_silence_restarts_at_the_next_frame() -> None:
+    f = TrackFilter(KalmanConfig(max_gap_s=60.0), R)
+    f.step(np.array([1.0, 2.0]), 0.0)
+    f.step(np.array([1.1, 2.0]), 0.1)
+    r = f.step(np.array([3.0, 1.0]), 1e9)  # days later: no prediction overflow, a restart
+    assert r.reinitialised and np.allclose(r.x, [3.0, 1.0, 0.0, 0.0])
+    assert np.isfinite(r.P).all()
+
+
+def test_api_options_mirror_the_filter_config() -> None:
+    from dataclasses import fields
+
+    from service.schemas import KalmanOptions
+
+    assert set(KalmanOptions.model_fields) - {"enabled"} == {f.name for f in fields(KalmanConfig)}
