@@ -132,3 +132,14 @@ def test_broken_bundle_keeps_service_alive_but_not_ready(
     h = frames_at(np.array([[-800.0, 1800.0]]), 16)[0]
     r = httpx.post(f"{s.url}/locate", json={"csi": csi_json(h)})
     assert r.status_code == 503 and "BundleError" in r.json()["detail"]
+
+
+def test_service_never_imports_torch_or_model_export() -> None:
+    code = (
+        "import sys, service.app, service.cli, service.openapi; "
+        "service.app.create_app(); "
+        "bad = [m for m in ('torch', 'model_export') if m in sys.modules]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
