@@ -81,8 +81,26 @@ def fit(
     """
     seed_everything(config.seed)
     device = resolve_device(config.device)
+    previous_threads = torch.get_num_threads()
     if config.threads > 0:
         torch.set_num_threads(config.threads)
+    try:
+        return _fit(net, x, y, train_rows, val_rows, target_range_mm, config, desc, device)
+    finally:
+        torch.set_num_threads(previous_threads)  # the caller's process keeps its setting
+
+
+def _fit(
+    net: nn.Module,
+    x: np.ndarray,
+    y: np.ndarray,
+    train_rows: np.ndarray,
+    val_rows: np.ndarray,
+    target_range_mm: np.ndarray,
+    config: TrainConfig,
+    desc: str,
+    device: torch.device,
+) -> TrainResult:
     net.to(device)
     xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
     yt = torch.from_numpy(np.ascontiguousarray(y, dtype=np.float32))
