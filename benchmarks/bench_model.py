@@ -118,10 +118,10 @@ def bench_onnx(bundle: Path, n_antennas: int, threads: int, batches: list[int]) 
     )
     for b in batches:
         feed = {"features": x[:b]}
-        t32 = best_seconds(lambda feed=feed: fp32.run(None, feed), repeat=max(10, 400 // b))
+        t32 = best_seconds(lambda feed=feed: fp32.run(None, feed), repeat=max(60, 2000 // b))
         line = f"  batch {b:4d}: fp32 {t32 * 1e3:8.3f} ms  {b / t32:9,.0f} rows/s"
         if int8 is not None:
-            t8 = best_seconds(lambda feed=feed: int8.run(None, feed), repeat=max(10, 400 // b))
+            t8 = best_seconds(lambda feed=feed: int8.run(None, feed), repeat=max(60, 2000 // b))
             line += f" | int8 {t8 * 1e3:8.3f} ms  {b / t8:9,.0f} rows/s  speed-up x{t32 / t8:.2f}"
         print(line)
 
