@@ -304,3 +304,23 @@ def test_metrics_count_routes_models_batches_and_sessions(client: httpx.Client) 
     assert "hynn_inference_duration_seconds_count" in text
     assert "hynn_sessions_live" in text
     assert 'hynn_measurements_rejected_total{model="ula-16-knn"}' in text
+
+
+def test_session_batch_equals_frame_by_frame_and_is_atomic(client: httpx.Client) -> None:
+    route = straight_route_mm((-1300.0, 1400.0), (40.0, 20.0), 6)
+    frames = [
+        {"timestamp": 0.1 * i, "csi": csi_json(f)}
+        for i, f in enumerate(frames_at(route, 16, seed=7))
+    ]
+    one = _session(client, model=KNN16)
+    singles = [
+        client.post("/locate", json={"session_id": one, **f}).json()["filtered"] for f in frames
+    ]
+    other = _session(client, model=KNN16)
+    r = client.post("/locate/batch", json={"session_id": other, "frames": frames})
+    assert r.status_code == 200, r.text
+    batched = [list(x["filtered"].values()) for x in r.json()["results"]]
+    assert np.allclose(batched, [list(x.values()) for x in singles], atol=1e-6)
+    stale = client.post("/locate/batch", json={"session_id": other, "frames": frames[2:4]})
+    assert stale.status_code == 409
+    assert client.get(f"/sessions/{other}").json()["frames"] == 6  # nothing of it was applied
