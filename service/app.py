@@ -135,6 +135,7 @@ async def _load_models(state: AppState) -> None:
                 max_wait_s=s.max_wait_ms / 1000.0,
                 enabled=s.batching,
                 observer=state.metrics.observe_inference,
+                in_flight=lambda: state.in_flight,
             )
             batcher.start()
             state.models[model.model_id] = model

@@ -28,6 +28,7 @@ class AppState:
     models: dict[str, Model] = field(default_factory=dict)
     batchers: dict[str, MicroBatcher] = field(default_factory=dict)
     ready: bool = False
+    in_flight: int = 0  # /locate requests being served (a hint for the micro-batchers)
     load_error: str | None = None
 
 

@@ -108,7 +108,9 @@ class MicroBatcher:
 
     A request waits at most ``max_wait_s`` for companions, and a batch holds at most
     ``max_batch`` frames; while a batch runs, the next one fills up, so under load the wait is
-    spent doing useful work. With ``enabled=False`` every request runs alone (the baseline).
+    spent doing useful work. ``in_flight`` (requests being served right now) lets a batch go at
+    once when nobody else could join it, so a lone client never pays ``max_wait_s``. With
+    ``enabled=False`` every request runs alone (the baseline).
     """
 
     def __init__(
@@ -118,8 +120,10 @@ class MicroBatcher:
         max_wait_s: float = 0.002,
         enabled: bool = True,
         observer: InferenceObserver | None = None,
+        in_flight: Callable[[], int] | None = None,
     ) -> None:
         self.model = model
+        self.in_flight = in_flight
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
         self.enabled = enabled
@@ -154,19 +158,29 @@ class MicroBatcher:
             self.observer(self.model.model_id, features.shape[0], time.perf_counter() - start)
         return out
 
+    def _more_coming(self, waiting: int) -> bool:
+        """Could another request still join? Not when every request in flight is waiting."""
+        return self.in_flight is None or self.in_flight() > waiting
+
     async def _loop(self) -> None:
         loop = asyncio.get_running_loop()
         while True:
             items = [await self._queue.get()]
             rows = items[0][0].shape[0]
-            # Queue.get returns at once while items are waiting and is cancellation-safe, so
-            # the deadline only bites when the queue runs dry before the batch is full.
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout_at(loop.time() + self.max_wait_s):
-                    while rows < self.max_batch:
-                        item = await self._queue.get()
-                        items.append(item)
-                        rows += item[0].shape[0]
+            deadline = loop.time() + self.max_wait_s
+            while rows < self.max_batch:
+                if self._queue.empty():
+                    if loop.time() >= deadline or not self._more_coming(len(items)):
+                        break  # a lone request does not wait for companions that cannot come
+                    try:
+                        async with asyncio.timeout_at(deadline):
+                            item = await self._queue.get()  # cancellation-safe
+                    except TimeoutError:
+                        break
+                else:
+                    item = self._queue.get_nowait()
+                items.append(item)
+                rows += item[0].shape[0]
             await self._dispatch(items)
 
     async def _dispatch(self, items: list[tuple[np.ndarray, asyncio.Future[np.ndarray]]]) -> None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from dataclasses import asdict
 from typing import Any
 
@@ -128,6 +130,15 @@ def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
         state=FilteredState(x=x[0], y=x[1], vx=x[2], vy=x[3]) if x else None,
         covariance=[row[:2] for row in f.P[:2]] if x and f.P else None,
     )
+
+
+@asynccontextmanager
+async def _in_flight(state: AppState) -> AsyncIterator[None]:
+    state.in_flight += 1
+    try:
+        yield
+    finally:
+        state.in_flight -= 1
 
 
 def _json(payload: dict[str, Any], status: int = 200) -> Response:
@@ -291,9 +302,10 @@ async def locate(request: Request, state: State, caller: Caller) -> Response:
     features with ``session_id``, ``model``, ``array``, ``timestamp`` and ``layout`` in the
     query."""
     start = time.perf_counter()
-    ctype = media_type(request.headers.get("content-type"))
-    meta, frame = parse_locate(await request.body(), ctype, request.query_params)
-    model, results = await _locate_frames(request, state, caller, meta, [frame])
+    async with _in_flight(state):
+        ctype = media_type(request.headers.get("content-type"))
+        meta, frame = parse_locate(await request.body(), ctype, request.query_params)
+        model, results = await _locate_frames(request, state, caller, meta, [frame])
     out = results[0]
     out.update(
         model_id=model.model_id,
@@ -313,11 +325,12 @@ async def locate_batch(request: Request, state: State, caller: Caller) -> Respon
     """Locate many frames at once: stateless, or one session's frames in timestamp order.
     Raw float32 bodies hold the frames back to back, with ``?timestamps=t1,t2,...``."""
     start = time.perf_counter()
-    ctype = media_type(request.headers.get("content-type"))
-    meta, frames = parse_batch(
-        await request.body(), ctype, request.query_params, state.settings.max_batch_frames
-    )
-    model, results = await _locate_frames(request, state, caller, meta, frames)
+    async with _in_flight(state):
+        ctype = media_type(request.headers.get("content-type"))
+        meta, frames = parse_batch(
+            await request.body(), ctype, request.query_params, state.settings.max_batch_frames
+        )
+        model, results = await _locate_frames(request, state, caller, meta, frames)
     return _json(
         {
             "model_id": model.model_id,

@@ -75,3 +75,31 @@ def test_micro_batcher_reports_model_failures_to_every_waiter(model: Model) -> N
 
     results = asyncio.run(go())
     assert all(isinstance(r, Exception) for r in results)
+
+
+def test_lone_request_does_not_wait_for_companions_that_cannot_come(model: Model) -> None:
+    x = np.zeros((1, model.manifest.n_features), dtype=np.float32)
+    sizes: list[int] = []
+
+    async def go() -> None:
+        in_flight = 1  # only this request is being served
+        b = MicroBatcher(
+            model,
+            max_batch=32,
+            max_wait_s=60.0,  # without the hint a lone request would sit here for a minute
+            observer=lambda _m, n, _s: sizes.append(n),
+            in_flight=lambda: in_flight,
+        )
+        b.start()
+        try:
+            await asyncio.wait_for(b.predict(x), timeout=20.0)
+            in_flight = 3  # now three are in flight: the batch waits for the other two
+            out = await asyncio.wait_for(
+                asyncio.gather(*(b.predict(x) for _ in range(3))), timeout=20.0
+            )
+            assert len(out) == 3
+        finally:
+            await b.stop()
+
+    asyncio.run(go())
+    assert sizes == [1, 3]
