@@ -34,5 +34,8 @@ format: $(STAMP)  ## apply ruff's formatting and safe fixes
 	$(BIN)/ruff check --fix .
 	$(BIN)/ruff format .
 
+openapi: $(STAMP)  ## regenerate openapi.yaml from the service
+	$(BIN)/hynn openapi
+
 clean:  ## remove caches (not data/, models/ or results/)
 	rm -rf .pytest_cache .mypy_cache .ruff_cache build *.egg-info
