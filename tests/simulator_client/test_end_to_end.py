@@ -3,14 +3,9 @@ subprocess, and our HTTP client, CLI and report on top. Nothing of ``service`` i
 
 from __future__ import annotations
 
-import socket
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
@@ -18,14 +13,9 @@ from csi.store import CsiStore
 from hynn.cli import main
 from simulator_client.client import KalmanSpec, LocateClient, ServiceError
 from simulator_client.experiment import RunKey, read_frames_csv
+from simulator_client.local_server import ServerError, local_service
 
 pytestmark = pytest.mark.slow
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture(scope="module")
@@ -34,33 +24,12 @@ def service_url(tiny_store: CsiStore, tmp_path_factory: pytest.TempPathFactory) 
     train = pytest.importorskip("model_export.pipeline")
     models = tmp_path_factory.mktemp("models")
     train.train_bundle(tiny_store, 8, models, profile="tiny", epochs=2, progress=False, int8=False)
-    port = _free_port()
-    log = models / "serve.log"
-    with open(log, "w") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "hynn", "serve", "--models", str(models), "--port", str(port)],
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-    url = f"http://127.0.0.1:{port}"
+    log = models.parent / "serve.log"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None or time.monotonic() > deadline:
-                pytest.fail(f"the service did not come up:\n{log.read_text()[-3000:]}")
-            time.sleep(0.2)
-        yield url
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        with local_service(models, log=log) as (url, _pid):
+            yield url
+    except ServerError as exc:
+        pytest.fail(f"{exc}:\n{log.read_text()[-3000:]}")
 
 
 def test_simulate_writes_frames_report_and_plots(
