@@ -210,6 +210,38 @@ def _segments(xy: np.ndarray, t: np.ndarray, kidnap_t: float | None) -> list[np.
     return [xy[:cut], xy[cut:]]
 
 
+def _pyplot() -> Any:
+    """matplotlib.pyplot on the Agg backend (files only, no display)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _draw_world(ax: Any, world: Any) -> None:
+    """The inner walls and the boxes of a case."""
+    (x0, x1), (y0, y1) = world.arena.free_x, world.arena.free_y
+    ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="black", lw=1)
+    for box in world.obstacles:
+        c = box.corners()
+        ax.fill(c[:, 0], c[:, 1], color="0.6")
+
+
+def _legend(fig: Any, ax: Any) -> None:
+    """One legend for the figure, each label once."""
+    handles, labels = ax.get_legend_handles_labels()
+    unique = dict(zip(labels, handles, strict=False))
+    fig.legend(unique.values(), unique.keys(), loc="upper center", ncol=len(unique))
+
+
+def _save(plt: Any, fig: Any, path: Path) -> Path:
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
 #: Estimates are shown up to this far outside the arena (m); beyond, the view would be all void.
 _VIEW_MARGIN_M = 1.0
 
@@ -236,19 +268,11 @@ def _view(world: Any, runs: Sequence[RunRecord]) -> tuple[tuple[float, float], .
 
 def plot_cases(cases: Sequence[str], out: Path) -> Path:
     """The worlds and our true routes (start marked, kidnapping jump dotted)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, axes = plt.subplots(1, len(cases), figsize=(4.2 * len(cases), 4.4), squeeze=False)
     for ax, case in zip(axes[0], cases, strict=True):
         world, route = load_case(case), simulate(case)
-        (x0, x1), (y0, y1) = world.arena.free_x, world.arena.free_y
-        ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="black", lw=1)
-        for box in world.obstacles:
-            c = box.corners()
-            ax.fill(c[:, 0], c[:, 1], color="0.6")
+        _draw_world(ax, world)
         segments = _segments(route.xy_m, route.t_s, world.kidnap_t_s)
         for seg in segments:
             ax.plot(seg[:, 0], seg[:, 1], color=_COLOURS["true"], lw=2)
@@ -266,19 +290,12 @@ def plot_cases(cases: Sequence[str], out: Path) -> Path:
         )
         ax.tick_params(labelsize=7)
     fig.tight_layout()
-    path = out / "routes.png"
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, out / "routes.png")
 
 
 def plot_routes(records: Sequence[RunRecord], case: str, out: Path) -> Path:
     """True path, raw estimates dashed, filtered solid: one panel per noise and antenna count."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     _, noises, antennas, kalman = _axes(records)
     idx = _index(records)
     world = load_case(case)
@@ -289,11 +306,7 @@ def plot_routes(records: Sequence[RunRecord], case: str, out: Path) -> Path:
     for i, noise in enumerate(noises):
         for j, n in enumerate(antennas):
             ax = axes[i][j]
-            (x0, x1), (y0, y1) = world.arena.free_x, world.arena.free_y
-            ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="black", lw=1)
-            for box in world.obstacles:
-                c = box.corners()
-                ax.fill(c[:, 0], c[:, 1], color="0.6")
+            _draw_world(ax, world)
             for seg in _segments(route.xy_m, route.t_s, world.kidnap_t_s):
                 ax.plot(seg[:, 0], seg[:, 1], color=_COLOURS["true"], lw=2, label="true")
             runs = [idx[k] for k in (RunKey(case, noise, n, m) for m in kalman) if k in idx]
@@ -317,25 +330,16 @@ def plot_routes(records: Sequence[RunRecord], case: str, out: Path) -> Path:
             ax.set_aspect("equal")
             ax.set_title(f"{case}, {n} antennas, noise {noise}", fontsize=9)
             ax.tick_params(labelsize=7)
-    handles, labels = axes[0][0].get_legend_handles_labels()
-    unique = dict(zip(labels, handles, strict=False))
-    fig.legend(unique.values(), unique.keys(), loc="upper center", ncol=len(unique))
+    _legend(fig, axes[0][0])
     fig.supxlabel("x (m, dataset frame)")
     fig.supylabel("y (m)")
     fig.tight_layout(rect=(0, 0, 1, 0.97))
-    path = out / f"route_{case}.png"
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, out / f"route_{case}.png")
 
 
 def plot_errors(records: Sequence[RunRecord], case: str, out: Path) -> Path:
     """Error over time, raw and each filter; the kidnapping marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     _, noises, antennas, kalman = _axes(records)
     idx = _index(records)
     fig, axes = plt.subplots(
@@ -373,25 +377,16 @@ def plot_errors(records: Sequence[RunRecord], case: str, out: Path) -> Path:
                     )
             ax.set_title(f"{case}, {n} antennas, noise {noise}", fontsize=9)
             ax.tick_params(labelsize=7)
-    handles, labels = axes[0][0].get_legend_handles_labels()
-    unique = dict(zip(labels, handles, strict=False))
-    fig.legend(unique.values(), unique.keys(), loc="upper center", ncol=len(unique))
+    _legend(fig, axes[0][0])
     fig.supxlabel("simulated time (s)")
     fig.supylabel("error (mm)")
     fig.tight_layout(rect=(0, 0, 1, 0.96))
-    path = out / f"error_{case}.png"
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, out / f"error_{case}.png")
 
 
 def plot_latency(records: Sequence[RunRecord], out: Path) -> Path:
     """Box plot of the measured latency per antenna count: server-side and round trip."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     _, _, antennas, _ = _axes(records)
     server = [
         np.concatenate([r.server_latency_ms for r in records if r.key.n_antennas == n])
@@ -410,10 +405,7 @@ def plot_latency(records: Sequence[RunRecord], out: Path) -> Path:
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_ylabel("ms")
     fig.tight_layout()
-    path = out / "latency.png"
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, out / "latency.png")
 
 
 # --- the Markdown --------------------------------------------------------------------------------
