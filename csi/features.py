@@ -51,6 +51,10 @@ def to_features(csi: np.ndarray, layout: FeatureLayout = "polar") -> np.ndarray:
     if layout == "polar":
         out[..., 0] = np.abs(h)
         out[..., 1] = np.angle(h)
+        # np.angle gives -pi for a negative real part with imaginary -0.0 (frequent after the
+        # 1/256 quantisation); the same phase must give the same feature: keep (-pi, pi].
+        arg = out[..., 1]
+        arg[arg <= np.float32(-np.pi)] = np.float32(np.pi)
     else:
         out[..., 0] = h.real
         out[..., 1] = h.imag

@@ -65,3 +65,13 @@ def test_noise_level_names():
         noise_fraction("extreme")
     with pytest.raises(ValueError, match="in \\[0, 1\\]"):
         noise_fraction(1.5)
+
+
+def test_arguments_lie_in_the_half_open_range():
+    # -0.0 imaginary parts (frequent after 1/256 quantisation) must not give -pi.
+    cells = np.array([complex(-0.5, -0.0), complex(-0.5, 0.0), complex(0.25, -0.0), 0.5j])
+    h = np.tile(cells, 25).astype(np.complex64).reshape(1, 1, 100)
+    assert np.signbit(h.imag[0, 0, 0])  # the cast kept the negative zero
+    arg = to_features(h)[0, 1::2]
+    assert arg.min() > -np.pi and arg.max() <= np.float32(np.pi)
+    np.testing.assert_array_equal(arg[:4], np.float32([np.pi, np.pi, 0.0, np.pi / 2]))
