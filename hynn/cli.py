@@ -1,9 +1,8 @@
 """``hynn``: one command, a subcommand per part of the system.
 
 Each package contributes its own subcommands through ``<package>.cli.register(subparsers)``;
-those modules import only argparse at load time, so ``hynn serve`` never imports PyTorch and
-``hynn --help`` is instant. Packages whose optional dependencies are missing still list their
-commands; running one says which extra to install.
+those modules import only the standard library at load time, so ``hynn serve`` never imports
+PyTorch and ``hynn --help`` is instant; each handler imports what it needs when it runs.
 """
 
 from __future__ import annotations
@@ -32,13 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name and exc.name.startswith(name.split(".")[0]):
-                continue  # that part of the system is not built yet
-            raise
-        module.register(subparsers)
+        importlib.import_module(name).register(subparsers)
     return parser
 
 
