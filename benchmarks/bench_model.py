@@ -96,7 +96,7 @@ def untrained_graph(n_antennas: int, profile: str, out: Path) -> Path:
     scaler = MinMaxFit.fit(x)
     f = x.shape[1]
     net = HyNN(f, tmap, get_profile(profile))
-    model = LocaliserNet(MinMax(scaler.scale, scaler.offset), net, MinMax(np.ones(2), np.zeros(2)))
+    model = LocaliserNet(MinMax(scaler.scale, scaler.shift), net, MinMax(np.ones(2), np.zeros(2)))
     path = out / f"ula-{n_antennas}"
     path.mkdir(parents=True, exist_ok=True)
     export_onnx(model.eval(), f, path / "model.onnx")

@@ -91,10 +91,16 @@ def make_split(
 
 @dataclass(frozen=True)
 class MinMaxFit:
-    """A min-max scaler as ``x * scale + offset`` (sklearn's ``scale_``/``min_``, no clipping)."""
+    """A min-max scaler as ``(x - shift) * scale`` (sklearn's ``data_min_``/``scale_``, no clip).
+
+    Subtracting first makes a value equal to the training minimum exactly 0 in float32 on every
+    backend: the TINTO count tests ``v > 0``, and with quantised CSI such values are common, so
+    ``x * scale + offset`` (whose rounding depends on FMA use) let ONNX Runtime's thread count
+    move predictions by tenths of a millimetre.
+    """
 
     scale: np.ndarray
-    offset: np.ndarray
+    shift: np.ndarray
 
     @classmethod
     def fit(cls, x: np.ndarray) -> MinMaxFit:
@@ -102,15 +108,14 @@ class MinMaxFit:
         span = x.max(axis=0).astype(np.float64) - lo
         span[span == 0.0] = 1.0  # constant columns map to 0, like sklearn
         scale = 1.0 / span
-        return cls(scale=scale, offset=-lo * scale)
+        return cls(scale=scale, shift=lo)
 
     def transform(self, x: np.ndarray) -> np.ndarray:
-        return (x * self.scale.astype(np.float32) + self.offset.astype(np.float32)).astype(
-            np.float32
-        )
+        shifted = np.asarray(x, dtype=np.float32) - self.shift.astype(np.float32)
+        return (shifted * self.scale.astype(np.float32)).astype(np.float32)
 
     def inverse(self) -> MinMaxFit:
-        return MinMaxFit(scale=1.0 / self.scale, offset=-self.offset / self.scale)
+        return MinMaxFit(scale=1.0 / self.scale, shift=-self.shift * self.scale)
 
 
 def load_features(

@@ -184,18 +184,18 @@ class HyNN(nn.Module):
 
 
 class MinMax(nn.Module):
-    """``x * scale + offset`` with fixed buffers (a fitted min-max scaler, or its inverse)."""
+    """``(x - shift) * scale`` with fixed buffers (a fitted min-max scaler, or its inverse)."""
 
     scale: torch.Tensor
-    offset: torch.Tensor
+    shift: torch.Tensor
 
-    def __init__(self, scale: np.ndarray, offset: np.ndarray) -> None:
+    def __init__(self, scale: np.ndarray, shift: np.ndarray) -> None:
         super().__init__()
         self.register_buffer("scale", torch.as_tensor(np.asarray(scale, dtype=np.float32)))
-        self.register_buffer("offset", torch.as_tensor(np.asarray(offset, dtype=np.float32)))
+        self.register_buffer("shift", torch.as_tensor(np.asarray(shift, dtype=np.float32)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x * self.scale + self.offset
+        return (x - self.shift) * self.scale
 
 
 class LocaliserNet(nn.Module):

@@ -93,10 +93,10 @@ def prepare(
     feature_scaler = MinMaxFit.fit(x[parts.train])
     # Scale in place, in chunks: the feature matrix can be most of a GB.
     scale32 = feature_scaler.scale.astype(np.float32)
-    offset32 = feature_scaler.offset.astype(np.float32)
+    shift32 = feature_scaler.shift.astype(np.float32)
     for i in range(0, len(x), 4096):
+        x[i : i + 4096] -= shift32
         x[i : i + 4096] *= scale32
-        x[i : i + 4096] += offset32
     target_scaler = MinMaxFit.fit(xy[parts.train])
     y = target_scaler.transform(xy)
     return Prepared(
@@ -118,9 +118,9 @@ def build_model(prep: Prepared, profile: str, branches: Branches = "hybrid") -> 
     net = HyNN(prep.n_features, prep.tinto_map, get_profile(profile), branches)
     unscale = prep.target_scaler.inverse()
     return LocaliserNet(
-        MinMax(prep.feature_scaler.scale, prep.feature_scaler.offset),
+        MinMax(prep.feature_scaler.scale, prep.feature_scaler.shift),
         net,
-        MinMax(unscale.scale, unscale.offset),
+        MinMax(unscale.scale, unscale.shift),
     )
 
 
@@ -348,7 +348,7 @@ def reexport_bundle(bundle: Path, out: Path | None = None, *, int8: bool = True)
     # Parity on inputs spread over the training range of every feature.
     scaler = model.feature_scaler
     u = torch.rand(64, manifest.n_features, generator=torch.Generator().manual_seed(0))
-    raw = ((u - scaler.offset) / scaler.scale).numpy()
+    raw = (u / scaler.scale + scaler.shift).numpy()
     with torch.no_grad():
         expected = model(torch.from_numpy(raw)).numpy()
     got = ort_predict(ort_session(target / FP32_FILE), raw)

@@ -48,7 +48,10 @@ def test_minmax_is_sklearn_without_clipping() -> None:
     x[:, 2] = 1.5  # constant column
     ours = MinMaxFit.fit(x)
     ref = MinMaxScaler().fit(x)
-    assert np.allclose(ours.scale, ref.scale_) and np.allclose(ours.offset, ref.min_)
+    assert np.allclose(ours.scale, ref.scale_) and np.allclose(ours.shift, ref.data_min_)
+    assert np.allclose(ours.transform(x), ref.transform(x), atol=1e-6)
+    at_min = ours.transform(x.min(axis=0, keepdims=True))
+    assert np.all(at_min == 0.0)  # exactly: the TINTO count tests v > 0
     outside = np.full((1, 6), 100.0, dtype=np.float32)
     assert ours.transform(outside).max() > 1.0  # not clipped
     inv = ours.inverse()
