@@ -51,14 +51,22 @@ def to_features(csi: np.ndarray, layout: FeatureLayout = "polar") -> np.ndarray:
     if layout == "polar":
         out[..., 0] = np.abs(h)
         out[..., 1] = np.angle(h)
-        # np.angle gives -pi for a negative real part with imaginary -0.0 (frequent after the
-        # 1/256 quantisation); the same phase must give the same feature: keep (-pi, pi].
-        arg = out[..., 1]
-        arg[arg <= np.float32(-np.pi)] = np.float32(np.pi)
     else:
         out[..., 0] = h.real
         out[..., 1] = h.imag
-    return out.reshape(*h.shape[:-2], -1)
+    flat = out.reshape(*h.shape[:-2], -1)
+    return canonical_polar(flat) if layout == "polar" else flat
+
+
+def canonical_polar(features: np.ndarray) -> np.ndarray:
+    """Arguments in (-pi, pi], in place: one feature value per phase, whoever computed it.
+
+    ``np.angle`` gives -pi for a negative real part with imaginary -0.0 (frequent after the
+    1/256 quantisation) and +pi with +0.0; a model must see the same phase as the same value.
+    """
+    arguments = features[..., 1::2]
+    arguments[arguments <= np.float32(-np.pi)] = np.float32(np.pi)
+    return features
 
 
 def from_features(features: np.ndarray, layout: FeatureLayout = "polar") -> np.ndarray:
@@ -84,5 +92,6 @@ def convert_layout(
     """Re-express feature vectors in another layout (identity when they already match)."""
     if source == target:
         _check_layout(source)
-        return np.asarray(features, dtype=np.float32)
+        same = np.array(features, dtype=np.float32)
+        return canonical_polar(same) if source == "polar" else same
     return to_features(from_features(features, source), target)

@@ -75,3 +75,7 @@ def test_arguments_lie_in_the_half_open_range():
     arg = to_features(h)[0, 1::2]
     assert arg.min() > -np.pi and arg.max() <= np.float32(np.pi)
     np.testing.assert_array_equal(arg[:4], np.float32([np.pi, np.pi, 0.0, np.pi / 2]))
+    # Polar features from elsewhere (a client's own np.angle) are brought to the same values.
+    theirs = np.stack([np.abs(h), np.angle(h)], axis=-1).reshape(1, -1)
+    assert theirs[0, 1] == np.float32(-np.pi)
+    np.testing.assert_array_equal(convert_layout(theirs, "polar", "polar"), to_features(h))
