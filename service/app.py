@@ -173,6 +173,9 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
         version="0.1.0",
         summary="Indoor robot localisation from Massive-MIMO CSI, with per-robot Kalman filtering.",
         lifespan=lifespan,
+        # /metrics is the service's telemetry; FastAPI's OpenTelemetry hook looked up the global
+        # providers (reading os.environ) on every request: 7 % of the GIL at 1,900 frames/s.
+        telemetry={"tracing": False, "metrics": False, "logs": False},
     )
     state = AppState(
         settings=settings,

@@ -32,7 +32,9 @@ class AppState:
     load_error: str | None = None
 
 
-def get_state(request: Request) -> AppState:
+async def get_state(request: Request) -> AppState:
+    """Async, like every dependency here: FastAPI runs a plain ``def`` dependency in its
+    threadpool, and that hand-off cost more than the model on every /locate."""
     state: AppState = request.app.state.hynn
     return state
 
@@ -41,7 +43,7 @@ State = Annotated[AppState, Depends(get_state)]
 _api_key = APIKeyHeader(name=API_KEY_HEADER, auto_error=False, description="When configured.")
 
 
-def get_caller(state: State, key: Annotated[str | None, Depends(_api_key)]) -> str | None:
+async def get_caller(state: State, key: Annotated[str | None, Depends(_api_key)]) -> str | None:
     """The caller's identity (a digest of its API key), or None when keys are not configured."""
     keys = state.settings.api_keys
     if not keys:

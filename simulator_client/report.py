@@ -293,6 +293,19 @@ def plot_cases(cases: Sequence[str], out: Path) -> Path:
     return _save(plt, fig, out / "routes.png")
 
 
+def _panel_title(ax: Any, case: str, n: int, noise: str) -> None:
+    ax.set_title(f"{case}, {n} antennas, noise {noise}", fontsize=9)
+    ax.tick_params(labelsize=7)
+
+
+def _finish_grid(fig: Any, axes: Any, xlabel: str, ylabel: str, top: float) -> None:
+    """One legend for the grid of panels, shared axis labels, room for the legend on top."""
+    _legend(fig, axes[0][0])
+    fig.supxlabel(xlabel)
+    fig.supylabel(ylabel)
+    fig.tight_layout(rect=(0, 0, 1, top))
+
+
 def plot_routes(records: Sequence[RunRecord], case: str, out: Path) -> Path:
     """True path, raw estimates dashed, filtered solid: one panel per noise and antenna count."""
     plt = _pyplot()
@@ -328,12 +341,8 @@ def plot_routes(records: Sequence[RunRecord], case: str, out: Path) -> Path:
             ax.set_xlim(ax_x0, ax_x1)
             ax.set_ylim(ax_y0, ax_y1)
             ax.set_aspect("equal")
-            ax.set_title(f"{case}, {n} antennas, noise {noise}", fontsize=9)
-            ax.tick_params(labelsize=7)
-    _legend(fig, axes[0][0])
-    fig.supxlabel("x (m, dataset frame)")
-    fig.supylabel("y (m)")
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
+            _panel_title(ax, case, n, noise)
+    _finish_grid(fig, axes, "x (m, dataset frame)", "y (m)", top=0.97)
     return _save(plt, fig, out / f"route_{case}.png")
 
 
@@ -375,12 +384,8 @@ def plot_errors(records: Sequence[RunRecord], case: str, out: Path) -> Path:
                         lw=1.2,
                         label=f"Kalman {r.key.kalman}",
                     )
-            ax.set_title(f"{case}, {n} antennas, noise {noise}", fontsize=9)
-            ax.tick_params(labelsize=7)
-    _legend(fig, axes[0][0])
-    fig.supxlabel("simulated time (s)")
-    fig.supylabel("error (mm)")
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
+            _panel_title(ax, case, n, noise)
+    _finish_grid(fig, axes, "simulated time (s)", "error (mm)", top=0.96)
     return _save(plt, fig, out / f"error_{case}.png")
 
 
