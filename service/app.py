@@ -14,13 +14,15 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI, HTTPException, Request
+from fastapi import FastAPI, HTTPException, Request, Response
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from csi.bundle import BundleError
-from service.deps import AppState
+from service.deps import API_KEY_HEADER, AppState, get_caller
 from service.inference import MicroBatcher, Model, discover_bundles
 from service.observability import Metrics
 from service.openapi import openapi_schema
@@ -117,6 +119,44 @@ class MetricsMiddleware:
                 )
 
 
+class LocateFastPath:
+    """``POST /locate`` and ``/locate/batch`` straight to their route functions.
+
+    Under load the Python work of a request caps frames/s (one GIL), and FastAPI 0.168's router
+    (a linear scan of every route, twice) and dependency solver were about a third of it:
+    80 us for an empty ``/healthz`` in process. The functions in :mod:`service.routes` stay the
+    one implementation and the OpenAPI schema: this calls them with the same dependencies
+    (:func:`get_caller`) and turns errors into the same responses (:data:`ERROR_HANDLERS`).
+    Every other request, and any other method on these paths, goes through FastAPI.
+    """
+
+    def __init__(self, app: ASGIApp, state: AppState) -> None:
+        self.app = app
+        self.state = state
+        self.routes = {
+            route.path: route
+            for route in router.routes
+            if isinstance(route, APIRoute)
+            and route.path in ("/locate", "/locate/batch")
+            and "POST" in (route.methods or ())
+        }
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        route = self.routes.get(scope["path"]) if scope["type"] == "http" else None
+        if route is None or scope["method"] != "POST":
+            await self.app(scope, receive, send)
+            return
+        scope["route"] = route  # the metrics label, as FastAPI would set it
+        request = Request(scope, receive)
+        try:
+            caller = await get_caller(self.state, request.headers.get(API_KEY_HEADER))
+            response: Response = await route.endpoint(request, self.state, caller)
+        except Exception as exc:
+            handler = next(h for t, h in ERROR_HANDLERS.items() if isinstance(exc, t))
+            response = await handler(request, exc)
+        await response(scope, receive, send)
+
+
 async def _load_models(state: AppState) -> None:
     """Load, warm up and start a batcher for every bundle (in a thread: ORT loading blocks)."""
     s = state.settings
@@ -185,6 +225,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.state.hynn = state
     app.openapi = lambda: openapi_schema(app)  # type: ignore[method-assign]
     app.include_router(router)
+    app.add_middleware(LocateFastPath, state=state)
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=state.metrics, access_log=settings.access_log)
     _install_error_handlers(app)
@@ -206,27 +247,35 @@ def _problem(status: int, detail: str) -> JSONResponse:
     return JSONResponse({"detail": detail}, status_code=status)
 
 
+async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+    parts = []
+    for e in exc.errors():
+        loc = ".".join(str(p) for p in e.get("loc", ()))
+        parts.append(f"{loc}: {e.get('msg', 'invalid')}")
+    return _problem(422, "; ".join(parts) or "invalid request")
+
+
+async def _payload_error(_: Request, exc: PayloadError) -> JSONResponse:
+    return _problem(exc.status, str(exc))
+
+
+async def _unexpected_error(_: Request, exc: Exception) -> JSONResponse:
+    log.exception("unhandled error", exc_info=exc)
+    return _problem(500, "internal error (logged)")
+
+
+Handler = Callable[[Request, Any], Awaitable[Response]]
+
+#: How every error becomes a response, for FastAPI's routes and for the :class:`LocateFastPath`.
+ERROR_HANDLERS: dict[type[Exception], Handler] = {
+    HTTPException: http_exception_handler,
+    RequestValidationError: _validation_error,
+    PayloadError: _payload_error,
+    Exception: _unexpected_error,
+}
+
+
 def _install_error_handlers(app: FastAPI) -> None:
-    Handler = Callable[[Request, Any], Awaitable[JSONResponse]]
-
-    async def validation(_: Request, exc: RequestValidationError) -> JSONResponse:
-        parts = []
-        for e in exc.errors():
-            loc = ".".join(str(p) for p in e.get("loc", ()))
-            parts.append(f"{loc}: {e.get('msg', 'invalid')}")
-        return _problem(422, "; ".join(parts) or "invalid request")
-
-    async def payload(_: Request, exc: PayloadError) -> JSONResponse:
-        return _problem(exc.status, str(exc))
-
-    async def unexpected(_: Request, exc: Exception) -> JSONResponse:
-        log.exception("unhandled error", exc_info=exc)
-        return _problem(500, "internal error (logged)")
-
-    handlers: dict[type[Exception], Handler] = {
-        RequestValidationError: validation,
-        PayloadError: payload,
-        Exception: unexpected,
-    }
-    for exc_type, handler in handlers.items():
-        app.add_exception_handler(exc_type, handler)
+    for exc_type, handler in ERROR_HANDLERS.items():
+        if exc_type is not HTTPException:  # FastAPI's own handler already
+            app.add_exception_handler(exc_type, handler)

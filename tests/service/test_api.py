@@ -285,8 +285,10 @@ def test_bad_input_gets_a_clear_4xx(client: httpx.Client, server: Server) -> Non
         for _ in range(10):
             yield b"x" * (1024 * 1024)
 
-    r = client.post("/sessions", content=streamed(), headers={"content-type": "application/json"})
-    assert r.status_code == 413 and "over" in r.json()["detail"]
+    for path in ("/sessions", "/locate"):  # a FastAPI route, and the fast path
+        r = client.post(path, content=streamed(), headers={"content-type": "application/json"})
+        assert r.status_code == 413 and "over" in r.json()["detail"]
+    assert client.get("/locate").status_code == 405
     r = client.post("/sessions", json={"model": KNN16, "kalman": {"mode": "fancy"}})
     assert r.status_code == 422 and "kalman.mode" in r.json()["detail"]
     r = client.post("/sessions", json={"n_antennas": 12})
