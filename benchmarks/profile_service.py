@@ -30,7 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from simulator_client.loadgen import Target, build_request, run_load  # noqa: E402
+from simulator_client.loadgen import RequestFactory, Target, build_request, run_load  # noqa: E402
 from simulator_client.loadtest import _bodies, _cpu_seconds, _models  # noqa: E402
 from simulator_client.local_server import local_service  # noqa: E402
 
@@ -84,6 +84,41 @@ def inference_totals(url: str) -> tuple[float, float, float]:
     )
 
 
+def _session_frames(
+    url: str, target: Target, model: dict, n: int, connections: int
+) -> RequestFactory:
+    """A robot session per connection, going back and forth along a 300 mm line at 0.4 m/s:
+    every frame is filtered (tuned Kalman, gate on) and kept in the session store."""
+    import httpx
+    import numpy as np
+
+    from csi.channel import ChannelModel
+    from csi.features import to_features
+    from csi.geometry import antenna_indices
+
+    line = np.stack([np.linspace(-1000.0, -700.0, 16), np.full(16, 3000.0)], axis=1)
+    csi = ChannelModel().csi(line, np.random.default_rng(0))[:, list(antenna_indices("ULA", n))]
+    feats = to_features(csi, model["feature_layout"])
+    bodies = [f.astype("<f4").tobytes() for f in feats]
+    order = [*range(16), *range(14, 0, -1)]  # there and back, no jump
+    sessions = [
+        httpx.post(url + "/sessions", json={"model": model["model_id"]}, timeout=10)
+        .raise_for_status()
+        .json()["session_id"]
+        for _ in range(connections)
+    ]
+    frames = [0] * connections  # a session's frame count goes on from one load run to the next
+
+    def frame(connection: int, _: int) -> bytes:
+        k = frames[connection]
+        frames[connection] += 1
+        path = f"/locate?session_id={sessions[connection]}&timestamp={k * 0.05:.3f}"
+        body = bodies[order[k % len(order)]]
+        return build_request(target, "POST", path, body, "application/octet-stream")
+
+    return frame
+
+
 def profile(args: argparse.Namespace, n: int, py_spy: str) -> None:
     extra = ["--log-level", "warning", "--variant", args.variant, "--threads", str(args.threads)]
     if args.no_batching:
@@ -93,8 +128,15 @@ def profile(args: argparse.Namespace, n: int, py_spy: str) -> None:
     with local_service(args.models, extra_args=extra) as (url, pid):
         model = _models(url)[n]
         target = Target.from_url(url)
-        path, ctype, bodies = _bodies(model["model_id"], n, model["feature_layout"], args.encoding)
-        requests = [build_request(target, "POST", path, b, ctype) for b in bodies]
+        if args.sessions:
+            requests: list[bytes] | RequestFactory = _session_frames(
+                url, target, model, n, args.concurrency
+            )
+        else:
+            path, ctype, bodies = _bodies(
+                model["model_id"], n, model["feature_layout"], args.encoding
+            )
+            requests = [build_request(target, "POST", path, b, ctype) for b in bodies]
         run_load(target, requests, duration_s=1.0, concurrency=args.concurrency)  # warm-up
         raw = args.out / f"pyspy-ula{n}-{args.encoding}-c{args.concurrency}.txt"
         sampler = subprocess.Popen(
@@ -117,6 +159,7 @@ def profile(args: argparse.Namespace, n: int, py_spy: str) -> None:
     gil_s = sum(samples.values()) / args.rate
     print(
         f"\nULA {n} antennas, {args.encoding} bodies, {args.variant}, "
+        f"{'a Kalman session per connection' if args.sessions else 'stateless'}, "
         f"{'no batching' if args.no_batching else 'micro-batching'}, {args.threads} ORT threads, "
         f"{args.concurrency} connections: {result.throughput:,.0f} frames/s, "
         f"p50 {result.percentile_ms(50):.1f} ms, p99 {result.percentile_ms(99):.1f} ms; "
@@ -147,12 +190,17 @@ def main() -> int:
     p.add_argument("--variant", choices=["fp32", "int8"], default="fp32")
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads")
     p.add_argument("--no-batching", action="store_true")
+    p.add_argument(
+        "--sessions", action="store_true", help="a Kalman session per connection (binary bodies)"
+    )
     p.add_argument("--max-wait-ms", type=float, default=None, help="micro-batch wait (serve's)")
     p.add_argument("--concurrency", type=int, default=8, help="closed-loop connections")
     p.add_argument("--duration", type=int, default=6, help="seconds of load sampled")
     p.add_argument("--rate", type=int, default=200, help="py-spy samples per second")
     p.add_argument("--out", type=Path, default=Path("results/profile"), help="collapsed stacks")
     args = p.parse_args()
+    if args.sessions and args.encoding != "binary":
+        p.error("--sessions sends binary bodies (the timestamp rides in the query)")
     py_spy = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
     if not os.access(py_spy, os.X_OK):
         raise SystemExit("py-spy is not installed: pip install -e '.[dev]'")

@@ -19,6 +19,7 @@ import selectors
 import socket
 import time
 from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from urllib.parse import urlsplit
 
@@ -124,7 +125,9 @@ class LoadResult:
 class _Connection:
     """One keep-alive socket with at most one request in flight."""
 
-    def __init__(self, target: Target) -> None:
+    def __init__(self, target: Target, index: int) -> None:
+        self.index = index
+        self.requests_sent = 0
         self.sock = socket.create_connection((target.host, target.port), timeout=5)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.sock.setblocking(False)
@@ -133,6 +136,7 @@ class _Connection:
         self.started = 0.0  # when the request in flight was due
 
     def send(self, request: bytes, due: float) -> None:
+        self.requests_sent += 1
         self.started = due
         self.outgoing = memoryview(request)
         self.flush()
@@ -176,9 +180,14 @@ class _Connection:
         self.sock.close()
 
 
+#: Builds the next request of one connection: (connection index, requests it has sent so far).
+#: A connection has one request in flight, so its requests arrive in order (a robot's session).
+RequestFactory = Callable[[int, int], bytes]
+
+
 def run_load(
     target: Target,
-    requests: list[bytes],
+    requests: Sequence[bytes] | RequestFactory,
     *,
     duration_s: float,
     concurrency: int = 8,
@@ -187,7 +196,8 @@ def run_load(
 ) -> LoadResult:
     """Closed loop (``rate`` None) or open loop at ``rate`` requests/s; bounded in time and count.
 
-    ``requests`` are sent round robin (e.g. frames of different positions).
+    ``requests`` are sent round robin (e.g. frames of different positions), or built per
+    connection by a :data:`RequestFactory`.
     """
     if duration_s <= 0 or concurrency < 1:
         raise ValueError("duration and concurrency must be positive")
@@ -195,7 +205,7 @@ def run_load(
         mode="closed" if rate is None else "open", offered_rate=rate, concurrency=concurrency
     )
     try:
-        connections = [_Connection(target) for _ in range(concurrency)]
+        connections = [_Connection(target, i) for i in range(concurrency)]
     except OSError as exc:
         raise LoadError(f"cannot connect to {target.host}:{target.port}: {exc}") from None
     selector = selectors.DefaultSelector()
@@ -214,7 +224,10 @@ def run_load(
             while idle and sent < max_requests and now < end and (rate is None or next_due <= now):
                 c = idle.popleft()
                 due = now if rate is None else next_due
-                c.send(requests[sent % len(requests)], due)
+                if callable(requests):
+                    c.send(requests(c.index, c.requests_sent), due)
+                else:
+                    c.send(requests[sent % len(requests)], due)
                 sent += 1
                 in_flight += 1
                 if rate is not None:

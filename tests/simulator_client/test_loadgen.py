@@ -79,3 +79,22 @@ def test_open_loop_never_exceeds_its_schedule(server):
 def test_an_unreachable_target_is_a_clear_error():
     with pytest.raises(LoadError, match="cannot connect"):
         run_load(Target("127.0.0.1", 1), [b""], duration_s=1)
+
+
+def test_a_request_factory_keeps_each_connections_requests_in_order(server):
+    target = Target("127.0.0.1", server.server_address[1])
+
+    def frame(connection: int, k: int) -> bytes:  # a session per connection, frames in order
+        return build_request(
+            target, "POST", f"/locate?s={connection}&t={k}", b"%d,%d" % (connection, k), "x/y"
+        )
+
+    result = run_load(target, frame, duration_s=30, concurrency=3, max_requests=30)
+    assert result.completed == 30
+    seen: dict[int, list[int]] = {}
+    for body in server.bodies:
+        connection, k = map(int, body.split(b","))
+        seen.setdefault(connection, []).append(k)
+    assert set(seen) == {0, 1, 2}
+    for ks in seen.values():
+        assert ks == list(range(len(ks)))  # no frame of a session skipped or reordered
