@@ -148,8 +148,10 @@ def profile(args: argparse.Namespace, n: int, py_spy: str) -> None:
         )
         time.sleep(1.0)  # py-spy attaches; it samples 1 s idle either side of the load
         cpu0, ort0 = _cpu_seconds(pid), inference_totals(url)
+        sampler_cpu0 = _cpu_seconds(sampler.pid)
         result = run_load(target, requests, duration_s=args.duration, concurrency=args.concurrency)
         server_cpu = _cpu_seconds(pid) - cpu0
+        sampler_cpu = _cpu_seconds(sampler.pid) - sampler_cpu0
         ort = [b - a for a, b in zip(ort0, inference_totals(url), strict=True)]
         _, err = sampler.communicate(timeout=args.duration + 30)
         if sampler.returncode != 0 or not raw.exists():
@@ -163,7 +165,8 @@ def profile(args: argparse.Namespace, n: int, py_spy: str) -> None:
         f"{'no batching' if args.no_batching else 'micro-batching'}, {args.threads} ORT threads, "
         f"{args.concurrency} connections: {result.throughput:,.0f} frames/s, "
         f"p50 {result.percentile_ms(50):.1f} ms, p99 {result.percentile_ms(99):.1f} ms; "
-        f"client {result.client_cpu_share:.0%} of a core"
+        f"client {result.client_cpu_share:.0%} of a core, py-spy "
+        f"{sampler_cpu / result.wall_s:.0%} (the sampler slows the server: read the shares)"
     )
     print(
         f"  server CPU {server_cpu / result.wall_s:.2f} cores = {server_cpu * us:.0f} us/request; "

@@ -234,7 +234,10 @@ def run_load(
                     next_due += 1.0 / rate
             if in_flight == 0 and (now >= end or sent >= max_requests):
                 break
-            timeout = 0.05 if rate is None else max(0.0, min(0.05, next_due - now))
+            # Wake for the next due time only when a connection is free to send it: a busy
+            # wait for requests that must queue anyway took 77 % of a core from the server.
+            wait_for_due = rate is not None and idle and sent < max_requests
+            timeout = max(0.0, min(0.05, next_due - now)) if wait_for_due else 0.05
             for key, _ in selector.select(timeout):
                 c = key.data
                 c.flush()

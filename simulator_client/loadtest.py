@@ -203,8 +203,8 @@ def measure(
 def _markdown(points: list[Point], generator: str) -> str:
     lines = [
         "| config | antennas | body | mode | conc. | offered /s | frames/s | p50 ms | p95 ms "
-        "| p99 ms | max ms | errors | client CPU | server CPU | paper /s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| p99 ms | max ms | errors | not sent | client CPU | server CPU | paper /s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for p in points:
         s = p.summary
@@ -213,13 +213,15 @@ def _markdown(points: list[Point], generator: str) -> str:
         lines.append(
             f"| {p.config} | {p.n_antennas} | {p.encoding} | {s['mode']} | {s['concurrency']} "
             f"| {offered} | {s['frames_per_s']:.0f} | {s['p50_ms']:.2f} | {s['p95_ms']:.2f} "
-            f"| {s['p99_ms']:.2f} | {s['max_ms']:.2f} | {s['errors'] + s['unsent']} "
+            f"| {s['p99_ms']:.2f} | {s['max_ms']:.2f} | {s['errors']} | {s['unsent']} "
             f"| {s['client_cpu_share']:.2f} | {server} | {PAPER_RATE[p.n_antennas]} |"
         )
     lines += [
         "",
         f"Generator: {generator}. Client and server share this machine's CPU; 'client CPU' and "
         "'server CPU' are the fraction of one core each used during the measurement. "
+        "'not sent': open-loop requests that fell due while every connection waited (the server "
+        "fell behind the offered rate). "
         "'paper /s' is the paper's measured prediction rate (Webots + ROS 2, one PNG per frame).",
     ]
     return "\n".join(lines)
