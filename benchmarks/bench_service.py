@@ -3,9 +3,11 @@
     .venv/bin/python benchmarks/bench_service.py                       # untrained paper graphs
     .venv/bin/python benchmarks/bench_service.py --models models/      # bundles of hynn train
     .venv/bin/python benchmarks/bench_service.py --parse-only
+    .venv/bin/python benchmarks/bench_service.py --models models/ --in-process
 
 First the server-side cost of turning one JSON, msgpack or raw float32 body into features
-(``service.payloads``, no HTTP). Then the HTTP measurements of ``hynn loadtest --spawn``: for
+(``service.payloads``, no HTTP), and the cost of whole calls into the ASGI app in process (the
+framework's share, without sockets). Then the HTTP measurements of ``hynn loadtest --spawn``: for
 every antenna count, body and server configuration (fp32/int8, micro-batching on/off),
 closed-loop and open-loop frames/s with p50/p99 latency and the client's and server's CPU share.
 Speed does not depend on the weights, so without --models the graphs are freshly initialised
@@ -96,6 +98,83 @@ def parse_costs(antennas: list[int]) -> list[dict]:
     return rows
 
 
+async def _asgi_call(app: object, method: str, path: str, query: bytes, body: bytes) -> int:
+    """One request straight into the ASGI app: no socket, no HTTP parsing."""
+    headers = [(b"content-type", b"application/octet-stream")]
+    headers.append((b"content-length", str(len(body)).encode()))
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": method,
+        "scheme": "http",
+        "path": path,
+        "raw_path": path.encode(),
+        "root_path": "",
+        "query_string": query,
+        "headers": headers,
+        "client": ("127.0.0.1", 1),
+        "server": ("127.0.0.1", 8000),
+        "state": {},
+    }
+    messages = [{"type": "http.request", "body": body, "more_body": False}]
+    status = []
+
+    async def receive() -> dict:
+        return messages.pop() if messages else {"type": "http.disconnect"}
+
+    async def send(message: dict) -> None:
+        if message["type"] == "http.response.start":
+            status.append(message["status"])
+
+    await app(scope, receive, send)  # type: ignore[operator]
+    return status[0]
+
+
+def asgi_costs(models: Path, antennas: list[int]) -> None:
+    """Framework cost per call, in process and one at a time: routes without a model, and
+    /locate (including one batch-1 ONNX Runtime run in its thread)."""
+    import asyncio
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    async def run() -> None:
+        app = create_app(Settings(models=models, log_level="warning"))
+        async with app.router.lifespan_context(app):
+            while not app.state.hynn.ready:
+                if app.state.hynn.load_error:
+                    raise SystemExit(app.state.hynn.load_error)
+                await asyncio.sleep(0.1)
+            calls = [
+                ("GET /healthz", "GET", "/healthz", b"", b""),
+                ("GET /models", "GET", "/models", b"", b""),
+            ]
+            for a in antennas:
+                body = bodies(f"ula-{a}", a)["binary"]
+                calls.append(
+                    (
+                        f"POST /locate, {a} antennas",
+                        "POST",
+                        "/locate",
+                        f"model=ula-{a}".encode(),
+                        body,
+                    )
+                )
+            print("\nin-process ASGI calls, one at a time (best of 5 x 300):")
+            for name, method, path, query, body in calls:
+                assert await _asgi_call(app, method, path, query, body) == 200, name
+                best = np.inf
+                for _ in range(5):
+                    t = time.perf_counter()
+                    for _ in range(300):
+                        await _asgi_call(app, method, path, query, body)
+                    best = min(best, (time.perf_counter() - t) / 300)
+                print(f"  {name:28s} {best * 1e6:8.1f} us")
+
+    asyncio.run(run())
+
+
 def main() -> int:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -106,6 +185,7 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=5.0, help="seconds per load-test point")
     p.add_argument("--out", type=Path, default=Path("results/bench_service"), help="results")
     p.add_argument("--parse-only", action="store_true", help="only the in-process parse costs")
+    p.add_argument("--in-process", action="store_true", help="parse and ASGI costs, no HTTP")
     args = p.parse_args()
 
     parse_costs(args.antennas)
@@ -113,6 +193,9 @@ def main() -> int:
         return 0
     with tempfile.TemporaryDirectory() as tmp:
         models = args.models or paper_bundles(args.antennas, args.profile, Path(tmp) / "m")
+        asgi_costs(models, args.antennas)
+        if args.in_process:
+            return 0
         antennas = [str(a) for a in args.antennas]
         command = [
             sys.executable,

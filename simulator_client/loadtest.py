@@ -88,6 +88,12 @@ def register(subparsers: Any) -> None:
         default=0.7,
         help="open-loop rate as a fraction of the best closed-loop throughput",
     )
+    p.add_argument(
+        "--open-rate",
+        type=float,
+        default=None,
+        help="open-loop rate in frames/s instead (e.g. a target: can the server hold it?)",
+    )
     p.add_argument("--duration", type=float, default=5.0, help="seconds per measurement")
     p.add_argument(
         "--max-requests", type=int, default=100_000, help="most requests per measurement"
@@ -181,7 +187,7 @@ def measure(
             runs.append((max(args.concurrency), -1.0))  # the open-loop point, rate set below
             for concurrency, rate in runs:
                 if rate is not None:
-                    rate = max(1.0, args.open_fraction * best)
+                    rate = args.open_rate or max(1.0, args.open_fraction * best)
                 cpu0 = _cpu_seconds(server_pid) if server_pid else None
                 result = run_load(
                     target,
@@ -267,6 +273,9 @@ def _command(args: argparse.Namespace) -> int:
     from simulator_client.loadgen import LoadError, Target
     from simulator_client.local_server import ServerError, local_service
 
+    if (args.open_rate is not None and args.open_rate <= 0) or args.open_fraction <= 0:
+        print("hynn loadtest: error: --open-rate and --open-fraction must be > 0", file=sys.stderr)
+        return 2
     generator = "simulator_client.loadgen (raw keep-alive HTTP/1.1 sockets, one process)"
     per_config = len(args.antennas) * len(args.encodings) * (len(args.concurrency) + 1)
     configs = args.configs if args.spawn else ["as-running"]
