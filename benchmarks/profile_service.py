@@ -31,7 +31,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from simulator_client.loadgen import RequestFactory, Target, build_request, run_load  # noqa: E402
-from simulator_client.loadtest import _bodies, _cpu_seconds, _models  # noqa: E402
+from simulator_client.loadtest import cpu_seconds, frame_bodies, served_models  # noqa: E402
 from simulator_client.local_server import local_service  # noqa: E402
 
 #: (stage, substrings of a frame "function (file:line)"), matched from the innermost frame out.
@@ -126,14 +126,14 @@ def profile(args: argparse.Namespace, n: int, py_spy: str) -> None:
     if args.max_wait_ms is not None:
         extra += ["--max-wait-ms", str(args.max_wait_ms)]
     with local_service(args.models, extra_args=extra) as (url, pid):
-        model = _models(url)[n]
+        model = served_models(url)[n]
         target = Target.from_url(url)
         if args.sessions:
             requests: list[bytes] | RequestFactory = _session_frames(
                 url, target, model, n, args.concurrency
             )
         else:
-            path, ctype, bodies = _bodies(
+            path, ctype, bodies = frame_bodies(
                 model["model_id"], n, model["feature_layout"], args.encoding
             )
             requests = [build_request(target, "POST", path, b, ctype) for b in bodies]
@@ -147,11 +147,11 @@ def profile(args: argparse.Namespace, n: int, py_spy: str) -> None:
             stderr=subprocess.PIPE,
         )
         time.sleep(1.0)  # py-spy attaches; it samples 1 s idle either side of the load
-        cpu0, ort0 = _cpu_seconds(pid), inference_totals(url)
-        sampler_cpu0 = _cpu_seconds(sampler.pid)
+        cpu0, ort0 = cpu_seconds(pid), inference_totals(url)
+        sampler_cpu0 = cpu_seconds(sampler.pid)
         result = run_load(target, requests, duration_s=args.duration, concurrency=args.concurrency)
-        server_cpu = _cpu_seconds(pid) - cpu0
-        sampler_cpu = _cpu_seconds(sampler.pid) - sampler_cpu0
+        server_cpu = cpu_seconds(pid) - cpu0
+        sampler_cpu = cpu_seconds(sampler.pid) - sampler_cpu0
         ort = [b - a for a, b in zip(ort0, inference_totals(url), strict=True)]
         _, err = sampler.communicate(timeout=args.duration + 30)
         if sampler.returncode != 0 or not raw.exists():

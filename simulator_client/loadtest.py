@@ -113,7 +113,7 @@ class Point:
     server_cpu_share: float | None
 
 
-def _bodies(
+def frame_bodies(
     model_id: str, n_antennas: int, layout: str, encoding: str, n: int = 16
 ) -> tuple[str, str, list[bytes]]:
     """(path, content type, bodies) of ``n`` stateless frames at random positions."""
@@ -142,7 +142,8 @@ def _bodies(
     return "/locate", "application/json", bodies
 
 
-def _models(url: str) -> dict[int, dict[str, Any]]:
+def served_models(url: str) -> dict[int, dict[str, Any]]:
+    """The service's bundles (``GET /models``) by antenna count."""
     import httpx
 
     response = httpx.get(url + "/models", timeout=10)
@@ -150,7 +151,7 @@ def _models(url: str) -> dict[int, dict[str, Any]]:
     return {int(m["n_antennas"]): m for m in response.json()}
 
 
-def _cpu_seconds(pid: int) -> float:
+def cpu_seconds(pid: int) -> float:
     """utime + stime of a process and its reaped children, from /proc (Linux)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     ticks = sum(int(x) for x in fields[11:15])
@@ -170,7 +171,7 @@ def measure(
     from simulator_client.loadgen import Target, build_request, run_load
 
     target = Target.from_url(url)
-    models = _models(url)
+    models = served_models(url)
     points = []
     for n in args.antennas:
         if n not in models:
@@ -179,7 +180,9 @@ def measure(
             )
         model = models[n]
         for encoding in args.encodings:
-            path, ctype, bodies = _bodies(model["model_id"], n, model["feature_layout"], encoding)
+            path, ctype, bodies = frame_bodies(
+                model["model_id"], n, model["feature_layout"], encoding
+            )
             requests = [build_request(target, "POST", path, b, ctype) for b in bodies]
             run_load(target, requests, duration_s=0.5, concurrency=4)  # warm-up
             best = 0.0
@@ -188,7 +191,7 @@ def measure(
             for concurrency, rate in runs:
                 if rate is not None:
                     rate = args.open_rate or max(1.0, args.open_fraction * best)
-                cpu0 = _cpu_seconds(server_pid) if server_pid else None
+                cpu0 = cpu_seconds(server_pid) if server_pid else None
                 result = run_load(
                     target,
                     requests,
@@ -199,7 +202,7 @@ def measure(
                 )
                 share = None
                 if server_pid and cpu0 is not None:
-                    share = (_cpu_seconds(server_pid) - cpu0) / result.wall_s
+                    share = (cpu_seconds(server_pid) - cpu0) / result.wall_s
                 best = max(best, result.throughput)
                 points.append(Point(config, n, encoding, result.summary(), share))
                 progress.update(1)
