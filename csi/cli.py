@@ -10,6 +10,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from csi.paper import ANTENNA_COUNTS
+
 _FMT = argparse.ArgumentDefaultsHelpFormatter
 
 
@@ -87,7 +89,7 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--antennas",
         type=int,
-        choices=[8, 16, 32, 64],
+        choices=ANTENNA_COUNTS,
         default=8,
         help="the paper's antenna subset",
     )

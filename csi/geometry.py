@@ -8,12 +8,10 @@ from it (towards the users), z up. Antenna positions are transcribed from the da
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 
-ArrayName = Literal["ULA", "URA", "DIS"]
-ARRAY_NAMES: tuple[ArrayName, ...] = ("ULA", "URA", "DIS")
+from csi.paper import ARRAY_NAMES, ArrayName
 
 #: Radio facts of the measurement campaign.
 CENTRE_FREQUENCY_HZ = 2.61e9
@@ -150,7 +148,6 @@ ANTENNA_SUBSETS: dict[ArrayName, dict[int, tuple[int, ...]]] = {
         64: tuple(range(64)),
     },
 }
-ANTENNA_COUNTS: tuple[int, ...] = (8, 16, 32, 64)
 
 
 def antenna_indices(array: ArrayName, n_antennas: int) -> tuple[int, ...]:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-NOISE_LEVELS: dict[str, float] = {"none": 0.0, "low": 0.10, "medium": 0.20, "high": 0.30}
+from csi.paper import NOISE_LEVELS
 
 
 def noise_fraction(level: str | float) -> float:

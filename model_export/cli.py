@@ -10,8 +10,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from csi.paper import ANTENNA_COUNTS
+
 _FMT = argparse.ArgumentDefaultsHelpFormatter
-_ANTENNAS = (8, 16, 32, 64)
 #: Kept in sync with model_export.hynn.PROFILES / data.SPLITS (not imported: they pull torch).
 _PROFILES = ("paper", "compact", "tiny")
 _SPLITS = ("random", "spatial")
@@ -26,8 +27,8 @@ def _training_options(p: argparse.ArgumentParser) -> None:
         "--antennas",
         type=int,
         nargs="+",
-        choices=_ANTENNAS,
-        default=list(_ANTENNAS),
+        choices=ANTENNA_COUNTS,
+        default=list(ANTENNA_COUNTS),
         help="antenna counts (the paper's ULA subsets), one model each",
     )
     p.add_argument(

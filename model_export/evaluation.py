@@ -19,6 +19,7 @@ from tqdm.auto import tqdm
 
 from csi.bundle import BundleManifest
 from csi.features import FeatureLayout
+from csi.paper import TEST_MEAN_ERROR_MM
 from csi.store import CsiStore
 from model_export.baselines import KnnRegressor
 from model_export.data import SplitName
@@ -35,8 +36,6 @@ from model_export.pipeline import (
 )
 from model_export.training import TrainConfig
 
-#: The paper's HyNN mean errors (mm), ULA, real KU Leuven data, random 85/10/5 split.
-PAPER_HYNN_MM = {8: 164.98, 16: 137.37, 32: 104.53, 64: 49.66}
 METHODS = ("hynn", "knn", "mlp", "cnn")
 METHOD_TITLES = {"hynn": "HyNN", "knn": "k-NN", "mlp": "MLP only", "cnn": "CNN only"}
 
@@ -144,7 +143,7 @@ def markdown_table(results: Sequence[MethodResult], store: CsiStore) -> str:
                 hit = [r for r in results if (r.split, r.n_antennas, r.method) == (split, a, m)]
                 row.append(f"{hit[0].metrics['mean_error_mm']:.1f}" if hit else "-")
             if split == "random":
-                row.append(f"{PAPER_HYNN_MM[a]:.2f}" if a in PAPER_HYNN_MM else "-")
+                row.append(f"{TEST_MEAN_ERROR_MM[a]:.2f}" if a in TEST_MEAN_ERROR_MM else "-")
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -200,7 +199,7 @@ def _write(results: Sequence[MethodResult], store: CsiStore, out_dir: Path, prof
     payload = {
         "store": {"path": str(store.path), "manifest": store.manifest},
         "profile": profile,
-        "paper_hynn_mm_real_data_random_split": PAPER_HYNN_MM,
+        "paper_hynn_mm_real_data_random_split": TEST_MEAN_ERROR_MM,
         "results": [
             {
                 "method": r.method,

@@ -21,7 +21,8 @@ import torch
 
 from csi.bundle import BundleManifest
 from csi.features import FEATURE_LAYOUTS, FeatureLayout, feature_names
-from csi.geometry import ANTENNA_COUNTS, antenna_indices
+from csi.geometry import antenna_indices
+from csi.paper import ANTENNA_COUNTS
 from csi.store import CsiStore
 from model_export.data import MinMaxFit, Split, SplitName, load_features, make_split
 from model_export.export import export_onnx, ort_predict, ort_session, quantise_int8

@@ -9,10 +9,11 @@ checks shape and finiteness itself; these models still describe them for the Ope
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from csi.paper import ArrayName
 from service.kalman import KalmanMode
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -72,9 +73,7 @@ class SessionCreate(Strict):
     model: str | None = Field(
         default=None, max_length=200, description="Model id (see GET /models)."
     )
-    array: Literal["ULA", "URA", "DIS"] | None = Field(
-        default=None, description="Array configuration."
-    )
+    array: ArrayName | None = Field(default=None, description="Array configuration.")
     n_antennas: int | None = Field(
         default=None, ge=1, le=64, description="Antennas the robot sends."
     )
@@ -133,9 +132,7 @@ class LocateMeta(Strict):
     model: str | None = Field(
         default=None, max_length=200, description="Model id (stateless calls)."
     )
-    array: Literal["ULA", "URA", "DIS"] | None = Field(
-        default=None, description="Array (stateless)."
-    )
+    array: ArrayName | None = Field(default=None, description="Array (stateless).")
 
     @field_validator("session_id", "model")
     @classmethod

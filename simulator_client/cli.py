@@ -7,10 +7,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from csi.paper import ANTENNA_COUNTS, CASES, NOISE_LEVELS
+
 _HELP = argparse.ArgumentDefaultsHelpFormatter
-_CASES = ("TC1", "TC2", "TC3")
-_NOISE = ("none", "low", "medium", "high")
-_ANTENNAS = (8, 16, 32, 64)
+_NOISE = tuple(NOISE_LEVELS)
 _KALMAN = ("off", "paper", "tuned")
 
 
@@ -69,7 +69,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     _service_arguments(sim)
     _source_arguments(sim)
-    sim.add_argument("--cases", nargs="+", choices=_CASES, default=list(_CASES), help="cases")
+    sim.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES), help="cases")
     sim.add_argument(
         "--noise", nargs="+", choices=_NOISE, default=list(_NOISE), help="noise levels"
     )
@@ -77,8 +77,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--antennas",
         nargs="+",
         type=int,
-        choices=_ANTENNAS,
-        default=list(_ANTENNAS),
+        choices=ANTENNA_COUNTS,
+        default=list(ANTENNA_COUNTS),
         help="antenna counts (one bundle each on the service)",
     )
     sim.add_argument(
@@ -143,8 +143,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         formatter_class=_HELP,
     )
     _source_arguments(route)
-    route.add_argument("--case", choices=_CASES, default="TC1", help="test case")
-    route.add_argument("--antennas", type=int, choices=_ANTENNAS, default=8, help="antennas")
+    route.add_argument("--case", choices=CASES, default="TC1", help="test case")
+    route.add_argument("--antennas", type=int, choices=ANTENNA_COUNTS, default=8, help="antennas")
     route.add_argument("--noise", choices=_NOISE, default="none", help="noise level")
     route.add_argument("--rate", type=_rate, default="paper", help="frames/s, as for simulate")
     route.add_argument("--array", default="ULA", choices=("ULA", "URA", "DIS"), help="array")

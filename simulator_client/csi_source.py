@@ -24,11 +24,12 @@ import numpy as np
 
 from csi.channel import ChannelModel
 from csi.features import to_features
-from csi.geometry import ANTENNA_COUNTS, ArrayName, antenna_indices, grid_positions_mm
+from csi.geometry import ArrayName, antenna_indices, grid_positions_mm
 from csi.noise import PolarNoise
+from csi.paper import ANTENNA_COUNTS
+from csi.paper import RATES_HZ as PAPER_RATES_HZ
 from csi.store import CsiStore
 from csi.tidy import header
-from simulator_client.paper import RATES_HZ as PAPER_RATES_HZ
 from simulator_client.route import Route
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from csi.noise import NOISE_LEVELS, PolarNoise
+from csi.paper import ANTENNA_COUNTS, CASES
 from simulator_client.client import KALMAN_CHOICES, KalmanSpec, LocateClient
 from simulator_client.csi_source import (
     CsiSource,
@@ -26,7 +27,7 @@ from simulator_client.csi_source import (
     route_frames,
 )
 from simulator_client.route import Route, simulate
-from simulator_client.world import CASE_NAMES, load_case
+from simulator_client.world import load_case
 
 #: Builds the noise model of one (antennas, level), e.g. fitted on the training store.
 NoiseFactory = Callable[[int, str], PolarNoise | None]
@@ -71,9 +72,9 @@ class RunRecord:
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    cases: Sequence[str] = CASE_NAMES
+    cases: Sequence[str] = CASES
     noise_levels: Sequence[str] = tuple(NOISE_LEVELS)
-    antennas: Sequence[int] = (8, 16, 32, 64)
+    antennas: Sequence[int] = ANTENNA_COUNTS
     kalman: Sequence[str] = KALMAN_CHOICES
     #: ``"paper"`` (5/4/4/3 frames/s), ``"every"`` step, or frames/s.
     rate: str | float = "paper"
@@ -124,7 +125,7 @@ def make_frames(
     noise_factory: NoiseFactory,
 ) -> RouteFrames:
     """The frames of one (case, antennas, noise): seeded so that they are reproducible."""
-    case_index = CASE_NAMES.index(route.case)
+    case_index = CASES.index(route.case)
     noise_index = list(NOISE_LEVELS).index(noise)
     return route_frames(
         route,

@@ -19,9 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from csi.paper import ANTENNA_COUNTS
+from csi.paper import RATES_HZ as PAPER_RATE
+
 _FMT = argparse.ArgumentDefaultsHelpFormatter
-#: The paper's measured prediction rates (Webots + ROS 2, one PNG per frame), per antenna count.
-PAPER_RATE = {8: 5, 16: 4, 32: 4, 64: 3}
 CONFIGS = ("fp32-batched", "fp32-unbatched", "int8-batched")
 
 
@@ -64,8 +65,8 @@ def register(subparsers: Any) -> None:
         "--antennas",
         nargs="+",
         type=int,
-        choices=[8, 16, 32, 64],
-        default=[8, 16, 32, 64],
+        choices=ANTENNA_COUNTS,
+        default=list(ANTENNA_COUNTS),
         help="antenna counts (one bundle each)",
     )
     p.add_argument(
@@ -223,7 +224,7 @@ def _markdown(points: list[Point], generator: str) -> str:
             f"| {p.config} | {p.n_antennas} | {p.encoding} | {s['mode']} | {s['concurrency']} "
             f"| {offered} | {s['frames_per_s']:.0f} | {s['p50_ms']:.2f} | {s['p95_ms']:.2f} "
             f"| {s['p99_ms']:.2f} | {s['max_ms']:.2f} | {s['errors']} | {s['unsent']} "
-            f"| {s['client_cpu_share']:.2f} | {server} | {PAPER_RATE[p.n_antennas]} |"
+            f"| {s['client_cpu_share']:.2f} | {server} | {PAPER_RATE[p.n_antennas]:g} |"
         )
     lines += [
         "",

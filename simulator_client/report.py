@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from simulator_client import paper
+from csi import paper
 from simulator_client.experiment import RunKey, RunRecord
 from simulator_client.route import simulate
 from simulator_client.world import load_case

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-CASE_NAMES: tuple[str, ...] = ("TC1", "TC2", "TC3")
+from csi.paper import CASES
 
 
 @dataclass(frozen=True)
@@ -180,8 +180,8 @@ def load_arena() -> Arena:
 def load_case(name: str) -> Case:
     """One of the paper's test cases, ``TC1``, ``TC2`` or ``TC3`` (case-insensitive)."""
     key = name.upper()
-    if key not in CASE_NAMES:
-        raise ValueError(f"unknown test case {name!r}; expected one of {', '.join(CASE_NAMES)}")
+    if key not in CASES:
+        raise ValueError(f"unknown test case {name!r}; expected one of {', '.join(CASES)}")
     raw = _read(f"{key.lower()}.json")
     kidnap = raw.get("kidnap")
     return Case(

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from csi.bundle import BundleManifest
+from csi.paper import TEST_MEAN_ERROR_MM
 from csi.store import CsiStore
 from hynn.cli import main
 from model_export.export import verify_bundle
@@ -30,7 +31,8 @@ def test_evaluate_reuses_the_bundle_and_writes_the_table(
     argv += ["--methods", "hynn", "knn", "--no-progress"]
     assert main(argv) == 0
     table = (out / "evaluation.md").read_text()
-    assert "| 8 |" in table and "164.98" in table and "REAL data" in table
+    paper_8 = TEST_MEAN_ERROR_MM[8]
+    assert "| 8 |" in table and f"{paper_8:.2f}" in table and "REAL data" in table
     results = json.loads((out / "evaluation.json").read_text())["results"]
     by_method = {r["method"]: r for r in results}
     assert by_method["hynn"]["detail"]["source"] == str(tiny_bundle)

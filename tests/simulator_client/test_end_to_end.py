@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from csi import paper
 from csi.store import CsiStore
 from hynn.cli import main
 from simulator_client.client import KalmanSpec, LocateClient, ServiceError
@@ -59,8 +60,12 @@ def test_simulate_writes_frames_report_and_plots(
     tc3 = by_key[RunKey("TC3", "none", 8, "tuned")]
     assert tc3.kidnap_t_s == 20.0
     report = (out / "report.md").read_text()
-    for text in ("Experiment 1 (TC1)", "Experiment 3 (TC3)", "162.32", "156.40", "Recovery time"):
+    tc1_raw_8 = paper.ROUTE_MEAN_ERROR_MM["TC1"][("none", False)][0]
+    tc3_raw_8 = paper.ROUTE_MEAN_ERROR_MM["TC3"][("none", False)][0]
+    for text in ("Experiment 1 (TC1)", "Experiment 3 (TC3)", "Recovery time"):
         assert text in report
+    for figure in (tc1_raw_8, tc3_raw_8):  # the paper's figures stand beside ours
+        assert f"{figure:.2f}" in report
     assert "SYNTHETIC" in report and "never the paper's" in report
     for name in ("route_TC1.png", "route_TC3.png", "error_TC1.png", "latency.png"):
         assert (out / name).stat().st_size > 10_000

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from csi import paper
 from csi.tidy import read_tidy_csv
 from hynn.cli import main
-from simulator_client import paper
 from simulator_client.experiment import (
     ExperimentConfig,
     RunKey,
@@ -70,10 +70,12 @@ def test_tables_put_ours_beside_the_papers() -> None:
     ]
     table = mean_error_table(records, "TC1").splitlines()
     assert table[0] == "| noise | Kalman | 8 ours | 8 paper | 64 ours | 64 paper |"
-    assert table[2] == "| none | off (raw) | 200.0 | 162.32 | 200.0 | 40.75 |"
-    assert table[3] == "| none | paper | 150.0 | 124.64 | 150.0 | 31.90 |"
+    tc1 = paper.ROUTE_MEAN_ERROR_MM["TC1"]
+    raw, filtered, high = tc1[("none", False)], tc1[("none", True)], tc1[("high", False)]
+    assert table[2] == f"| none | off (raw) | 200.0 | {raw[0]:.2f} | 200.0 | {raw[3]:.2f} |"
+    assert table[3] == f"| none | paper | 150.0 | {filtered[0]:.2f} | 150.0 | {filtered[3]:.2f} |"
     assert table[4] == "| none | tuned | 100.0 | — | 250.0 | — |"  # the paper has no tuned rows
-    assert table[5].startswith("| high | off (raw) | 200.0 | 381.23 |")
+    assert table[5].startswith(f"| high | off (raw) | 200.0 | {high[0]:.2f} |")
     assert paper.paper_mean_error("TC1", "high", False, 8) == 381.23
     p90 = metric_table(records, "TC1", "p90").splitlines()
     assert p90[2] == "| none | off (raw) | 200.0 | 200.0 |"

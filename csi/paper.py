@@ -1,11 +1,36 @@
-"""The paper's published figures, transcribed (Ballesteros-Jerez et al., Tables 2-5).
+"""The discrete facts the paper fixed, and its published figures (Ballesteros-Jerez et al.).
 
-They were measured on the REAL KU Leuven ULA data, in Webots, with the paper's own models and
-filter; our reports print them beside our figures (synthetic data unless stated), never in
-their place.
+One home for them, numpy-free, so that the CLIs (which must load without numpy) and the tests
+read the same values as the code. The figures were measured on the REAL KU Leuven ULA data, in
+Webots, with the paper's own models and filter; reports print them beside ours (synthetic data
+unless stated), never in their place.
 """
 
 from __future__ import annotations
+
+from typing import Literal
+
+#: The dataset's three arrays (uniform linear, uniform rectangular, distributed).
+ArrayName = Literal["ULA", "URA", "DIS"]
+ARRAY_NAMES: tuple[ArrayName, ...] = ("ULA", "URA", "DIS")
+
+#: The paper's antenna subsets: how many of the 64 elements a model sees.
+ANTENNA_COUNTS: tuple[int, ...] = (8, 16, 32, 64)
+
+#: The paper's noise levels: standard deviation as a fraction of each feature kind's range.
+NOISE_LEVELS: dict[str, float] = {"none": 0.0, "low": 0.10, "medium": 0.20, "high": 0.30}
+
+#: The paper's three test cases (routes through the worlds of the same names).
+CASES: tuple[str, ...] = ("TC1", "TC2", "TC3")
+
+#: The paper's Kalman filter: constant velocity, state (x, y, vx, vy) in mm, no gate.
+KALMAN_P0_DIAG: tuple[float, float, float, float] = (0.0, 0.0, 1000.0, 1000.0)
+KALMAN_Q_SCALE = 0.5  # Q = 0.5 I
+KALMAN_R_SCALE = 40.0  # R = 40 I (mm^2)
+#: The filter's own time step; the simulator stepped at 0.086 s and the filter predicted once
+#: per step with this dt (a mismatch its recorded output reflects).
+KALMAN_DT_S = 0.016
+SIMULATOR_STEP_S = 0.086
 
 #: Table 2: HyNN mean error (mm) on the test partition, per antenna count.
 TEST_MEAN_ERROR_MM: dict[int, float] = {8: 164.98, 16: 137.37, 32: 104.53, 64: 49.66}
@@ -50,12 +75,10 @@ PATH_LENGTH_MM: dict[str, float] = {"TC1": 1429.0, "TC2": 1880.0, "TC3": 1779.0}
 #: The prediction rates (frames/s) the paper sampled its routes at.
 RATES_HZ: dict[int, float] = {8: 5.0, 16: 4.0, 32: 4.0, 64: 3.0}
 
-ANTENNAS: tuple[int, ...] = (8, 16, 32, 64)
-
 
 def paper_mean_error(case: str, noise: str, kalman: bool, n_antennas: int) -> float | None:
     """The paper's figure for one cell, or None where it has none."""
     row = ROUTE_MEAN_ERROR_MM.get(case, {}).get((noise, kalman))
-    if row is None or n_antennas not in ANTENNAS:
+    if row is None or n_antennas not in ANTENNA_COUNTS:
         return None
-    return row[ANTENNAS.index(n_antennas)]
+    return row[ANTENNA_COUNTS.index(n_antennas)]
