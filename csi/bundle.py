@@ -4,6 +4,9 @@ A bundle is a directory such as ``models/ula-64/``::
 
     model.onnx        fp32 graph: features float32 [B, F] -> position_mm float32 [B, 2]
     model.int8.onnx   optional: the same with MatMul/Gemm dynamically quantised
+                      (either graph may also output position_std_mm float32 [B, 2]: per-axis
+                      1-sigma in mm, calibrated on validation data; the manifest's
+                      ``uncertainty_output`` names it, None when the graph has no such output)
     manifest.json     everything a consumer needs to feed and trust the graph
 
 Scaling and the TINTO image are inside the graph, so a consumer only has to build the raw
@@ -26,6 +29,8 @@ BUNDLE_SCHEMA_VERSION = 1
 MANIFEST_FILE = "manifest.json"
 INPUT_NAME = "features"
 OUTPUT_NAME = "position_mm"
+#: Optional second graph output: per-axis 1-sigma of the position estimate, float32 [B, 2], mm.
+UNCERTAINTY_OUTPUT_NAME = "position_std_mm"
 UNITS = "mm"
 FRAME = "KU Leuven dataset frame: x along the ULA (index 0 at +2205 mm), y away from the array"
 
@@ -54,6 +59,8 @@ class BundleManifest:
     n_subcarriers: int = N_SUBCARRIERS
     input_name: str = INPUT_NAME
     output_name: str = OUTPUT_NAME
+    #: Name of the graph's per-frame standard deviation output, or None (older bundles).
+    uncertainty_output: str | None = None
     units: str = UNITS
     frame: str = FRAME
 
@@ -83,6 +90,11 @@ class BundleManifest:
         cov = self.validation_error_covariance_mm2
         if len(cov) != 2 or any(len(row) != 2 for row in cov):
             raise BundleError("validation_error_covariance_mm2 must be 2 x 2")
+        if self.uncertainty_output not in (None, UNCERTAINTY_OUTPUT_NAME):
+            raise BundleError(
+                f"uncertainty_output must be {UNCERTAINTY_OUTPUT_NAME!r} or null, "
+                f"got {self.uncertainty_output!r}"
+            )
         if "fp32" not in self.variants:
             raise BundleError("a bundle needs an 'fp32' variant")
 

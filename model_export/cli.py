@@ -10,15 +10,24 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from csi.paper import ANTENNA_COUNTS
+from csi.paper import ANTENNA_COUNTS, NOISE_LEVELS
+from model_export.defaults import (
+    DEFAULT_AUGMENT,
+    DEFAULT_BATCH_SIZE,
+    DEFAULT_EPOCHS,
+    DEFAULT_LEARNING_RATE,
+    DEFAULT_PROFILE,
+    DEFAULT_SCHEDULE,
+    DEFAULT_THREADS,
+    DEFAULT_WEIGHT_DECAY,
+    PROFILE_NAMES,
+    SCHEDULES,
+)
 
 _FMT = argparse.ArgumentDefaultsHelpFormatter
-#: Kept in sync with model_export.hynn.PROFILES / data.SPLITS (not imported: they pull torch).
-_PROFILES = ("paper", "compact", "tiny")
+#: Kept in sync with model_export.data.SPLITS / evaluation.METHODS (not imported: torch).
 _SPLITS = ("random", "spatial")
 _METHODS = ("hynn", "knn", "mlp", "cnn")
-DEFAULT_PROFILE = "compact"
-DEFAULT_EPOCHS = 20
 
 
 def _training_options(p: argparse.ArgumentParser) -> None:
@@ -33,17 +42,18 @@ def _training_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--profile",
-        choices=_PROFILES,
+        choices=PROFILE_NAMES,
         default=DEFAULT_PROFILE,
-        help="layer widths: 'paper' = the published HyNN, 'compact' = narrower for CPUs, "
-        "'tiny' = smoke tests only",
+        help="network: 'grid' = frame-normalised CSI, dense branch + CNN on the antenna x "
+        "subcarrier grid; 'angle-delay' = CNN on the angle-delay map; 'grid-cartesian' = "
+        "without the normalisation; 'paper' = the published HyNN (polar, TINTO), 'compact' = "
+        "a narrower HyNN; 'tiny', 'grid-tiny' = smoke tests only",
     )
     p.add_argument(
         "--epochs",
         type=int,
         default=DEFAULT_EPOCHS,
-        help="maximum epochs (early stopping, patience 10, may stop sooner); the default "
-        "keeps the compact profile near the laptop budget",
+        help="epochs of the schedule (early stopping, patience 10, may stop sooner)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the split, weights and batches")
     p.add_argument(
@@ -53,13 +63,35 @@ def _training_options(p: argparse.ArgumentParser) -> None:
         help="feature layout: modulus/argument (the paper) or real/imaginary",
     )
     p.add_argument("--device", default="auto", help="'auto' (GPU when present), 'cpu', 'cuda:0'")
-    p.add_argument("--batch-size", type=int, default=128, help="training batch size")
-    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
+    p.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE, help="batch size")
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=DEFAULT_LEARNING_RATE,
+        help="AdamW learning rate (the one-cycle schedule's peak)",
+    )
+    p.add_argument(
+        "--weight-decay", type=float, default=DEFAULT_WEIGHT_DECAY, help="AdamW weight decay"
+    )
+    p.add_argument(
+        "--schedule",
+        choices=SCHEDULES,
+        default=DEFAULT_SCHEDULE,
+        help="learning-rate schedule: warm-up + cosine decay (one-cycle) or constant",
+    )
+    p.add_argument(
+        "--augment",
+        nargs="*",
+        choices=list(NOISE_LEVELS),
+        default=list(DEFAULT_AUGMENT),
+        help="train with the paper's noise: each row gets one of these levels (none: clean)",
+    )
     p.add_argument(
         "--threads",
         type=int,
-        default=1,
-        help="CPU threads for training (0 = torch's default); 1 is fastest on a shared CPU",
+        default=DEFAULT_THREADS,
+        help="CPU threads for training (0 = every core); on a CPU shared with other jobs, "
+        "1 can be several times faster (README.md)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -103,6 +135,13 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--methods", nargs="+", choices=_METHODS, default=list(_METHODS), help="methods to run"
     )
+    p.add_argument(
+        "--noise",
+        nargs="+",
+        choices=list(NOISE_LEVELS),
+        default=["none"],
+        help="test noise levels (the paper's model, csi.noise), each scored separately",
+    )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.set_defaults(func=_evaluate)
 
@@ -128,17 +167,18 @@ def _fail(command: str, message: str) -> int:
 def _config(args: argparse.Namespace) -> Any:
     from model_export.training import TrainConfig, resolve_device
 
-    if args.epochs < 1 or args.batch_size < 2 or args.lr <= 0:
-        raise ValueError("--epochs must be >= 1, --batch-size >= 2 and --lr > 0")
     resolve_device(args.device)
     return TrainConfig(
         epochs=args.epochs,
         batch_size=args.batch_size,
         learning_rate=args.lr,
+        weight_decay=args.weight_decay,
+        schedule=args.schedule,
         seed=args.seed,
         device=args.device,
         progress=not args.no_progress,
         threads=args.threads,
+        augment=tuple(args.augment),
     )
 
 
@@ -161,26 +201,25 @@ def _train(args: argparse.Namespace) -> int:
                 n,
                 args.out,
                 profile=args.profile,
-                epochs=config.epochs,
                 split=args.split,
-                seed=args.seed,
                 layout=args.layout,
-                device=args.device,
-                progress=config.progress,
+                config=config,
                 int8=not args.no_int8,
-                batch_size=config.batch_size,
-                learning_rate=config.learning_rate,
-                threads=config.threads,
             )
         except (StoreError, ValueError) as exc:
             return _fail("train", str(exc))
         manifest = json.loads((bundle / "manifest.json").read_text())
         fp32 = manifest["test_metrics"]["fp32"]
+        high = manifest["test_metrics"]["noise"]["high"]["mean_error_mm"]
+        cover = manifest["test_metrics"]["uncertainty"]
         timings = manifest["training"]["timings_s"]
         print(
             f"{bundle}: test mean error {fp32['mean_error_mm']:.1f} mm "
-            f"(median {fp32['median_error_mm']:.1f}, p95 {fp32['p95_error_mm']:.1f}); "
-            f"trained {manifest['training']['epochs_run']} epochs in {timings['train']:.0f} s"
+            f"(median {fp32['median_error_mm']:.1f}, p95 {fp32['p95_error_mm']:.1f}; "
+            f"high noise {high:.1f}); 1/2-sigma ellipses hold "
+            f"{100 * cover['within_1_sigma']:.0f} / {100 * cover['within_2_sigma']:.0f} % "
+            f"(39 / 86 expected); trained {manifest['training']['epochs_run']} epochs in "
+            f"{timings['train']:.0f} s"
         )
     return 0
 
@@ -208,6 +247,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             config=config,
             layout=args.layout,
             plots=not args.no_plots,
+            noise_levels=args.noise,
         )
     except (StoreError, BundleError, ValueError) as exc:
         return _fail("evaluate", str(exc))

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from tqdm.auto import tqdm
 
 from csi.bundle import BundleManifest
@@ -22,18 +23,14 @@ from csi.features import FeatureLayout
 from csi.paper import TEST_MEAN_ERROR_MM
 from csi.store import CsiStore
 from model_export.baselines import KnnRegressor
+from model_export.build import build_model
 from model_export.data import SplitName
+from model_export.defaults import DEFAULT_PROFILE
 from model_export.export import ort_predict, ort_session
+from model_export.hynn import LocaliserNet
 from model_export.metrics import localisation_metrics, plot_error_cdf, plot_error_map
-from model_export.pipeline import (
-    FP32_FILE,
-    Prepared,
-    bundle_name,
-    predict_mm,
-    prepare,
-    raw_features,
-    train_model,
-)
+from model_export.pipeline import FP32_FILE, bundle_name, noisy_rows, predict_mm, train_model
+from model_export.prepare import Prepared, prepare
 from model_export.training import TrainConfig
 
 METHODS = ("hynn", "knn", "mlp", "cnn")
@@ -47,11 +44,14 @@ class MethodResult:
     n_antennas: int
     metrics: dict[str, float]
     seconds: float
+    noise: str = "none"
     detail: dict[str, Any] = field(default_factory=dict)
     errors: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
 
-def _matching_bundle(models_dir: Path | None, prep: Prepared, seed: int) -> Path | None:
+def _matching_bundle(
+    models_dir: Path | None, prep: Prepared, seed: int, profile: str
+) -> Path | None:
     if models_dir is None:
         return None
     bundle = models_dir / bundle_name(prep.store.array, prep.n_antennas)
@@ -62,39 +62,67 @@ def _matching_bundle(models_dir: Path | None, prep: Prepared, seed: int) -> Path
     same = (
         t.get("split", {}).get("name") == prep.split.name
         and t.get("seed") == seed
+        and t.get("profile", {}).get("name") == profile
         and m.feature_layout == prep.layout
         and t.get("store", {}).get("manifest") == prep.store.manifest
     )
     return bundle if same else None
 
 
+@torch.no_grad()
+def model_inputs(model: LocaliserNet, raw: np.ndarray, batch: int = 1024) -> np.ndarray:
+    """What the model's dense branch reads, for k-NN: the baseline sees the model's inputs."""
+    model.eval()
+    return np.concatenate(
+        [
+            model.dense_inputs(torch.from_numpy(np.ascontiguousarray(raw[i : i + batch]))).numpy()
+            for i in range(0, len(raw), batch)
+        ]
+    )
+
+
 def run_method(
     method: str,
     prep: Prepared,
+    test_features: dict[str, np.ndarray],
     *,
     profile: str,
     config: TrainConfig,
     models_dir: Path | None = None,
-) -> MethodResult:
-    """Fit (or load) one method on ``prep``'s train/val rows and score it on its test rows."""
-    test = prep.split.test
-    truth = prep.xy_mm[test]
+) -> list[MethodResult]:
+    """Fit (or load) one method on ``prep``'s train/val rows; score it on each noisy test set.
+
+    ``test_features``: noise level -> raw features of the test rows at that level.
+    """
+    truth = prep.xy_mm[prep.split.test]
     start = time.perf_counter()
     detail: dict[str, Any] = {}
+    predict: Callable[[np.ndarray], np.ndarray]
     if method == "knn":
-        knn = KnnRegressor().fit(prep.x[prep.split.train], prep.xy_mm[prep.split.train])
+        inputs = build_model(prep, profile, "mlp", config.seed)
+        train, val = prep.split.train, prep.split.val
+        knn = KnnRegressor().fit(model_inputs(inputs, prep.x[train]), prep.xy_mm[train])
         detail["validation_mean_error_mm"] = knn.select(
-            prep.x[prep.split.val], prep.xy_mm[prep.split.val]
+            model_inputs(inputs, prep.x[val]), prep.xy_mm[val]
         )
-        detail.update(k=knn.k, weighted=knn.weighted)
-        pred = knn.predict(prep.x[test])
+        detail.update(k=knn.k, weighted=knn.weighted, inputs=f"{profile} dense inputs")
+
+        def predict(raw: np.ndarray) -> np.ndarray:
+            return knn.predict(model_inputs(inputs, raw))
+
     elif method in ("hynn", "mlp", "cnn"):
-        bundle = _matching_bundle(models_dir, prep, config.seed) if method == "hynn" else None
+        bundle = (
+            _matching_bundle(models_dir, prep, config.seed, profile) if method == "hynn" else None
+        )
         if bundle is not None:
             detail["source"] = str(bundle)
-            pred = ort_predict(ort_session(bundle / FP32_FILE), raw_features(prep, test))
+            session = ort_session(bundle / FP32_FILE)
             train_s = BundleManifest.load(bundle).training.get("timings_s", {}).get("train")
             detail["train_seconds"] = train_s
+
+            def predict(raw: np.ndarray) -> np.ndarray:
+                return ort_predict(session, raw)
+
         else:
             branches = {"hynn": "hybrid", "mlp": "mlp", "cnn": "cnn"}[method]
             model, result = train_model(prep, profile, config, branches)  # type: ignore[arg-type]
@@ -104,20 +132,32 @@ def run_method(
                 best_epoch=result.best_epoch,
                 epochs_run=result.epochs_run,
                 train_seconds=result.seconds,
+                learning_curve=[round(h["val_mean_error_mm"], 1) for h in result.history],
             )
-            pred = predict_mm(model, prep.x[test])
+
+            def predict(raw: np.ndarray) -> np.ndarray:
+                return predict_mm(model, raw)
+
     else:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
-    errors = np.linalg.norm(pred - truth, axis=1)
-    return MethodResult(
-        method=method,
-        split=prep.split.name,
-        n_antennas=prep.n_antennas,
-        metrics=localisation_metrics(pred, truth),
-        seconds=time.perf_counter() - start,
-        detail=detail,
-        errors=errors,
-    )
+    fit_s = time.perf_counter() - start
+    results = []
+    for level, raw in test_features.items():
+        t0 = time.perf_counter()
+        pred = predict(raw)
+        results.append(
+            MethodResult(
+                method=method,
+                split=prep.split.name,
+                n_antennas=prep.n_antennas,
+                metrics=localisation_metrics(pred, truth),
+                seconds=fit_s + time.perf_counter() - t0,
+                noise=level,
+                detail=detail,
+                errors=np.linalg.norm(pred - truth, axis=1),
+            )
+        )
+    return results
 
 
 def markdown_table(results: Sequence[MethodResult], store: CsiStore) -> str:
@@ -128,19 +168,20 @@ def markdown_table(results: Sequence[MethodResult], store: CsiStore) -> str:
         f"({store.manifest.get('source', '?')}, {len(store)} positions).",
         "",
     ]
-    for split in dict.fromkeys(r.split for r in results):
-        lines.append(f"### {split} split")
+    for split, noise in dict.fromkeys((r.split, r.noise) for r in results):
+        lines.append(f"### {split} split, noise {noise}")
         lines.append("")
         header = ["antennas", *(METHOD_TITLES[m] for m in methods)]
         if split == "random":
             header.append("paper HyNN (REAL data, random split)")
         lines.append("| " + " | ".join(header) + " |")
         lines.append("|" + "---|" * len(header))
-        counts = sorted({r.n_antennas for r in results if r.split == split})
+        counts = sorted({r.n_antennas for r in results if (r.split, r.noise) == (split, noise)})
         for a in counts:
             row = [str(a)]
             for m in methods:
-                hit = [r for r in results if (r.split, r.n_antennas, r.method) == (split, a, m)]
+                key = (split, noise, a, m)
+                hit = [r for r in results if (r.split, r.noise, r.n_antennas, r.method) == key]
                 row.append(f"{hit[0].metrics['mean_error_mm']:.1f}" if hit else "-")
             if split == "random":
                 row.append(f"{TEST_MEAN_ERROR_MM[a]:.2f}" if a in TEST_MEAN_ERROR_MM else "-")
@@ -156,24 +197,31 @@ def evaluate(
     *,
     splits: Sequence[SplitName] = ("random", "spatial"),
     methods: Sequence[str] = METHODS,
-    profile: str = "compact",
+    profile: str = DEFAULT_PROFILE,
     models_dir: Path | None = None,
     config: TrainConfig | None = None,
     layout: FeatureLayout = "polar",
     plots: bool = True,
+    noise_levels: Sequence[str] = ("none",),
 ) -> list[MethodResult]:
-    """Run every method x split x antenna count; write ``evaluation.md``/``.json`` and plots."""
+    """Every method x split x antenna count x test noise level; writes ``evaluation.md``/``.json``
+    and plots (of the noise-free test set)."""
     config = config or TrainConfig()
     out_dir.mkdir(parents=True, exist_ok=True)
     results: list[MethodResult] = []
     jobs = [(s, a) for s in splits for a in antennas]
     for split, n_antennas in tqdm(jobs, desc="evaluate", disable=not config.progress):
         prep = prepare(store, n_antennas, split=split, seed=config.seed, layout=layout)
-        here = [
-            run_method(m, prep, profile=profile, config=config, models_dir=models_dir)
+        tests = {level: noisy_rows(prep, prep.split.test, level) for level in noise_levels}
+        every = [
+            r
             for m in methods
+            for r in run_method(
+                m, prep, tests, profile=profile, config=config, models_dir=models_dir
+            )
         ]
-        results.extend(here)
+        results.extend(every)
+        here = [r for r in every if r.noise == noise_levels[0]]
         if plots:
             tag = f"{split}-{n_antennas}"
             plot_error_cdf(
@@ -205,6 +253,7 @@ def _write(results: Sequence[MethodResult], store: CsiStore, out_dir: Path, prof
                 "method": r.method,
                 "split": r.split,
                 "n_antennas": r.n_antennas,
+                "noise": r.noise,
                 "metrics": r.metrics,
                 "seconds": r.seconds,
                 "detail": r.detail,

@@ -10,15 +10,25 @@ from typing import Any
 import numpy as np
 import torch
 
-from csi.bundle import INPUT_NAME, OUTPUT_NAME, BundleError, BundleManifest
+from csi.bundle import (
+    INPUT_NAME,
+    OUTPUT_NAME,
+    UNCERTAINTY_OUTPUT_NAME,
+    BundleError,
+    BundleManifest,
+)
 from model_export.hynn import LocaliserNet
 
 OPSET = 17
 
 
 def export_onnx(model: LocaliserNet, n_features: int, path: Path) -> Path:
-    """One self-contained graph, dynamic batch axis: raw features [B, F] -> mm [B, 2]."""
+    """One self-contained graph, dynamic batch axis: raw features [B, F] -> mm [B, 2].
+
+    A model with a ``std_head`` gets the second output ``position_std_mm`` [B, 2].
+    """
     model = model.cpu().eval()
+    outputs = [OUTPUT_NAME] + ([UNCERTAINTY_OUTPUT_NAME] if model.std_head is not None else [])
     dummy = torch.zeros(2, n_features, dtype=torch.float32)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -29,8 +39,8 @@ def export_onnx(model: LocaliserNet, n_features: int, path: Path) -> Path:
             dynamo=False,  # the TorchScript exporter needs no onnxscript
             opset_version=OPSET,
             input_names=[INPUT_NAME],
-            output_names=[OUTPUT_NAME],
-            dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}},
+            output_names=outputs,
+            dynamic_axes={name: {0: "batch"} for name in [INPUT_NAME, *outputs]},
             do_constant_folding=True,
         )
     return path
@@ -81,12 +91,13 @@ def ort_session(path: Path, threads: int | None = None) -> Any:
     return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
-def ort_predict(session: Any, features: np.ndarray, batch: int = 512) -> np.ndarray:
-    """Positions (mm, float64 [N, 2]) from an ONNX session, in chunks."""
+def ort_predict(
+    session: Any, features: np.ndarray, batch: int = 512, output: str = OUTPUT_NAME
+) -> np.ndarray:
+    """One output (default: positions, mm) as float64 [N, 2] from an ONNX session, in chunks."""
     x = np.ascontiguousarray(features, dtype=np.float32)
     outs = [
-        session.run([OUTPUT_NAME], {INPUT_NAME: x[i : i + batch]})[0]
-        for i in range(0, len(x), batch)
+        session.run([output], {INPUT_NAME: x[i : i + batch]})[0] for i in range(0, len(x), batch)
     ]
     return np.concatenate(outs).astype(np.float64)
 
@@ -95,7 +106,8 @@ def verify_bundle(bundle_dir: Path) -> BundleManifest:
     """Checksums (via the manifest) and graph signatures of every variant of a bundle.
 
     Raises :class:`BundleError` when a file is corrupted or a graph's input/output does not
-    have the names and shapes the manifest declares ([B, F] -> [B, 2], dynamic batch).
+    have the names and shapes the manifest declares ([B, F] -> [B, 2], dynamic batch, plus the
+    [B, 2] standard deviations when the manifest names an ``uncertainty_output``).
     """
     import onnx
 
@@ -107,6 +119,8 @@ def verify_bundle(bundle_dir: Path) -> BundleManifest:
         except Exception as exc:  # onnx raises several types on malformed protobufs
             raise BundleError(f"{path}: not a readable ONNX model ({exc})") from None
         expected = {manifest.input_name: manifest.n_features, manifest.output_name: 2}
+        if manifest.uncertainty_output is not None:
+            expected[manifest.uncertainty_output] = 2
         for value in [*graph.input, *graph.output]:
             if value.name not in expected:
                 raise BundleError(f"{path}: unexpected graph input/output {value.name!r}")

@@ -10,13 +10,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
 from torch import nn
 
+from model_export.data import MinMaxFit
 from model_export.tinto import TintoLayer, TintoMap, TintoMode
+
+if TYPE_CHECKING:
+    from model_export.gridnet import GridNet
 
 Branches = Literal["hybrid", "mlp", "cnn"]
 BRANCHES: tuple[Branches, ...] = ("hybrid", "mlp", "cnn")
@@ -171,16 +175,25 @@ class HyNN(nn.Module):
             self.cnn = CnnBranch(tinto_map.pixels, profile)
             n_joined += self.cnn.n_out
         self.head = _dense(n_joined, profile.head, nn.ReLU, 0.0)
+        self.n_embed = profile.head[-1]
         self.out = nn.Linear(profile.head[-1], 2)
 
-    def forward(self, v: torch.Tensor) -> torch.Tensor:
+    def dense_inputs(self, v: torch.Tensor) -> torch.Tensor:
+        """What the MLP branch reads (and k-NN is given): the min-max scaled features."""
+        return v
+
+    def embed(self, v: torch.Tensor) -> torch.Tensor:
+        """The head's last hidden layer (the uncertainty head reads it too)."""
         parts = []
         if self.mlp is not None:
             parts.append(self.mlp(v))
         if self.cnn is not None and self.tinto is not None:
             parts.append(self.cnn(self.tinto(v)))
         joined = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
-        return self.out(self.head(joined))
+        return self.head(joined)
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        return self.out(self.embed(v))
 
 
 class MinMax(nn.Module):
@@ -197,18 +210,69 @@ class MinMax(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.shift) * self.scale
 
+    @torch.no_grad()
+    def set(self, fitted: MinMaxFit) -> None:
+        """Take a fitted scaler's parameters."""
+        self.scale.copy_(torch.from_numpy(np.asarray(fitted.scale, dtype=np.float32)))
+        self.shift.copy_(torch.from_numpy(np.asarray(fitted.shift, dtype=np.float32)))
+
+
+class StdHead(nn.Module):
+    """Per-axis 1-sigma (mm) of the position from the head's last hidden layer.
+
+    ``softplus(W e + b) * scale``: ``W``, ``b`` are fitted by Gaussian likelihood on held-out
+    residuals and ``scale`` (mm per scaled unit, times a calibration factor) so that the
+    1- and 2-sigma ellipses hold their share of validation points (see uncertainty.py).
+    """
+
+    scale: torch.Tensor
+
+    def __init__(self, n_in: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(n_in, 2)
+        self.register_buffer("scale", torch.ones(2))
+
+    def unit_std(self, embedding: torch.Tensor) -> torch.Tensor:
+        return nn.functional.softplus(self.linear(embedding)) + 1e-4
+
+    def forward(self, embedding: torch.Tensor) -> torch.Tensor:
+        return self.unit_std(embedding) * self.scale
+
 
 class LocaliserNet(nn.Module):
-    """Raw features [B, F] -> position [B, 2] in mm: what the ONNX bundle contains."""
+    """Raw features [B, F] -> position [B, 2] in mm (and its 1-sigma): what a bundle contains.
 
-    def __init__(self, feature_scaler: MinMax, net: HyNN, target_unscaler: MinMax) -> None:
+    ``inputs`` turns raw features into what ``net`` reads (a min-max scaler for the HyNN, the
+    frame normaliser for the grid network); ``net`` has ``embed``, ``out`` and
+    ``dense_inputs``. With a ``std_head`` the forward pass returns ``(position, std)``.
+    """
+
+    def __init__(
+        self,
+        inputs: nn.Module,
+        net: HyNN | GridNet,
+        target_unscaler: MinMax,
+        std_head: StdHead | None = None,
+    ) -> None:
         super().__init__()
-        self.feature_scaler = feature_scaler
+        self.inputs = inputs
         self.net = net
         self.target_unscaler = target_unscaler
+        self.std_head = std_head
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.target_unscaler(self.net(self.feature_scaler(features)))
+    def scaled(self, features: torch.Tensor) -> torch.Tensor:
+        """Scaled (x, y): what training fits."""
+        return self.net(self.inputs(features))
+
+    def dense_inputs(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net.dense_inputs(self.inputs(features))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        embedding = self.net.embed(self.inputs(features))
+        position = self.target_unscaler(self.net.out(embedding))
+        if self.std_head is None:
+            return position
+        return position, self.std_head(embedding)
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -158,6 +158,7 @@ class TintoLayer(nn.Module):
         if mode not in ("scatter", "dense"):
             raise ValueError(f"unknown TINTO layer mode {mode!r}")
         self.mode = mode
+        self.tinto_map = tinto_map  # kept for checkpoints
         self.pixels = tinto_map.pixels
         slot, weights, cover = tinto_map.matrices()
         self.n_slots = int(weights.shape[0])

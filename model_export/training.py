@@ -1,30 +1,74 @@
-"""Training loop: Adam on MSE of scaled targets, early stopping on validation error in mm."""
+"""Training loop: AdamW, a one-cycle schedule, early stopping on validation error in mm.
+
+The model reads raw feature rows, exactly as served (its input transforms are part of it),
+so noise augmentation acts on what a client would send. After every epoch the whole state is
+saved when a ``state_path`` is given, and a new call with the same configuration resumes.
+"""
 
 from __future__ import annotations
 
 import copy
 import random
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from model_export.checkpoint import load_state, save_state
+from model_export.defaults import (
+    DEFAULT_AUGMENT,
+    DEFAULT_BATCH_SIZE,
+    DEFAULT_EPOCHS,
+    DEFAULT_LEARNING_RATE,
+    DEFAULT_PATIENCE,
+    DEFAULT_SCHEDULE,
+    DEFAULT_THREADS,
+    DEFAULT_WEIGHT_DECAY,
+    SCHEDULES,
+)
+from model_export.hynn import LocaliserNet
+
+Augment = Callable[[np.ndarray, np.random.Generator], np.ndarray]
+
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 100
-    batch_size: int = 128
-    learning_rate: float = 1e-3
-    patience: int = 10
+    epochs: int = DEFAULT_EPOCHS
+    batch_size: int = DEFAULT_BATCH_SIZE
+    #: Peak rate of the one-cycle schedule, or the constant rate.
+    learning_rate: float = DEFAULT_LEARNING_RATE
+    weight_decay: float = DEFAULT_WEIGHT_DECAY
+    schedule: str = DEFAULT_SCHEDULE
+    patience: int = DEFAULT_PATIENCE
     seed: int = 0
     device: str = "auto"
     progress: bool = True
-    #: CPU threads for torch. One by default: on a shared 2-core box two OpenMP threads that
-    #: spin while the other core is busy ran 8x slower per row than one (measured).
-    threads: int = 1
+    #: CPU threads for torch; 0 = torch's default (every core).
+    threads: int = DEFAULT_THREADS
+    #: Noise levels drawn per training row (csi.noise); () = no augmentation.
+    augment: tuple[str, ...] = DEFAULT_AUGMENT
+
+    def __post_init__(self) -> None:
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown schedule {self.schedule!r}; expected one of {SCHEDULES}")
+        if self.epochs < 1 or self.batch_size < 2 or self.learning_rate <= 0:
+            raise ValueError("--epochs must be >= 1, --batch-size >= 2 and --lr > 0")
+        if self.weight_decay < 0 or self.threads < 0:
+            raise ValueError("--weight-decay and --threads must be >= 0")
+
+    def fingerprint(self) -> dict[str, Any]:
+        """What must match for a saved training state to be resumed."""
+        out = asdict(self)
+        for key in ("progress", "device", "threads"):
+            out.pop(key)
+        out["augment"] = list(self.augment)
+        return out
 
 
 @dataclass
@@ -35,6 +79,7 @@ class TrainResult:
     seconds: float
     device: str
     history: list[dict[str, float]] = field(default_factory=list)
+    resumed_from_epoch: int = 0
 
 
 def resolve_device(device: str) -> torch.device:
@@ -55,16 +100,19 @@ def seed_everything(seed: int) -> None:
 
 @torch.no_grad()
 def predict_scaled(
-    net: nn.Module, x: torch.Tensor, device: torch.device, batch: int = 1024
-) -> torch.Tensor:
-    """Eval-mode predictions in chunks (inputs may live on the CPU, outputs come back there)."""
-    net.eval()
-    outs = [net(x[i : i + batch].to(device)).cpu() for i in range(0, len(x), batch)]
-    return torch.cat(outs)
+    model: LocaliserNet, x: np.ndarray, device: torch.device, batch: int = 1024
+) -> np.ndarray:
+    """Eval-mode scaled predictions of raw rows, in chunks (float64 [N, 2])."""
+    model.eval()
+    outs = [
+        model.scaled(torch.from_numpy(np.ascontiguousarray(x[i : i + batch])).to(device)).cpu()
+        for i in range(0, len(x), batch)
+    ]
+    return torch.cat(outs).numpy().astype(np.float64)
 
 
 def fit(
-    net: nn.Module,
+    model: LocaliserNet,
     x: np.ndarray,
     y: np.ndarray,
     train_rows: np.ndarray,
@@ -72,89 +120,166 @@ def fit(
     target_range_mm: np.ndarray,
     config: TrainConfig,
     desc: str = "train",
+    augment: Augment | None = None,
+    state_path: Path | None = None,
+    tag: dict[str, Any] | None = None,
 ) -> TrainResult:
-    """Train ``net`` (scaled features -> scaled targets) in place; best weights are restored.
+    """Train ``model`` (raw features -> scaled targets) in place; best weights are restored.
 
-    ``x``/``y`` are scaled features and targets of every row (shared, never copied whole);
-    ``target_range_mm`` turns scaled residuals into millimetres for the validation error that
-    drives early stopping and the progress bar.
+    ``x`` holds raw features of every row (shared, never copied whole); ``target_range_mm``
+    turns scaled residuals into millimetres for the validation error that drives early
+    stopping. ``tag`` joins the configuration in the fingerprint of a resumable state.
     """
     seed_everything(config.seed)
     device = resolve_device(config.device)
     previous_threads = torch.get_num_threads()
     if config.threads > 0:
         torch.set_num_threads(config.threads)
+    fingerprint = {**config.fingerprint(), **(tag or {}), "rows": int(len(train_rows))}
     try:
-        return _fit(net, x, y, train_rows, val_rows, target_range_mm, config, desc, device)
+        return _Loop(model, x, y, train_rows, val_rows, target_range_mm, config, device).run(
+            desc, augment, state_path, fingerprint
+        )
     finally:
         torch.set_num_threads(previous_threads)  # the caller's process keeps its setting
 
 
-def _fit(
-    net: nn.Module,
-    x: np.ndarray,
-    y: np.ndarray,
-    train_rows: np.ndarray,
-    val_rows: np.ndarray,
-    target_range_mm: np.ndarray,
-    config: TrainConfig,
-    desc: str,
-    device: torch.device,
-) -> TrainResult:
-    net.to(device)
-    xt = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
-    yt = torch.from_numpy(np.ascontiguousarray(y, dtype=np.float32))
-    train_idx = torch.from_numpy(np.asarray(train_rows, dtype=np.int64))
-    xv = xt[torch.from_numpy(np.asarray(val_rows, dtype=np.int64))]
-    yv = np.asarray(y[val_rows], dtype=np.float64)
-    span = np.asarray(target_range_mm, dtype=np.float64)
-    optimiser = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
-    loss_fn = nn.MSELoss()
-    generator = torch.Generator().manual_seed(config.seed)
-    n = len(train_idx)
-    batch = min(config.batch_size, n)
-    best_state, best_err, best_epoch, wait = None, float("inf"), 0, 0
-    history: list[dict[str, float]] = []
-    start = time.perf_counter()
-    bar = tqdm(range(1, config.epochs + 1), desc=desc, disable=not config.progress, unit="epoch")
-    epoch = 0
-    for epoch in bar:
-        net.train()
-        order = train_idx[torch.randperm(n, generator=generator)]
+class _Loop:
+    def __init__(
+        self,
+        model: LocaliserNet,
+        x: np.ndarray,
+        y: np.ndarray,
+        train_rows: np.ndarray,
+        val_rows: np.ndarray,
+        target_range_mm: np.ndarray,
+        config: TrainConfig,
+        device: torch.device,
+    ) -> None:
+        self.model = model.to(device)
+        self.x, self.config, self.device = x, config, device
+        self.yt = torch.from_numpy(np.ascontiguousarray(y, dtype=np.float32))
+        self.train_rows = np.asarray(train_rows, dtype=np.int64)
+        self.xv = x[np.asarray(val_rows)]
+        self.yv = np.asarray(y[val_rows], dtype=np.float64)
+        self.span = np.asarray(target_range_mm, dtype=np.float64)
+        self.batch = min(config.batch_size, len(self.train_rows))
+        self.steps = max(1, len(self.train_rows) // self.batch)
+        # The std head is fitted after training, on held-out rows (uncertainty.py).
+        params = [p for n, p in model.named_parameters() if not n.startswith("std_head.")]
+        self.optimiser = torch.optim.AdamW(
+            params, lr=config.learning_rate, weight_decay=config.weight_decay
+        )
+        self.scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
+        if config.schedule == "onecycle":
+            self.scheduler = torch.optim.lr_scheduler.OneCycleLR(
+                self.optimiser, max_lr=config.learning_rate, total_steps=config.epochs * self.steps
+            )
+        self.loss_fn = nn.MSELoss()
+
+    def val_error_mm(self) -> float:
+        pred = predict_scaled(self.model, self.xv, self.device)
+        return float(np.linalg.norm((pred - self.yv) * self.span, axis=1).mean())
+
+    def epoch(self, order: np.ndarray, rng: np.random.Generator, augment: Augment | None) -> float:
+        self.model.train()
         total, seen = 0.0, 0
-        for i in range(0, n, batch):
-            idx = order[i : i + batch]
-            if len(idx) < 2:  # BatchNorm needs two rows
-                continue
-            xb, yb = xt[idx].to(device), yt[idx].to(device)
-            optimiser.zero_grad(set_to_none=True)
-            loss = loss_fn(net(xb), yb)
+        for s in range(self.steps):  # full batches only: BatchNorm needs two rows, OneCycle a count
+            idx = np.sort(order[s * self.batch : (s + 1) * self.batch])
+            xb_np = self.x[idx]
+            if augment is not None:
+                xb_np = augment(xb_np, rng)
+            xb = torch.from_numpy(np.ascontiguousarray(xb_np)).to(self.device)
+            yb = self.yt[idx].to(self.device)
+            self.optimiser.zero_grad(set_to_none=True)
+            loss = self.loss_fn(self.model.scaled(xb), yb)
             loss.backward()
-            optimiser.step()
+            self.optimiser.step()
+            if self.scheduler is not None:
+                self.scheduler.step()
             total += float(loss.detach()) * len(idx)
             seen += len(idx)
-        pred = predict_scaled(net, xv, device).numpy().astype(np.float64)
-        residual_mm = (pred - yv) * span  # min-max offsets cancel in a residual
-        val_err = float(np.linalg.norm(residual_mm, axis=1).mean())
-        train_loss = total / max(seen, 1)
-        history.append({"epoch": epoch, "train_loss": train_loss, "val_mean_error_mm": val_err})
-        if val_err < best_err:
-            best_err, best_epoch, wait = val_err, epoch, 0
-            best_state = copy.deepcopy(net.state_dict())
-        else:
-            wait += 1
-        bar.set_postfix(loss=f"{train_loss:.5f}", val_mm=f"{val_err:.1f}", best=f"{best_err:.1f}")
-        if wait >= config.patience:
-            break
-    bar.close()
-    if best_state is not None:
-        net.load_state_dict(best_state)
-    net.eval()
-    return TrainResult(
-        best_epoch=best_epoch,
-        epochs_run=epoch,
-        best_val_mean_error_mm=best_err,
-        seconds=time.perf_counter() - start,
-        device=str(device),
-        history=history,
-    )
+        return total / max(seen, 1)
+
+    def run(
+        self,
+        desc: str,
+        augment: Augment | None,
+        state_path: Path | None,
+        fingerprint: dict[str, Any],
+    ) -> TrainResult:
+        config = self.config
+        rng = np.random.default_rng(config.seed)
+        best_state: dict[str, Any] | None = None
+        best_err, best_epoch, wait, first = float("inf"), 0, 0, 1
+        history: list[dict[str, float]] = []
+        saved = load_state(state_path, fingerprint)
+        if saved is not None:
+            self.model.load_state_dict(saved["model"])
+            self.optimiser.load_state_dict(saved["optimiser"])
+            if self.scheduler is not None:
+                self.scheduler.load_state_dict(saved["scheduler"])
+            rng.bit_generator.state = saved["rng"]
+            best_state, best_err = saved["best_state"], saved["best_err"]
+            best_epoch, wait, history = saved["best_epoch"], saved["wait"], saved["history"]
+            first = saved["epoch"] + 1
+        resumed = first - 1
+        start = time.perf_counter() - (saved["seconds"] if saved is not None else 0.0)
+        epochs = range(first, config.epochs + 1)
+        bar = tqdm(epochs, desc=desc, disable=not config.progress, unit="epoch")
+        epoch = resumed
+        stopped = wait >= config.patience
+        for epoch in bar:
+            if stopped:
+                break
+            t0 = time.perf_counter()
+            train_loss = self.epoch(rng.permutation(self.train_rows), rng, augment)
+            val_err = self.val_error_mm()
+            history.append(
+                {
+                    "epoch": epoch,
+                    "train_loss": train_loss,
+                    "val_mean_error_mm": val_err,
+                    "seconds": time.perf_counter() - t0,
+                }
+            )
+            if val_err < best_err:
+                best_err, best_epoch, wait = val_err, epoch, 0
+                best_state = copy.deepcopy(self.model.state_dict())
+            else:
+                wait += 1
+            bar.set_postfix(
+                loss=f"{train_loss:.5f}", val_mm=f"{val_err:.1f}", best=f"{best_err:.1f}"
+            )
+            stopped = wait >= config.patience
+            if state_path is not None:
+                save_state(
+                    {
+                        "fingerprint": fingerprint,
+                        "epoch": epoch,
+                        "model": self.model.state_dict(),
+                        "optimiser": self.optimiser.state_dict(),
+                        "scheduler": self.scheduler.state_dict() if self.scheduler else None,
+                        "rng": rng.bit_generator.state,
+                        "best_state": best_state,
+                        "best_err": best_err,
+                        "best_epoch": best_epoch,
+                        "wait": wait,
+                        "history": history,
+                        "seconds": time.perf_counter() - start,
+                    },
+                    state_path,
+                )
+        bar.close()
+        if best_state is not None:
+            self.model.load_state_dict(best_state)
+        self.model.eval()
+        return TrainResult(
+            best_epoch=best_epoch,
+            epochs_run=len(history),
+            best_val_mean_error_mm=best_err,
+            seconds=time.perf_counter() - start,
+            device=str(self.device),
+            history=history,
+            resumed_from_epoch=resumed,
+        )

@@ -10,12 +10,18 @@ import numpy as np
 import pytest
 import torch
 
-from csi.bundle import INPUT_NAME, OUTPUT_NAME, BundleError, BundleManifest
+from csi.bundle import (
+    INPUT_NAME,
+    OUTPUT_NAME,
+    UNCERTAINTY_OUTPUT_NAME,
+    BundleError,
+    BundleManifest,
+)
 from csi.geometry import antenna_indices
 from csi.store import CsiStore
+from model_export.checkpoint import CHECKPOINT_FILE, load_checkpoint
 from model_export.data import make_split
 from model_export.export import ort_predict, ort_session, verify_bundle
-from model_export.pipeline import CHECKPOINT_FILE, load_checkpoint
 
 
 def test_manifest_describes_the_bundle(tiny_bundle: Path, tiny_store: CsiStore) -> None:
@@ -30,6 +36,8 @@ def test_manifest_describes_the_bundle(tiny_bundle: Path, tiny_store: CsiStore) 
     assert m.training["seed"] == 0 and m.training["store"]["manifest"] == tiny_store.manifest
     assert len(m.training["code"]["commit"]) in (7, 40) or m.training["code"]["commit"] == "unknown"
     assert m.training["split"]["name"] == "random"
+    assert m.uncertainty_output == UNCERTAINTY_OUTPUT_NAME
+    assert set(m.test_metrics["noise"]) == {"none", "low", "medium", "high"}
 
 
 def test_onnx_matches_pytorch_on_the_test_split(tiny_bundle: Path, tiny_store: CsiStore) -> None:
@@ -37,8 +45,11 @@ def test_onnx_matches_pytorch_on_the_test_split(tiny_bundle: Path, tiny_store: C
     raw = tiny_store.features(split.test, 8)
     model, _ = load_checkpoint(tiny_bundle / CHECKPOINT_FILE)
     with torch.no_grad():
-        expected = model(torch.from_numpy(raw)).numpy()
-    got = ort_predict(ort_session(tiny_bundle / "model.onnx"), raw, batch=37)  # odd batch size
+        expected, expected_std = (t.numpy() for t in model(torch.from_numpy(raw)))
+    session = ort_session(tiny_bundle / "model.onnx")
+    got = ort_predict(session, raw, batch=37)  # odd batch size
+    std = ort_predict(session, raw, output=UNCERTAINTY_OUTPUT_NAME)
+    assert np.abs(std - expected_std).max() <= 0.1 and (std > 0).all()
     assert got.shape == (len(split.test), 2)
     assert np.abs(got - expected).max() <= 0.1
     int8 = ort_predict(ort_session(tiny_bundle / "model.int8.onnx"), raw)
@@ -78,3 +89,19 @@ def test_shape_mismatch_is_rejected(bundle_copy: Path) -> None:
     (bundle_copy / "manifest.json").write_text(json.dumps(raw))
     with pytest.raises(BundleError, match="shape"):
         verify_bundle(bundle_copy)
+
+
+def test_manifest_without_uncertainty_field_still_loads(bundle_copy: Path) -> None:
+    """Bundles written before the field existed have no ``uncertainty_output`` key."""
+    raw = json.loads((bundle_copy / "manifest.json").read_text())
+    raw.pop("uncertainty_output", None)
+    (bundle_copy / "manifest.json").write_text(json.dumps(raw))
+    assert BundleManifest.load(bundle_copy).uncertainty_output is None
+
+
+def test_unknown_uncertainty_output_is_rejected(bundle_copy: Path) -> None:
+    raw = json.loads((bundle_copy / "manifest.json").read_text())
+    raw["uncertainty_output"] = "sigma"
+    (bundle_copy / "manifest.json").write_text(json.dumps(raw))
+    with pytest.raises(BundleError, match="uncertainty_output"):
+        BundleManifest.load(bundle_copy)

@@ -1,0 +1,60 @@
+"""The paper's measurement noise (csi.noise) applied to training and test rows of any layout.
+
+The simulator adds :class:`csi.noise.PolarNoise` to polar features before a client converts
+them to the bundle's layout, so rows here get the same: to polar, noise, back to the layout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from csi.features import FeatureLayout, convert_layout
+from csi.noise import NOISE_LEVELS, PolarNoise
+
+#: Training rows the modulus range is taken from (the extremes settle within a few per mille).
+RANGE_ROWS = 4096
+
+
+def modulus_range(x: np.ndarray, layout: FeatureLayout, rows: np.ndarray) -> tuple[float, float]:
+    """The (min, max) modulus of some training rows: the scale of the paper's noise."""
+    sample = np.sort(np.asarray(rows)[:: max(1, len(rows) // RANGE_ROWS)])
+    return PolarNoise.fit(convert_layout(x[sample], layout, "polar")).modulus_range
+
+
+def add_noise(
+    x: np.ndarray,
+    layout: FeatureLayout,
+    noise: PolarNoise,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Rows of ``layout`` features with the paper's polar noise added (a new array)."""
+    if noise.level in ("none", 0.0):
+        return np.array(x, dtype=np.float32)
+    noisy = noise(convert_layout(x, layout, "polar"), rng)
+    return convert_layout(noisy, "polar", layout)
+
+
+@dataclass(frozen=True)
+class NoiseAugmenter:
+    """Each training row gets one of ``levels`` (drawn uniformly) of the paper's noise."""
+
+    layout: FeatureLayout
+    modulus_range: tuple[float, float]
+    levels: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        unknown = [level for level in self.levels if level not in NOISE_LEVELS]
+        if unknown or not self.levels:
+            raise ValueError(f"noise levels must be some of {', '.join(NOISE_LEVELS)}: {unknown}")
+
+    def __call__(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        out = np.array(x, dtype=np.float32)
+        which = rng.integers(0, len(self.levels), len(out))
+        for i, level in enumerate(self.levels):
+            rows = np.flatnonzero(which == i)
+            if len(rows) and level != "none":
+                noise = PolarNoise(self.modulus_range, level)
+                out[rows] = add_noise(out[rows], self.layout, noise, rng)
+        return out

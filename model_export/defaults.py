@@ -1,0 +1,24 @@
+"""The training defaults of ``hynn train``: one home, importable without numpy or torch.
+
+They are the best configuration measured on the 20 mm store (see README.md, "Ablation");
+``training.py``, ``pipeline.py``, ``cli.py`` and ``hynn demo`` all read them from here.
+"""
+
+from __future__ import annotations
+
+#: Every network profile (``model_export.networks.PROFILES`` holds their layer widths).
+PROFILE_NAMES = ("grid", "angle-delay", "grid-cartesian", "paper", "compact", "tiny", "grid-tiny")
+DEFAULT_PROFILE = "grid"
+DEFAULT_EPOCHS = 40
+DEFAULT_BATCH_SIZE = 128
+#: Peak learning rate of the one-cycle schedule (the constant rate with ``--schedule constant``).
+DEFAULT_LEARNING_RATE = 2e-3
+DEFAULT_WEIGHT_DECAY = 1e-2
+SCHEDULES = ("onecycle", "constant")
+DEFAULT_SCHEDULE = "onecycle"
+#: Early stopping: epochs without a better validation mean error before training stops.
+DEFAULT_PATIENCE = 10
+#: CPU threads for torch; 0 = torch's default (every core).
+DEFAULT_THREADS = 0
+#: Noise levels (csi.noise.NOISE_LEVELS) drawn per training row as augmentation; () = none.
+DEFAULT_AUGMENT: tuple[str, ...] = ()

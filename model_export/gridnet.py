@@ -1,0 +1,133 @@
+"""The default network: a hybrid of a dense branch on the frame and a CNN on its image.
+
+Both branches read the frame after :class:`~model_export.inputs.FrameNormaliser` (common phase
+and gain removed). The dense branch sees it standardised per element; the image branch sees the
+same values as an antenna x subcarrier grid (two channels: real, imaginary) or the frame's
+angle-delay magnitudes. One head joins them into (x, y), as the HyNN does.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import torch
+from torch import nn
+
+from csi.geometry import N_SUBCARRIERS
+from model_export.hynn import BRANCHES, Branches
+from model_export.inputs import DELAY_TAPS, AngleDelay, InputKind, Standardise
+
+ImageKind = Literal["grid", "angle-delay"]
+
+
+@dataclass(frozen=True)
+class GridProfile:
+    """Inputs and widths of a :class:`GridNet`."""
+
+    name: str
+    inputs: InputKind = "normalised"
+    image: ImageKind = "grid"
+    dense_widths: tuple[int, ...] = (512, 256)
+    conv_channels: tuple[int, int, int] = (16, 32, 32)
+    image_width: int = 128
+    head: int = 128
+    dropout: float = 0.1
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+GRID_PROFILES: dict[str, GridProfile] = {
+    "grid": GridProfile("grid"),
+    "angle-delay": GridProfile("angle-delay", image="angle-delay"),
+    "grid-cartesian": GridProfile("grid-cartesian", inputs="cartesian"),
+    # For tests and smoke runs only.
+    "grid-tiny": GridProfile(
+        "grid-tiny", dense_widths=(16,), conv_channels=(4, 4, 4), image_width=8, head=8
+    ),
+}
+
+
+def _dense(n_in: int, widths: Sequence[int], dropout: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for width in widths:
+        layers += [nn.Linear(n_in, width), nn.GELU(), nn.Dropout(dropout)]
+        n_in = width
+    return nn.Sequential(*layers)
+
+
+class GridNet(nn.Module):
+    """Normalised frame pairs [B, A*100*2] -> scaled (x, y); ``branches`` as in the HyNN."""
+
+    def __init__(self, n_antennas: int, profile: GridProfile, branches: Branches = "hybrid"):
+        super().__init__()
+        if branches not in BRANCHES:
+            raise ValueError(f"unknown branches {branches!r}; expected one of {BRANCHES}")
+        self.branches = branches
+        self.n_antennas = n_antennas
+        self.image_kind: ImageKind = profile.image
+        n_features = 2 * n_antennas * N_SUBCARRIERS
+        self.standardise = Standardise((n_features,))
+        n_joined = 0
+        self.dense: nn.Sequential | None = None
+        self.cnn: nn.Sequential | None = None
+        self.angle_delay: AngleDelay | None = None
+        self.image_standardise: Standardise | None = None
+        if branches in ("hybrid", "mlp"):
+            self.dense = _dense(n_features, profile.dense_widths, profile.dropout)
+            n_joined += profile.dense_widths[-1]
+        if branches in ("hybrid", "cnn"):
+            if profile.image == "angle-delay":
+                self.angle_delay = AngleDelay(n_antennas)
+                self.image_standardise = Standardise((1, n_antennas, DELAY_TAPS))
+                shape = (1, n_antennas, DELAY_TAPS)
+            else:
+                shape = (2, n_antennas, N_SUBCARRIERS)
+            c1, c2, c3 = profile.conv_channels
+            # Stride 2 from the first layer and ReLU: a full-resolution first layer and GELU
+            # took 65 % of a 64-antenna training step (profile in README.md).
+            convs = nn.Sequential(
+                nn.Conv2d(shape[0], c1, 3, stride=2, padding=1),
+                nn.ReLU(),
+                nn.Conv2d(c1, c2, 3, stride=2, padding=1),
+                nn.ReLU(),
+                nn.Conv2d(c2, c3, 3, stride=2, padding=1),
+                nn.ReLU(),
+                nn.Flatten(),
+            )
+            with torch.no_grad():
+                flat = convs(torch.zeros(1, *shape)).shape[1]
+            self.cnn = nn.Sequential(
+                convs,
+                nn.Linear(flat, profile.image_width),
+                nn.GELU(),
+                nn.Dropout(profile.dropout),
+            )
+            n_joined += profile.image_width
+        self.head = nn.Sequential(nn.Linear(n_joined, profile.head), nn.GELU())
+        self.n_embed = profile.head
+        self.out = nn.Linear(profile.head, 2)
+
+    def image(self, pairs: torch.Tensor) -> torch.Tensor:
+        """The image branch's input: the standardised grid [B, 2, A, 100] or angle-delay map."""
+        if self.angle_delay is not None and self.image_standardise is not None:
+            return self.image_standardise(torch.log(self.angle_delay(pairs)))
+        grid = self.standardise(pairs).reshape(-1, self.n_antennas, N_SUBCARRIERS, 2)
+        return grid.permute(0, 3, 1, 2)
+
+    def dense_inputs(self, pairs: torch.Tensor) -> torch.Tensor:
+        """What the dense branch reads (and k-NN is given): the standardised frame."""
+        return self.standardise(pairs)
+
+    def embed(self, pairs: torch.Tensor) -> torch.Tensor:
+        parts = []
+        if self.dense is not None:
+            parts.append(self.dense(self.standardise(pairs)))
+        if self.cnn is not None:
+            parts.append(self.cnn(self.image(pairs)))
+        return self.head(parts[0] if len(parts) == 1 else torch.cat(parts, dim=1))
+
+    def forward(self, pairs: torch.Tensor) -> torch.Tensor:
+        return self.out(self.embed(pairs))

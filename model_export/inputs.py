@@ -1,0 +1,134 @@
+"""Inputs a network can learn from, computed inside the graph from the raw features clients send.
+
+Clients send the flat vector of :mod:`csi.features` (modulus/argument or real/imaginary per
+antenna and subcarrier). The array is not phase-calibrated and every frame has its own common
+phase and gain, and the polar argument wraps at +-pi, so the raw vector is a poor fingerprint.
+:class:`FrameNormaliser` rebuilds the complex frame and removes the common phase and gain;
+:func:`angle_delay` turns a frame into its angle-delay magnitudes. Both are plain tensor
+algebra (cos, sin, sums, constant matrix products), so they export to ONNX with the network.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from csi.features import FeatureLayout
+from csi.geometry import N_SUBCARRIERS
+
+InputKind = Literal["normalised", "cartesian"]
+INPUT_KINDS: tuple[InputKind, ...] = ("normalised", "cartesian")
+#: Delay taps of the angle-delay map kept (the line of sight and the first reflections).
+DELAY_TAPS = 24
+_EPS = 1e-12
+
+
+def to_complex(raw: torch.Tensor, layout: FeatureLayout, n_antennas: int) -> torch.Tensor:
+    """Raw features [B, A*100*2] -> real and imaginary parts [B, A, 100, 2]."""
+    pairs = raw.reshape(-1, n_antennas, N_SUBCARRIERS, 2)
+    if layout == "cartesian":
+        return pairs
+    modulus, argument = pairs[..., 0], pairs[..., 1]
+    return torch.stack([modulus * torch.cos(argument), modulus * torch.sin(argument)], dim=-1)
+
+
+class FrameNormaliser(nn.Module):
+    """Raw features -> the frame as real/imaginary pairs [B, A*100*2], in feature order.
+
+    ``normalised``: multiplied by the conjugate phase of the frame's complex sum and divided by
+    its RMS modulus, so a common phase rotation or gain of the frame changes nothing.
+    ``cartesian``: real and imaginary parts only (the ablation's middle step).
+    """
+
+    def __init__(self, layout: FeatureLayout, n_antennas: int, kind: InputKind) -> None:
+        super().__init__()
+        if kind not in INPUT_KINDS:
+            raise ValueError(f"unknown input kind {kind!r}; expected one of {INPUT_KINDS}")
+        self.layout: FeatureLayout = layout
+        self.n_antennas = n_antennas
+        self.kind: InputKind = kind
+
+    def forward(self, raw: torch.Tensor) -> torch.Tensor:
+        h = to_complex(raw, self.layout, self.n_antennas)
+        if self.kind == "normalised":
+            re, im = h[..., 0], h[..., 1]
+            sr = re.sum(dim=(1, 2), keepdim=True)
+            si = im.sum(dim=(1, 2), keepdim=True)
+            norm = torch.sqrt(sr * sr + si * si + _EPS)
+            rms = torch.sqrt((re * re + im * im).mean(dim=(1, 2), keepdim=True) + _EPS)
+            scale = norm * rms
+            h = torch.stack([(re * sr + im * si) / scale, (im * sr - re * si) / scale], dim=-1)
+        return h.reshape(raw.shape[0], -1)
+
+
+def _dft(n: int, sign: float) -> tuple[np.ndarray, np.ndarray]:
+    k = np.arange(n)
+    w = np.exp(sign * 2j * np.pi * np.outer(k, k) / n) / np.sqrt(n)
+    return w.real.astype(np.float32), w.imag.astype(np.float32)
+
+
+class AngleDelay(nn.Module):
+    """Frame pairs [B, A*100*2] -> angle-delay magnitudes [B, 1, A, DELAY_TAPS].
+
+    A DFT over the antennas (angle) and an inverse DFT over the subcarriers (delay): the line of
+    sight becomes a peak whose angle and delay move smoothly with the position.
+    """
+
+    fa_re: torch.Tensor
+    fa_im: torch.Tensor
+    fs_re: torch.Tensor
+    fs_im: torch.Tensor
+
+    def __init__(self, n_antennas: int, taps: int = DELAY_TAPS) -> None:
+        super().__init__()
+        self.n_antennas = n_antennas
+        fa_re, fa_im = _dft(n_antennas, -1.0)
+        fs_re, fs_im = _dft(N_SUBCARRIERS, 1.0)
+        self.register_buffer("fa_re", torch.from_numpy(fa_re))
+        self.register_buffer("fa_im", torch.from_numpy(fa_im))
+        self.register_buffer("fs_re", torch.from_numpy(np.ascontiguousarray(fs_re[:, :taps])))
+        self.register_buffer("fs_im", torch.from_numpy(np.ascontiguousarray(fs_im[:, :taps])))
+
+    def forward(self, pairs: torch.Tensor) -> torch.Tensor:
+        h = pairs.reshape(-1, self.n_antennas, N_SUBCARRIERS, 2)
+        re, im = h[..., 0], h[..., 1]
+        # angle: F_A @ H, then delay: (F_A H) @ F_S (complex products as four real ones)
+        ar = torch.matmul(self.fa_re, re) - torch.matmul(self.fa_im, im)
+        ai = torch.matmul(self.fa_re, im) + torch.matmul(self.fa_im, re)
+        dr = torch.matmul(ar, self.fs_re) - torch.matmul(ai, self.fs_im)
+        di = torch.matmul(ar, self.fs_im) + torch.matmul(ai, self.fs_re)
+        return torch.sqrt(dr * dr + di * di + _EPS).unsqueeze(1)
+
+
+class Standardise(nn.Module):
+    """``(x - mean) / std`` with buffers fitted on training rows (see :func:`fit_standardise`)."""
+
+    mean: torch.Tensor
+    std: torch.Tensor
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(shape))
+        self.register_buffer("std", torch.ones(shape))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+    @torch.no_grad()
+    def fit(self, batches: Iterable[torch.Tensor]) -> Standardise:
+        """Per-element mean and standard deviation over all rows of ``batches`` (one pass)."""
+        total, s1, s2 = 0, torch.zeros(()), torch.zeros(())
+        for b in batches:
+            b64 = b.double()
+            total += len(b64)
+            s1 = s1 + b64.sum(dim=0)
+            s2 = s2 + (b64 * b64).sum(dim=0)
+        mean = s1 / total
+        var = (s2 / total - mean * mean).clamp_min(0.0)
+        self.mean.copy_(mean.float())
+        self.std.copy_(torch.sqrt(var).clamp_min(1e-6).float())
+        return self
