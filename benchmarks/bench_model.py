@@ -1,7 +1,12 @@
-"""Speed of the model half: the TINTO layer against TINTOlib, and ONNX Runtime fp32 vs int8.
+"""Speed of the model half: training steps, the TINTO layer, and ONNX Runtime fp32 vs int8.
 
-    .venv/bin/python benchmarks/bench_model.py                     # untrained graphs, compact
+    .venv/bin/python benchmarks/bench_model.py                     # untrained graphs, grid
     .venv/bin/python benchmarks/bench_model.py --models models/    # the bundles of hynn train
+    .venv/bin/python benchmarks/bench_model.py --train-step --skip-tinto --skip-onnx
+
+``--train-step`` times one training step (forward, backward, AdamW) per row for each profile
+and antenna count at 1 thread and at every core, and prints where the time goes (the top
+operators of torch's profiler).
 
 Everything compared is measured in the same run and printed with its ratio; times are the best
 of several runs (the machine is shared), so read the ratios rather than the absolute numbers.
@@ -24,9 +29,10 @@ import torch
 from csi.channel import ChannelModel
 from csi.features import to_features
 from csi.geometry import antenna_indices, grid_positions_mm
-from model_export.data import MinMaxFit
+from model_export.build import get_profile, new_model
 from model_export.export import export_onnx, ort_session, quantise_int8
-from model_export.hynn import HyNN, LocaliserNet, MinMax, get_profile
+from model_export.gridnet import GridProfile
+from model_export.hynn import LocaliserNet
 from model_export.tinto import TintoLayer, TintoMap, fit_tintolib
 
 
@@ -90,13 +96,17 @@ def bench_tinto(n_antennas: int, n_images: int) -> None:
         )
 
 
+def untrained_model(n_antennas: int, profile: str) -> LocaliserNet:
+    """Fresh weights (speed does not depend on them); a TINTO map fitted for HyNN profiles."""
+    tmap = None
+    if not isinstance(get_profile(profile), GridProfile):
+        tmap = TintoMap.from_tintolib(fit_tintolib(sample_features(n_antennas, 300)))
+    return new_model(profile, n_antennas, "polar", "hybrid", tmap)
+
+
 def untrained_graph(n_antennas: int, profile: str, out: Path) -> Path:
-    x = sample_features(n_antennas, 300)
-    tmap = TintoMap.from_tintolib(fit_tintolib(x))
-    scaler = MinMaxFit.fit(x)
-    f = x.shape[1]
-    net = HyNN(f, tmap, get_profile(profile))
-    model = LocaliserNet(MinMax(scaler.scale, scaler.shift), net, MinMax(np.ones(2), np.zeros(2)))
+    model = untrained_model(n_antennas, profile)
+    f = 2 * n_antennas * 100
     path = out / f"ula-{n_antennas}"
     path.mkdir(parents=True, exist_ok=True)
     export_onnx(model.eval(), f, path / "model.onnx")
@@ -126,22 +136,71 @@ def bench_onnx(bundle: Path, n_antennas: int, threads: int, batches: list[int]) 
         print(line)
 
 
+def bench_train_step(profiles: list[str], antennas: list[int], batch: int = 128) -> None:
+    """ms per row of a training step, 1 thread vs every core, and the profile of one run."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cores = torch.get_num_threads()
+    print(f"\nTraining step (batch {batch}, AdamW, MSE), ms per row; 1 vs {cores} threads")
+    for name in profiles:
+        for a in antennas:
+            model = untrained_model(a, name).train()
+            x = torch.from_numpy(sample_features(a, batch))
+            y = torch.rand(batch, 2)
+            optimiser = torch.optim.AdamW(model.parameters())
+
+            def step(model: LocaliserNet = model, optimiser: torch.optim.Optimizer = optimiser,
+                     x: torch.Tensor = x, y: torch.Tensor = y) -> None:  # fmt: skip
+                optimiser.zero_grad()
+                torch.nn.functional.mse_loss(model.scaled(x), y).backward()
+                optimiser.step()
+
+            per = {}
+            for threads in (1, cores):
+                torch.set_num_threads(threads)
+                per[threads] = best_seconds(step, repeat=5) / batch
+            torch.set_num_threads(1)
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                for _ in range(3):
+                    step()
+            events = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+            total = sum(e.self_cpu_time_total for e in events)
+            top = ", ".join(
+                f"{e.key.removeprefix('aten::')} {100 * e.self_cpu_time_total / total:.0f} %"
+                for e in events[:5]
+            )
+            torch.set_num_threads(cores)
+            print(
+                f"  {name:<12} {a:2d} ant: {per[1] * 1e3:7.3f} (1 thread)  "
+                f"{per[cores] * 1e3:7.3f} ({cores})   1 thread: {top}"
+            )
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--models", type=Path, default=None, help="directory of bundles (ula-N/)")
-    p.add_argument("--profile", default="compact", help="profile of untrained graphs")
+    p.add_argument("--profile", default="grid", help="profile of untrained graphs")
+    p.add_argument("--train-step", action="store_true", help="time and profile training steps")
+    p.add_argument(
+        "--train-profiles", nargs="+", default=["grid", "angle-delay", "compact"], help="profiles"
+    )
+    p.add_argument("--skip-onnx", action="store_true")
     p.add_argument("--antennas", type=int, nargs="+", default=[8, 16, 32, 64])
     p.add_argument("--batches", type=int, nargs="+", default=[1, 32, 128])
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads")
     p.add_argument("--tinto-images", type=int, default=10, help="images TINTOlib writes")
     p.add_argument("--skip-tinto", action="store_true")
     args = p.parse_args()
+    if args.train_step:
+        bench_train_step(args.train_profiles, args.antennas)
     torch.set_num_threads(args.threads)
     if not args.skip_tinto:
         for a in (8, 64):
             bench_tinto(a, args.tinto_images)
+    if args.skip_onnx:
+        return
     with tempfile.TemporaryDirectory() as tmp:
         for a in args.antennas:
             bundle = (

@@ -220,6 +220,7 @@ class _Loop:
             if self.scheduler is not None:
                 self.scheduler.load_state_dict(saved["scheduler"])
             rng.bit_generator.state = saved["rng"]
+            torch.set_rng_state(saved["torch_rng"])  # dropout masks
             best_state, best_err = saved["best_state"], saved["best_err"]
             best_epoch, wait, history = saved["best_epoch"], saved["wait"], saved["history"]
             first = saved["epoch"] + 1
@@ -261,6 +262,7 @@ class _Loop:
                         "optimiser": self.optimiser.state_dict(),
                         "scheduler": self.scheduler.state_dict() if self.scheduler else None,
                         "rng": rng.bit_generator.state,
+                        "torch_rng": torch.get_rng_state(),
                         "best_state": best_state,
                         "best_err": best_err,
                         "best_epoch": best_epoch,

@@ -1,0 +1,102 @@
+"""Training: resuming an interrupted run, noise augmentation, the grid network's bundle."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from csi.bundle import UNCERTAINTY_OUTPUT_NAME
+from csi.store import CsiStore
+from model_export.augment import NoiseAugmenter, modulus_range
+from model_export.build import build_model, get_profile
+from model_export.defaults import PROFILE_NAMES
+from model_export.evaluation import model_inputs
+from model_export.export import verify_bundle
+from model_export.pipeline import reexport_bundle, train_bundle
+from model_export.prepare import Prepared, prepare
+from model_export.training import TrainConfig, fit
+
+
+@pytest.fixture(scope="module")
+def prep(tiny_store: CsiStore) -> Prepared:
+    return prepare(tiny_store, 8, split="spatial")
+
+
+def test_every_profile_name_builds() -> None:
+    for name in PROFILE_NAMES:
+        assert get_profile(name).name == name
+
+
+class Interrupt(Exception):
+    pass
+
+
+def _train(prep: Prepared, state: Path | None, stop_after: int | None) -> dict[str, torch.Tensor]:
+    calls = {"n": 0}
+
+    def identity(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        calls["n"] += 1
+        if stop_after is not None and calls["n"] > stop_after:
+            raise Interrupt
+        return x
+
+    torch.manual_seed(0)
+    model = build_model(prep, "grid-tiny")
+    config = TrainConfig(epochs=3, batch_size=256, progress=False, threads=1)
+    span = prep.target_span_mm
+    split = prep.split
+    fit(model, prep.x, prep.y, split.train, split.val, span, config, augment=identity,
+        state_path=state)  # fmt: skip
+    return model.state_dict()
+
+
+def test_an_interrupted_run_resumes_to_the_same_weights(prep: Prepared, tmp_path: Path) -> None:
+    whole = _train(prep, None, None)
+    state = tmp_path / "state.pt"
+    steps_per_epoch = len(prep.split.train) // 256
+    with pytest.raises(Interrupt):
+        _train(prep, state, stop_after=steps_per_epoch + 3)  # dies inside epoch 2
+    assert state.is_file() and torch.load(state, weights_only=False)["epoch"] == 1
+    resumed = _train(prep, state, None)
+    for key, value in whole.items():
+        torch.testing.assert_close(resumed[key], value)
+
+
+def test_augmenter_adds_the_papers_noise_only_where_asked(prep: Prepared) -> None:
+    rows = prep.split.train[:64]
+    span = modulus_range(prep.x, prep.layout, prep.split.train)
+    rng = np.random.default_rng(0)
+    clean = NoiseAugmenter(prep.layout, span, ("none",))(prep.x[rows], rng)
+    np.testing.assert_array_equal(clean, prep.x[rows])
+    noisy = NoiseAugmenter(prep.layout, span, ("high",))(prep.x[rows], rng)
+    moduli = noisy[:, 0::2]
+    assert np.abs(noisy - prep.x[rows]).mean() > 0.1
+    assert moduli.min() >= span[0] - 1e-6 and moduli.max() <= span[1] + 1e-6
+    with pytest.raises(ValueError, match="noise levels"):
+        NoiseAugmenter(prep.layout, span, ("loud",))
+
+
+def test_grid_bundle_exports_position_and_std(tiny_store: CsiStore, tmp_path: Path) -> None:
+    bundle = train_bundle(
+        tiny_store, 8, tmp_path, profile="grid-tiny", epochs=2, progress=False,
+        augment=("none", "high"), threads=1,
+    )  # fmt: skip
+    m = verify_bundle(bundle)
+    assert m.uncertainty_output == UNCERTAINTY_OUTPUT_NAME
+    assert m.training["augment"] == ["none", "high"] and m.training["epochs_run"] == 2
+    assert not (bundle / "training-state.pt").exists()  # removed once the bundle is written
+    cover = m.test_metrics["uncertainty"]
+    assert 0.0 < cover["within_1_sigma"] < cover["within_2_sigma"] <= 1.0
+    out = reexport_bundle(bundle, tmp_path / "re")
+    assert verify_bundle(out).training["reexport"]["parity_max_diff_mm"] <= 0.1
+
+
+def test_knn_gets_the_grid_models_inputs(prep: Prepared) -> None:
+    """The baseline reads the standardised, frame-normalised CSI the dense branch reads."""
+    model = build_model(prep, "grid-tiny", "mlp")
+    z = model_inputs(model, prep.x[prep.split.train[:2000]])
+    assert z.shape == (2000, 1600)
+    assert abs(float(z.mean())) < 0.05 and abs(float(z.std()) - 1.0) < 0.05
