@@ -9,7 +9,7 @@ from __future__ import annotations
 #: Every network profile (``model_export.networks.PROFILES`` holds their layer widths).
 PROFILE_NAMES = ("grid", "angle-delay", "grid-cartesian", "paper", "compact", "tiny", "grid-tiny")
 DEFAULT_PROFILE = "grid"
-DEFAULT_EPOCHS = 40
+DEFAULT_EPOCHS = 30
 DEFAULT_BATCH_SIZE = 128
 #: Peak learning rate of the one-cycle schedule (the constant rate with ``--schedule constant``).
 DEFAULT_LEARNING_RATE = 2e-3
