@@ -9,22 +9,21 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI, HTTPException, Request, Response
-from fastapi.exception_handlers import http_exception_handler
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from csi.bundle import BundleError
-from service.deps import API_KEY_HEADER, AppState, get_caller
+from service.deps import AppState
+from service.direct_route import DirectRoute
 from service.inference import MicroBatcher, Model, discover_bundles
-from service.observability import Metrics
+from service.observability import MetricsMiddleware
 from service.openapi import openapi_schema
 from service.payloads import PayloadError
 from service.routes import router
@@ -74,87 +73,6 @@ async def _send_problem(send: Send, status: int, detail: str) -> None:
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
     await send({"type": "http.response.start", "status": status, "headers": headers})
     await send({"type": "http.response.body", "body": body})
-
-
-class MetricsMiddleware:
-    """Count and time every request by route template, method, status and model."""
-
-    def __init__(self, app: ASGIApp, metrics: Metrics, access_log: bool = False) -> None:
-        self.app = app
-        self.metrics = metrics
-        self.access_log = access_log
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        start = time.perf_counter()
-        status = 500
-
-        async def send_status(message: Message) -> None:
-            nonlocal status
-            if message["type"] == "http.response.start":
-                status = message["status"]
-            await send(message)
-
-        try:
-            await self.app(scope, receive, send_status)
-        finally:
-            route = getattr(scope.get("route"), "path", "unmatched")
-            model = str(scope.get("state", {}).get("model_id", ""))
-            seconds = time.perf_counter() - start
-            self.metrics.requests.labels(route, scope["method"], str(status), model).inc()
-            self.metrics.latency.labels(route, model).observe(seconds)
-            if self.access_log:
-                log.info(
-                    "request",
-                    extra={
-                        "method": scope["method"],
-                        "path": scope["path"],
-                        "route": route,
-                        "status": status,
-                        "model": model,
-                        "ms": round(seconds * 1000.0, 3),
-                    },
-                )
-
-
-class LocateFastPath:
-    """``POST /locate`` and ``/locate/batch`` straight to their route functions.
-
-    Under load the Python work of a request caps frames/s (one GIL), and FastAPI 0.168's router
-    (a linear scan of every route, twice) and dependency solver were about a third of it:
-    80 us for an empty ``/healthz`` in process. The functions in :mod:`service.routes` stay the
-    one implementation and the OpenAPI schema: this calls them with the same dependencies
-    (:func:`get_caller`) and turns errors into the same responses (:data:`ERROR_HANDLERS`).
-    Every other request, and any other method on these paths, goes through FastAPI.
-    """
-
-    def __init__(self, app: ASGIApp, state: AppState) -> None:
-        self.app = app
-        self.state = state
-        self.routes = {
-            route.path: route
-            for route in router.routes
-            if isinstance(route, APIRoute)
-            and route.path in ("/locate", "/locate/batch")
-            and "POST" in (route.methods or ())
-        }
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        route = self.routes.get(scope["path"]) if scope["type"] == "http" else None
-        if route is None or scope["method"] != "POST":
-            await self.app(scope, receive, send)
-            return
-        scope["route"] = route  # the metrics label, as FastAPI would set it
-        request = Request(scope, receive)
-        try:
-            caller = await get_caller(self.state, request.headers.get(API_KEY_HEADER))
-            response: Response = await route.endpoint(request, self.state, caller)
-        except Exception as exc:
-            handler = next(h for t, h in ERROR_HANDLERS.items() if isinstance(exc, t))
-            response = await handler(request, exc)
-        await response(scope, receive, send)
 
 
 async def _load_models(state: AppState) -> None:
@@ -225,11 +143,22 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.state.hynn = state
     app.openapi = lambda: openapi_schema(app)  # type: ignore[method-assign]
     app.include_router(router)
-    app.add_middleware(LocateFastPath, state=state)
+    # /locate and /locate/batch first in the routes: one path, without FastAPI's request handler
+    for path in DIRECT_PATHS:
+        app.router.routes.insert(0, DirectRoute(_api_route(path), "POST"))
+    # The last added is the outermost: metrics count what the body limit refuses, too.
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=state.metrics, access_log=settings.access_log)
     _install_error_handlers(app)
     return app
+
+
+#: The hot routes (every frame of every robot), served by a :class:`DirectRoute`.
+DIRECT_PATHS = ("/locate", "/locate/batch")
+
+
+def _api_route(path: str) -> APIRoute:
+    return next(r for r in router.routes if isinstance(r, APIRoute) and r.path == path)
 
 
 def create_app_from_env() -> FastAPI:
@@ -264,18 +193,14 @@ async def _unexpected_error(_: Request, exc: Exception) -> JSONResponse:
     return _problem(500, "internal error (logged)")
 
 
-Handler = Callable[[Request, Any], Awaitable[Response]]
-
-#: How every error becomes a response, for FastAPI's routes and for the :class:`LocateFastPath`.
-ERROR_HANDLERS: dict[type[Exception], Handler] = {
-    HTTPException: http_exception_handler,
-    RequestValidationError: _validation_error,
-    PayloadError: _payload_error,
-    Exception: _unexpected_error,
-}
-
-
 def _install_error_handlers(app: FastAPI) -> None:
-    for exc_type, handler in ERROR_HANDLERS.items():
-        if exc_type is not HTTPException:  # FastAPI's own handler already
-            app.add_exception_handler(exc_type, handler)
+    """Every error as ``{"detail": ...}`` (FastAPI's own handler already does HTTPException).
+
+    Starlette picks a handler by the exception's class hierarchy, on every route alike."""
+    handlers: dict[type[Exception], Any] = {
+        RequestValidationError: _validation_error,
+        PayloadError: _payload_error,
+        Exception: _unexpected_error,
+    }
+    for exc_type, handler in handlers.items():
+        app.add_exception_handler(exc_type, handler)

@@ -74,11 +74,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="write or check openapi.yaml (the service's generated schema)",
         formatter_class=_HELP,
     )
-    add_openapi_arguments(openapi)
+    _add_openapi_arguments(openapi)
     openapi.set_defaults(func=openapi_command)
 
 
-def add_openapi_arguments(parser: argparse.ArgumentParser) -> None:
+def _add_openapi_arguments(parser: argparse.ArgumentParser) -> None:
     root = Path(__file__).resolve().parents[1]
     parser.add_argument("--out", type=Path, default=root / "openapi.yaml", help="file to write")
     parser.add_argument(
@@ -142,14 +142,33 @@ def serve_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def openapi_command(args: argparse.Namespace) -> int:
-    from service.openapi import run
+def render_openapi() -> str:
+    """The YAML text of the schema of an app with default settings (no models needed)."""
+    import yaml
 
-    return run(args)
+    from service.app import create_app
+    from service.sessions import MemorySessionStore
+
+    app = create_app(store=MemorySessionStore())
+    return yaml.safe_dump(app.openapi(), sort_keys=False, allow_unicode=True, width=100)
+
+
+def openapi_command(args: argparse.Namespace) -> int:
+    text = render_openapi()
+    out: Path = args.out
+    if args.check:
+        if not out.is_file() or out.read_text() != text:
+            print(f"{out} is out of date: run `hynn openapi`", file=sys.stderr)
+            return 1
+        print(f"{out} is up to date")
+        return 0
+    out.write_text(text)
+    print(f"wrote {out}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m service.cli serve ...``: the service's commands without the rest of ``hynn``."""
+    """``python -m service.cli serve|openapi ...``: the service's commands without ``hynn``."""
     parser = argparse.ArgumentParser(prog="python -m service.cli", formatter_class=_HELP)
     register(parser.add_subparsers(dest="command", metavar="COMMAND", required=True))
     args = parser.parse_args(argv)

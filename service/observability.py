@@ -18,7 +18,10 @@ from prometheus_client import (
     Histogram,
     disable_created_metrics,
 )
+from starlette.requests import Request
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+log = logging.getLogger("service.access")
 _LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 
@@ -69,6 +72,62 @@ class Metrics:
     def observe_inference(self, model_id: str, batch: int, seconds: float) -> None:
         self.batch_size.labels(model_id).observe(batch)
         self.inference.labels(model_id).observe(seconds)
+
+
+_MODEL_KEY = "hynn_model_id"
+
+
+def label_model(request: Request, model_id: str) -> None:
+    """Name the model that serves this request, for the metrics (``request.state``)."""
+    setattr(request.state, _MODEL_KEY, model_id)
+
+
+class MetricsMiddleware:
+    """Count and time every request by route template, method, status and model.
+
+    The route template is ``scope["route"]``, which the matching route sets (FastAPI's
+    ``APIRoute``, and :class:`~service.direct_route.DirectRoute`); the model is what the
+    endpoint named with :func:`label_model`. Either is read once the response is sent.
+    """
+
+    def __init__(self, app: ASGIApp, metrics: Metrics, access_log: bool = False) -> None:
+        self.app = app
+        self.metrics = metrics
+        self.access_log = access_log
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        status = 500
+
+        async def send_status(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            route = getattr(scope.get("route"), "path", "unmatched")
+            model = str(scope.get("state", {}).get(_MODEL_KEY, ""))
+            seconds = time.perf_counter() - start
+            self.metrics.requests.labels(route, scope["method"], str(status), model).inc()
+            self.metrics.latency.labels(route, model).observe(seconds)
+            if self.access_log:
+                log.info(
+                    "request",
+                    extra={
+                        "method": scope["method"],
+                        "path": scope["path"],
+                        "route": route,
+                        "status": status,
+                        "model": model,
+                        "ms": round(seconds * 1000.0, 3),
+                    },
+                )
 
 
 _RESERVED = set(vars(logging.makeLogRecord({}))) | {"message", "asctime", "color_message"}

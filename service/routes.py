@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -16,7 +15,8 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from service.deps import AppState, Caller, State
 from service.inference import Model
-from service.kalman import KalmanConfig, OutOfOrderError, StepResult, TrackFilter
+from service.kalman import OutOfOrderError, StepResult
+from service.observability import label_model
 from service.payloads import (
     JSON,
     MSGPACK,
@@ -42,6 +42,7 @@ from service.schemas import (
     SessionReset,
 )
 from service.sessions import SessionNotFound, SessionRecord
+from service.tracking import apply_frames, new_session, reset
 
 router = APIRouter()
 
@@ -121,7 +122,7 @@ def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
         session_id=record.session_id,
         model_id=record.model_id,
         n_antennas=model.manifest.n_antennas if model else 0,
-        kalman=KalmanOptions(enabled=record.kalman_enabled, **asdict(record.kalman)),
+        kalman=KalmanOptions.of(record.kalman, enabled=record.kalman_enabled),
         created_at=record.created_at,
         last_timestamp=f.t,
         frames=record.frames,
@@ -178,7 +179,7 @@ async def _locate_frames(
         model = _resolve_model(state, record.model_id, None, None)
     else:
         model = _resolve_model(state, meta.model, meta.array, frames[0].n_antennas)
-    request.state.model_id = model.model_id
+    label_model(request, model.model_id)
     m = model.manifest
     for i, frame in enumerate(frames):
         if frame.n_antennas != m.n_antennas:
@@ -200,28 +201,10 @@ async def _locate_frames(
     state.metrics.frames.labels(model.model_id).inc(len(frames))
     if record is None:
         return model, [_result(t, z, None) for t, z in zip(times, raw_m, strict=True)]
-
-    def apply(rec: SessionRecord) -> list[StepResult | None]:
-        f = TrackFilter(rec.kalman, model.r_m2, rec.filter)
-        steps: list[StepResult | None] = []
-        for t, z in zip(times, raw_m, strict=True):
-            if rec.kalman_enabled:
-                steps.append(f.step(z, t))
-            elif rec.filter.t is not None and t < rec.filter.t:
-                raise OutOfOrderError(
-                    f"frame timestamp {t} s is older than the last, {rec.filter.t} s"
-                )
-            else:
-                rec.filter.t = t
-                steps.append(None)
-        rec.filter = f.state if rec.kalman_enabled else rec.filter
-        rec.frames += len(times)
-        rec.accepted += sum(1 for s in steps if s is not None and s.accepted)
-        rec.rejected += sum(1 for s in steps if s is not None and not s.accepted)
-        return steps
-
     try:
-        steps = await state.store.update(record.session_id, apply)
+        steps = await state.store.update(
+            record.session_id, lambda rec: apply_frames(rec, model.r_m2, times, raw_m)
+        )
     except OutOfOrderError as exc:
         raise HTTPException(409, str(exc)) from None
     except SessionNotFound:
@@ -239,17 +222,14 @@ async def _locate_frames(
 async def create_session(body: SessionCreate, state: State, caller: Caller) -> SessionInfo:
     """Start a robot session: which model, how to filter, optionally where it starts."""
     model = _resolve_model(state, body.model, body.array, body.n_antennas)
-    k = body.kalman
-    record = SessionRecord(
-        model_id=model.model_id,
+    record = new_session(
+        model.model_id,
+        model.r_m2,
         owner=caller,
-        kalman_enabled=k.enabled,
-        kalman=KalmanConfig(**k.model_dump(exclude={"enabled"})),
+        kalman=body.kalman.config(),
+        kalman_enabled=body.kalman.enabled,
+        pose=body.initial_pose.as_list() if body.initial_pose is not None else None,
     )
-    if body.initial_pose is not None:
-        f = TrackFilter(record.kalman, model.r_m2, record.filter)
-        f.set_pose(body.initial_pose.as_list())
-        record.filter = f.state
     await state.store.create(record)
     return _session_info(record, state)
 
@@ -276,14 +256,9 @@ async def reset_session(
     model = _resolve_model(state, record.model_id, None, None)
     pose = body.pose.as_list() if body is not None and body.pose is not None else None
 
-    def apply(rec: SessionRecord) -> SessionRecord:
-        f = TrackFilter(rec.kalman, model.r_m2, rec.filter)
-        f.set_pose(pose)
-        rec.filter = f.state
-        return rec
-
     try:
-        return _session_info(await state.store.update(session_id, apply), state)
+        record = await state.store.update(session_id, lambda rec: reset(rec, model.r_m2, pose))
+        return _session_info(record, state)
     except SessionNotFound:
         raise HTTPException(404, f"session {session_id!r} ended meanwhile") from None
 

@@ -9,12 +9,13 @@ checks shape and finiteness itself; these models still describe them for the Ope
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from csi.paper import ArrayName
-from service.kalman import KalmanMode
+from service.kalman import KalmanConfig, KalmanMode
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Matrix = list[list[float]]
@@ -27,34 +28,55 @@ class Strict(BaseModel):
 # --- sessions ---------------------------------------------------------------------------------
 
 
+#: The filter's defaults are :class:`service.kalman.KalmanConfig`'s; the API only documents them.
+_KALMAN = KalmanConfig()
+
+
 class KalmanOptions(Strict):
     enabled: bool = Field(
         default=True, description="Filter the estimates (false: raw estimates only)."
     )
     mode: KalmanMode = Field(
-        default="tuned", description="'tuned' (gated) or 'paper' (the paper's)."
+        default=_KALMAN.mode, description="'tuned' (gated) or 'paper' (the paper's)."
     )
     process_noise: FiniteFloat = Field(
-        default=0.5, gt=0.0, le=1e6, description="White-noise acceleration variance, (m/s^2)^2."
+        default=_KALMAN.process_noise,
+        gt=0.0,
+        le=1e6,
+        description="White-noise acceleration variance, (m/s^2)^2.",
     )
     gate_chi2: FiniteFloat = Field(
-        default=9.21,
+        default=_KALMAN.gate_chi2,
         gt=0.0,
         le=1e9,
         description="Mahalanobis gate, chi-square with 2 dof (99 %: 9.21).",
     )
     reinit_after: int = Field(
-        default=3,
+        default=_KALMAN.reinit_after,
         ge=1,
         le=1000,
         description="Re-initialise after this many consecutive rejections.",
     )
     initial_speed_std: FiniteFloat = Field(
-        default=1.0, gt=0.0, le=1e3, description="Velocity std at a (re)start, m/s."
+        default=_KALMAN.initial_speed_std,
+        gt=0.0,
+        le=1e3,
+        description="Velocity std at a (re)start, m/s.",
     )
     max_gap_s: FiniteFloat = Field(
-        default=60.0, gt=0.0, le=1e9, description="Restart after a silence longer than this, s."
+        default=_KALMAN.max_gap_s,
+        gt=0.0,
+        le=1e9,
+        description="Restart after a silence longer than this, s.",
     )
+
+    @classmethod
+    def of(cls, config: KalmanConfig, enabled: bool = True) -> KalmanOptions:
+        return cls(enabled=enabled, **asdict(config))
+
+    def config(self) -> KalmanConfig:
+        """The filter's configuration (everything but ``enabled``)."""
+        return KalmanConfig(**self.model_dump(exclude={"enabled"}))
 
 
 class Pose(Strict):

@@ -2,20 +2,25 @@
 
 from __future__ import annotations
 
+import asyncio
 import os
 import shutil
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
+from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
+from fastapi import FastAPI
 
 from csi.store import CsiStore
+from service.sessions import SessionStore
 from tests.service.bundles import write_knn_bundle
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -167,3 +172,24 @@ def redis_server(tmp_path: Path) -> Iterator[Redis]:
     yield r
     r.process.terminate()
     r.process.wait(10)
+
+
+@asynccontextmanager
+async def in_process(
+    models: Path, store: SessionStore | None = None, **settings: Any
+) -> AsyncIterator[tuple[FastAPI, httpx.AsyncClient]]:
+    """An app in this process, its lifespan entered and its models loaded, and a client for it."""
+    from service.app import create_app
+    from service.settings import Settings
+
+    app = create_app(Settings(models=models, intra_op_threads=1, **settings), store)
+    async with app.router.lifespan_context(app):
+        state = app.state.hynn
+        for _ in range(600):
+            if state.ready or state.load_error:
+                break
+            await asyncio.sleep(0.05)
+        assert state.ready, state.load_error
+        transport = httpx.ASGITransport(app=app, raise_app_exceptions=False)
+        async with httpx.AsyncClient(transport=transport, base_url="http://app") as client:
+            yield app, client

@@ -6,6 +6,7 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 
 from service.kalman import KalmanConfig, TrackFilter
 from tests.service.conftest import Server
@@ -296,16 +297,49 @@ def test_bad_input_gets_a_clear_4xx(client: httpx.Client, server: Server) -> Non
     assert client.get("/sessions/unknown").status_code == 404
 
 
+def _metrics(client: httpx.Client) -> dict[tuple[str, frozenset[tuple[str, str]]], float]:
+    """Every sample of /metrics by (name, labels)."""
+    families = text_string_to_metric_families(client.get("/metrics").text)
+    return {(s.name, frozenset(s.labels.items())): s.value for f in families for s in f.samples}
+
+
 def test_metrics_count_routes_models_batches_and_sessions(client: httpx.Client) -> None:
-    text = client.get("/metrics").text
-    assert (
-        'hynn_http_requests_total{method="POST",model="ula-16-knn",route="/locate",status="200"}'
-        in text
+    """Differences over this test's own requests, so it holds whatever ran before it."""
+    before = _metrics(client)
+    h = frames_at(HERE, 16)[0]
+    for _ in range(3):
+        assert client.post("/locate", json={"model": KNN16, "csi": csi_json(h)}).status_code == 200
+    assert client.post("/locate", json={"model": "ula-99", "csi": csi_json(h)}).status_code == 404
+    route = np.concatenate(
+        [
+            straight_route_mm((-1300.0, 1400.0), (40.0, 20.0), 6),
+            straight_route_mm((400.0, 3100.0), (40.0, 20.0), 2),  # a jump the gate rejects
+        ]
     )
-    assert "hynn_inference_batch_size_bucket" in text
-    assert "hynn_inference_duration_seconds_count" in text
-    assert "hynn_sessions_live" in text
-    assert 'hynn_measurements_rejected_total{model="ula-16-knn"}' in text
+    sid = _session(client, model=KNN16, kalman={"reinit_after": 3})
+    live = _metrics(client)[("hynn_sessions_live", frozenset())]
+    _, _, accepted = _drive(client, sid, frames_at(route, 16, seed=5), 0.1 * np.arange(8))
+    after = _metrics(client)
+
+    def grew(name: str, **labels: str) -> float:
+        key = (name, frozenset(labels.items()))
+        return after.get(key, 0.0) - before.get(key, 0.0)
+
+    ok = {"method": "POST", "model": KNN16, "route": "/locate", "status": "200"}
+    assert grew("hynn_http_requests_total", **ok) == 3 + 8
+    missing = {**ok, "model": "", "status": "404"}  # no model served it
+    assert grew("hynn_http_requests_total", **missing) == 1
+    created = {**ok, "model": "", "route": "/sessions", "status": "201"}
+    assert grew("hynn_http_requests_total", **created) == 1
+    assert grew("hynn_http_request_duration_seconds_count", model=KNN16, route="/locate") == 11
+    assert grew("hynn_frames_total", model=KNN16) == 11
+    assert grew("hynn_inference_batch_size_sum", model=KNN16) == 11  # every frame through ORT
+    assert 1 <= grew("hynn_inference_duration_seconds_count", model=KNN16) <= 11
+    assert accepted.count(False) == 2
+    assert grew("hynn_measurements_rejected_total", model=KNN16) == 2
+    assert live == before.get(("hynn_sessions_live", frozenset()), 0.0) + 1
+    assert client.delete(f"/sessions/{sid}").status_code == 204
+    assert _metrics(client)[("hynn_sessions_live", frozenset())] == live - 1
 
 
 def test_session_batch_equals_frame_by_frame_and_is_atomic(client: httpx.Client) -> None:

@@ -138,7 +138,7 @@ def test_broken_bundle_keeps_service_alive_but_not_ready(
 
 def test_service_never_imports_torch_or_model_export() -> None:
     code = (
-        "import sys, service.app, service.cli, service.openapi; "
+        "import sys, service.app, service.cli; "
         "service.app.create_app(); "
         "bad = [m for m in ('torch', 'model_export') if m in sys.modules]; "
         "print(bad); sys.exit(1 if bad else 0)"

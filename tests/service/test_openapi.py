@@ -9,14 +9,14 @@ from pathlib import Path
 
 import yaml
 
-from service.openapi import render
+from service.cli import render_openapi
 from tests.service.conftest import ROOT, Server
 
 SCHEMA = ROOT / "openapi.yaml"
 
 
 def test_committed_schema_matches_the_app() -> None:
-    assert SCHEMA.read_text() == render(), "openapi.yaml drifted: run `hynn openapi`"
+    assert SCHEMA.read_text() == render_openapi(), "openapi.yaml drifted: run `hynn openapi`"
 
 
 def test_schema_documents_every_route_and_body_format() -> None:
@@ -40,7 +40,7 @@ def test_schema_documents_every_route_and_body_format() -> None:
 
 def test_check_command_detects_drift(tmp_path: Path) -> None:
     out = tmp_path / "openapi.yaml"
-    cmd = [sys.executable, "-m", "service.openapi", "--out", str(out)]
+    cmd = [sys.executable, "-m", "service.cli", "openapi", "--out", str(out)]
     assert subprocess.run([*cmd, "--check"], capture_output=True).returncode == 1
     assert subprocess.run(cmd, capture_output=True).returncode == 0
     assert subprocess.run([*cmd, "--check"], capture_output=True).returncode == 0

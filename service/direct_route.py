@@ -1,0 +1,143 @@
+"""``DirectRoute``: a FastAPI route's endpoint served as a plain Starlette route, for speed.
+
+Under load the Python work of a request caps frames/s (one GIL), and FastAPI's request handler
+(its dependency solver, parameter validation and exit stacks) was a large share of ``/locate``'s.
+A :class:`DirectRoute` is built from an :class:`~fastapi.routing.APIRoute` and calls the same
+endpoint function with the same dependencies, resolved by :func:`dependency_solver`, which
+handles what our dependencies use (the request, and async sub-dependencies) and refuses
+anything else when the app is built: a dependency added to the route can never apply on one
+path only. Placed first in the app's routes it is the one path for its method; it is an ordinary
+Starlette route, so errors go through the app's exception handlers (by class hierarchy, as
+everywhere), and its match sets ``scope["route"]`` to the ``APIRoute`` as FastAPI does (the
+label of :class:`~service.observability.MetricsMiddleware`). The ``APIRoute`` stays in the app
+for the OpenAPI schema and for every other method on the path.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from fastapi.dependencies.models import Dependant
+from fastapi.dependencies.utils import get_dependant
+from fastapi.routing import APIRoute
+from starlette.requests import Request
+from starlette.responses import Response
+from starlette.routing import Match, Route, get_route_path
+from starlette.types import Receive, Scope, Send
+
+Solver = Callable[[Request, dict[Any, Any]], Awaitable[dict[str, Any]]]
+
+#: Dependant fields that need FastAPI's own machinery (parameters, bodies, special arguments).
+_UNSUPPORTED = (
+    "path_params",
+    "query_params",
+    "header_params",
+    "cookie_params",
+    "body_params",
+    "websocket_param_name",
+    "response_param_name",
+    "background_tasks_param_name",
+    "security_scopes_param_name",
+)
+
+
+def _is_async(call: Callable[..., Any]) -> bool:
+    if inspect.isfunction(call) or inspect.ismethod(call):
+        return inspect.iscoroutinefunction(call)
+    return inspect.iscoroutinefunction(type(call).__call__)  # an instance (APIKeyHeader)
+
+
+def dependency_solver(dependant: Dependant, where: str) -> Solver:
+    """A function ``(request, cache) -> keyword arguments`` for ``dependant``'s call.
+
+    Like FastAPI's solver it calls each sub-dependency once per request (``use_cache``) and
+    honours the app's ``dependency_overrides``. Raises ``TypeError`` for what it cannot resolve
+    as FastAPI would: a query, header, path, cookie or body parameter, a special argument other
+    than the request, a sync or a generator (``yield``) dependency.
+    """
+    used = [name for name in _UNSUPPORTED if getattr(dependant, name)]
+    if used:
+        raise TypeError(f"{where}: a DirectRoute cannot supply {', '.join(used)}")
+    subs: list[tuple[str, Callable[..., Any], bool, Solver]] = []
+    for sub in dependant.dependencies:
+        call = _checked(sub.call, where)
+        label = getattr(call, "__name__", type(call).__name__)
+        subs.append(
+            (sub.name or "", call, sub.use_cache, dependency_solver(sub, f"{where} -> {label}"))
+        )
+    request_names = [
+        n for n in (dependant.request_param_name, dependant.http_connection_param_name) if n
+    ]
+    overridden: dict[Callable[..., Any], Solver] = {}
+
+    def override_solver(call: Callable[..., Any]) -> Solver:
+        if call not in overridden:
+            override = get_dependant(path=dependant.path or "", call=_checked(call, where))
+            overridden[call] = dependency_solver(override, f"{where} (override)")
+        return overridden[call]
+
+    async def solve(request: Request, cache: dict[Any, Any]) -> dict[str, Any]:
+        values: dict[str, Any] = dict.fromkeys(request_names, request)
+        overrides = getattr(request.app, "dependency_overrides", None)
+        for name, call, use_cache, sub_solve in subs:
+            if overrides and call in overrides:
+                call = overrides[call]
+                sub_solve = override_solver(call)
+            if use_cache and call in cache:
+                values[name] = cache[call]
+                continue
+            value = await call(**await sub_solve(request, cache))
+            if use_cache:
+                cache[call] = value
+            values[name] = value
+        return values
+
+    return solve
+
+
+def _checked(call: Callable[..., Any] | None, where: str) -> Callable[..., Any]:
+    if call is None or not _is_async(call):
+        raise TypeError(f"{where}: dependency {call!r} is not an async function")
+    return call
+
+
+class DirectRoute(Route):
+    """``method`` requests to ``route``'s path, straight to its endpoint (see the module)."""
+
+    def __init__(self, route: APIRoute, method: str = "POST") -> None:
+        if method not in (route.methods or ()):
+            raise ValueError(f"{route.path} does not serve {method}")
+        returns = inspect.signature(route.endpoint, eval_str=True).return_annotation
+        if not _is_async(route.endpoint) or not (
+            inspect.isclass(returns) and issubclass(returns, Response)
+        ):
+            raise TypeError(f"{route.path}: the endpoint must be async and return a Response")
+        self.api_route = route
+        self._solve = dependency_solver(route.dependant, f"{method} {route.path}")
+        if route.param_convertors:
+            raise ValueError(f"{route.path}: a DirectRoute serves paths without parameters")
+        super().__init__(route.path, route.endpoint, methods=[method], include_in_schema=False)
+        self.method = method
+
+    async def handle(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """The endpoint with its dependencies; exceptions go up to the app's handlers."""
+        request = Request(scope, receive, send)
+        response: Response = await self.endpoint(**await self._solve(request, {}))
+        await response(scope, receive, send)
+
+    def matches(self, scope: Scope) -> tuple[Match, Scope]:
+        """A plain string comparison (these paths have no parameters); other methods: NONE, so
+        that the ``APIRoute`` answers them (405 with its ``Allow``)."""
+        if (
+            scope["type"] == "http"
+            and scope["method"] == self.method
+            and get_route_path(scope) == self.path
+        ):
+            return Match.FULL, {
+                "endpoint": self.endpoint,
+                "path_params": {},
+                "route": self.api_route,
+            }
+        return Match.NONE, {}
