@@ -23,7 +23,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/SessionInfo'
         '401':
-          description: Missing or wrong API key.
+          description: Missing or wrong API key (a server started with API keys).
           content:
             application/json:
               schema:
@@ -35,13 +35,13 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model.
+          description: Unknown session or model, or no model for the array and antenna count.
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame.
+          description: Out-of-order frame, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -64,13 +64,21 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '400':
+          description: The body is not JSON.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
       security:
+      - {}
       - APIKeyHeader: []
   /sessions/{session_id}:
     get:
       summary: Get Session
       operationId: get_session_sessions__session_id__get
       security:
+      - {}
       - APIKeyHeader: []
       parameters:
       - name: session_id
@@ -87,7 +95,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/SessionInfo'
         '401':
-          description: Missing or wrong API key.
+          description: Missing or wrong API key (a server started with API keys).
           content:
             application/json:
               schema:
@@ -99,13 +107,13 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model.
+          description: Unknown session or model, or no model for the array and antenna count.
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame.
+          description: Out-of-order frame, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -132,6 +140,7 @@ paths:
       summary: Delete Session
       operationId: delete_session_sessions__session_id__delete
       security:
+      - {}
       - APIKeyHeader: []
       parameters:
       - name: session_id
@@ -144,7 +153,7 @@ paths:
         '204':
           description: Successful Response
         '401':
-          description: Missing or wrong API key.
+          description: Missing or wrong API key (a server started with API keys).
           content:
             application/json:
               schema:
@@ -156,13 +165,13 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model.
+          description: Unknown session or model, or no model for the array and antenna count.
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame.
+          description: Out-of-order frame, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -193,6 +202,7 @@ paths:
         set_pose).'
       operationId: reset_session_sessions__session_id__reset_post
       security:
+      - {}
       - APIKeyHeader: []
       parameters:
       - name: session_id
@@ -217,7 +227,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/SessionInfo'
         '401':
-          description: Missing or wrong API key.
+          description: Missing or wrong API key (a server started with API keys).
           content:
             application/json:
               schema:
@@ -229,13 +239,13 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model.
+          description: Unknown session or model, or no model for the array and antenna count.
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame.
+          description: Out-of-order frame, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -254,6 +264,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '422':
           description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '400':
+          description: The body is not JSON.
           content:
             application/json:
               schema:
@@ -278,7 +294,11 @@ paths:
           application/octet-stream:
             schema:
               type: string
+              maxLength: 51200
+              minLength: 800
               format: binary
+              description: Little-endian float32 features, a multiple of 800 bytes (A * 200 values in
+                the order of csi.features); metadata in the query.
         required: true
       responses:
         '200':
@@ -288,7 +308,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/LocateResponse'
         '401':
-          description: Missing or wrong API key.
+          description: Missing or wrong API key (a server started with API keys).
           content:
             application/json:
               schema:
@@ -300,13 +320,13 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model.
+          description: Unknown session or model, or no model for the array and antenna count.
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame.
+          description: Out-of-order frame, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -330,6 +350,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
       security:
+      - {}
       - APIKeyHeader: []
   /locate/batch:
     post:
@@ -349,7 +370,10 @@ paths:
           application/octet-stream:
             schema:
               type: string
+              minLength: 800
               format: binary
+              description: Frames of little-endian float32 features back to back, as many as ?timestamps=
+                lists, each A * 800 bytes.
         required: true
       responses:
         '200':
@@ -359,7 +383,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/LocateBatchResponse'
         '401':
-          description: Missing or wrong API key.
+          description: Missing or wrong API key (a server started with API keys).
           content:
             application/json:
               schema:
@@ -371,13 +395,13 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model.
+          description: Unknown session or model, or no model for the array and antenna count.
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame.
+          description: Out-of-order frame, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -401,6 +425,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
       security:
+      - {}
       - APIKeyHeader: []
   /models:
     get:
@@ -418,7 +443,7 @@ paths:
                 type: array
                 title: Response List Models Models Get
         '401':
-          description: Missing or wrong API key.
+          description: Missing or wrong API key (a server started with API keys).
           content:
             application/json:
               schema:
@@ -430,13 +455,13 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model.
+          description: Unknown session or model, or no model for the array and antenna count.
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame.
+          description: Out-of-order frame, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -460,6 +485,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
       security:
+      - {}
       - APIKeyHeader: []
   /healthz:
     get:
@@ -831,8 +857,8 @@ components:
         n_antennas:
           anyOf:
           - type: integer
-            maximum: 64.0
-            minimum: 1.0
+            ge: 1
+            le: 64
           - type: 'null'
           title: N Antennas
           description: Antennas the robot sends.
@@ -916,68 +942,36 @@ components:
       additionalProperties: false
       type: object
       title: SessionReset
-    CsiFrame:
+    CartesianCsi:
       additionalProperties: false
-      description: 'One frame''s CSI: give modulus+argument or real+imag, each [A][100].'
+      description: One frame's CSI as real and imaginary parts, each [A][100].
       properties:
-        modulus:
-          anyOf:
-          - items:
-              items:
-                type: number
-              maxItems: 100
-              minItems: 100
-              type: array
-            maxItems: 64
-            minItems: 1
-            type: array
-          - type: 'null'
-          default: null
-          title: Modulus
-        argument:
-          anyOf:
-          - items:
-              items:
-                type: number
-              maxItems: 100
-              minItems: 100
-              type: array
-            maxItems: 64
-            minItems: 1
-            type: array
-          - type: 'null'
-          default: null
-          description: radians
-          title: Argument
         real:
-          anyOf:
-          - items:
-              items:
-                type: number
-              maxItems: 100
-              minItems: 100
-              type: array
-            maxItems: 64
-            minItems: 1
+          items:
+            items:
+              type: number
+            maxItems: 100
+            minItems: 100
             type: array
-          - type: 'null'
-          default: null
+          maxItems: 64
+          minItems: 1
           title: Real
+          type: array
         imag:
-          anyOf:
-          - items:
-              items:
-                type: number
-              maxItems: 100
-              minItems: 100
-              type: array
-            maxItems: 64
-            minItems: 1
+          items:
+            items:
+              type: number
+            maxItems: 100
+            minItems: 100
             type: array
-          - type: 'null'
-          default: null
+          maxItems: 64
+          minItems: 1
           title: Imag
-      title: CsiFrame
+          type: array
+      required:
+      - real
+      - imag
+      title: CartesianCsi
       type: object
     LocateBatchRequest:
       additionalProperties: false
@@ -986,6 +980,7 @@ components:
         session_id:
           anyOf:
           - maxLength: 200
+            pattern: \S
             type: string
           - type: 'null'
           default: null
@@ -994,6 +989,7 @@ components:
         model:
           anyOf:
           - maxLength: 200
+            pattern: \S
             type: string
           - type: 'null'
           default: null
@@ -1031,7 +1027,10 @@ components:
           title: Timestamp
           type: number
         csi:
-          $ref: '#/components/schemas/CsiFrame'
+          anyOf:
+          - $ref: '#/components/schemas/PolarCsi'
+          - $ref: '#/components/schemas/CartesianCsi'
+          title: Csi
       required:
       - csi
       title: LocateFrame
@@ -1048,10 +1047,14 @@ components:
           title: Timestamp
           type: number
         csi:
-          $ref: '#/components/schemas/CsiFrame'
+          anyOf:
+          - $ref: '#/components/schemas/PolarCsi'
+          - $ref: '#/components/schemas/CartesianCsi'
+          title: Csi
         session_id:
           anyOf:
           - maxLength: 200
+            pattern: \S
             type: string
           - type: 'null'
           default: null
@@ -1060,6 +1063,7 @@ components:
         model:
           anyOf:
           - maxLength: 200
+            pattern: \S
             type: string
           - type: 'null'
           default: null
@@ -1080,9 +1084,43 @@ components:
       - csi
       title: LocateRequest
       type: object
+    PolarCsi:
+      additionalProperties: false
+      description: One frame's CSI as modulus and argument, each [A][100].
+      properties:
+        modulus:
+          items:
+            items:
+              minimum: 0.0
+              type: number
+            maxItems: 100
+            minItems: 100
+            type: array
+          maxItems: 64
+          minItems: 1
+          title: Modulus
+          type: array
+        argument:
+          description: radians
+          items:
+            items:
+              type: number
+            maxItems: 100
+            minItems: 100
+            type: array
+          maxItems: 64
+          minItems: 1
+          title: Argument
+          type: array
+      required:
+      - modulus
+      - argument
+      title: PolarCsi
+      type: object
   securitySchemes:
     APIKeyHeader:
       type: apiKey
-      description: When configured.
+      description: Required by a server started with API keys (hynn serve --api-key, HYNN_API_KEYS); a
+        server without keys accepts every request.
       in: header
       name: X-API-Key

@@ -188,6 +188,24 @@ async def _payload_error(_: Request, exc: PayloadError) -> JSONResponse:
     return _problem(exc.status, str(exc))
 
 
+def _method_not_allowed(routes: list[APIRoute]) -> Any:
+    """405 with every method of the path in ``Allow``: Starlette names only the first route's
+    (``GET`` for ``/sessions/{session_id}``, which also serves ``DELETE``)."""
+    allowed: dict[str, set[str]] = {}
+    for route in routes:
+        allowed.setdefault(route.path, set()).update(route.methods or ())
+
+    async def handler(request: Request, exc: HTTPException) -> JSONResponse:
+        path = getattr(request.scope.get("route"), "path", None)
+        methods = allowed.get(path or "")
+        headers = dict(exc.headers or {})
+        if methods:
+            headers["Allow"] = ", ".join(sorted(methods))
+        return JSONResponse({"detail": exc.detail}, status_code=405, headers=headers)
+
+    return handler
+
+
 async def _unexpected_error(_: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error", exc_info=exc)
     return _problem(500, "internal error (logged)")
@@ -197,7 +215,9 @@ def _install_error_handlers(app: FastAPI) -> None:
     """Every error as ``{"detail": ...}`` (FastAPI's own handler already does HTTPException).
 
     Starlette picks a handler by the exception's class hierarchy, on every route alike."""
-    handlers: dict[type[Exception], Any] = {
+    api_routes = [r for r in router.routes if isinstance(r, APIRoute)]
+    handlers: dict[type[Exception] | int, Any] = {
+        405: _method_not_allowed(api_routes),
         RequestValidationError: _validation_error,
         PayloadError: _payload_error,
         Exception: _unexpected_error,

@@ -40,7 +40,12 @@ async def get_state(request: Request) -> AppState:
 
 
 State = Annotated[AppState, Depends(get_state)]
-_api_key = APIKeyHeader(name=API_KEY_HEADER, auto_error=False, description="When configured.")
+_api_key = APIKeyHeader(
+    name=API_KEY_HEADER,
+    auto_error=False,
+    description="Required by a server started with API keys (hynn serve --api-key, "
+    "HYNN_API_KEYS); a server without keys accepts every request.",
+)
 
 
 async def get_caller(state: State, key: Annotated[str | None, Depends(_api_key)]) -> str | None:

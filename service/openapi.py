@@ -18,6 +18,16 @@ from service.schemas import LocateBatchRequest, LocateRequest
 REF_TEMPLATE = "#/components/schemas/{model}"
 
 
+def _api_key_optional(schema: dict[str, Any]) -> None:
+    """The API key is needed only when the server has keys: each secured operation accepts no
+    security (``{}``) as well, and the scheme's description says when a key is required."""
+    for operations in schema.get("paths", {}).values():
+        for operation in operations.values():
+            security = operation.get("security")
+            if security and {} not in security:
+                operation["security"] = [{}, *security]
+
+
 def openapi_schema(app: FastAPI) -> dict[str, Any]:
     """FastAPI's schema plus the models of the self-parsed bodies (cached on the app)."""
     if app.openapi_schema is not None:
@@ -36,5 +46,6 @@ def openapi_schema(app: FastAPI) -> dict[str, Any]:
     components = schema.setdefault("components", {}).setdefault("schemas", {})
     for name, body in extra.get("$defs", {}).items():
         components.setdefault(name, body)
+    _api_key_optional(schema)
     app.openapi_schema = schema
     return schema

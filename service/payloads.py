@@ -31,7 +31,7 @@ MSGPACK = ("application/msgpack", "application/x-msgpack")
 OCTET = "application/octet-stream"
 CONTENT_TYPES = (JSON, *MSGPACK, OCTET)
 _PAIRS = (("modulus", "argument"), ("real", "imag"))  # in the order of FEATURE_LAYOUTS
-_BYTES_PER_ANTENNA = 2 * N_SUBCARRIERS * 4  # one antenna's float32 features
+BYTES_PER_ANTENNA = 2 * N_SUBCARRIERS * 4  #: one antenna's float32 features in a raw body
 
 
 class PayloadError(ValueError):
@@ -181,10 +181,10 @@ def _binary_frames(body: bytes, query: Mapping[str, str], timestamps: list[float
         raise PayloadError(f"layout must be one of {', '.join(FEATURE_LAYOUTS)}, got {name!r}")
     layout = cast(FeatureLayout, name)
     n = len(timestamps)
-    if not body or len(body) % (n * _BYTES_PER_ANTENNA):
+    if not body or len(body) % (n * BYTES_PER_ANTENNA):
         raise PayloadError(
             f"an octet-stream body holds {n} frame(s) of A * {2 * N_SUBCARRIERS} little-endian "
-            f"float32 features ({_BYTES_PER_ANTENNA} bytes per antenna); got {len(body)} bytes"
+            f"float32 features ({BYTES_PER_ANTENNA} bytes per antenna); got {len(body)} bytes"
         )
     feats = np.frombuffer(body, dtype="<f4").reshape(n, -1)
     if feats.shape[1] > N_ANTENNAS * 2 * N_SUBCARRIERS:

@@ -13,11 +13,13 @@ from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
+from csi.geometry import N_ANTENNAS
 from service.deps import AppState, Caller, State
 from service.inference import Model
 from service.kalman import OutOfOrderError, StepResult
 from service.observability import label_model
 from service.payloads import (
+    BYTES_PER_ANTENNA,
     JSON,
     MSGPACK,
     OCTET,
@@ -30,10 +32,8 @@ from service.payloads import (
 from service.schemas import (
     FilteredState,
     KalmanOptions,
-    LocateBatchRequest,
     LocateBatchResponse,
     LocateMeta,
-    LocateRequest,
     LocateResponse,
     ModelInfo,
     Problem,
@@ -49,18 +49,23 @@ router = APIRouter()
 _ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": Problem, "description": text}
     for code, text in {
-        401: "Missing or wrong API key.",
+        401: "Missing or wrong API key (a server started with API keys).",
         403: "The session belongs to another API key.",
-        404: "Unknown session or model.",
-        409: "Out-of-order frame.",
+        404: "Unknown session or model, or no model for the array and antenna count.",
+        409: "Out-of-order frame, or several models fit the request (name one).",
         413: "Body over the limit.",
         415: "Unsupported Content-Type.",
         422: "Invalid request: the message says what to fix.",
     }.items()
 }
+#: Routes whose JSON body FastAPI parses: a body that is not JSON at all is its 400.
+_PARSED_BODY_ERRORS = {
+    **_ERRORS,
+    400: {"model": Problem, "description": "The body is not JSON."},
+}
 
 
-def _body_schema(model: type[Any], ref: str) -> dict[str, Any]:
+def _body_schema(ref: str, octet: dict[str, Any]) -> dict[str, Any]:
     """requestBody of a route that parses its body itself: JSON, msgpack or raw float32."""
     schema = {"$ref": f"#/components/schemas/{ref}"}
     return {
@@ -69,10 +74,24 @@ def _body_schema(model: type[Any], ref: str) -> dict[str, Any]:
             "content": {
                 JSON: {"schema": schema},
                 MSGPACK[0]: {"schema": schema},
-                OCTET: {"schema": {"type": "string", "format": "binary"}},
+                OCTET: {"schema": {"type": "string", "format": "binary", **octet}},
             },
         }
     }
+
+
+#: One frame of float32 features: a whole number of antennas, 1 to 64.
+_ONE_FRAME = {
+    "minLength": BYTES_PER_ANTENNA,
+    "maxLength": N_ANTENNAS * BYTES_PER_ANTENNA,
+    "description": f"Little-endian float32 features, a multiple of {BYTES_PER_ANTENNA} bytes "
+    "(A * 200 values in the order of csi.features); metadata in the query.",
+}
+_FRAMES = {
+    "minLength": BYTES_PER_ANTENNA,
+    "description": "Frames of little-endian float32 features back to back, as many as "
+    f"?timestamps= lists, each A * {BYTES_PER_ANTENNA} bytes.",
+}
 
 
 # --- helpers ----------------------------------------------------------------------------------
@@ -99,8 +118,8 @@ def _resolve_model(
         known = [
             (m.model_id, m.manifest.array, m.manifest.n_antennas) for m in state.models.values()
         ]
-        reason = "no model" if not found else "several models"
-        raise HTTPException(422, f"{reason} for {what}; name one with 'model' (known: {known})")
+        status, reason = (404, "no model") if not found else (409, "several models")
+        raise HTTPException(status, f"{reason} for {what}; name one with 'model' (known: {known})")
     return found[0]
 
 
@@ -218,7 +237,9 @@ async def _locate_frames(
 # --- sessions ---------------------------------------------------------------------------------
 
 
-@router.post("/sessions", status_code=201, response_model=SessionInfo, responses=_ERRORS)
+@router.post(
+    "/sessions", status_code=201, response_model=SessionInfo, responses=_PARSED_BODY_ERRORS
+)
 async def create_session(body: SessionCreate, state: State, caller: Caller) -> SessionInfo:
     """Start a robot session: which model, how to filter, optionally where it starts."""
     model = _resolve_model(state, body.model, body.array, body.n_antennas)
@@ -246,7 +267,9 @@ async def delete_session(session_id: str, state: State, caller: Caller) -> Respo
     return Response(status_code=204)
 
 
-@router.post("/sessions/{session_id}/reset", response_model=SessionInfo, responses=_ERRORS)
+@router.post(
+    "/sessions/{session_id}/reset", response_model=SessionInfo, responses=_PARSED_BODY_ERRORS
+)
 async def reset_session(
     session_id: str, state: State, caller: Caller, body: SessionReset | None = None
 ) -> SessionInfo:
@@ -270,7 +293,7 @@ async def reset_session(
     "/locate",
     response_model=LocateResponse,
     responses=_ERRORS,
-    openapi_extra=_body_schema(LocateRequest, "LocateRequest"),
+    openapi_extra=_body_schema("LocateRequest", _ONE_FRAME),
 )
 async def locate(request: Request, state: State, caller: Caller) -> Response:
     """Locate one frame. JSON or msgpack body (see LocateRequest), or raw little-endian float32
@@ -294,7 +317,7 @@ async def locate(request: Request, state: State, caller: Caller) -> Response:
     "/locate/batch",
     response_model=LocateBatchResponse,
     responses=_ERRORS,
-    openapi_extra=_body_schema(LocateBatchRequest, "LocateBatchRequest"),
+    openapi_extra=_body_schema("LocateBatchRequest", _FRAMES),
 )
 async def locate_batch(request: Request, state: State, caller: Caller) -> Response:
     """Locate many frames at once: stateless, or one session's frames in timestamp order.

@@ -12,16 +12,27 @@ from __future__ import annotations
 from dataclasses import asdict
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 from csi.paper import ArrayName
 from service.kalman import KalmanConfig, KalmanMode
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+def _not_bool(value: object) -> object:
+    if isinstance(value, bool):
+        raise ValueError("a boolean is not a number")
+    return value
+
+
+#: Numbers as JSON Schema has them: ``true`` is none, ``8.0`` is an integer.
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+Integer = Annotated[int, BeforeValidator(_not_bool)]
 Matrix = list[list[float]]
 
 
 class Strict(BaseModel):
+    """Request models: no unknown fields."""
+
     model_config = ConfigDict(extra="forbid")
 
 
@@ -51,7 +62,7 @@ class KalmanOptions(Strict):
         le=1e9,
         description="Mahalanobis gate, chi-square with 2 dof (99 %: 9.21).",
     )
-    reinit_after: int = Field(
+    reinit_after: Integer = Field(
         default=_KALMAN.reinit_after,
         ge=1,
         le=1000,
@@ -96,7 +107,7 @@ class SessionCreate(Strict):
         default=None, max_length=200, description="Model id (see GET /models)."
     )
     array: ArrayName | None = Field(default=None, description="Array configuration.")
-    n_antennas: int | None = Field(
+    n_antennas: Integer | None = Field(
         default=None, ge=1, le=64, description="Antennas the robot sends."
     )
     kalman: KalmanOptions = Field(default_factory=KalmanOptions)
@@ -136,32 +147,39 @@ CsiRows = Annotated[
     list[Annotated[list[float], Field(min_length=100, max_length=100)]],
     Field(min_length=1, max_length=64),
 ]
+ModulusRows = Annotated[
+    list[Annotated[list[Annotated[float, Field(ge=0.0)]], Field(min_length=100, max_length=100)]],
+    Field(min_length=1, max_length=64),
+]
 
 
-class CsiFrame(Strict):
-    """One frame's CSI: give modulus+argument or real+imag, each [A][100]."""
+class PolarCsi(Strict):
+    """One frame's CSI as modulus and argument, each [A][100]."""
 
-    modulus: CsiRows | None = None
-    argument: CsiRows | None = Field(default=None, description="radians")
-    real: CsiRows | None = None
-    imag: CsiRows | None = None
+    modulus: ModulusRows
+    argument: CsiRows = Field(description="radians")
+
+
+class CartesianCsi(Strict):
+    """One frame's CSI as real and imaginary parts, each [A][100]."""
+
+    real: CsiRows
+    imag: CsiRows
+
+
+CsiFrame = PolarCsi | CartesianCsi
+
+
+#: An identifier: not blank (at least one non-space character).
+Identifier = Annotated[str, Field(max_length=200, pattern=r"\S")]
 
 
 class LocateMeta(Strict):
-    session_id: str | None = Field(
-        default=None, max_length=200, description="Session (omit for a stateless raw estimate)."
+    session_id: Identifier | None = Field(
+        default=None, description="Session (omit for a stateless raw estimate)."
     )
-    model: str | None = Field(
-        default=None, max_length=200, description="Model id (stateless calls)."
-    )
+    model: Identifier | None = Field(default=None, description="Model id (stateless calls).")
     array: ArrayName | None = Field(default=None, description="Array (stateless).")
-
-    @field_validator("session_id", "model")
-    @classmethod
-    def _not_blank(cls, value: str | None) -> str | None:
-        if value is not None and not value.strip():
-            raise ValueError("must not be blank")
-        return value
 
 
 class FrameMeta(Strict):

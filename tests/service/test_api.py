@@ -80,7 +80,7 @@ def test_model_chosen_by_antenna_count_or_refused_when_ambiguous(client: httpx.C
     assert r.status_code == 200 and r.json()["model_id"] == KNN16
     h8 = frames_at(HERE, 8)[0]
     r = client.post("/locate", json={"csi": csi_json(h8)})  # two 8-antenna models
-    assert r.status_code == 422 and "several models" in r.json()["detail"]
+    assert r.status_code == 409 and "several models" in r.json()["detail"]
 
 
 def test_batch_matches_single_frames_json_and_binary(client: httpx.Client) -> None:
@@ -293,7 +293,7 @@ def test_bad_input_gets_a_clear_4xx(client: httpx.Client, server: Server) -> Non
     r = client.post("/sessions", json={"model": KNN16, "kalman": {"mode": "fancy"}})
     assert r.status_code == 422 and "kalman.mode" in r.json()["detail"]
     r = client.post("/sessions", json={"n_antennas": 12})
-    assert r.status_code == 422 and "no model" in r.json()["detail"]
+    assert r.status_code == 404 and "no model" in r.json()["detail"]
     assert client.get("/sessions/unknown").status_code == 404
 
 

@@ -44,7 +44,7 @@ def _stateless_calls() -> list[Call]:
         (post, "/locate", {"json": {"model": HYNN, "csi": good}}),
         (post, "/locate", {"json": {"model": HYNN, "csi": csi_json(h8, "cartesian")}}),
         (post, "/locate", {"json": {"csi": csi_json(h16)}}),  # chosen by antenna count
-        (post, "/locate", {"json": {"csi": good}}),  # 422: two 8-antenna models
+        (post, "/locate", {"json": {"csi": good}}),  # 409: two 8-antenna models
         (
             post,
             "/locate",

@@ -103,7 +103,7 @@ def test_bad_metadata_and_bodies_are_refused() -> None:
     _refused(422, "unknown fields", _json({"csi": csi, "colour": "red"}))
     _refused(422, "timestamp", _json({"csi": csi, "timestamp": "soon"}))
     _refused(422, "timestamp", _json({"csi": csi, "timestamp": -1.0}))
-    _refused(422, "must not be blank", _json({"csi": csi, "session_id": " "}))
+    _refused(422, "session_id: String should match pattern", _json({"csi": csi, "session_id": " "}))
     _refused(422, "array", _json({"csi": csi, "array": "XYZ"}))
     _refused(422, "not valid application/json", b"{")
     _refused(422, "not valid application/msgpack", b"\xc1", MSGPACK[0])
