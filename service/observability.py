@@ -134,7 +134,8 @@ _RESERVED = set(vars(logging.makeLogRecord({}))) | {"message", "asctime", "color
 
 
 class JsonFormatter(logging.Formatter):
-    """One JSON object a line: time, level, logger, message and any ``extra=`` fields."""
+    """One JSON object a line: time, level, logger, process id (which worker), message and any
+    ``extra=`` fields."""
 
     def format(self, record: logging.LogRecord) -> str:
         out: dict[str, Any] = {
@@ -142,6 +143,7 @@ class JsonFormatter(logging.Formatter):
             + f".{int(record.msecs):03d}Z",
             "level": record.levelname.lower(),
             "logger": record.name,
+            "pid": record.process,
             "msg": record.getMessage(),
         }
         out.update({k: v for k, v in vars(record).items() if k not in _RESERVED})

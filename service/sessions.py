@@ -124,10 +124,20 @@ class MemorySessionStore:
 
 
 class RedisSessionStore:
-    """Redis store: one key per session with an idle TTL, and a sorted set for the LRU cap."""
+    """Redis store: one key per session, and a sorted set of last-use times for the LRU cap.
+
+    A session is idle-expired by its last use in the sorted set, read with ``clock`` (wall time
+    by default: every worker and replica must agree on it), so that tests can move time; the
+    key's TTL (``idle_s`` too) only makes Redis reclaim what nobody reads any more.
+    """
 
     def __init__(
-        self, url: str, max_sessions: int = 10_000, idle_s: float = 3600.0, prefix: str = "hynn"
+        self,
+        url: str,
+        max_sessions: int = 10_000,
+        idle_s: float = 3600.0,
+        prefix: str = "hynn",
+        clock: Callable[[], float] = time.time,
     ) -> None:
         import redis.asyncio as aioredis
 
@@ -135,6 +145,7 @@ class RedisSessionStore:
         self.max_sessions = max_sessions
         self.idle_s = idle_s
         self.prefix = prefix
+        self.clock = clock
         self._redis = aioredis.Redis.from_url(url, decode_responses=False)
         self._index = f"{prefix}:sessions"
 
@@ -145,8 +156,11 @@ class RedisSessionStore:
     def _ttl_ms(self) -> int:
         return max(1, int(self.idle_s * 1000))
 
+    def _expired(self, last_used: float | None, now: float) -> bool:
+        return last_used is None or now - last_used > self.idle_s
+
     async def create(self, record: SessionRecord) -> None:
-        now = time.time()
+        now = self.clock()
         async with self._redis.pipeline(transaction=True) as pipe:
             pipe.set(self._key(record.session_id), record.model_dump_json(), px=self._ttl_ms)
             pipe.zadd(self._index, {record.session_id: now})
@@ -161,12 +175,14 @@ class RedisSessionStore:
                 log.info("sessions evicted (LRU)", extra={"count": len(evicted)})
 
     async def get(self, session_id: str) -> SessionRecord:
+        now = self.clock()
         async with self._redis.pipeline(transaction=True) as pipe:  # one round trip
+            pipe.zscore(self._index, session_id)
             pipe.getex(self._key(session_id), px=self._ttl_ms)
-            pipe.zadd(self._index, {session_id: time.time()}, xx=True)
-            raw, _ = await pipe.execute()
-        if raw is None:
-            await self._redis.zrem(self._index, session_id)  # expired: drop it from the index
+            pipe.zadd(self._index, {session_id: now}, xx=True)
+            last_used, raw, _ = await pipe.execute()
+        if raw is None or self._expired(last_used, now):
+            await self.delete(session_id)  # expired: drop the key and its index entry
             raise SessionNotFound(session_id)
         return SessionRecord.model_validate_json(raw)
 
@@ -186,13 +202,16 @@ class RedisSessionStore:
                 try:
                     await pipe.watch(key)
                     raw = await pipe.get(key)
-                    if raw is None:
+                    now = self.clock()
+                    if raw is None or self._expired(
+                        await pipe.zscore(self._index, session_id), now
+                    ):
                         raise SessionNotFound(session_id)
                     record = SessionRecord.model_validate_json(raw)
                     result = change(record)
                     pipe.multi()
                     pipe.set(key, record.model_dump_json(), px=self._ttl_ms)
-                    pipe.zadd(self._index, {session_id: time.time()})
+                    pipe.zadd(self._index, {session_id: now})
                     await pipe.execute()
                     return result
                 except redis.exceptions.WatchError:
@@ -200,7 +219,7 @@ class RedisSessionStore:
         raise RuntimeError(f"session {session_id} is under too much contention")
 
     async def count(self) -> int:
-        now = time.time()
+        now = self.clock()
         async with self._redis.pipeline(transaction=True) as pipe:
             pipe.zremrangebyscore(self._index, "-inf", now - self.idle_s)
             pipe.zcard(self._index)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -54,23 +55,48 @@ def test_two_servers_share_sessions_through_redis_and_survive_restart(
         assert c.post("/locate", json={"session_id": sid, **frames[4]}).status_code == 200
 
 
+def _locate_pids(log: Path) -> list[int]:
+    """The worker of every answered ``/locate``, from the server's JSON access log."""
+    pids = []
+    for line in log.read_text().splitlines():
+        if not line.startswith("{"):
+            continue
+        entry = json.loads(line)
+        if entry.get("msg") == "request" and entry.get("route") == "/locate":
+            assert entry["status"] == 200, entry
+            pids.append(int(entry["pid"]))
+    return pids
+
+
 def test_two_workers_share_one_redis(
     server_factory: ServerFactory, redis_server: Redis, one_bundle: Path
 ) -> None:
-    s = server_factory("--workers", "2", "--session-store", redis_server.url, models=one_bundle)
+    s = server_factory(
+        "--workers", "2", "--session-store", redis_server.url, "--access-log", models=one_bundle
+    )
     ok = 0
     for _ in range(300):  # each worker loads its own models: wait until fresh connections agree
         ok = ok + 1 if httpx.get(f"{s.url}/readyz").status_code == 200 else 0
         if ok == 10:
             break
         time.sleep(0.05)
-    frames = _frames(8)
+    else:
+        pytest.fail(f"both workers not ready in 15 s: {s.log.read_text()[-3000:]}")
+    frames = _frames(40)
     sid = httpx.post(f"{s.url}/sessions", json={"model": MODEL}).json()["session_id"]
+    sent = 0
     for f in frames:  # a new connection per frame: the kernel spreads them over the workers
         r = httpx.post(f"{s.url}/locate", json={"session_id": sid, **f}, timeout=30)
         assert r.status_code == 200, r.text
+        sent += 1
+        if sent >= 8 and len(set(_locate_pids(s.log))) == 2:
+            break
     info = httpx.get(f"{s.url}/sessions/{sid}").json()
-    assert info["frames"] == 8 and info["last_timestamp"] == pytest.approx(0.7)
+    assert info["frames"] == sent and info["last_timestamp"] == pytest.approx(0.1 * (sent - 1))
+    deadline = time.monotonic() + 5.0  # a request is logged just after its answer is sent
+    while len(pids := _locate_pids(s.log)) < sent and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert len(pids) == sent and len(set(pids)) == 2, f"one worker served all {sent} frames"
 
 
 def test_api_keys_guard_routes_and_sessions(

@@ -93,22 +93,34 @@ def test_redis_store_contract_cap_expiry_and_concurrent_updates(redis_server: Re
         for s in (store, *others):
             await s.close()
 
-        capped = RedisSessionStore(redis_server.url, max_sessions=3, prefix="t2")
+        clock = Clock()
+        capped = RedisSessionStore(redis_server.url, max_sessions=3, prefix="t2", clock=clock)
         recs = [SessionRecord(model_id="m") for _ in range(5)]
         for r in recs:
             await capped.create(r)
-            await asyncio.sleep(0.01)
+            clock.now += 1.0
         assert await capped.count() == 3
         with pytest.raises(SessionNotFound):
             await capped.get(recs[0].session_id)  # the oldest went first
         await capped.close()
 
-        short = RedisSessionStore(redis_server.url, idle_s=0.3, prefix="t3")
-        r = SessionRecord(model_id="m")
-        await short.create(r)
-        await asyncio.sleep(0.6)
+        clock = Clock()
+        short = RedisSessionStore(redis_server.url, idle_s=10.0, prefix="t3", clock=clock)
+        recs = [SessionRecord(model_id="m") for _ in range(3)]
+        for r in recs:
+            await short.create(r)
+        clock.now = 5.0
+        await short.get(recs[1].session_id)  # used at 5 s
+        await short.update(recs[2].session_id, _bump)  # and at 5 s
+        clock.now = 12.0  # recs[0] idle 12 s > 10 s; the others 7 s
+        assert await short.count() == 2
         with pytest.raises(SessionNotFound):
-            await short.get(r.session_id)
+            await short.get(recs[0].session_id)
+        clock.now = 16.0  # recs[1] and recs[2] idle 11 s
+        with pytest.raises(SessionNotFound):
+            await short.update(recs[2].session_id, _bump)
+        with pytest.raises(SessionNotFound):
+            await short.get(recs[1].session_id)
         assert await short.count() == 0
         await short.close()
 

@@ -72,8 +72,9 @@ def test_open_loop_never_exceeds_its_schedule(server):
     target = Target("127.0.0.1", server.server_address[1])
     request = build_request(target, "POST", "/locate", b"x", "x/y")
     result = run_load(target, [request], duration_s=1.0, concurrency=2, rate=50, max_requests=500)
-    assert result.mode == "open"
-    assert result.completed + result.errors + result.unsent <= 51
+    assert result.mode == "open" and result.errors == 0
+    assert result.completed + result.unsent <= 51
+    assert result.completed >= 25, result.summary()  # a local server keeps up with 50/s
 
 
 def test_an_unreachable_target_is_a_clear_error():
