@@ -857,8 +857,8 @@ components:
         n_antennas:
           anyOf:
           - type: integer
-            ge: 1
-            le: 64
+            maximum: 64.0
+            minimum: 1.0
           - type: 'null'
           title: N Antennas
           description: Antennas the robot sends.

@@ -12,21 +12,24 @@ from __future__ import annotations
 from dataclasses import asdict
 from typing import Annotated
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from csi.geometry import N_ANTENNAS
 from csi.paper import ArrayName
 from service.kalman import KalmanConfig, KalmanMode
 
+#: Numbers as JSON Schema has them: ``true`` is none (strict: no coercion from booleans or
+#: strings; an integer is still a valid float).
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 
-def _not_bool(value: object) -> object:
+
+def _no_bool(value: object) -> object:
+    """Integers as JSON Schema has them: ``8`` and ``8.0``, but not ``true``."""
     if isinstance(value, bool):
-        raise ValueError("a boolean is not a number")
+        raise ValueError("a boolean is not an integer")
     return value
 
 
-#: Numbers as JSON Schema has them: ``true`` is none, ``8.0`` is an integer.
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
-Integer = Annotated[int, BeforeValidator(_not_bool)]
 Matrix = list[list[float]]
 
 
@@ -62,7 +65,7 @@ class KalmanOptions(Strict):
         le=1e9,
         description="Mahalanobis gate, chi-square with 2 dof (99 %: 9.21).",
     )
-    reinit_after: Integer = Field(
+    reinit_after: int = Field(
         default=_KALMAN.reinit_after,
         ge=1,
         le=1000,
@@ -80,6 +83,8 @@ class KalmanOptions(Strict):
         le=1e9,
         description="Restart after a silence longer than this, s.",
     )
+
+    _integers = field_validator("reinit_after", mode="before")(_no_bool)
 
     @classmethod
     def of(cls, config: KalmanConfig, enabled: bool = True) -> KalmanOptions:
@@ -107,11 +112,13 @@ class SessionCreate(Strict):
         default=None, max_length=200, description="Model id (see GET /models)."
     )
     array: ArrayName | None = Field(default=None, description="Array configuration.")
-    n_antennas: Integer | None = Field(
-        default=None, ge=1, le=64, description="Antennas the robot sends."
+    n_antennas: int | None = Field(
+        default=None, ge=1, le=N_ANTENNAS, description="Antennas the robot sends."
     )
     kalman: KalmanOptions = Field(default_factory=KalmanOptions)
     initial_pose: Pose | None = Field(default=None, description="Start pose, taken as exact.")
+
+    _integers = field_validator("n_antennas", mode="before")(_no_bool)
 
 
 class SessionReset(Strict):
