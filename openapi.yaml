@@ -35,7 +35,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -107,7 +107,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -165,7 +165,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -239,7 +239,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -320,7 +320,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -395,7 +395,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -455,7 +455,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:

@@ -37,7 +37,7 @@ from simulator_client.local_server import local_service  # noqa: E402
 #: (stage, substrings of a frame "function (file:line)"), matched from the innermost frame out.
 STAGES: list[tuple[str, tuple[str, ...]]] = [
     ("ONNX Runtime call", ("onnxruntime/",)),
-    ("Kalman filter", ("service/kalman.py", "filterpy/")),
+    ("Kalman filter", ("service/kalman.py", "service/tracking.py", "filterpy/")),
     ("body parsing", ("service/payloads.py", "csi/features.py")),
     ("session store", ("service/sessions.py",)),
     ("response JSON", ("_json (service/routes.py", "_result (service/routes.py")),

@@ -51,7 +51,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
     for code, text in {
         401: "Missing or wrong API key (a server started with API keys).",
         403: "The session belongs to another API key.",
-        404: "Unknown session or model, or no model for the array and antenna count.",
+        404: "Unknown session or model; POST /sessions: no model for the array and antennas.",
         409: "Out-of-order frame, or several models fit the request (name one).",
         413: "Body over the limit.",
         415: "Unsupported Content-Type.",
@@ -98,8 +98,14 @@ _FRAMES = {
 
 
 def _resolve_model(
-    state: AppState, model_id: str | None, array: str | None, n_antennas: int | None
+    state: AppState,
+    model_id: str | None,
+    array: str | None,
+    n_antennas: int | None,
+    unserved: int = 404,
 ) -> Model:
+    """The named model, or the one model for the array and antenna count: several -> 409; none
+    -> ``unserved`` (404 when the request named them, 422 when a frame's shape implied them)."""
     if not state.ready:
         raise HTTPException(503, state.load_error or "models are still loading; retry shortly")
     if model_id is not None:
@@ -118,7 +124,7 @@ def _resolve_model(
         known = [
             (m.model_id, m.manifest.array, m.manifest.n_antennas) for m in state.models.values()
         ]
-        status, reason = (404, "no model") if not found else (409, "several models")
+        status, reason = (unserved, "no model") if not found else (409, "several models")
         raise HTTPException(status, f"{reason} for {what}; name one with 'model' (known: {known})")
     return found[0]
 
@@ -197,7 +203,7 @@ async def _locate_frames(
             raise PayloadError(f"session uses model {record.model_id!r}, not {meta.model!r}")
         model = _resolve_model(state, record.model_id, None, None)
     else:
-        model = _resolve_model(state, meta.model, meta.array, frames[0].n_antennas)
+        model = _resolve_model(state, meta.model, meta.array, frames[0].n_antennas, unserved=422)
     label_model(request, model.model_id)
     m = model.manifest
     for i, frame in enumerate(frames):

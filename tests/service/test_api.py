@@ -286,7 +286,7 @@ def test_bad_input_gets_a_clear_4xx(client: httpx.Client, server: Server) -> Non
         for _ in range(10):
             yield b"x" * (1024 * 1024)
 
-    for path in ("/sessions", "/locate"):  # a FastAPI route, and the fast path
+    for path in ("/sessions", "/locate"):  # an APIRoute, and a DirectRoute
         r = client.post(path, content=streamed(), headers={"content-type": "application/json"})
         assert r.status_code == 413 and "over" in r.json()["detail"]
     assert client.get("/locate").status_code == 405

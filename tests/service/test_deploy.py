@@ -113,7 +113,7 @@ def test_api_keys_guard_routes_and_sessions(
         h = frames_at(np.array([[-800.0, 1800.0]]), 16)[0]
         body = {"session_id": sid, "csi": csi_json(h)}
         assert c.post("/locate", json=body, headers={"X-API-Key": "alpha"}).status_code == 200
-        assert c.post("/locate", json=body).status_code == 401  # the fast path checks keys too
+        assert c.post("/locate", json=body).status_code == 401  # the DirectRoute checks keys too
         assert c.post("/locate/batch", json=body, headers={"X-API-Key": "no"}).status_code == 401
         other = c.post("/locate", json=body, headers={"X-API-Key": "beta"})
         assert other.status_code == 403 and "another API key" in other.json()["detail"]
