@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from csi.bundle import BundleManifest  # noqa: E402
 from csi.geometry import antenna_indices  # noqa: E402
+from csi.paper import ANTENNA_COUNTS  # noqa: E402
 
 
 def paper_bundles(antennas: list[int], profile: str, out: Path) -> Path:
@@ -181,7 +182,7 @@ def main() -> int:
     )
     p.add_argument("--models", type=Path, default=None, help="bundles dir (ula-N/ inside)")
     p.add_argument("--profile", default="paper", help="profile of the untrained graphs")
-    p.add_argument("--antennas", type=int, nargs="+", default=[8, 16, 32, 64])
+    p.add_argument("--antennas", type=int, nargs="+", default=list(ANTENNA_COUNTS))
     p.add_argument("--duration", type=float, default=5.0, help="seconds per load-test point")
     p.add_argument("--out", type=Path, default=Path("results/bench_service"), help="results")
     p.add_argument("--parse-only", action="store_true", help="only the in-process parse costs")
