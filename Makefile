@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: help venv demo test lint typecheck format openapi clean
+.PHONY: help venv demo test compose-test lint typecheck format openapi clean
 
 help:  ## list the targets
 	@grep -E '^[a-z-]+:.*##' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -29,6 +29,9 @@ typecheck: $(STAMP)  ## mypy over the packages
 
 test: lint typecheck  ## install, lint, type-check and run the whole test suite
 	$(BIN)/python -m pytest
+
+compose-test: $(STAMP)  ## build the images, run the docker-compose topology and its fault drills
+	bash docker/compose-test.sh
 
 format: $(STAMP)  ## apply ruff's formatting and safe fixes
 	$(BIN)/ruff check --fix .
