@@ -4,6 +4,11 @@ It speaks HTTP only (never imports ``service``): sessions with Kalman options, a
 with either a JSON body (modulus + argument arrays) or the compact binary body (little-endian
 float32 features, metadata in the query), which costs far less to encode and parse.
 Positions are metres in the dataset frame, timestamps seconds, as the API defines them.
+
+It rides out a short outage (a replica restarting, the session store coming back): a 503 is
+retried after its ``Retry-After``, and a lost connection is retried for requests that are safe
+to repeat (reads, deletes and ``/locate``, which the service answers once per session and
+timestamp), until ``retry_s`` has passed.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ from csi.geometry import N_SUBCARRIERS
 
 Encoding = Literal["binary", "json"]
 KALMAN_CHOICES: tuple[str, ...] = ("off", "paper", "tuned")
+#: Longest wait between two tries, s (a server's Retry-After is capped to it).
+MAX_RETRY_WAIT_S = 2.0
 
 
 class ServiceError(RuntimeError):
@@ -80,12 +87,18 @@ class LocateClient:
         api_key: str | None = None,
         timeout_s: float = 30.0,
         encoding: Encoding = "binary",
+        retry_s: float = 10.0,
         transport: httpx.BaseTransport | None = None,
     ) -> None:
         if encoding not in ("binary", "json"):
             raise ValueError(f"encoding must be 'binary' or 'json', got {encoding!r}")
+        if retry_s < 0:
+            raise ValueError(f"retry_s must be >= 0, got {retry_s}")
         headers = {"X-API-Key": api_key} if api_key else {}
         self.encoding = encoding
+        self.retry_s = retry_s
+        #: How many tries were repeated (503s and lost connections), for reports and tests.
+        self.retries = 0
         self._http = httpx.Client(
             base_url=base_url.rstrip("/"), timeout=timeout_s, headers=headers, transport=transport
         )
@@ -101,11 +114,30 @@ class LocateClient:
 
     # --- plumbing -------------------------------------------------------------------------
 
-    def _request(self, method: str, route: str, **kwargs: Any) -> httpx.Response:
-        try:
-            response = self._http.request(method, route, **kwargs)
-        except httpx.HTTPError as exc:
-            raise ServiceError(0, f"cannot reach {self._http.base_url}: {exc}", route) from None
+    def _request(
+        self, method: str, route: str, *, repeatable: bool | None = None, **kwargs: Any
+    ) -> httpx.Response:
+        """One request, retried through a short outage (see the module's docstring)."""
+        if repeatable is None:
+            repeatable = method in ("GET", "DELETE")
+        deadline = time.monotonic() + self.retry_s
+        while True:
+            wait = MAX_RETRY_WAIT_S / 4
+            try:
+                response = self._http.request(method, route, **kwargs)
+            except httpx.TransportError as exc:
+                if not repeatable or time.monotonic() + wait > deadline:
+                    raise ServiceError(
+                        0, f"cannot reach {self._http.base_url}: {exc}", route
+                    ) from None
+            else:
+                if response.status_code != 503:
+                    break
+                wait = _retry_after(response)
+                if time.monotonic() + wait > deadline:
+                    break
+            self.retries += 1
+            time.sleep(wait)
         if response.status_code >= 400:
             try:
                 detail = str(response.json().get("detail", response.text))
@@ -177,6 +209,7 @@ class LocateClient:
             response = self._request(
                 "POST",
                 "/locate",
+                repeatable=True,
                 content=f.tobytes(),
                 params=params,
                 headers={"Content-Type": "application/octet-stream"},
@@ -195,6 +228,7 @@ class LocateClient:
             response = self._request(
                 "POST",
                 "/locate",
+                repeatable=True,
                 content=orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY),
                 headers={"Content-Type": "application/json"},
             )
@@ -215,3 +249,11 @@ class LocateClient:
             server_latency_ms=float(data["latency_ms"]),
             round_trip_ms=round_trip_ms,
         )
+
+
+def _retry_after(response: httpx.Response) -> float:
+    """The server's Retry-After in seconds (capped), or a short default."""
+    try:
+        return min(max(float(response.headers.get("Retry-After", "")), 0.05), MAX_RETRY_WAIT_S)
+    except ValueError:
+        return MAX_RETRY_WAIT_S / 4

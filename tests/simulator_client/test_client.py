@@ -1,0 +1,77 @@
+"""LocateClient's retries through a short outage, against an in-process mock transport."""
+
+from __future__ import annotations
+
+import httpx
+import numpy as np
+import pytest
+
+from simulator_client.client import KalmanSpec, LocateClient, ServiceError
+
+ANSWER = {"timestamp": 0.0, "raw": {"x": 1.0, "y": 2.0}, "latency_ms": 0.5}
+FRAME = np.zeros(8 * 200, dtype=np.float32)
+
+
+def client_for(handler, retry_s: float = 5.0) -> LocateClient:
+    return LocateClient("http://test", transport=httpx.MockTransport(handler), retry_s=retry_s)
+
+
+def test_a_503_is_retried_after_its_retry_after_until_it_passes() -> None:
+    calls = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        calls.append(request.url.path)
+        if len(calls) < 3:
+            return httpx.Response(503, json={"detail": "store away"}, headers={"Retry-After": "0"})
+        return httpx.Response(200, json=ANSWER)
+
+    with client_for(handler) as client:
+        estimate = client.locate(FRAME, 0.0, session_id="s")
+    assert estimate.raw_xy == (1.0, 2.0)
+    assert calls == ["/locate"] * 3 and client.retries == 2
+
+
+def test_a_503_that_outlasts_retry_s_is_raised() -> None:
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(503, json={"detail": "store away"}, headers={"Retry-After": "1"})
+
+    with client_for(handler, retry_s=0.0) as client, pytest.raises(ServiceError) as err:
+        client.locate(FRAME, 0.0)
+    assert err.value.status == 503 and err.value.detail == "store away"
+    assert client.retries == 0
+
+
+def test_a_lost_connection_is_retried_only_where_repeating_is_safe() -> None:
+    tries: dict[str, int] = {}
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        tries[request.url.path] = tries.get(request.url.path, 0) + 1
+        if tries[request.url.path] == 1:
+            raise httpx.ConnectError("replica went away", request=request)
+        if request.url.path == "/sessions":
+            return httpx.Response(201, json={"session_id": "s"})
+        return httpx.Response(200, json=ANSWER)
+
+    with client_for(handler) as client:
+        assert client.locate(FRAME, 0.0, session_id="s").raw_xy == (1.0, 2.0)  # /locate: again
+        with pytest.raises(ServiceError) as err:  # a new session: never created twice
+            client.create_session(8, KalmanSpec.named("tuned"))
+    assert err.value.status == 0 and "replica went away" in err.value.detail
+    assert tries == {"/locate": 2, "/sessions": 1}
+
+
+def test_a_4xx_is_never_retried() -> None:
+    tries = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        tries.append(1)
+        return httpx.Response(409, json={"detail": "older than the last"})
+
+    with client_for(handler) as client, pytest.raises(ServiceError) as err:
+        client.locate(FRAME, 0.0, session_id="s")
+    assert err.value.status == 409 and len(tries) == 1
+
+
+def test_retry_s_must_not_be_negative() -> None:
+    with pytest.raises(ValueError, match="retry_s"):
+        LocateClient("http://test", retry_s=-1.0)
