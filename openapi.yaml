@@ -64,6 +64,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
       security:
       - APIKeyHeader: []
   /sessions/{session_id}:
@@ -128,6 +134,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
     delete:
       summary: Delete Session
       operationId: delete_session_sessions__session_id__delete
@@ -181,6 +193,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '422':
           description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
           content:
             application/json:
               schema:
@@ -258,6 +276,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /locate:
     post:
       summary: Locate
@@ -325,6 +349,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '422':
           description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
           content:
             application/json:
               schema:
@@ -400,6 +430,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
       security:
       - APIKeyHeader: []
   /models:
@@ -455,6 +491,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '422':
           description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
           content:
             application/json:
               schema:

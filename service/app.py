@@ -27,7 +27,7 @@ from service.observability import MetricsMiddleware
 from service.openapi import openapi_schema
 from service.payloads import PayloadError
 from service.routes import router
-from service.sessions import SessionStore, open_store
+from service.sessions import SessionStore, StoreUnavailable, open_store
 from service.settings import Settings
 
 log = logging.getLogger("service.app")
@@ -188,6 +188,12 @@ async def _payload_error(_: Request, exc: PayloadError) -> JSONResponse:
     return _problem(exc.status, str(exc))
 
 
+async def _store_unavailable(_: Request, exc: StoreUnavailable) -> JSONResponse:
+    response = _problem(503, str(exc))
+    response.headers["Retry-After"] = str(exc.retry_after_s)
+    return response
+
+
 async def _unexpected_error(_: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error", exc_info=exc)
     return _problem(500, "internal error (logged)")
@@ -200,6 +206,7 @@ def _install_error_handlers(app: FastAPI) -> None:
     handlers: dict[type[Exception], Any] = {
         RequestValidationError: _validation_error,
         PayloadError: _payload_error,
+        StoreUnavailable: _store_unavailable,
         Exception: _unexpected_error,
     }
     for exc_type, handler in handlers.items():

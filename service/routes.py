@@ -41,7 +41,7 @@ from service.schemas import (
     SessionInfo,
     SessionReset,
 )
-from service.sessions import SessionNotFound, SessionRecord
+from service.sessions import SessionNotFound, SessionRecord, StoreUnavailable
 from service.tracking import apply_frames, new_session, reset
 
 router = APIRouter()
@@ -56,6 +56,7 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
         413: "Body over the limit.",
         415: "Unsupported Content-Type.",
         422: "Invalid request: the message says what to fix.",
+        503: "Models still loading, or the session store unreachable: retry after Retry-After.",
     }.items()
 }
 
@@ -340,8 +341,10 @@ async def readyz(state: State) -> Response:
         )
     try:
         await state.store.ping()
-    except Exception as exc:
-        return JSONResponse({"detail": f"session store unreachable: {exc}"}, status_code=503)
+    except StoreUnavailable as exc:
+        return JSONResponse(
+            {"detail": str(exc)}, status_code=503, headers={"Retry-After": str(exc.retry_after_s)}
+        )
     return JSONResponse({"status": "ready", "models": sorted(state.models)})
 
 

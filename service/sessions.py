@@ -14,7 +14,8 @@ import logging
 import secrets
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
 from typing import Any, Protocol, TypeVar
 
 from pydantic import BaseModel, Field
@@ -38,10 +39,20 @@ class SessionRecord(BaseModel):
     frames: int = 0
     accepted: int = 0
     rejected: int = 0
+    #: What the last frame did to the filter (plain JSON), so that the same frame sent again
+    #: (a client's or a proxy's retry) gets the same answer instead of a second filter step.
+    last_step: dict[str, Any] | None = None
 
 
 class SessionNotFound(KeyError):
     """No such session (never created, deleted, expired or evicted)."""
+
+
+class StoreUnavailable(RuntimeError):
+    """The session store cannot be reached now (Redis restarting, network down): retry soon."""
+
+    #: Seconds a client should wait before trying again (the HTTP Retry-After).
+    retry_after_s = 1
 
 
 class SessionStore(Protocol):
@@ -141,11 +152,21 @@ class RedisSessionStore:
     def _key(self, session_id: str) -> str:
         return f"{self.prefix}:session:{session_id}"
 
+    @asynccontextmanager
+    async def _reachable(self) -> AsyncIterator[None]:
+        """Redis's connection and timeout errors become :class:`StoreUnavailable`."""
+        import redis.exceptions
+
+        try:
+            yield
+        except (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError) as exc:
+            raise StoreUnavailable(f"session store unreachable: {exc}") from exc
+
     @property
     def _ttl_ms(self) -> int:
         return max(1, int(self.idle_s * 1000))
 
-    async def create(self, record: SessionRecord) -> None:
+    async def _create(self, record: SessionRecord) -> None:
         now = time.time()
         async with self._redis.pipeline(transaction=True) as pipe:
             pipe.set(self._key(record.session_id), record.model_dump_json(), px=self._ttl_ms)
@@ -160,7 +181,7 @@ class RedisSessionStore:
                 await self._redis.delete(*(self._key(sid.decode()) for sid, _ in evicted))
                 log.info("sessions evicted (LRU)", extra={"count": len(evicted)})
 
-    async def get(self, session_id: str) -> SessionRecord:
+    async def _get(self, session_id: str) -> SessionRecord:
         async with self._redis.pipeline(transaction=True) as pipe:  # one round trip
             pipe.getex(self._key(session_id), px=self._ttl_ms)
             pipe.zadd(self._index, {session_id: time.time()}, xx=True)
@@ -170,14 +191,14 @@ class RedisSessionStore:
             raise SessionNotFound(session_id)
         return SessionRecord.model_validate_json(raw)
 
-    async def delete(self, session_id: str) -> bool:
+    async def _delete(self, session_id: str) -> bool:
         async with self._redis.pipeline(transaction=True) as pipe:
             pipe.delete(self._key(session_id))
             pipe.zrem(self._index, session_id)
             removed, _ = await pipe.execute()
         return bool(removed)
 
-    async def update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
+    async def _update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
         import redis.exceptions
 
         key = self._key(session_id)
@@ -199,7 +220,7 @@ class RedisSessionStore:
                     await asyncio.sleep(0)  # another worker wrote it first: read again
         raise RuntimeError(f"session {session_id} is under too much contention")
 
-    async def count(self) -> int:
+    async def _count(self) -> int:
         now = time.time()
         async with self._redis.pipeline(transaction=True) as pipe:
             pipe.zremrangebyscore(self._index, "-inf", now - self.idle_s)
@@ -207,8 +228,33 @@ class RedisSessionStore:
             _, size = await pipe.execute()
         return int(size)
 
-    async def ping(self) -> None:
+    async def _ping(self) -> None:
         await self._redis.ping()
+
+    # The store's interface: every call through :meth:`_reachable`.
+    async def create(self, record: SessionRecord) -> None:
+        async with self._reachable():
+            await self._create(record)
+
+    async def get(self, session_id: str) -> SessionRecord:
+        async with self._reachable():
+            return await self._get(session_id)
+
+    async def delete(self, session_id: str) -> bool:
+        async with self._reachable():
+            return await self._delete(session_id)
+
+    async def update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
+        async with self._reachable():
+            return await self._update(session_id, change)
+
+    async def count(self) -> int:
+        async with self._reachable():
+            return await self._count()
+
+    async def ping(self) -> None:
+        async with self._reachable():
+            await self._ping()
 
     async def close(self) -> None:
         await self._redis.aclose()

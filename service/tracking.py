@@ -10,6 +10,8 @@ the stored session untouched.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import fields
+from typing import Any
 
 import numpy as np
 
@@ -42,6 +44,7 @@ def reset(record: SessionRecord, r_m2: np.ndarray, pose: list[float] | None) -> 
     f = TrackFilter(record.kalman, r_m2, record.filter)
     f.set_pose(pose)
     record.filter = f.state
+    record.last_step = None  # nothing to replay across a reset
     return record
 
 
@@ -52,14 +55,23 @@ def apply_frames(
 
     With the filter on, every frame is a filter step; with it off, the frames only advance the
     session's clock (``None`` results). Either way a frame older than the session's last one
-    raises :class:`OutOfOrderError`.
+    raises :class:`OutOfOrderError`. A frame at exactly the last frame's timestamp is that frame
+    sent again (a retry after a lost answer): it gets the stored answer, and nothing changes.
     """
+    replays: list[StepResult | None] = []
+    while len(replays) < len(times) and _is_replay(record, times[len(replays)]):
+        replays.append(_step_from_json(record.last_step))
+    times, positions_m = times[len(replays) :], positions_m[len(replays) :]
+    if not len(times):
+        return replays
     if record.kalman_enabled:
         f = TrackFilter(record.kalman, r_m2, record.filter)
         steps: list[StepResult | None] = [
             f.step(z, t) for t, z in zip(times, positions_m, strict=True)
         ]
         record.filter = f.state
+        final = steps[-1]
+        record.last_step = None if final is None else _step_to_json(final)
     else:
         for t in times:
             last = record.filter.t
@@ -70,4 +82,26 @@ def apply_frames(
     record.frames += len(times)
     record.accepted += sum(1 for s in steps if s is not None and s.accepted)
     record.rejected += sum(1 for s in steps if s is not None and not s.accepted)
-    return steps
+    return replays + steps
+
+
+def _is_replay(record: SessionRecord, t: float) -> bool:
+    if record.filter.t is None or t != record.filter.t or record.frames == 0:
+        return False
+    return record.last_step is not None or not record.kalman_enabled
+
+
+def _step_to_json(step: StepResult) -> dict[str, Any]:
+    return {
+        f.name: v.tolist() if isinstance(v := getattr(step, f.name), np.ndarray) else v
+        for f in fields(step)
+    }
+
+
+def _step_from_json(stored: dict[str, Any] | None) -> StepResult | None:
+    if stored is None:  # the filter is off: a replay has no step either
+        return None
+    values: dict[str, Any] = {
+        k: np.asarray(v) if isinstance(v, list) else v for k, v in stored.items()
+    }
+    return StepResult(**values)

@@ -77,3 +77,38 @@ def test_new_session_and_reset_start_at_a_pose_or_at_the_next_frame() -> None:
     assert not record.filter.initialised and record.filter.t == times[-1]  # the clock stays
     step = apply_frames(record, R, [1.0], np.array([[5.0, 5.0]]))[0]
     assert step is not None and step.reinitialised and np.allclose(step.x[:2], [5.0, 5.0])
+
+
+def test_a_frame_sent_again_gets_the_stored_answer_and_changes_nothing() -> None:
+    times, z = _track(4)
+    record = new_session("m", R)
+    first = apply_frames(record, R, times, z)
+    before = record.model_copy(deep=True)
+    again = apply_frames(record, R, times[-1:], z[-1:] + 0.5)  # a retry of the last frame
+    assert again[0] is not None and first[-1] is not None
+    assert np.array_equal(again[0].x, first[-1].x) and np.array_equal(again[0].P, first[-1].P)
+    assert again[0].accepted == first[-1].accepted
+    assert record == before  # no second filter step, no count
+    # A batch that starts with the retried frame replays it and filters the rest.
+    more = apply_frames(record, R, [times[-1], times[-1] + 0.2], np.vstack([z[-1], z[-1]]))
+    assert more[0] is not None and np.array_equal(more[0].x, first[-1].x)
+    assert record.frames == 5
+    with pytest.raises(OutOfOrderError):  # an older frame is still refused
+        apply_frames(record, R, times[:1], z[:1])
+
+
+def test_without_a_filter_a_frame_sent_again_is_not_counted_twice() -> None:
+    times, z = _track(3)
+    record = new_session("m", R, kalman_enabled=False)
+    apply_frames(record, R, times, z)
+    assert apply_frames(record, R, times[-1:], z[-1:]) == [None]
+    assert record.frames == 3
+
+
+def test_nothing_is_replayed_across_a_reset() -> None:
+    times, z = _track(3)
+    record = new_session("m", R)
+    apply_frames(record, R, times, z)
+    reset(record, R, None)
+    steps = apply_frames(record, R, times[-1:], z[-1:])
+    assert steps[0] is not None and steps[0].reinitialised and record.frames == 4

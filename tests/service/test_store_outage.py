@@ -1,0 +1,123 @@
+"""The session store going away and coming back: 503 with Retry-After, never a 500, and the
+sessions resume (Redis with its append-only file) once it is back."""
+
+from __future__ import annotations
+
+import asyncio
+import shutil
+import socket
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from service.sessions import RedisSessionStore, SessionRecord, StoreUnavailable
+from tests.service.conftest import free_port, in_process
+from tests.service.frames import csi_json, frames_at
+
+HERE_MM = [[-800.0, 1800.0]]
+
+
+class AwayStore:
+    """A session store that cannot be reached."""
+
+    async def _away(self, *args: Any) -> Any:
+        raise StoreUnavailable("session store unreachable: connection refused")
+
+    create = get = delete = count = ping = _away
+
+    async def update(self, session_id: str, change: Callable[[SessionRecord], Any]) -> Any:
+        return await self._away()
+
+    async def close(self) -> None:
+        return None
+
+
+def test_an_unreachable_store_is_a_503_with_retry_after_on_every_route(models_dir: Path) -> None:
+    h = frames_at(HERE_MM, 8)[0]
+
+    async def run() -> list[tuple[str, int, str | None, str]]:
+        out = []
+        async with in_process(models_dir, store=AwayStore()) as (_, client):  # type: ignore[arg-type]
+            for method, path, body in (
+                ("POST", "/sessions", {"model": "ula-8"}),
+                ("GET", "/sessions/abc", None),
+                ("POST", "/locate", {"session_id": "abc", "timestamp": 0.0, "csi": csi_json(h)}),
+                (
+                    "POST",
+                    "/locate/batch",
+                    {"session_id": "abc", "frames": [{"timestamp": 0.0, "csi": csi_json(h)}]},
+                ),
+                ("GET", "/readyz", None),
+            ):
+                r = await client.request(method, path, json=body)
+                out.append((path, r.status_code, r.headers.get("Retry-After"), r.json()["detail"]))
+        return out
+
+    for path, status, retry_after, detail in asyncio.run(run()):
+        assert status == 503, (path, status, detail)
+        assert retry_after is not None and float(retry_after) > 0, path
+        assert "session store unreachable" in detail, path
+
+
+def _redis(port: int, tmp: Path) -> subprocess.Popen[bytes]:
+    exe = shutil.which("redis-server")
+    if exe is None:
+        pytest.skip("redis-server is not installed")  # conftest's Redis tests fail in CI instead
+    proc = subprocess.Popen(
+        [
+            exe,
+            "--port",
+            str(port),
+            "--bind",
+            "127.0.0.1",
+            "--save",
+            "",
+            "--appendonly",
+            "yes",
+            "--dir",
+            str(tmp),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5) as s:
+                s.sendall(b"PING\r\n")
+                if s.recv(16).startswith(b"+PONG"):
+                    return proc
+        except OSError:
+            time.sleep(0.05)
+    proc.kill()
+    raise RuntimeError("redis-server did not start")
+
+
+def test_a_redis_restart_raises_store_unavailable_then_the_session_resumes(tmp_path: Path) -> None:
+    port = free_port()
+    proc = _redis(port, tmp_path)
+
+    async def run() -> None:
+        nonlocal proc
+        store = RedisSessionStore(f"redis://127.0.0.1:{port}/0", prefix="outage")
+        record = SessionRecord(model_id="ula-8", frames=7)
+        await store.create(record)
+        proc.terminate()
+        proc.wait(10)
+        for call in (store.get(record.session_id), store.ping(), store.count()):
+            with pytest.raises(StoreUnavailable, match="session store unreachable"):
+                await call
+        proc = _redis(port, tmp_path)  # the same data directory: its append-only file
+        back = await store.get(record.session_id)
+        assert back.frames == 7 and back.session_id == record.session_id
+        await store.close()
+
+    try:
+        asyncio.run(run())
+    finally:
+        proc.terminate()
+        proc.wait(10)
