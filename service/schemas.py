@@ -14,14 +14,28 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from csi.geometry import N_ANTENNAS
 from csi.paper import ArrayName
 from service.kalman import KalmanConfig, KalmanMode
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+#: Numbers as JSON Schema has them: ``true`` is none (strict: no coercion from booleans or
+#: strings; an integer is still a valid float).
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+
+
+def _no_bool(value: object) -> object:
+    """Integers as JSON Schema has them: ``8`` and ``8.0``, but not ``true``."""
+    if isinstance(value, bool):
+        raise ValueError("a boolean is not an integer")
+    return value
+
+
 Matrix = list[list[float]]
 
 
 class Strict(BaseModel):
+    """Request models: no unknown fields."""
+
     model_config = ConfigDict(extra="forbid")
 
 
@@ -70,6 +84,8 @@ class KalmanOptions(Strict):
         description="Restart after a silence longer than this, s.",
     )
 
+    _integers = field_validator("reinit_after", mode="before")(_no_bool)
+
     @classmethod
     def of(cls, config: KalmanConfig, enabled: bool = True) -> KalmanOptions:
         return cls(enabled=enabled, **asdict(config))
@@ -97,10 +113,12 @@ class SessionCreate(Strict):
     )
     array: ArrayName | None = Field(default=None, description="Array configuration.")
     n_antennas: int | None = Field(
-        default=None, ge=1, le=64, description="Antennas the robot sends."
+        default=None, ge=1, le=N_ANTENNAS, description="Antennas the robot sends."
     )
     kalman: KalmanOptions = Field(default_factory=KalmanOptions)
     initial_pose: Pose | None = Field(default=None, description="Start pose, taken as exact.")
+
+    _integers = field_validator("n_antennas", mode="before")(_no_bool)
 
 
 class SessionReset(Strict):
@@ -136,32 +154,39 @@ CsiRows = Annotated[
     list[Annotated[list[float], Field(min_length=100, max_length=100)]],
     Field(min_length=1, max_length=64),
 ]
+ModulusRows = Annotated[
+    list[Annotated[list[Annotated[float, Field(ge=0.0)]], Field(min_length=100, max_length=100)]],
+    Field(min_length=1, max_length=64),
+]
 
 
-class CsiFrame(Strict):
-    """One frame's CSI: give modulus+argument or real+imag, each [A][100]."""
+class PolarCsi(Strict):
+    """One frame's CSI as modulus and argument, each [A][100]."""
 
-    modulus: CsiRows | None = None
-    argument: CsiRows | None = Field(default=None, description="radians")
-    real: CsiRows | None = None
-    imag: CsiRows | None = None
+    modulus: ModulusRows
+    argument: CsiRows = Field(description="radians")
+
+
+class CartesianCsi(Strict):
+    """One frame's CSI as real and imaginary parts, each [A][100]."""
+
+    real: CsiRows
+    imag: CsiRows
+
+
+CsiFrame = PolarCsi | CartesianCsi
+
+
+#: An identifier: not blank (at least one non-space character).
+Identifier = Annotated[str, Field(max_length=200, pattern=r"\S")]
 
 
 class LocateMeta(Strict):
-    session_id: str | None = Field(
-        default=None, max_length=200, description="Session (omit for a stateless raw estimate)."
+    session_id: Identifier | None = Field(
+        default=None, description="Session (omit for a stateless raw estimate)."
     )
-    model: str | None = Field(
-        default=None, max_length=200, description="Model id (stateless calls)."
-    )
+    model: Identifier | None = Field(default=None, description="Model id (stateless calls).")
     array: ArrayName | None = Field(default=None, description="Array (stateless).")
-
-    @field_validator("session_id", "model")
-    @classmethod
-    def _not_blank(cls, value: str | None) -> str | None:
-        if value is not None and not value.strip():
-            raise ValueError("must not be blank")
-        return value
 
 
 class FrameMeta(Strict):
