@@ -64,6 +64,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '400':
           description: The body is not JSON.
           content:
@@ -136,6 +142,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
     delete:
       summary: Delete Session
       operationId: delete_session_sessions__session_id__delete
@@ -190,6 +202,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '422':
           description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
           content:
             application/json:
               schema:
@@ -264,6 +282,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '422':
           description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
           content:
             application/json:
               schema:
@@ -349,6 +373,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
       security:
       - {}
       - APIKeyHeader: []
@@ -424,6 +454,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
       security:
       - {}
       - APIKeyHeader: []
@@ -480,6 +516,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '422':
           description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
           content:
             application/json:
               schema:
