@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -14,10 +13,13 @@ from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
+from csi.geometry import N_ANTENNAS
 from service.deps import AppState, Caller, State
 from service.inference import Model
-from service.kalman import KalmanConfig, OutOfOrderError, StepResult, TrackFilter
+from service.kalman import OutOfOrderError, StepResult
+from service.observability import label_model
 from service.payloads import (
+    BYTES_PER_ANTENNA,
     JSON,
     MSGPACK,
     OCTET,
@@ -30,10 +32,8 @@ from service.payloads import (
 from service.schemas import (
     FilteredState,
     KalmanOptions,
-    LocateBatchRequest,
     LocateBatchResponse,
     LocateMeta,
-    LocateRequest,
     LocateResponse,
     ModelInfo,
     Problem,
@@ -41,25 +41,32 @@ from service.schemas import (
     SessionInfo,
     SessionReset,
 )
-from service.sessions import SessionNotFound, SessionRecord
+from service.sessions import SessionNotFound, SessionRecord, StoreUnavailable
+from service.tracking import apply_frames, new_session, reset
 
 router = APIRouter()
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     code: {"model": Problem, "description": text}
     for code, text in {
-        401: "Missing or wrong API key.",
+        401: "Missing or wrong API key (a server started with API keys).",
         403: "The session belongs to another API key.",
-        404: "Unknown session or model.",
-        409: "Out-of-order frame.",
+        404: "Unknown session or model; POST /sessions: no model for the array and antennas.",
+        409: "Out-of-order frame, or several models fit the request (name one).",
         413: "Body over the limit.",
         415: "Unsupported Content-Type.",
         422: "Invalid request: the message says what to fix.",
+        503: "Models still loading, or the session store unreachable: retry after Retry-After.",
     }.items()
+}
+#: Routes whose JSON body FastAPI parses: a body that is not JSON at all is its 400.
+_PARSED_BODY_ERRORS = {
+    **_ERRORS,
+    400: {"model": Problem, "description": "The body is not JSON."},
 }
 
 
-def _body_schema(model: type[Any], ref: str) -> dict[str, Any]:
+def _body_schema(ref: str, octet: dict[str, Any]) -> dict[str, Any]:
     """requestBody of a route that parses its body itself: JSON, msgpack or raw float32."""
     schema = {"$ref": f"#/components/schemas/{ref}"}
     return {
@@ -68,18 +75,38 @@ def _body_schema(model: type[Any], ref: str) -> dict[str, Any]:
             "content": {
                 JSON: {"schema": schema},
                 MSGPACK[0]: {"schema": schema},
-                OCTET: {"schema": {"type": "string", "format": "binary"}},
+                OCTET: {"schema": {"type": "string", "format": "binary", **octet}},
             },
         }
     }
+
+
+#: One frame of float32 features: a whole number of antennas, 1 to 64.
+_ONE_FRAME = {
+    "minLength": BYTES_PER_ANTENNA,
+    "maxLength": N_ANTENNAS * BYTES_PER_ANTENNA,
+    "description": f"Little-endian float32 features, a multiple of {BYTES_PER_ANTENNA} bytes "
+    "(A * 200 values in the order of csi.features); metadata in the query.",
+}
+_FRAMES = {
+    "minLength": BYTES_PER_ANTENNA,
+    "description": "Frames of little-endian float32 features back to back, as many as "
+    f"?timestamps= lists, each A * {BYTES_PER_ANTENNA} bytes.",
+}
 
 
 # --- helpers ----------------------------------------------------------------------------------
 
 
 def _resolve_model(
-    state: AppState, model_id: str | None, array: str | None, n_antennas: int | None
+    state: AppState,
+    model_id: str | None,
+    array: str | None,
+    n_antennas: int | None,
+    unserved: int = 404,
 ) -> Model:
+    """The named model, or the one model for the array and antenna count: several -> 409; none
+    -> ``unserved`` (404 when the request named them, 422 when a frame's shape implied them)."""
     if not state.ready:
         raise HTTPException(503, state.load_error or "models are still loading; retry shortly")
     if model_id is not None:
@@ -98,8 +125,8 @@ def _resolve_model(
         known = [
             (m.model_id, m.manifest.array, m.manifest.n_antennas) for m in state.models.values()
         ]
-        reason = "no model" if not found else "several models"
-        raise HTTPException(422, f"{reason} for {what}; name one with 'model' (known: {known})")
+        status, reason = (unserved, "no model") if not found else (409, "several models")
+        raise HTTPException(status, f"{reason} for {what}; name one with 'model' (known: {known})")
     return found[0]
 
 
@@ -121,7 +148,7 @@ def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
         session_id=record.session_id,
         model_id=record.model_id,
         n_antennas=model.manifest.n_antennas if model else 0,
-        kalman=KalmanOptions(enabled=record.kalman_enabled, **asdict(record.kalman)),
+        kalman=KalmanOptions.of(record.kalman, enabled=record.kalman_enabled),
         created_at=record.created_at,
         last_timestamp=f.t,
         frames=record.frames,
@@ -177,8 +204,8 @@ async def _locate_frames(
             raise PayloadError(f"session uses model {record.model_id!r}, not {meta.model!r}")
         model = _resolve_model(state, record.model_id, None, None)
     else:
-        model = _resolve_model(state, meta.model, meta.array, frames[0].n_antennas)
-    request.state.model_id = model.model_id
+        model = _resolve_model(state, meta.model, meta.array, frames[0].n_antennas, unserved=422)
+    label_model(request, model.model_id)
     m = model.manifest
     for i, frame in enumerate(frames):
         if frame.n_antennas != m.n_antennas:
@@ -200,28 +227,10 @@ async def _locate_frames(
     state.metrics.frames.labels(model.model_id).inc(len(frames))
     if record is None:
         return model, [_result(t, z, None) for t, z in zip(times, raw_m, strict=True)]
-
-    def apply(rec: SessionRecord) -> list[StepResult | None]:
-        f = TrackFilter(rec.kalman, model.r_m2, rec.filter)
-        steps: list[StepResult | None] = []
-        for t, z in zip(times, raw_m, strict=True):
-            if rec.kalman_enabled:
-                steps.append(f.step(z, t))
-            elif rec.filter.t is not None and t < rec.filter.t:
-                raise OutOfOrderError(
-                    f"frame timestamp {t} s is older than the last, {rec.filter.t} s"
-                )
-            else:
-                rec.filter.t = t
-                steps.append(None)
-        rec.filter = f.state if rec.kalman_enabled else rec.filter
-        rec.frames += len(times)
-        rec.accepted += sum(1 for s in steps if s is not None and s.accepted)
-        rec.rejected += sum(1 for s in steps if s is not None and not s.accepted)
-        return steps
-
     try:
-        steps = await state.store.update(record.session_id, apply)
+        steps = await state.store.update(
+            record.session_id, lambda rec: apply_frames(rec, model.r_m2, times, raw_m)
+        )
     except OutOfOrderError as exc:
         raise HTTPException(409, str(exc)) from None
     except SessionNotFound:
@@ -235,21 +244,20 @@ async def _locate_frames(
 # --- sessions ---------------------------------------------------------------------------------
 
 
-@router.post("/sessions", status_code=201, response_model=SessionInfo, responses=_ERRORS)
+@router.post(
+    "/sessions", status_code=201, response_model=SessionInfo, responses=_PARSED_BODY_ERRORS
+)
 async def create_session(body: SessionCreate, state: State, caller: Caller) -> SessionInfo:
     """Start a robot session: which model, how to filter, optionally where it starts."""
     model = _resolve_model(state, body.model, body.array, body.n_antennas)
-    k = body.kalman
-    record = SessionRecord(
-        model_id=model.model_id,
+    record = new_session(
+        model.model_id,
+        model.r_m2,
         owner=caller,
-        kalman_enabled=k.enabled,
-        kalman=KalmanConfig(**k.model_dump(exclude={"enabled"})),
+        kalman=body.kalman.config(),
+        kalman_enabled=body.kalman.enabled,
+        pose=body.initial_pose.as_list() if body.initial_pose is not None else None,
     )
-    if body.initial_pose is not None:
-        f = TrackFilter(record.kalman, model.r_m2, record.filter)
-        f.set_pose(body.initial_pose.as_list())
-        record.filter = f.state
     await state.store.create(record)
     return _session_info(record, state)
 
@@ -266,7 +274,9 @@ async def delete_session(session_id: str, state: State, caller: Caller) -> Respo
     return Response(status_code=204)
 
 
-@router.post("/sessions/{session_id}/reset", response_model=SessionInfo, responses=_ERRORS)
+@router.post(
+    "/sessions/{session_id}/reset", response_model=SessionInfo, responses=_PARSED_BODY_ERRORS
+)
 async def reset_session(
     session_id: str, state: State, caller: Caller, body: SessionReset | None = None
 ) -> SessionInfo:
@@ -276,14 +286,9 @@ async def reset_session(
     model = _resolve_model(state, record.model_id, None, None)
     pose = body.pose.as_list() if body is not None and body.pose is not None else None
 
-    def apply(rec: SessionRecord) -> SessionRecord:
-        f = TrackFilter(rec.kalman, model.r_m2, rec.filter)
-        f.set_pose(pose)
-        rec.filter = f.state
-        return rec
-
     try:
-        return _session_info(await state.store.update(session_id, apply), state)
+        record = await state.store.update(session_id, lambda rec: reset(rec, model.r_m2, pose))
+        return _session_info(record, state)
     except SessionNotFound:
         raise HTTPException(404, f"session {session_id!r} ended meanwhile") from None
 
@@ -295,7 +300,7 @@ async def reset_session(
     "/locate",
     response_model=LocateResponse,
     responses=_ERRORS,
-    openapi_extra=_body_schema(LocateRequest, "LocateRequest"),
+    openapi_extra=_body_schema("LocateRequest", _ONE_FRAME),
 )
 async def locate(request: Request, state: State, caller: Caller) -> Response:
     """Locate one frame. JSON or msgpack body (see LocateRequest), or raw little-endian float32
@@ -319,7 +324,7 @@ async def locate(request: Request, state: State, caller: Caller) -> Response:
     "/locate/batch",
     response_model=LocateBatchResponse,
     responses=_ERRORS,
-    openapi_extra=_body_schema(LocateBatchRequest, "LocateBatchRequest"),
+    openapi_extra=_body_schema("LocateBatchRequest", _FRAMES),
 )
 async def locate_batch(request: Request, state: State, caller: Caller) -> Response:
     """Locate many frames at once: stateless, or one session's frames in timestamp order.
@@ -365,8 +370,10 @@ async def readyz(state: State) -> Response:
         )
     try:
         await state.store.ping()
-    except Exception as exc:
-        return JSONResponse({"detail": f"session store unreachable: {exc}"}, status_code=503)
+    except StoreUnavailable as exc:
+        return JSONResponse(
+            {"detail": str(exc)}, status_code=503, headers={"Retry-After": str(exc.retry_after_s)}
+        )
     return JSONResponse({"status": "ready", "models": sorted(state.models)})
 
 

@@ -14,7 +14,8 @@ import logging
 import secrets
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
 from typing import Any, Protocol, TypeVar
 
 from pydantic import BaseModel, Field
@@ -38,10 +39,20 @@ class SessionRecord(BaseModel):
     frames: int = 0
     accepted: int = 0
     rejected: int = 0
+    #: What the last frame did to the filter (plain JSON), so that the same frame sent again
+    #: (a client's or a proxy's retry) gets the same answer instead of a second filter step.
+    last_step: dict[str, Any] | None = None
 
 
 class SessionNotFound(KeyError):
     """No such session (never created, deleted, expired or evicted)."""
+
+
+class StoreUnavailable(RuntimeError):
+    """The session store cannot be reached now (Redis restarting, network down): retry soon."""
+
+    #: Seconds a client should wait before trying again (the HTTP Retry-After).
+    retry_after_s = 1
 
 
 class SessionStore(Protocol):
@@ -124,10 +135,20 @@ class MemorySessionStore:
 
 
 class RedisSessionStore:
-    """Redis store: one key per session with an idle TTL, and a sorted set for the LRU cap."""
+    """Redis store: one key per session, and a sorted set of last-use times for the LRU cap.
+
+    A session is idle-expired by its last use in the sorted set, read with ``clock`` (wall time
+    by default: every worker and replica must agree on it), so that tests can move time; the
+    key's TTL (``idle_s`` too) only makes Redis reclaim what nobody reads any more.
+    """
 
     def __init__(
-        self, url: str, max_sessions: int = 10_000, idle_s: float = 3600.0, prefix: str = "hynn"
+        self,
+        url: str,
+        max_sessions: int = 10_000,
+        idle_s: float = 3600.0,
+        prefix: str = "hynn",
+        clock: Callable[[], float] = time.time,
     ) -> None:
         import redis.asyncio as aioredis
 
@@ -135,18 +156,32 @@ class RedisSessionStore:
         self.max_sessions = max_sessions
         self.idle_s = idle_s
         self.prefix = prefix
+        self.clock = clock
         self._redis = aioredis.Redis.from_url(url, decode_responses=False)
         self._index = f"{prefix}:sessions"
 
     def _key(self, session_id: str) -> str:
         return f"{self.prefix}:session:{session_id}"
 
+    @asynccontextmanager
+    async def _reachable(self) -> AsyncIterator[None]:
+        """Redis's connection and timeout errors become :class:`StoreUnavailable`."""
+        import redis.exceptions
+
+        try:
+            yield
+        except (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError) as exc:
+            raise StoreUnavailable(f"session store unreachable: {exc}") from exc
+
     @property
     def _ttl_ms(self) -> int:
         return max(1, int(self.idle_s * 1000))
 
-    async def create(self, record: SessionRecord) -> None:
-        now = time.time()
+    def _expired(self, last_used: float | None, now: float) -> bool:
+        return last_used is None or now - last_used > self.idle_s
+
+    async def _create(self, record: SessionRecord) -> None:
+        now = self.clock()
         async with self._redis.pipeline(transaction=True) as pipe:
             pipe.set(self._key(record.session_id), record.model_dump_json(), px=self._ttl_ms)
             pipe.zadd(self._index, {record.session_id: now})
@@ -160,24 +195,26 @@ class RedisSessionStore:
                 await self._redis.delete(*(self._key(sid.decode()) for sid, _ in evicted))
                 log.info("sessions evicted (LRU)", extra={"count": len(evicted)})
 
-    async def get(self, session_id: str) -> SessionRecord:
+    async def _get(self, session_id: str) -> SessionRecord:
+        now = self.clock()
         async with self._redis.pipeline(transaction=True) as pipe:  # one round trip
+            pipe.zscore(self._index, session_id)
             pipe.getex(self._key(session_id), px=self._ttl_ms)
-            pipe.zadd(self._index, {session_id: time.time()}, xx=True)
-            raw, _ = await pipe.execute()
-        if raw is None:
-            await self._redis.zrem(self._index, session_id)  # expired: drop it from the index
+            pipe.zadd(self._index, {session_id: now}, xx=True)
+            last_used, raw, _ = await pipe.execute()
+        if raw is None or self._expired(last_used, now):
+            await self.delete(session_id)  # expired: drop the key and its index entry
             raise SessionNotFound(session_id)
         return SessionRecord.model_validate_json(raw)
 
-    async def delete(self, session_id: str) -> bool:
+    async def _delete(self, session_id: str) -> bool:
         async with self._redis.pipeline(transaction=True) as pipe:
             pipe.delete(self._key(session_id))
             pipe.zrem(self._index, session_id)
             removed, _ = await pipe.execute()
         return bool(removed)
 
-    async def update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
+    async def _update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
         import redis.exceptions
 
         key = self._key(session_id)
@@ -186,29 +223,57 @@ class RedisSessionStore:
                 try:
                     await pipe.watch(key)
                     raw = await pipe.get(key)
-                    if raw is None:
+                    now = self.clock()
+                    if raw is None or self._expired(
+                        await pipe.zscore(self._index, session_id), now
+                    ):
                         raise SessionNotFound(session_id)
                     record = SessionRecord.model_validate_json(raw)
                     result = change(record)
                     pipe.multi()
                     pipe.set(key, record.model_dump_json(), px=self._ttl_ms)
-                    pipe.zadd(self._index, {session_id: time.time()})
+                    pipe.zadd(self._index, {session_id: now})
                     await pipe.execute()
                     return result
                 except redis.exceptions.WatchError:
                     await asyncio.sleep(0)  # another worker wrote it first: read again
         raise RuntimeError(f"session {session_id} is under too much contention")
 
-    async def count(self) -> int:
-        now = time.time()
+    async def _count(self) -> int:
+        now = self.clock()
         async with self._redis.pipeline(transaction=True) as pipe:
             pipe.zremrangebyscore(self._index, "-inf", now - self.idle_s)
             pipe.zcard(self._index)
             _, size = await pipe.execute()
         return int(size)
 
-    async def ping(self) -> None:
+    async def _ping(self) -> None:
         await self._redis.ping()
+
+    # The store's interface: every call through :meth:`_reachable`.
+    async def create(self, record: SessionRecord) -> None:
+        async with self._reachable():
+            await self._create(record)
+
+    async def get(self, session_id: str) -> SessionRecord:
+        async with self._reachable():
+            return await self._get(session_id)
+
+    async def delete(self, session_id: str) -> bool:
+        async with self._reachable():
+            return await self._delete(session_id)
+
+    async def update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
+        async with self._reachable():
+            return await self._update(session_id, change)
+
+    async def count(self) -> int:
+        async with self._reachable():
+            return await self._count()
+
+    async def ping(self) -> None:
+        async with self._reachable():
+            await self._ping()
 
     async def close(self) -> None:
         await self._redis.aclose()
