@@ -23,10 +23,9 @@ from typing import Any
 
 from csi.features import FEATURE_LAYOUTS, FeatureLayout, n_features
 from csi.geometry import ARRAY_NAMES, N_SUBCARRIERS, ArrayName, antenna_indices
-from csi.store import sha256_file
+from csi.store import MANIFEST_FILE, sha256_file
 
 BUNDLE_SCHEMA_VERSION = 1
-MANIFEST_FILE = "manifest.json"
 INPUT_NAME = "features"
 OUTPUT_NAME = "position_mm"
 #: Optional second graph output: per-axis 1-sigma of the position estimate, float32 [B, 2], mm.

@@ -32,6 +32,7 @@ STORE_FORMAT = "hynn-csi-store"
 STORE_VERSION = 1
 CSI_FILE = "csi.npy"
 POSITIONS_FILE = "positions.npy"
+#: Every directory this project writes (a store, a model bundle) describes itself in this file.
 MANIFEST_FILE = "manifest.json"
 _PROGRESS_FILE = "progress.json"
 

@@ -18,6 +18,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from csi.paper import ANTENNA_COUNTS
+
 STAGES = ("prepare", "evaluate", "simulate", "loadtest", "report")
 #: --quick: a smoke run of every stage (a corner of the experiment grid, a short load test).
 QUICK_SIMULATE = ("--cases", "TC1", "TC3", "--noise", "none", "high", "--kalman", "off", "tuned")
@@ -39,8 +41,8 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--antennas",
         nargs="+",
-        choices=["8", "16", "32", "64"],
-        default=["8", "16", "32", "64"],
+        choices=[str(n) for n in ANTENNA_COUNTS],
+        default=[str(n) for n in ANTENNA_COUNTS],
         help="antenna counts (one bundle each)",
     )
     p.add_argument(

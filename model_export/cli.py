@@ -185,7 +185,7 @@ def _config(args: argparse.Namespace) -> Any:
 def _train(args: argparse.Namespace) -> int:
     import json
 
-    from csi.store import CsiStore, StoreError
+    from csi.store import MANIFEST_FILE, CsiStore, StoreError
 
     try:
         store = CsiStore.open(args.data)
@@ -208,7 +208,7 @@ def _train(args: argparse.Namespace) -> int:
             )
         except (StoreError, ValueError) as exc:
             return _fail("train", str(exc))
-        manifest = json.loads((bundle / "manifest.json").read_text())
+        manifest = json.loads((bundle / MANIFEST_FILE).read_text())
         fp32 = manifest["test_metrics"]["fp32"]
         high = manifest["test_metrics"]["noise"]["high"]["mean_error_mm"]
         cover = manifest["test_metrics"]["uncertainty"]

@@ -21,7 +21,7 @@ from tqdm.auto import tqdm
 from csi.bundle import BundleManifest
 from csi.features import FeatureLayout
 from csi.paper import TEST_MEAN_ERROR_MM
-from csi.store import CsiStore
+from csi.store import MANIFEST_FILE, CsiStore
 from model_export.baselines import KnnRegressor
 from model_export.build import build_model
 from model_export.data import SplitName
@@ -55,7 +55,7 @@ def _matching_bundle(
     if models_dir is None:
         return None
     bundle = models_dir / bundle_name(prep.store.array, prep.n_antennas)
-    if not (bundle / "manifest.json").is_file():
+    if not (bundle / MANIFEST_FILE).is_file():
         return None
     m = BundleManifest.load(bundle)
     t = m.training

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from csi.store import CsiStore, StoreError, StoreWriter, partial_path
+from csi.store import MANIFEST_FILE, CsiStore, StoreError, StoreWriter, partial_path
 
 
 def _frames(n, a=64, seed=0):
@@ -90,9 +90,9 @@ def test_corruption_is_detected(tmp_path):
         f.write(b"\x01" * 8)
     with pytest.raises(StoreError, match="sha256"):
         CsiStore.open(store.path).verify()
-    manifest = json.loads((store.path / "manifest.json").read_text())
+    manifest = json.loads((store.path / MANIFEST_FILE).read_text())
     manifest["n_positions"] = 3
-    (store.path / "manifest.json").write_text(json.dumps(manifest))
+    (store.path / MANIFEST_FILE).write_text(json.dumps(manifest))
     with pytest.raises(StoreError, match="manifest says"):
         CsiStore.open(store.path)
 

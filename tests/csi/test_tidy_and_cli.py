@@ -5,7 +5,7 @@ import pytest
 
 from csi.bundle import BundleError, BundleManifest
 from csi.features import to_features
-from csi.store import CsiStore, StoreError
+from csi.store import MANIFEST_FILE, CsiStore, StoreError
 from csi.tidy import header, import_tidy_csv, read_tidy_csv, write_tidy_csv
 from hynn.cli import main
 
@@ -89,9 +89,9 @@ def test_bundle_manifest_round_trip_and_checks(tmp_path):
     (tmp_path / "model.onnx").write_bytes(b"tampered")
     with pytest.raises(BundleError, match="sha256 does not match"):
         BundleManifest.load(tmp_path)
-    raw = json.loads((tmp_path / "manifest.json").read_text())
+    raw = json.loads((tmp_path / MANIFEST_FILE).read_text())
     raw["antenna_indices"] = list(range(8))
-    (tmp_path / "manifest.json").write_text(json.dumps(raw))
+    (tmp_path / MANIFEST_FILE).write_text(json.dumps(raw))
     with pytest.raises(BundleError, match="not the paper's ULA subset"):
         BundleManifest.load(tmp_path, verify=False)
     with pytest.raises(BundleError, match="not a model bundle"):

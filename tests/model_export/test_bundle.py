@@ -18,7 +18,7 @@ from csi.bundle import (
     BundleManifest,
 )
 from csi.geometry import antenna_indices
-from csi.store import CsiStore
+from csi.store import MANIFEST_FILE, CsiStore
 from model_export.checkpoint import CHECKPOINT_FILE, load_checkpoint
 from model_export.data import make_split
 from model_export.export import ort_predict, ort_session, verify_bundle
@@ -84,24 +84,24 @@ def test_missing_variant_is_rejected(bundle_copy: Path) -> None:
 
 def test_shape_mismatch_is_rejected(bundle_copy: Path) -> None:
     """A manifest claiming 16 antennas for an 8-antenna graph (checksums still valid)."""
-    raw = json.loads((bundle_copy / "manifest.json").read_text())
+    raw = json.loads((bundle_copy / MANIFEST_FILE).read_text())
     raw["antenna_indices"] = list(antenna_indices("ULA", 16))
-    (bundle_copy / "manifest.json").write_text(json.dumps(raw))
+    (bundle_copy / MANIFEST_FILE).write_text(json.dumps(raw))
     with pytest.raises(BundleError, match="shape"):
         verify_bundle(bundle_copy)
 
 
 def test_manifest_without_uncertainty_field_still_loads(bundle_copy: Path) -> None:
     """Bundles written before the field existed have no ``uncertainty_output`` key."""
-    raw = json.loads((bundle_copy / "manifest.json").read_text())
+    raw = json.loads((bundle_copy / MANIFEST_FILE).read_text())
     raw.pop("uncertainty_output", None)
-    (bundle_copy / "manifest.json").write_text(json.dumps(raw))
+    (bundle_copy / MANIFEST_FILE).write_text(json.dumps(raw))
     assert BundleManifest.load(bundle_copy).uncertainty_output is None
 
 
 def test_unknown_uncertainty_output_is_rejected(bundle_copy: Path) -> None:
-    raw = json.loads((bundle_copy / "manifest.json").read_text())
+    raw = json.loads((bundle_copy / MANIFEST_FILE).read_text())
     raw["uncertainty_output"] = "sigma"
-    (bundle_copy / "manifest.json").write_text(json.dumps(raw))
+    (bundle_copy / MANIFEST_FILE).write_text(json.dumps(raw))
     with pytest.raises(BundleError, match="uncertainty_output"):
         BundleManifest.load(bundle_copy)
