@@ -1,12 +1,20 @@
-"""Per-robot tracking filter: a constant-velocity Kalman filter over the HyNN estimates.
+"""Per-robot tracking filter over the HyNN fixes, with or without wheel odometry.
 
-State ``[x, y, vx, vy]`` in metres and m/s (the dataset frame). The transition ``F(dt)`` comes
-from the frame timestamps, so irregular frame rates are handled; in ``tuned`` mode ``Q`` is the
-discretised white-noise acceleration model and every measurement goes through a chi-square
-(Mahalanobis) gate, with a re-initialisation after ``reinit_after`` consecutive rejections (the
-robot was kidnapped, or the filter lost it). ``paper`` mode reproduces the filter of
-Ballesteros-Jerez et al. for comparison: ``P0 = diag(0, 0, 1000, 1000)``, ``Q = 0.5 I``,
-``R = 40 I`` and no gate, which is why it cannot follow a kidnapping.
+Two modes:
+
+- ``tuned`` (ours): without odometry a constant-velocity filter, state ``[x, y, vx, vy]``; from
+  the first frame that carries odometry on, a unicycle EKF, state ``[x, y, heading, v, omega]``,
+  whose twist (``v``, ``omega``) the odometry measures (:mod:`service.motion`). Prediction over
+  the real time between frames (``dt`` from the timestamps, so irregular rates are handled). A
+  CSI fix corrects the position unless its squared Mahalanobis distance exceeds ``gate_chi2``;
+  rejected fixes are kept, and the filter re-localises at them only when ``reinit_after`` of
+  them agree with each other (a kidnapped robot: the fixes are consistent, the track is not),
+  never after a run of scattered outliers. With an :class:`~service.area.Area` the filtered
+  position never leaves it.
+- ``paper``: the filter of Ballesteros-Jerez et al. reproduced: constant velocity from the
+  given start pose, ``P0 = diag(0, 0, 1000, 1000)``, ``Q = 0.5 I``, ``R = 40 I`` (mm^2, here in
+  m^2), no gate; before each update one prediction per simulator step (0.086 s) elapsed since
+  the last frame, each with the filter's own ``dt`` of 0.016 s (the paper's mismatch).
 
 The filter is rebuilt from a plain :class:`FilterState` on every frame, so a session can live in
 any store (in-process or Redis) and several workers can share it.
@@ -14,25 +22,34 @@ any store (in-process or Redis) and several workers can share it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
+
+from csi import paper
+from service import motion
+from service.area import Area
 
 KalmanMode = Literal["tuned", "paper"]
+MotionModel = Literal["constant_velocity", "unicycle"]
 
-#: Observation matrix: the HyNN measures position only.
-H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0]])
-#: The paper's constants (metres, per prediction step).
-PAPER_P0 = np.diag([0.0, 0.0, 1000.0, 1000.0])
-PAPER_Q = 0.5 * np.eye(4)
-PAPER_R = 40.0 * np.eye(2)
+_MM2 = 1e-6  # mm^2 -> m^2
+#: The paper's constants in metres (its P0, Q and R are in mm^2).
+PAPER_P0 = np.diag(paper.KALMAN_P0_DIAG) * _MM2
+PAPER_Q = paper.KALMAN_Q_SCALE * _MM2 * np.eye(4)
+PAPER_R = paper.KALMAN_R_SCALE * _MM2 * np.eye(2)
+#: Observation matrix of a CSI fix in the constant-velocity state (position only).
+H = np.eye(2, 4)
 
 
 class OutOfOrderError(ValueError):
     """A frame is older than the last frame the filter processed."""
+
+
+class NotInitialisedError(ValueError):
+    """Odometry alone cannot start a filter: it needs a CSI fix or a pose first."""
 
 
 @dataclass(frozen=True)
@@ -40,12 +57,12 @@ class KalmanConfig:
     """How one session filters its measurements."""
 
     mode: KalmanMode = "tuned"
-    #: Variance of the white-noise acceleration, (m/s^2)^2 (``tuned`` mode).
-    process_noise: float = 0.5
-    #: Reject a measurement when its squared Mahalanobis distance exceeds this (chi-square,
-    #: 2 dof: 9.21 is the 99 % quantile).
+    #: Variance of the white-noise acceleration, (m/s^2)^2 (``tuned``, without odometry).
+    process_noise: float = 0.02
+    #: Reject a fix when its squared Mahalanobis distance exceeds this (chi-square, 2 dof:
+    #: 9.21 is the 99 % quantile).
     gate_chi2: float = 9.21
-    #: Re-initialise at the measurement after this many consecutive rejections.
+    #: Re-localise once this many rejected fixes agree with each other.
     reinit_after: int = 3
     #: Initial velocity standard deviation, m/s, when the filter starts from a measurement.
     initial_speed_std: float = 1.0
@@ -53,131 +70,391 @@ class KalmanConfig:
     max_gap_s: float = 60.0
 
 
+@dataclass(frozen=True)
+class FilterTuning:
+    """The tuned filter's fixed choices: the unicycle's process noise and the kidnapping test."""
+
+    #: Linear acceleration variance, (m/s^2)^2.
+    accel_var: float = 0.05
+    #: Angular acceleration variance, (rad/s^2)^2.
+    alpha_var: float = 4.0
+    #: Heading variance, rad^2, when the heading is not known (uniform on the circle).
+    unknown_heading_var: float = math.pi**2 / 3
+    #: Chi-square threshold of the kidnapping test's group comparisons (2 dof; 99.99 %).
+    kidnap_chi2: float = 18.42
+    #: Without odometry: the cruising model's white-noise acceleration variance, (m/s^2)^2
+    #: (``process_noise`` is the manoeuvring model's), and how long either lasts on average, s.
+    cruise_accel_var: float = 1e-5
+    mode_dwell_s: float = 4.0
+    #: A fix's errors are correlated from frame to frame (the model errs alike at nearby
+    #: places), so consecutive fixes carry less information than independent ones: the update
+    #: weighs them with this multiple of their covariance. The gate and the kidnapping test,
+    #: which judge one fix or a few, use the covariance itself.
+    fix_covariance_scale: float = 8.0
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """A twist as nav_msgs/Odometry carries it: forward speed and turn rate with variances."""
+
+    v: float  # m/s, along the heading
+    omega: float  # rad/s, counter-clockwise
+    v_var: float  # (m/s)^2
+    omega_var: float  # (rad/s)^2
+
+    def __post_init__(self) -> None:
+        values = (self.v, self.omega, self.v_var, self.omega_var)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError("odometry values must be finite")
+        if not (self.v_var > 0 and self.omega_var > 0):
+            raise ValueError("odometry variances must be positive")
+
+
 @dataclass
 class FilterState:
     """Everything needed to resume a filter: plain lists, so it serialises to JSON."""
 
-    x: list[float] | None = None  # [x, y, vx, vy]; None until initialised
+    #: The motion model's state: ``[x, y, vx, vy]`` or ``[x, y, heading, v, omega]``; None
+    #: until initialised.
+    x: list[float] | None = None
     P: list[list[float]] | None = None
     t: float | None = None  # timestamp of the last processed frame, s
-    rejections: int = 0  # consecutive gate rejections
+    rejections: int = 0  # consecutive fixes rejected by the gate
+    model: MotionModel = "constant_velocity"
+    #: The newest fixes, ``[x, y, t, innovation x, innovation y]`` each (``2 * reinit_after``
+    #: of them): the evidence of a kidnapping (tuned mode).
+    recent_fixes: list[list[float]] = field(default_factory=list)
+    #: The interacting models of the constant-velocity filter (tuned mode): each one's state,
+    #: covariance and probability, cruising (low process noise) first.
+    mode_x: list[list[float]] = field(default_factory=list)
+    mode_P: list[list[list[float]]] = field(default_factory=list)
+    mode_mu: list[float] = field(default_factory=list)
 
     @property
     def initialised(self) -> bool:
         return self.x is not None
+
+    def position_velocity(self) -> list[float] | None:
+        """``[x, y, vx, vy]`` whatever the motion model (None until initialised)."""
+        if self.x is None:
+            return None
+        if self.model == "unicycle":
+            vx, vy = motion.unicycle_velocity(np.asarray(self.x))
+            return [self.x[0], self.x[1], vx, vy]
+        return list(self.x)
 
 
 @dataclass(frozen=True)
 class StepResult:
     """What one frame did to the filter."""
 
-    x: np.ndarray  # [4] posterior state
-    P: np.ndarray  # [4, 4] posterior covariance
-    accepted: bool  # the measurement corrected the state
+    x: np.ndarray  # [4] posterior position and velocity [x, y, vx, vy]
+    P: np.ndarray  # posterior covariance of the model's state ([:2, :2] is the position's)
+    accepted: bool  # the fix corrected the state (False also when the frame had no fix)
     reinitialised: bool  # the filter was (re)started at this frame
-    mahalanobis2: float | None  # squared Mahalanobis distance of the innovation
+    mahalanobis2: float | None  # squared Mahalanobis distance of the fix's innovation
+    heading: float | None = None  # rad, unicycle model only
 
 
 def transition(dt: float) -> np.ndarray:
     """Constant-velocity ``F(dt)`` for the state order ``[x, y, vx, vy]``."""
-    F = np.eye(4)
-    F[0, 2] = F[1, 3] = dt
-    return F
+    return motion.cv_transition(dt)
 
 
 def process_noise(dt: float, variance: float) -> np.ndarray:
     """White-noise acceleration ``Q(dt)`` in the state order ``[x, y, vx, vy]``."""
-    # order_by_dim=False orders the state by derivative: [x, y, vx, vy], not [x, vx, y, vy].
-    return Q_discrete_white_noise(dim=2, dt=dt, var=variance, block_size=2, order_by_dim=False)
+    return motion.cv_process_noise(dt, variance)
 
 
 @dataclass
 class TrackFilter:
-    """A filterpy ``KalmanFilter`` wrapped with timestamps, gating and re-initialisation.
+    """The session's filter: timestamps, motion model, gate, re-localisation and area.
 
-    ``R`` is the measurement covariance in m^2 (the bundle's validation error covariance);
-    ``paper`` mode ignores it and uses the paper's ``40 I``.
+    ``R`` is the default covariance of a fix in m^2 (the bundle's validation error covariance);
+    :meth:`step` may pass a per-fix one (the bundle's own uncertainty output). ``paper`` mode
+    ignores both and uses the paper's ``40 I`` mm^2, and ignores odometry.
     """
 
     config: KalmanConfig
     R: np.ndarray
     state: FilterState = field(default_factory=FilterState)
+    area: Area | None = None
+    tuning: FilterTuning = field(default_factory=FilterTuning)
+    #: This frame's interacting models (states, covariances, predicted probabilities).
+    _bank: tuple[list[np.ndarray], list[np.ndarray], np.ndarray] | None = field(
+        default=None, init=False, repr=False
+    )
 
     def __post_init__(self) -> None:
-        self.R = PAPER_R if self.config.mode == "paper" else np.asarray(self.R, dtype=float)
+        self.R = PAPER_R if self.paper else np.asarray(self.R, dtype=float)
 
-    def set_pose(self, pose: list[float] | None) -> None:
-        """Re-initialise: at ``pose`` ([x, y] or [x, y, vx, vy]) now, or at the next frame."""
-        self.state = FilterState(t=self.state.t)
+    @property
+    def paper(self) -> bool:
+        return self.config.mode == "paper"
+
+    # --- (re)initialisation -------------------------------------------------------------
+
+    def set_pose(
+        self, pose: list[float] | None, t: float | None = None, heading: float | None = None
+    ) -> None:
+        """Re-initialise (robot_localization's set_pose): at ``pose`` ([x, y] or
+        [x, y, vx, vy], with an optional ``heading`` in rad) at time ``t`` (default: the last
+        frame's), or at the next fix when ``pose`` is None."""
+        self.state = FilterState(t=self.state.t if t is None else t)
         if pose is not None:
-            self._initialise(np.asarray(pose, dtype=float), exact=True)
+            self._initialise(np.asarray(pose, dtype=float), exact=True, heading=heading)
 
-    def _initialise(self, pose: np.ndarray, exact: bool = False) -> None:
+    def _initialise(
+        self,
+        pose: np.ndarray,
+        exact: bool = False,
+        heading: float | None = None,
+        position_cov: np.ndarray | None = None,
+        model: MotionModel = "constant_velocity",
+    ) -> None:
         x = np.zeros(4)
         x[: pose.size] = pose
-        if self.config.mode == "paper":
+        if self.area is not None:
+            x[0], x[1] = self.area.project(float(x[0]), float(x[1]))
+        if self.paper:
             P = PAPER_P0.copy()
         else:
             # A given pose is taken as (almost) exact, a measured one as uncertain as R; the
             # velocity is known only when the pose states it.
             P = np.zeros((4, 4))
-            P[:2, :2] = 1e-6 * np.eye(2) if exact else self.R
+            cov = self.R if position_cov is None else position_cov
+            P[:2, :2] = 1e-6 * np.eye(2) if exact else cov
             speed_var = 1e-6 if pose.size == 4 else self.config.initial_speed_std**2
             P[2:, 2:] = speed_var * np.eye(2)
-        self.state.x = x.tolist()
-        self.state.P = P.tolist()
+        self.state.model = "constant_velocity"
         self.state.rejections = 0
+        self.state.recent_fixes = []
+        self.state.mode_x, self.state.mode_P, self.state.mode_mu = [], [], []
+        if not self.paper and (model == "unicycle" or heading is not None):
+            known = heading is not None or pose.size == 4
+            xu, Pu = motion.unicycle_from_cv(
+                x, P, heading, 1e-4 if known else self.tuning.unknown_heading_var
+            )
+            self._store(xu, Pu, "unicycle")
+        else:
+            self._store(x, P, "constant_velocity")
+            if not self.paper:
+                self.state.mode_x = [x.tolist(), x.tolist()]
+                self.state.mode_P = [P.tolist(), P.tolist()]
+                self.state.mode_mu = [0.5, 0.5]
 
-    def _kalman(self, dt: float) -> KalmanFilter:
-        kf = KalmanFilter(dim_x=4, dim_z=2)
-        kf.x = np.asarray(self.state.x, dtype=float).reshape(4, 1)
-        kf.P = np.asarray(self.state.P, dtype=float)
-        kf.F = transition(dt)
-        paper = self.config.mode == "paper"
-        kf.Q = PAPER_Q if paper else process_noise(dt, self.config.process_noise)
-        kf.H = H
-        kf.R = self.R
-        return kf
+    def _store(self, x: np.ndarray, P: np.ndarray, model: MotionModel) -> None:
+        self.state.x = [float(v) for v in x]
+        self.state.P = P.tolist()
+        self.state.model = model
 
-    def step(self, z: np.ndarray, t: float) -> StepResult:
-        """Predict to ``t`` and (unless gated out) correct with the measured position ``z``."""
-        z = np.asarray(z, dtype=float).reshape(2)
+    # --- one frame ----------------------------------------------------------------------
+
+    def step(
+        self,
+        z: np.ndarray | None,
+        t: float,
+        odometry: Odometry | None = None,
+        R: np.ndarray | None = None,
+    ) -> StepResult:
+        """Predict to ``t``, apply the odometry, then (unless gated out) the fix ``z``.
+
+        ``z`` None is an odometry-only update; ``R`` (m^2) overrides the session's fix
+        covariance for this frame.
+        """
         last = self.state.t
         if last is not None and t < last:
             raise OutOfOrderError(f"frame timestamp {t} s is older than the last one, {last} s")
+        zv = None if z is None else np.asarray(z, dtype=float).reshape(2)
+        Rz = self.R if R is None or self.paper else np.asarray(R, dtype=float)
         dt = 0.0 if last is None else t - last
-        self.state.t = t
         if not self.state.initialised or dt > self.config.max_gap_s:
-            self._initialise(z)
+            if zv is None:
+                raise NotInitialisedError(
+                    "no position yet: send a CSI frame or reset the session with a pose"
+                )
+            self.state.t = t
+            self._initialise(zv, position_cov=Rz)
+            self.state.recent_fixes = [[float(zv[0]), float(zv[1]), t, 0.0, 0.0]]
             return self._result(accepted=True, reinitialised=True, d2=None)
+        self.state.t = t
+        x, P = np.asarray(self.state.x, dtype=float), np.asarray(self.state.P, dtype=float)
+        x, P = self._predict(x, P, last, t)
+        if odometry is not None and not self.paper:
+            x, P = self._apply_odometry(x, P, odometry)
+        if zv is None:
+            return self._finish(x, P, accepted=False, reinitialised=False, d2=None)
+        if self.paper:
+            x, P, d2, _ = motion.update(x, P, motion.POSITION, zv, Rz)
+            return self._finish(x, P, accepted=True, reinitialised=False, d2=d2)
+        d2 = motion.mahalanobis2(x, P, zv, Rz)
+        accepted = d2 <= self.config.gate_chi2
+        Ru = self.tuning.fix_covariance_scale * Rz
+        window = 2 * self.config.reinit_after
+        fix = [float(zv[0]), float(zv[1]), t, float(zv[0] - x[0]), float(zv[1] - x[1])]
+        self.state.recent_fixes = [*self.state.recent_fixes, fix][-window:]
+        self.state.rejections = 0 if accepted else self.state.rejections + 1
+        if self._kidnapped(P, Rz):
+            self._relocalise(x, P, Rz)
+            return self._result(accepted=True, reinitialised=True, d2=d2)
+        if accepted and self._bank is not None:
+            x, P = self._imm_update(zv, Ru)
+        elif accepted:
+            x, P, _, _ = motion.update(x, P, motion.POSITION, zv, Ru)
+        return self._finish(x, P, accepted=accepted, reinitialised=False, d2=d2)
 
-        kf = self._kalman(dt)
-        kf.predict()
-        y = z.reshape(2, 1) - H @ kf.x
-        S = H @ kf.P @ H.T + kf.R
-        d2 = float((y.T @ np.linalg.solve(S, y)).item())
-        gated = self.config.mode == "tuned" and d2 > self.config.gate_chi2
-        if gated:
-            self.state.rejections += 1
-            if self.state.rejections >= self.config.reinit_after:
-                self._initialise(z)  # lost (kidnapped): restart at the measurement
-                return self._result(accepted=True, reinitialised=True, d2=d2)
-            self._store(kf)
-            return self._result(accepted=False, reinitialised=False, d2=d2)
-        kf.update(z.reshape(2, 1))
-        self._store(kf)
-        self.state.rejections = 0
-        return self._result(accepted=True, reinitialised=False, d2=d2)
+    def _predict(
+        self, x: np.ndarray, P: np.ndarray, last: float | None, t: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if self.paper:
+            steps = 0 if last is None else _simulator_steps(last, t)
+            F = motion.cv_transition(paper.KALMAN_DT_S)
+            for _ in range(steps):
+                x, P = F @ x, F @ P @ F.T + PAPER_Q
+            return x, P
+        dt = 0.0 if last is None else t - last
+        if dt <= 0.0:
+            return x, P
+        if self.state.model == "unicycle":
+            # sub-steps keep the linearisation of a turn accurate over long gaps
+            n = max(1, math.ceil(dt / _UNICYCLE_MAX_STEP_S))
+            for _ in range(n):
+                x, P = motion.unicycle_predict(
+                    x, P, dt / n, self.tuning.accel_var, self.tuning.alpha_var
+                )
+            return x, P
+        if self.state.mode_x:
+            return self._imm_predict(dt)
+        return motion.cv_predict(x, P, dt, motion.cv_process_noise(dt, self.config.process_noise))
 
-    def _store(self, kf: KalmanFilter) -> None:
-        self.state.x = kf.x.reshape(4).tolist()
-        self.state.P = kf.P.tolist()
+    def _imm_predict(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Mix the two models, predict each with its own process noise; the combination."""
+        xs = [np.asarray(v, dtype=float) for v in self.state.mode_x]
+        Ps = [np.asarray(v, dtype=float) for v in self.state.mode_P]
+        switch = 0.5 * (1 - math.exp(-2 * dt / self.tuning.mode_dwell_s))
+        xs, Ps, c = motion.imm_mix(xs, Ps, np.asarray(self.state.mode_mu), switch)
+        for j, q in enumerate((self.tuning.cruise_accel_var, self.config.process_noise)):
+            xs[j], Ps[j] = motion.cv_predict(xs[j], Ps[j], dt, motion.cv_process_noise(dt, q))
+        self._bank = (xs, Ps, c)
+        return motion.imm_combine(xs, Ps, c)
+
+    def _imm_update(self, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Correct each model; weigh them by how well each predicted the fix."""
+        assert self._bank is not None
+        xs, Ps, c = self._bank
+        like = np.empty(2)
+        for j in range(2):
+            xs[j], Ps[j], _, like[j] = motion.update(xs[j], Ps[j], motion.POSITION, z, R)
+        mu = c * like
+        total = float(mu.sum())
+        mu = mu / total if total > 0 and math.isfinite(total) else c
+        self._bank = (xs, Ps, mu)
+        return motion.imm_combine(xs, Ps, mu)
+
+    def _apply_odometry(
+        self, x: np.ndarray, P: np.ndarray, odom: Odometry
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if self.state.model != "unicycle":
+            known = float(P[2, 2] + P[3, 3]) < 1e-4 and math.hypot(x[2], x[3]) > 1e-3
+            var = 1e-4 if known else self.tuning.unknown_heading_var
+            x, P = motion.unicycle_from_cv(x, P, None, var)
+            self.state.model = "unicycle"
+            self._bank = None
+            self.state.mode_x, self.state.mode_P, self.state.mode_mu = [], [], []
+        z = np.array([odom.v, odom.omega])
+        x, P, _, _ = motion.update(x, P, motion.TWIST, z, np.diag([odom.v_var, odom.omega_var]))
+        return x, P
+
+    def _kidnapped(self, P: np.ndarray, R: np.ndarray) -> bool:
+        """The newest ``reinit_after`` fixes are rejected as a group, agree with each other,
+        and jumped away from the fixes before them.
+
+        Each fix is kept with its innovation (fix minus the predicted position), so the track
+        accounts for the motion between them. A group rejection (the mean innovation, for the
+        covariance of a mean of independent fixes) is a kidnapping only when the innovations
+        jumped: a model that errs the same way all along (a bias) is not, and neither is a run
+        of outliers whose innovations disagree with each other.
+        """
+        m = self.config.reinit_after
+        fixes = np.asarray(self.state.recent_fixes)
+        if len(fixes) <= m:
+            return False
+        new, before = fixes[-m:, 3:5], fixes[:-m, 3:5]
+        gate = self.tuning.kidnap_chi2
+
+        def far(d: np.ndarray, cov: np.ndarray) -> bool:
+            return float(d @ motion.inverse2(cov) @ d) > gate
+
+        centre = new.mean(axis=0)
+        if not far(centre, P[:2, :2] + R / m):
+            return False
+        for i in range(m):
+            for j in range(i + 1, m):
+                if far(new[j] - new[i], 2 * R):
+                    return False
+        return far(centre - before.mean(axis=0), R * (1 / m + 1 / len(before)))
+
+    def _relocalise(self, x: np.ndarray, P: np.ndarray, R: np.ndarray) -> None:
+        """Restart where the newest fixes put the robot: the predicted position moved by their
+        mean innovation (the kidnapped robot's new place)."""
+        m = self.config.reinit_after
+        recent = np.asarray(self.state.recent_fixes[-m:])
+        position = x[:2] + recent[:, 3:5].mean(axis=0)
+        model: MotionModel = self.state.model
+        self._initialise(position, position_cov=R / m, model=model)
+        recent[:, 3:5] -= recent[:, 3:5].mean(axis=0)  # the new track explains them
+        self.state.recent_fixes = recent.tolist()
+        if model == "unicycle":
+            # the twist is still what the wheels say; only the pose was lost
+            xs, Ps = np.asarray(self.state.x), np.asarray(self.state.P)
+            xs[3:], Ps[3:, 3:] = x[3:], P[3:, 3:]
+            self._store(xs, Ps, "unicycle")
+
+    def _finish(
+        self,
+        x: np.ndarray,
+        P: np.ndarray,
+        accepted: bool,
+        reinitialised: bool,
+        d2: float | None,
+    ) -> StepResult:
+        if self.area is not None:
+            px, py = self.area.project(float(x[0]), float(x[1]))
+            x = x.copy()
+            x[0], x[1] = px, py
+        if self.state.model == "unicycle":
+            x[2] = motion.wrap(float(x[2]))
+        self._store(x, P, self.state.model)
+        if self._bank is not None:
+            xs, Ps, mu = self._bank
+            if self.area is not None:
+                for xj in xs:
+                    xj[0], xj[1] = self.area.project(float(xj[0]), float(xj[1]))
+            self.state.mode_x = [xj.tolist() for xj in xs]
+            self.state.mode_P = [Pj.tolist() for Pj in Ps]
+            self.state.mode_mu = [float(m) for m in mu]
+            self._bank = None
+        return self._result(accepted, reinitialised, d2)
 
     def _result(self, accepted: bool, reinitialised: bool, d2: float | None) -> StepResult:
+        pv = self.state.position_velocity()
+        assert pv is not None and self.state.x is not None
+        unicycle = self.state.model == "unicycle"
         return StepResult(
-            x=np.asarray(self.state.x),
+            x=np.asarray(pv),
             P=np.asarray(self.state.P),
             accepted=accepted,
             reinitialised=reinitialised,
             mahalanobis2=d2,
+            heading=float(self.state.x[2]) if unicycle else None,
         )
+
+
+#: Longest unicycle prediction step, s.
+_UNICYCLE_MAX_STEP_S = 0.1
+
+
+def _simulator_steps(last: float, t: float) -> int:
+    """Simulator steps (0.086 s) completed between two timestamps: the paper's predictions."""
+    step = paper.SIMULATOR_STEP_S
+    return int(math.floor(t / step + 1e-9) - math.floor(last / step + 1e-9))

@@ -1,4 +1,5 @@
-"""The e-puck2: exact differential-drive kinematics, eight IR proximity sensors, the paper's rule.
+"""The e-puck2: exact differential-drive kinematics, eight IR proximity sensors, the avoidance
+rule, and the wheel odometry its stepper motors give.
 
 Kinematics integrate the unicycle exactly over a step (an arc of constant curvature), so the
 path does not depend on the step size for constant wheel speeds. Sensors cast rays from their
@@ -66,13 +67,15 @@ class ProximitySensors:
 
 @dataclass(frozen=True)
 class AvoidanceRule:
-    """The paper's reactive rule: cruise; turn away on the spot when a front sensor fires.
+    """The paper's reactive rule: cruise; turn away when a front or side sensor fires.
 
-    Literally applied in a frictionless kinematic world, the rule can dither for ever between
-    two boxes (a left turn clears the right sensors and fires the left ones, and back); Webots'
-    dynamics and sensor noise broke that tie for the paper. With ``commit_turns`` (default) a
-    turn keeps its direction while any front sensor still fires, the usual remedy; without it
-    the rule is the paper's word for word.
+    The paper turns on the spot (wheels -1 and +1 rad/s). Literally applied in a frictionless
+    kinematic world, that spins among the boxes of TC2 for most of the run (a left turn clears
+    the right sensors and fires the left ones, and back); Webots' dynamics and sensor noise
+    broke the tie for the paper, whose robot crossed the field. ``worlds/epuck2.json`` keeps
+    the paper's turn rate but drives it on an arc (inner wheel 0.5, outer 2.5 rad/s), which
+    crosses it as the paper's did. With ``commit_turns`` a turn keeps its direction while any
+    front sensor still fires (the other usual remedy, off by default).
     """
 
     cruise_rad_s: float
@@ -81,7 +84,7 @@ class AvoidanceRule:
     left_sensors: tuple[int, ...]
     turn_left: tuple[float, float]
     turn_right: tuple[float, float]
-    commit_turns: bool = True
+    commit_turns: bool = False
 
     def decide(self, readings: np.ndarray, turning: int = 0) -> tuple[tuple[float, float], int]:
         """((left, right) wheel speeds in rad/s, turn state: +1 left, -1 right, 0 cruise).
@@ -100,6 +103,49 @@ class AvoidanceRule:
 
 
 @dataclass(frozen=True)
+class WheelOdometry:
+    """The e-puck2's odometry: step counts of its two stepper motors, turned into a twist.
+
+    A stepper turns by whole steps (``steps_per_turn`` per revolution), so the counts are the
+    commanded rotation quantised; the firmware converts them with the datasheet's wheel radius
+    (20.5 mm), while the world's wheels roll with their own (a calibration error it does not
+    know). Slip makes a wheel's effective rotation differ from its count by a relative error
+    that drifts (first-order Gauss-Markov with ``slip_correlation_s``), larger while turning
+    (the wheels scrub); a robot pressed against a box keeps counting steps.
+    """
+
+    steps_per_turn: int
+    wheel_radius_m: float
+    axle_length_m: float
+    slip_std: float
+    slip_turning_std: float
+    slip_correlation_s: float
+
+    @property
+    def rad_per_step(self) -> float:
+        return 2 * np.pi / self.steps_per_turn
+
+    def twist(self, d_left: float, d_right: float, dt: float) -> tuple[float, float]:
+        """(v m/s, omega rad/s) of wheel rotations (rad) over ``dt`` (nominal geometry)."""
+        r = self.wheel_radius_m
+        return r * (d_left + d_right) / (2 * dt), r * (d_right - d_left) / (self.axle_length_m * dt)
+
+    def twist_variance(
+        self, d_left: float, d_right: float, dt: float, turning: bool
+    ) -> tuple[float, float]:
+        """The variances the robot reports with a twist: quantisation and its slip model."""
+        slip = self.slip_turning_std if turning else self.slip_std
+        quantum = self.rad_per_step**2 / 6  # two uniform roundings of one step
+        wheel = [quantum + (slip * d) ** 2 for d in (d_left, d_right)]
+        r2 = (self.wheel_radius_m / dt) ** 2
+        floor = 1e-8
+        return (
+            r2 * (wheel[0] + wheel[1]) / 4 + floor,
+            r2 * (wheel[0] + wheel[1]) / self.axle_length_m**2 + floor,
+        )
+
+
+@dataclass(frozen=True)
 class EPuck:
     """A differential-drive robot with a disc body."""
 
@@ -108,6 +154,7 @@ class EPuck:
     body_radius_m: float
     sensors: ProximitySensors
     rule: AvoidanceRule
+    odometry: WheelOdometry
     max_wheel_rad_s: float = field(default=7.536)
 
     def body_velocity(self, left_rad_s: float, right_rad_s: float) -> tuple[float, float]:
@@ -162,6 +209,16 @@ def epuck2() -> EPuck:
             float(av["turn_right_wheels_rad_s"][0]),
             float(av["turn_right_wheels_rad_s"][1]),
         ),
+        commit_turns=bool(av["commit_turns"]),
+    )
+    od = raw["odometry"]
+    odometry = WheelOdometry(
+        steps_per_turn=int(od["steps_per_turn"]),
+        wheel_radius_m=float(od["wheel_radius_m"]),
+        axle_length_m=float(od["axle_length_m"]),
+        slip_std=float(od["slip_std"]),
+        slip_turning_std=float(od["slip_turning_std"]),
+        slip_correlation_s=float(od["slip_correlation_s"]),
     )
     return EPuck(
         wheel_radius_m=float(raw["wheel_radius_m"]),
@@ -169,5 +226,6 @@ def epuck2() -> EPuck:
         body_radius_m=float(raw["diameter_m"]) / 2,
         sensors=sensors,
         rule=rule,
+        odometry=odometry,
         max_wheel_rad_s=float(raw["max_wheel_speed_rad_s"]),
     )

@@ -104,3 +104,52 @@ def simulate(case: Case | str, robot: EPuck | None = None, dt: float | None = No
         contact=contact,
         kidnap_step=kidnap_step if kidnap_step is not None and kidnap_step <= n else None,
     )
+
+
+@dataclass(frozen=True)
+class OdometryTrack:
+    """The twist the robot's odometry reports at each step ``k`` for the step before it (row 0:
+    at rest), as nav_msgs/Odometry would carry it: m/s, rad/s and their variances."""
+
+    t_s: np.ndarray  # [n + 1]
+    v_m_s: np.ndarray  # [n + 1]
+    omega_rad_s: np.ndarray  # [n + 1]
+    v_var: np.ndarray  # [n + 1]
+    omega_var: np.ndarray  # [n + 1]
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+
+def wheel_odometry(
+    route: Route, rng: np.random.Generator, robot: EPuck | None = None
+) -> OdometryTrack:
+    """What the e-puck2's step counters say along ``route`` (see :class:`WheelOdometry`).
+
+    Each wheel turns as commanded over each step; its count is that rotation times a slowly
+    drifting slip factor, quantised to whole steps (cumulative, so rounding never drifts).
+    """
+    robot = robot or epuck2()
+    odo = robot.odometry
+    n = len(route)
+    dt = route.dt
+    commanded = route.wheels_rad_s[:-1] * dt  # [n, 2] rotation over each step, rad
+    turning = route.wheels_rad_s[:-1, 0] != route.wheels_rad_s[:-1, 1]
+    keep = float(np.exp(-dt / odo.slip_correlation_s))
+    slip = np.zeros(2)
+    effective = np.empty_like(commanded)
+    for k in range(n - 1):
+        std = odo.slip_turning_std if turning[k] else odo.slip_std
+        slip = keep * slip + np.sqrt(1 - keep**2) * std * rng.standard_normal(2)
+        effective[k] = commanded[k] * (1 + slip)
+    counts = np.floor(np.cumsum(effective, axis=0) / odo.rad_per_step + 0.5)
+    counted = np.diff(np.vstack([np.zeros((1, 2)), counts]), axis=0) * odo.rad_per_step
+    v = np.zeros(n)
+    w = np.zeros(n)
+    v_var = np.full(n, 1e-8)
+    w_var = np.full(n, 1e-8)
+    for k in range(n - 1):
+        d_left, d_right = counted[k]
+        v[k + 1], w[k + 1] = odo.twist(d_left, d_right, dt)
+        v_var[k + 1], w_var[k + 1] = odo.twist_variance(d_left, d_right, dt, bool(turning[k]))
+    return OdometryTrack(route.t_s.copy(), v, w, v_var, w_var)

@@ -6,7 +6,10 @@ import numpy as np
 import pytest
 
 from service.kalman import (
+    FilterTuning,
     KalmanConfig,
+    NotInitialisedError,
+    Odometry,
     OutOfOrderError,
     TrackFilter,
     process_noise,
@@ -15,6 +18,9 @@ from service.kalman import (
 
 SIGMA_M = 0.1  # measurement noise, m
 R = SIGMA_M**2 * np.eye(2)
+#: These tests draw white measurement noise: weigh each fix by its own covariance (the
+#: default inflates it for the correlated errors of a real model).
+WHITE = FilterTuning(fix_covariance_scale=1.0)
 
 
 def straight_route(n: int = 100, dt: float = 0.1, speed: float = 0.5) -> tuple[np.ndarray, ...]:
@@ -45,7 +51,8 @@ def test_straight_line_filtered_error_below_raw() -> None:
     rng = np.random.default_rng(0)
     t, truth = straight_route()
     z = truth + rng.normal(0.0, SIGMA_M, truth.shape)
-    est, accepted = run(TrackFilter(KalmanConfig(process_noise=0.05), R), t, z)
+    cfg = KalmanConfig(process_noise=0.05, initial_speed_std=1.0)
+    est, accepted = run(TrackFilter(cfg, R, tuning=WHITE), t, z)
     raw = np.linalg.norm(z - truth, axis=1)[20:].mean()
     filtered = np.linalg.norm(est - truth, axis=1)[20:].mean()
     assert filtered < 0.6 * raw, (filtered, raw)
@@ -57,14 +64,91 @@ def test_kidnap_recovered_in_a_few_frames_by_tuned_not_by_paper() -> None:
     t, truth = straight_route(n=80)
     truth[40:] += [2.0, 1.5]  # kidnapped at frame 40
     z = truth + rng.normal(0.0, SIGMA_M, truth.shape)
-    cfg = KalmanConfig(process_noise=0.05, reinit_after=3)
-    est, accepted = run(TrackFilter(cfg, R), t, z)
+    cfg = KalmanConfig(process_noise=0.05, reinit_after=3, initial_speed_std=1.0)
+    est, accepted = run(TrackFilter(cfg, R, tuning=WHITE), t, z)
     err = np.linalg.norm(est - truth, axis=1)
     assert not any(accepted[40:42])  # the jump is first gated out...
     assert err[43:].max() < 5 * SIGMA_M  # ...then the filter restarts there and follows
     paper_est, _ = run(TrackFilter(KalmanConfig(mode="paper"), R), t, z)
     paper_err = np.linalg.norm(paper_est - truth, axis=1)
     assert paper_err[43:50].mean() > 5 * err[43:50].mean()  # the paper's filter lags behind
+
+
+def test_scattered_outliers_never_relocalise() -> None:
+    """Runs of wild fixes that disagree with each other are gated, not followed."""
+    rng = np.random.default_rng(4)
+    t, truth = straight_route(n=120)
+    z = truth + rng.normal(0.0, SIGMA_M, truth.shape)
+    for start in (30, 60, 90):  # bursts of 4 outliers, each somewhere else
+        z[start : start + 4] = truth[start : start + 4] + rng.uniform(-3, 3, (4, 2))
+    f = TrackFilter(KalmanConfig(process_noise=0.05, initial_speed_std=1.0), R, tuning=WHITE)
+    results = [f.step(zi, float(ti)) for zi, ti in zip(z, t, strict=True)]
+    assert not any(r.reinitialised for r in results[1:])
+    err = np.linalg.norm(np.array([r.x[:2] for r in results]) - truth, axis=1)
+    assert err[20:].max() < 5 * SIGMA_M
+
+
+def test_a_bias_from_the_start_is_not_a_kidnapping() -> None:
+    """Fixes that are off the same way from the given start on never moved: no relocalisation."""
+    rng = np.random.default_rng(5)
+    t, truth = straight_route(n=60)
+    z = truth + [1.0, 0.0] + rng.normal(0.0, SIGMA_M / 3, truth.shape)
+    f = TrackFilter(KalmanConfig(process_noise=0.05), R)
+    f.set_pose(list(truth[0]), t=0.0)
+    assert not any(f.step(zi, float(ti)).reinitialised for zi, ti in zip(z, t, strict=True))
+
+
+def test_odometry_switches_to_the_unicycle_and_beats_csi_alone_on_a_circle() -> None:
+    rng = np.random.default_rng(6)
+    v, w, dt = 0.06, 0.3, 0.086
+    steps = 400
+    t = dt * np.arange(steps)
+    theta = 0.5 + w * t
+    truth = np.stack([v / w * np.sin(theta), -v / w * np.cos(theta)], axis=1)
+    z = truth + rng.normal(0.0, SIGMA_M, truth.shape)
+    frame = np.arange(steps) % 3 == 0  # fixes at a third of the odometry rate
+    both = TrackFilter(KalmanConfig(), R)
+    both.set_pose(list(truth[0]), t=0.0, heading=0.5)
+    csi = TrackFilter(KalmanConfig(), R)
+    csi.set_pose(list(truth[0]), t=0.0)
+    err_both, err_csi = [], []
+    for k in range(1, steps):
+        odom = Odometry(v * (1 + rng.normal(0, 0.01)), w + rng.normal(0, 0.01), 1e-6, 1e-4)
+        r = both.step(z[k] if frame[k] else None, float(t[k]), odom)
+        assert r.heading is not None and not (r.accepted and not frame[k])
+        err_both.append(np.linalg.norm(r.x[:2] - truth[k]))
+        if frame[k]:
+            err_csi.append(np.linalg.norm(csi.step(z[k], float(t[k])).x[:2] - truth[k]))
+    assert both.state.model == "unicycle"
+    assert np.mean(err_both) < 0.3 * np.mean(err_csi)
+    assert abs(np.hypot(*r.x[2:]) - v) < 0.01  # the reported velocity is the odometry's
+
+
+def test_odometry_only_update_needs_a_position_first() -> None:
+    f = TrackFilter(KalmanConfig(), R)
+    with pytest.raises(NotInitialisedError):
+        f.step(None, 0.0, Odometry(0.1, 0.0, 1e-4, 1e-4))
+    with pytest.raises(ValueError, match="positive"):
+        Odometry(0.1, 0.0, 0.0, 1e-4)
+
+
+def test_relocalisation_keeps_the_wheels_twist() -> None:
+    """Kidnapped with odometry: re-localised at the new fixes, still driving at the odometry's
+    speed."""
+    rng = np.random.default_rng(7)
+    dt = 0.086
+    f = TrackFilter(KalmanConfig(), R)
+    f.set_pose([0.0, 0.0], t=0.0, heading=0.0)
+    reinit = []
+    for k in range(1, 200):
+        tk = k * dt
+        truth = np.array([0.06 * tk + (1.5 if k >= 100 else 0.0), 0.0])
+        z = truth + rng.normal(0.0, SIGMA_M, 2) if k % 3 == 0 else None
+        r = f.step(z, tk, Odometry(0.06, 0.0, 1e-6, 1e-6))
+        reinit.append(r.reinitialised)
+    assert any(reinit[99:115]) and not any(reinit[:99])
+    assert np.linalg.norm(r.x[:2] - truth) < 3 * SIGMA_M
+    assert r.x[2] == pytest.approx(0.06, abs=0.01)
 
 
 def test_out_of_order_frame_refused_and_state_untouched() -> None:
@@ -77,13 +161,17 @@ def test_out_of_order_frame_refused_and_state_untouched() -> None:
     assert (f.state.x, f.state.t) == before
 
 
-def test_paper_mode_takes_the_start_pose_as_exact() -> None:
+def test_paper_mode_predicts_once_per_simulator_step_with_its_own_dt() -> None:
     f = TrackFilter(KalmanConfig(mode="paper"), R)
-    f.set_pose([1.0, 2.0])
-    r = f.step(np.array([3.0, 3.0]), 0.0)  # dt = 0: only Q = 0.5 I was added to P0
-    gain = 0.5 / (0.5 + 40.0)  # position prior 0 + Q, against R = 40
-    assert np.allclose(r.x[:2], [1.0 + gain * 2.0, 2.0 + gain * 1.0])
-    assert r.P[2, 2] == pytest.approx(1000.5)
+    f.set_pose([1.0, 2.0], t=0.0)
+    r = f.step(np.array([3.0, 3.0]), 0.0)  # no simulator step elapsed: no prediction, gain 0
+    assert np.allclose(r.x[:2], [1.0, 2.0])
+    r = f.step(np.array([3.0, 3.0]), 0.2)  # two steps of 0.086 s: two predictions of 0.016 s
+    dt = 0.016
+    p_pos = 2 * 0.5 + 1000.0 * dt**2 + (1000.0 * dt**2 + 2 * dt * (1000.0 * dt) + 0.5 * dt**2)
+    gain = p_pos / (p_pos + 40.0)  # P0 = diag(0, 0, 1000, 1000), Q = 0.5 I, R = 40 I (mm^2)
+    assert np.allclose(r.x[:2], [1.0 + gain * 2.0, 2.0 + gain * 1.0], rtol=1e-6)
+    assert r.P[2, 2] * 1e6 == pytest.approx(1000.0 + 2 * 0.5, rel=0.05)  # in m^2: mm^2 / 1e6
 
 
 def test_set_pose_none_restarts_at_next_measurement() -> None:

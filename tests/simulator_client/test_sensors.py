@@ -62,7 +62,9 @@ def test_front_sensor_facing_a_wall() -> None:
     assert readings[0] == pytest.approx(384 + (expected - 0.02) / 0.01 * (235 - 384))
     assert readings[2:6] == pytest.approx(67.2)  # sides and back see nothing in range
     (left, right), turn = robot.rule.decide(readings)
-    assert (left, right) == (-1.0, 1.0) and turn == 1  # right-hand sensors first: turn left
+    assert (left, right) == robot.rule.turn_left and turn == 1  # right-hand first: turn left
+    assert right > left > 0  # on an arc, at the paper's turn rate (wheel difference 2 rad/s)
+    assert right - left == pytest.approx(2.0)
 
 
 def test_side_sensor_sees_a_box() -> None:
@@ -78,10 +80,11 @@ def test_side_sensor_sees_a_box() -> None:
 
 
 def test_commit_keeps_turning_while_the_front_fires() -> None:
-    rule = epuck2().rule
+    literal = epuck2().rule
+    assert not literal.commit_turns  # the paper's rule word for word, by default
     readings = np.full(8, 67.2)
     readings[6] = 100.0  # left front fires
-    assert rule.decide(readings, turning=0) == ((1.0, -1.0), -1)
-    assert rule.decide(readings, turning=1) == ((-1.0, 1.0), 1)  # committed to the left turn
-    literal = dataclasses.replace(rule, commit_turns=False)
-    assert literal.decide(readings, turning=1) == ((1.0, -1.0), -1)
+    assert literal.decide(readings, turning=0) == (literal.turn_right, -1)
+    assert literal.decide(readings, turning=1) == (literal.turn_right, -1)
+    committed = dataclasses.replace(literal, commit_turns=True)
+    assert committed.decide(readings, turning=1) == (committed.turn_left, 1)  # kept turning left

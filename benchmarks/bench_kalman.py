@@ -1,0 +1,120 @@
+"""Per-frame cost of the tracking filter, as the service pays it.
+
+The service rebuilds the filter from the session's plain state on every frame, so each timed
+call is ``TrackFilter(config, R, state).step(...)`` on a state that went through JSON. Cases:
+a CSI fix without odometry (the interacting constant-velocity models), a fix with the frame's
+odometry (the unicycle EKF), an odometry-only update, and the paper's filter. ``--tree`` times
+another checkout's ``service.kalman`` (e.g. main's) on the cases its API has, in the same run.
+
+    .venv/bin/python benchmarks/bench_kalman.py
+    .venv/bin/python benchmarks/bench_kalman.py --tree /work/main   # and main's filter
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+R = np.diag([0.05, 0.08]) ** 2
+
+
+def _route(n: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(0)
+    t = 0.25 * np.arange(n)
+    truth = np.stack([-1.3 + 0.06 * t, 3.9 - 0.03 * t], axis=1)
+    return t, truth + rng.normal(0.0, 0.05, truth.shape)
+
+
+def _time_frames(kalman: Any, case: str, frames: int, repeats: int) -> float:
+    """Best-of-``repeats`` mean microseconds per frame."""
+    t, z = _route(frames + 1)
+    has_odometry = hasattr(kalman, "Odometry")
+    odometry = kalman.Odometry(0.06, 0.0, 1e-6, 1e-4) if has_odometry else None
+    mode = "paper" if case == "paper" else "tuned"
+    config = kalman.KalmanConfig(mode=mode)
+    best = float("inf")
+    for _ in range(repeats):
+        f = kalman.TrackFilter(config, R)
+        f.set_pose([float(z[0, 0]), float(z[0, 1])])
+        f.step(z[0], float(t[0]))
+        stored = json.dumps(asdict(f.state))
+        elapsed = 0.0
+        for i in range(1, frames + 1):
+            state = kalman.FilterState(**json.loads(stored))  # what a session store hands back
+            start = time.perf_counter()
+            f = kalman.TrackFilter(config, R, state)
+            if case == "odometry + fix":
+                f.step(z[i], float(t[i]), odometry)
+            elif case == "odometry only":
+                f.step(None, float(t[i]), odometry)
+            else:
+                f.step(z[i], float(t[i]))
+            elapsed += time.perf_counter() - start
+            stored = json.dumps(asdict(f.state))
+        best = min(best, elapsed / frames * 1e6)
+    return best
+
+
+CASES = ("fix (CSI only)", "odometry + fix", "odometry only", "paper")
+
+
+def _measure(frames: int, repeats: int) -> dict[str, float]:
+    import service.kalman as kalman
+
+    kalman = importlib.reload(kalman)
+    has_odometry = hasattr(kalman, "Odometry")
+    return {
+        case: _time_frames(kalman, case, frames, repeats)
+        for case in CASES
+        if has_odometry or "odometry" not in case
+    }
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--frames", type=int, default=400, help="frames per timed run")
+    p.add_argument("--repeats", type=int, default=5, help="runs; the best one counts")
+    p.add_argument("--tree", type=Path, default=None, help="another checkout to time as well")
+    p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # child mode
+    args = p.parse_args()
+    if args.json:
+        print(json.dumps(_measure(args.frames, args.repeats)))
+        return 0
+    trees = {"this tree": Path(__file__).resolve().parents[1]}
+    if args.tree is not None:
+        trees[str(args.tree)] = args.tree.resolve()
+    results = {}
+    for name, root in trees.items():
+        out = subprocess.run(
+            [sys.executable, __file__, "--json", "--frames", str(args.frames)]
+            + ["--repeats", str(args.repeats)],
+            cwd=root,
+            env={"PYTHONPATH": str(root), "PATH": "/usr/bin:/bin"},
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        results[name] = json.loads(out.stdout)
+    print(
+        f"TrackFilter(config, R, state).step per frame, us (best of {args.repeats} x "
+        f"{args.frames} frames, state through JSON between frames)"
+    )
+    print(f"| case | {' | '.join(results)} |")
+    print("|---|" + "---|" * len(results))
+    for case in CASES:
+        cells = [f"{r[case]:.1f}" if case in r else "—" for r in results.values()]
+        print(f"| {case} | {' | '.join(cells)} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,181 @@
+"""The two motion models of the tracking filter, as plain explicit linear algebra on numpy.
+
+- constant velocity, state ``[x, y, vx, vy]`` (m, m/s): for robots that send CSI only;
+- unicycle, state ``[x, y, heading, v, omega]`` (m, rad, m/s, rad/s): for robots that send
+  their wheel odometry, a twist that measures ``v`` and ``omega`` directly (robot_localization's
+  EKF in two dimensions). The heading is what odometry adds: it turns a measured speed into a
+  displacement, so fixes only have to correct the drift.
+
+Every update observes two adjacent components of the state (``H`` a selection matrix), which
+lets it skip ``H``'s products: ``S = P[i, i] + R``, ``K = P[:, i] S^-1``. The 2 x 2 inverse is
+written out. ``tests/service/test_filter_motion.py`` checks each function against filterpy's
+Kalman filters; ``benchmarks/bench_kalman.py`` measures them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: First index of each observed pair of components.
+POSITION = 0  # x, y
+TWIST = 3  # unicycle: v, omega
+
+
+def inverse2(S: np.ndarray) -> np.ndarray:
+    """The inverse of a 2 x 2 matrix (positive definite here: a covariance)."""
+    a, b, c, d = float(S[0, 0]), float(S[0, 1]), float(S[1, 0]), float(S[1, 1])
+    det = a * d - b * c
+    return np.array([[d / det, -b / det], [-c / det, a / det]])
+
+
+def update(
+    x: np.ndarray, P: np.ndarray, first: int, z: np.ndarray, R: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Kalman correction of the two observed components ``first, first + 1`` by ``z`` with
+    covariance ``R``.
+
+    Returns the posterior ``(x, P)``, the squared Mahalanobis distance of the innovation and
+    its likelihood ``N(y; 0, S)``. ``P - K S K'`` is symmetrised, which keeps it a covariance
+    at these sizes (checked against filterpy's Joseph form in the tests).
+    """
+    o = slice(first, first + 2)
+    y = z - x[o]
+    S = P[o, o] + R
+    det = float(S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0])
+    S_inv = inverse2(S)
+    d2 = float(y @ S_inv @ y)
+    PHt = P[:, o]
+    K = PHt @ S_inv
+    P = P - K @ PHt.T
+    P = 0.5 * (P + P.T)
+    return x + K @ y, P, d2, math.exp(-0.5 * d2) / (2 * math.pi * math.sqrt(det))
+
+
+def mahalanobis2(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> float:
+    """Squared Mahalanobis distance of a position fix from the prediction (no update)."""
+    y = z - x[:2]
+    return float(y @ inverse2(P[:2, :2] + R) @ y)
+
+
+# --- constant velocity ----------------------------------------------------------------------
+
+
+def cv_transition(dt: float) -> np.ndarray:
+    """``F(dt)`` for the state order ``[x, y, vx, vy]``."""
+    F = np.eye(4)
+    F[0, 2] = F[1, 3] = dt
+    return F
+
+
+def cv_process_noise(dt: float, variance: float) -> np.ndarray:
+    """White-noise acceleration ``Q(dt)`` in the order ``[x, y, vx, vy]`` (filterpy's
+    ``Q_discrete_white_noise(2, dt, var, block_size=2, order_by_dim=False)``)."""
+    a, b, c = dt**4 / 4 * variance, dt**3 / 2 * variance, dt**2 * variance
+    return np.array([[a, 0, b, 0], [0, a, 0, b], [b, 0, c, 0], [0, b, 0, c]])
+
+
+def cv_predict(
+    x: np.ndarray, P: np.ndarray, dt: float, Q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``x = F x``, ``P = F P F' + Q`` with ``F`` written out."""
+    x = np.array([x[0] + dt * x[2], x[1] + dt * x[3], x[2], x[3]])
+    FP = P.copy()
+    FP[:2] += dt * P[2:]
+    FPF = FP.copy()
+    FPF[:, :2] += dt * FP[:, 2:]
+    return x, FPF + Q
+
+
+# --- unicycle -------------------------------------------------------------------------------
+
+
+def wrap(angle: float) -> float:
+    """An angle in [-pi, pi)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def unicycle_predict(
+    x: np.ndarray, P: np.ndarray, dt: float, accel_var: float, alpha_var: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """EKF prediction over ``dt``: the pose moves along the heading at mid-step, ``v`` and
+    ``omega`` are random walks driven by white acceleration (``accel_var``, (m/s^2)^2) and
+    angular acceleration (``alpha_var``, (rad/s^2)^2)."""
+    px, py, th, v, w = (float(s) for s in x)
+    mid = th + 0.5 * w * dt
+    c, s = math.cos(mid), math.sin(mid)
+    x = np.array([px + v * c * dt, py + v * s * dt, wrap(th + w * dt), v, w])
+    F = np.eye(5)
+    F[0, 2], F[0, 3], F[0, 4] = -v * s * dt, c * dt, -0.5 * v * s * dt * dt
+    F[1, 2], F[1, 3], F[1, 4] = v * c * dt, s * dt, 0.5 * v * c * dt * dt
+    F[2, 4] = dt
+    Q = np.zeros((5, 5))
+    # v and omega: the white-noise-acceleration blocks of a (position, speed) pair, whose
+    # position part is spread along the heading for v and on the heading for omega.
+    qa = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+    along = np.array([c, s])
+    Q[:2, :2] = accel_var * qa[0, 0] * np.outer(along, along)
+    Q[:2, 3] = Q[3, :2] = accel_var * qa[0, 1] * along
+    Q[3, 3] = accel_var * qa[1, 1]
+    Q[2, 2], Q[2, 4], Q[4, 2], Q[4, 4] = (
+        alpha_var * q for q in (qa[0, 0], qa[0, 1], qa[0, 1], qa[1, 1])
+    )
+    return x, F @ P @ F.T + Q
+
+
+def unicycle_from_cv(
+    x: np.ndarray, P: np.ndarray, heading: float | None, heading_var: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A constant-velocity state as a unicycle one: the heading from the velocity (or given),
+    the speed its norm, no turn; positions keep their covariance."""
+    vx, vy = float(x[2]), float(x[3])
+    th = math.atan2(vy, vx) if heading is None else heading
+    out = np.array([x[0], x[1], th, math.hypot(vx, vy), 0.0])
+    Pu = np.zeros((5, 5))
+    Pu[:2, :2] = P[:2, :2]
+    Pu[2, 2] = heading_var
+    Pu[3, 3] = float(P[2, 2] + P[3, 3]) / 2
+    Pu[4, 4] = 1.0
+    return out, Pu
+
+
+def unicycle_velocity(x: np.ndarray) -> tuple[float, float]:
+    """(vx, vy) of a unicycle state."""
+    return float(x[3] * math.cos(x[2])), float(x[3] * math.sin(x[2]))
+
+
+# --- interacting multiple models (constant velocity, two process noises) ---------------------
+
+
+def imm_mix(
+    xs: list[np.ndarray], Ps: list[np.ndarray], mu: np.ndarray, switch: float
+) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """The IMM's interaction step for two models that swap with probability ``switch``:
+    each model restarts from the mixture the other one's state contributes to, and the
+    returned mode probabilities are the predicted ones (``c_j``)."""
+    T = np.array([[1 - switch, switch], [switch, 1 - switch]])
+    c = T.T @ mu
+    x0, P0 = [], []
+    for j in range(2):
+        w = T[:, j] * mu / c[j]
+        xj = w[0] * xs[0] + w[1] * xs[1]
+        Pj = np.zeros_like(Ps[0])
+        for i in range(2):
+            d = xs[i] - xj
+            Pj += w[i] * (Ps[i] + d[:, None] * d[None, :])
+        x0.append(xj)
+        P0.append(Pj)
+    return x0, P0, c
+
+
+def imm_combine(
+    xs: list[np.ndarray], Ps: list[np.ndarray], mu: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The moment-matched mixture of the models' estimates."""
+    x = mu[0] * xs[0] + mu[1] * xs[1]
+    P = np.zeros_like(Ps[0])
+    for i in range(2):
+        d = xs[i] - x
+        P += mu[i] * (Ps[i] + d[:, None] * d[None, :])
+    return x, P
