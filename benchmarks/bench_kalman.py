@@ -50,7 +50,7 @@ def _time_frames(kalman: Any, case: str, frames: int, repeats: int) -> float:
         elapsed = 0.0
         for i in range(1, frames + 1):
             state = kalman.FilterState(**json.loads(stored))  # what a session store hands back
-            start = time.perf_counter()
+            start = time.thread_time()
             f = kalman.TrackFilter(config, R, state)
             if case == "odometry + fix":
                 f.step(z[i], float(t[i]), odometry)
@@ -58,7 +58,7 @@ def _time_frames(kalman: Any, case: str, frames: int, repeats: int) -> float:
                 f.step(None, float(t[i]), odometry)
             else:
                 f.step(z[i], float(t[i]))
-            elapsed += time.perf_counter() - start
+            elapsed += time.thread_time() - start
             stored = json.dumps(asdict(f.state))
         best = min(best, elapsed / frames * 1e6)
     return best
@@ -105,8 +105,8 @@ def main() -> int:
         )
         results[name] = json.loads(out.stdout)
     print(
-        f"TrackFilter(config, R, state).step per frame, us (best of {args.repeats} x "
-        f"{args.frames} frames, state through JSON between frames)"
+        "TrackFilter(config, R, state).step per frame, CPU us of the thread "
+        f"(best of {args.repeats} x {args.frames} frames, state through JSON between frames)"
     )
     print(f"| case | {' | '.join(results)} |")
     print("|---|" + "---|" * len(results))

@@ -181,7 +181,7 @@ class TrackFilter:
     area: Area | None = None
     tuning: FilterTuning = field(default_factory=FilterTuning)
     #: This frame's interacting models (states, covariances, predicted probabilities).
-    _bank: tuple[list[np.ndarray], list[np.ndarray], np.ndarray] | None = field(
+    _bank: tuple[np.ndarray, np.ndarray, np.ndarray] | None = field(
         default=None, init=False, repr=False
     )
 
@@ -329,27 +329,26 @@ class TrackFilter:
 
     def _imm_predict(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Mix the two models, predict each with its own process noise; the combination."""
-        xs = [np.asarray(v, dtype=float) for v in self.state.mode_x]
-        Ps = [np.asarray(v, dtype=float) for v in self.state.mode_P]
+        X = np.asarray(self.state.mode_x, dtype=float)
+        Ps = np.asarray(self.state.mode_P, dtype=float)
         switch = 0.5 * (1 - math.exp(-2 * dt / self.tuning.mode_dwell_s))
-        xs, Ps, c = motion.imm_mix(xs, Ps, np.asarray(self.state.mode_mu), switch)
-        for j, q in enumerate((self.tuning.cruise_accel_var, self.config.process_noise)):
-            xs[j], Ps[j] = motion.cv_predict(xs[j], Ps[j], dt, motion.cv_process_noise(dt, q))
-        self._bank = (xs, Ps, c)
-        return motion.imm_combine(xs, Ps, c)
+        X, Ps, c = motion.imm_mix(X, Ps, np.asarray(self.state.mode_mu), switch)
+        q = np.array([self.tuning.cruise_accel_var, self.config.process_noise])
+        Qs = motion.cv_process_noise(dt, 1.0)[None] * q[:, None, None]
+        X, Ps = motion.cv_predict_models(X, Ps, dt, Qs)
+        self._bank = (X, Ps, c)
+        return motion.imm_combine(X, Ps, c)
 
     def _imm_update(self, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Correct each model; weigh them by how well each predicted the fix."""
         assert self._bank is not None
-        xs, Ps, c = self._bank
-        like = np.empty(2)
-        for j in range(2):
-            xs[j], Ps[j], _, like[j] = motion.update(xs[j], Ps[j], motion.POSITION, z, R)
+        X, Ps, c = self._bank
+        X, Ps, like = motion.update_models(X, Ps, z, R)
         mu = c * like
         total = float(mu.sum())
         mu = mu / total if total > 0 and math.isfinite(total) else c
-        self._bank = (xs, Ps, mu)
-        return motion.imm_combine(xs, Ps, mu)
+        self._bank = (X, Ps, mu)
+        return motion.imm_combine(X, Ps, mu)
 
     def _apply_odometry(
         self, x: np.ndarray, P: np.ndarray, odom: Odometry
@@ -376,23 +375,23 @@ class TrackFilter:
         of outliers whose innovations disagree with each other.
         """
         m = self.config.reinit_after
-        fixes = np.asarray(self.state.recent_fixes)
+        fixes = self.state.recent_fixes
         if len(fixes) <= m:
             return False
-        new, before = fixes[-m:, 3:5], fixes[:-m, 3:5]
+        new, before = fixes[-m:], fixes[:-m]
         gate = self.tuning.kidnap_chi2
-
-        def far(d: np.ndarray, cov: np.ndarray) -> bool:
-            return float(d @ motion.inverse2(cov) @ d) > gate
-
-        centre = new.mean(axis=0)
-        if not far(centre, P[:2, :2] + R / m):
+        cx = sum(f[3] for f in new) / m
+        cy = sum(f[4] for f in new) / m
+        if motion.quadratic2(cx, cy, P[:2, :2] + R / m) <= gate:
             return False
+        twice = 2 * R
         for i in range(m):
             for j in range(i + 1, m):
-                if far(new[j] - new[i], 2 * R):
+                if motion.quadratic2(new[j][3] - new[i][3], new[j][4] - new[i][4], twice) > gate:
                     return False
-        return far(centre - before.mean(axis=0), R * (1 / m + 1 / len(before)))
+        bx = sum(f[3] for f in before) / len(before)
+        by = sum(f[4] for f in before) / len(before)
+        return motion.quadratic2(cx - bx, cy - by, R * (1 / m + 1 / len(before))) > gate
 
     def _relocalise(self, x: np.ndarray, P: np.ndarray, R: np.ndarray) -> None:
         """Restart where the newest fixes put the robot: the predicted position moved by their
@@ -426,12 +425,11 @@ class TrackFilter:
             x[2] = motion.wrap(float(x[2]))
         self._store(x, P, self.state.model)
         if self._bank is not None:
-            xs, Ps, mu = self._bank
+            X, Ps, mu = self._bank
             if self.area is not None:
-                for xj in xs:
+                for xj in X:
                     xj[0], xj[1] = self.area.project(float(xj[0]), float(xj[1]))
-            self.state.mode_x = [xj.tolist() for xj in xs]
-            self.state.mode_P = [Pj.tolist() for Pj in Ps]
+            self.state.mode_x, self.state.mode_P = X.tolist(), Ps.tolist()
             self.state.mode_mu = [float(m) for m in mu]
             self._bank = None
         return self._result(accepted, reinitialised, d2)

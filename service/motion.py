@@ -53,10 +53,15 @@ def update(
     return x + K @ y, P, d2, math.exp(-0.5 * d2) / (2 * math.pi * math.sqrt(det))
 
 
+def quadratic2(d0: float, d1: float, S: np.ndarray) -> float:
+    """``d' S^-1 d`` for a 2-vector and a 2 x 2 covariance, in plain floats."""
+    a, b, c, e = float(S[0, 0]), float(S[0, 1]), float(S[1, 0]), float(S[1, 1])
+    return (d0 * d0 * e - d0 * d1 * (b + c) + d1 * d1 * a) / (a * e - b * c)
+
+
 def mahalanobis2(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> float:
     """Squared Mahalanobis distance of a position fix from the prediction (no update)."""
-    y = z - x[:2]
-    return float(y @ inverse2(P[:2, :2] + R) @ y)
+    return quadratic2(float(z[0] - x[0]), float(z[1] - x[1]), P[:2, :2] + R)
 
 
 # --- constant velocity ----------------------------------------------------------------------
@@ -146,36 +151,58 @@ def unicycle_velocity(x: np.ndarray) -> tuple[float, float]:
 
 
 # --- interacting multiple models (constant velocity, two process noises) ---------------------
+# The models' states are stacked, [2, 4] and [2, 4, 4], so each IMM step is a few numpy calls.
 
 
 def imm_mix(
-    xs: list[np.ndarray], Ps: list[np.ndarray], mu: np.ndarray, switch: float
-) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    X: np.ndarray, Ps: np.ndarray, mu: np.ndarray, switch: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The IMM's interaction step for two models that swap with probability ``switch``:
-    each model restarts from the mixture the other one's state contributes to, and the
-    returned mode probabilities are the predicted ones (``c_j``)."""
+    each model restarts from the mixture the other one's state contributes to; also returns
+    the predicted mode probabilities (``c_j``)."""
     T = np.array([[1 - switch, switch], [switch, 1 - switch]])
     c = T.T @ mu
-    x0, P0 = [], []
-    for j in range(2):
-        w = T[:, j] * mu / c[j]
-        xj = w[0] * xs[0] + w[1] * xs[1]
-        Pj = np.zeros_like(Ps[0])
-        for i in range(2):
-            d = xs[i] - xj
-            Pj += w[i] * (Ps[i] + d[:, None] * d[None, :])
-        x0.append(xj)
-        P0.append(Pj)
-    return x0, P0, c
+    W = T * mu[:, None] / c[None, :]  # W[i, j]: share of model i in model j's start
+    X0 = W.T @ X
+    D = X[None, :, :] - X0[:, None, :]  # D[j, i] = X[i] - X0[j]
+    spread = (D * W.T[:, :, None]).transpose(0, 2, 1) @ D  # sum_i W[i, j] D[j, i] D[j, i]'
+    n = X.shape[1]
+    return X0, (W.T @ Ps.reshape(2, -1)).reshape(2, n, n) + spread, c
 
 
-def imm_combine(
-    xs: list[np.ndarray], Ps: list[np.ndarray], mu: np.ndarray
+def cv_predict_models(
+    X: np.ndarray, Ps: np.ndarray, dt: float, Qs: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`cv_predict` of every model at once (``Qs`` [2, 4, 4])."""
+    F = cv_transition(dt)
+    return X @ F.T, F @ Ps @ F.T + Qs
+
+
+#: Signs of the adjugate of a 2 x 2 matrix.
+_ADJUGATE_SIGNS = np.array([[1.0, -1.0], [-1.0, 1.0]])
+
+
+def update_models(
+    X: np.ndarray, Ps: np.ndarray, z: np.ndarray, R: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`update` of every model's position by one fix; returns each one's likelihood."""
+    y = (z - X[:, :2])[:, :, None]
+    S = Ps[:, :2, :2] + R
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    S_inv = S[:, ::-1, ::-1].transpose(0, 2, 1) * _ADJUGATE_SIGNS / det[:, None, None]
+    Sy = S_inv @ y
+    d2 = (y * Sy).sum(axis=(1, 2))
+    PHt = Ps[:, :, :2]
+    K = PHt @ S_inv
+    P = Ps - K @ PHt.transpose(0, 2, 1)
+    P = 0.5 * (P + P.transpose(0, 2, 1))
+    X = X + (PHt @ Sy)[:, :, 0]
+    return X, P, np.exp(-0.5 * d2) / (2 * math.pi * np.sqrt(det))
+
+
+def imm_combine(X: np.ndarray, Ps: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The moment-matched mixture of the models' estimates."""
-    x = mu[0] * xs[0] + mu[1] * xs[1]
-    P = np.zeros_like(Ps[0])
-    for i in range(2):
-        d = xs[i] - x
-        P += mu[i] * (Ps[i] + d[:, None] * d[None, :])
-    return x, P
+    x = mu @ X
+    D = X - x
+    n = X.shape[1]
+    return x, (mu @ Ps.reshape(2, -1)).reshape(n, n) + (D.T * mu) @ D

@@ -65,21 +65,24 @@ def test_imm_matches_filterpy_estimator() -> None:
         filters.append(kf)
     M = np.array([[1 - switch, switch], [switch, 1 - switch]])
     imm = IMMEstimator(filters, np.array([0.5, 0.5]), M)
-    xs = [np.array([0.0, 0.0, 0.1, 0.0])] * 2
-    Ps = [np.diag([0.01, 0.01, 0.1, 0.1])] * 2
+    X = np.array([[0.0, 0.0, 0.1, 0.0]] * 2)
+    Ps = np.array([np.diag([0.01, 0.01, 0.1, 0.1])] * 2)
+    Qs = np.stack([motion.cv_process_noise(dt, q) for q in qs])
     mu = np.array([0.5, 0.5])
     for k in range(30):
         truth = np.array([0.1 * k * dt, 0.3 * math.sin(0.2 * k)])
         z = truth + rng.normal(0.0, 0.2, 2)
         imm.predict()
         imm.update(z.reshape(2, 1))
-        xs, Ps, c = motion.imm_mix(xs, Ps, mu, switch)
-        like = np.empty(2)
-        for j, q in enumerate(qs):
-            xs[j], Ps[j] = motion.cv_predict(xs[j], Ps[j], dt, motion.cv_process_noise(dt, q))
-            xs[j], Ps[j], _, like[j] = motion.update(xs[j], Ps[j], motion.POSITION, z, R)
+        X, Ps, c = motion.imm_mix(X, Ps, mu, switch)
+        X, Ps = motion.cv_predict_models(X, Ps, dt, Qs)
+        for j, kf in enumerate(imm.filters):  # each model's prior
+            np.testing.assert_allclose(X[j], kf.x_prior.reshape(4), rtol=1e-8, atol=1e-12)
+            np.testing.assert_allclose(Ps[j], kf.P_prior, rtol=1e-8, atol=1e-12)
+        X, Ps, like = motion.update_models(X, Ps, z, R)
+        np.testing.assert_allclose(like, imm.likelihood, rtol=1e-8)
         mu = c * like / float((c * like).sum())
-        x, P = motion.imm_combine(xs, Ps, mu)
+        x, P = motion.imm_combine(X, Ps, mu)
         np.testing.assert_allclose(mu, imm.mu, rtol=1e-8)
         np.testing.assert_allclose(x, imm.x.reshape(4), rtol=1e-8, atol=1e-12)
         np.testing.assert_allclose(P, imm.P, rtol=1e-8, atol=1e-12)
