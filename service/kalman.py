@@ -172,7 +172,7 @@ class TrackFilter:
 
     ``R`` is the default covariance of a fix in m^2 (the bundle's validation error covariance);
     :meth:`step` may pass a per-fix one (the bundle's own uncertainty output). ``paper`` mode
-    ignores both and uses the paper's ``40 I`` mm^2, and ignores odometry.
+    ignores both and uses the paper's ``40 I`` mm^2, and ignores odometry and the area.
     """
 
     config: KalmanConfig
@@ -187,6 +187,8 @@ class TrackFilter:
 
     def __post_init__(self) -> None:
         self.R = PAPER_R if self.paper else np.asarray(self.R, dtype=float)
+        if self.paper:
+            self.area = None  # the paper's filter knew no area
 
     @property
     def paper(self) -> bool:
