@@ -282,6 +282,8 @@ class TrackFilter:
         self.state.t = t
         x, P = np.asarray(self.state.x, dtype=float), np.asarray(self.state.P, dtype=float)
         x, P = self._predict(x, P, last, t)
+        if self._bank is not None and (zv is None or odometry is not None):
+            x, P = motion.imm_combine(*self._bank)  # the whole prediction is needed
         if odometry is not None and not self.paper:
             x, P = self._apply_odometry(x, P, odometry)
         if zv is None:
@@ -303,6 +305,8 @@ class TrackFilter:
             x, P = self._imm_update(zv, Ru)
         elif accepted:
             x, P, _, _ = motion.update(x, P, motion.POSITION, zv, Ru)
+        elif self._bank is not None:
+            x, P = motion.imm_combine(*self._bank)
         return self._finish(x, P, accepted=accepted, reinitialised=False, d2=d2)
 
     def _predict(
@@ -339,7 +343,13 @@ class TrackFilter:
         Qs = motion.cv_process_noise(dt, 1.0)[None] * q[:, None, None]
         X, Ps = motion.cv_predict_models(X, Ps, dt, Qs)
         self._bank = (X, Ps, c)
-        return motion.imm_combine(X, Ps, c)
+        # The gate and the kidnapping test need the prediction's position block only; the
+        # whole combination is made once, after the fix (or here again when it is rejected).
+        x = c @ X
+        D = X[:, :2] - x[:2]
+        P = np.zeros((4, 4))
+        P[:2, :2] = c[0] * Ps[0, :2, :2] + c[1] * Ps[1, :2, :2] + (D.T * c) @ D
+        return x, P
 
     def _imm_update(self, z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Correct each model; weigh them by how well each predicted the fix."""
