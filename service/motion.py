@@ -111,20 +111,29 @@ def unicycle_predict(
     mid = th + 0.5 * w * dt
     c, s = math.cos(mid), math.sin(mid)
     x = np.array([px + v * c * dt, py + v * s * dt, wrap(th + w * dt), v, w])
-    F = np.eye(5)
-    F[0, 2], F[0, 3], F[0, 4] = -v * s * dt, c * dt, -0.5 * v * s * dt * dt
-    F[1, 2], F[1, 3], F[1, 4] = v * c * dt, s * dt, 0.5 * v * c * dt * dt
-    F[2, 4] = dt
-    Q = np.zeros((5, 5))
+    vsdt, vcdt, half = v * s * dt, v * c * dt, 0.5 * dt
+    F = np.array(
+        [
+            [1.0, 0.0, -vsdt, c * dt, -vsdt * half],
+            [0.0, 1.0, vcdt, s * dt, vcdt * half],
+            [0.0, 0.0, 1.0, 0.0, dt],
+            [0.0, 0.0, 0.0, 1.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0, 1.0],
+        ]
+    )
     # v and omega: the white-noise-acceleration blocks of a (position, speed) pair, whose
     # position part is spread along the heading for v and on the heading for omega.
-    qa = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
-    along = np.array([c, s])
-    Q[:2, :2] = accel_var * qa[0, 0] * np.outer(along, along)
-    Q[:2, 3] = Q[3, :2] = accel_var * qa[0, 1] * along
-    Q[3, 3] = accel_var * qa[1, 1]
-    Q[2, 2], Q[2, 4], Q[4, 2], Q[4, 4] = (
-        alpha_var * q for q in (qa[0, 0], qa[0, 1], qa[0, 1], qa[1, 1])
+    q0, q1, q2 = dt**4 / 4, dt**3 / 2, dt**2
+    a0, a1, a2 = accel_var * q0, accel_var * q1, accel_var * q2
+    b0, b1, b2 = alpha_var * q0, alpha_var * q1, alpha_var * q2
+    Q = np.array(
+        [
+            [a0 * c * c, a0 * c * s, 0.0, a1 * c, 0.0],
+            [a0 * c * s, a0 * s * s, 0.0, a1 * s, 0.0],
+            [0.0, 0.0, b0, 0.0, b1],
+            [a1 * c, a1 * s, 0.0, a2, 0.0],
+            [0.0, 0.0, b1, 0.0, b2],
+        ]
     )
     return x, F @ P @ F.T + Q
 
