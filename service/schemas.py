@@ -9,22 +9,38 @@ checks shape and finiteness itself; these models still describe them for the Ope
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 from csi.paper import ArrayName
-from service.kalman import KalmanMode
+from service.kalman import KalmanConfig, KalmanMode
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+def _not_bool(value: object) -> object:
+    if isinstance(value, bool):
+        raise ValueError("a boolean is not a number")
+    return value
+
+
+#: Numbers as JSON Schema has them: ``true`` is none, ``8.0`` is an integer.
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+Integer = Annotated[int, BeforeValidator(_not_bool)]
 Matrix = list[list[float]]
 
 
 class Strict(BaseModel):
+    """Request models: no unknown fields."""
+
     model_config = ConfigDict(extra="forbid")
 
 
 # --- sessions ---------------------------------------------------------------------------------
+
+
+#: The filter's defaults are :class:`service.kalman.KalmanConfig`'s; the API only documents them.
+_KALMAN = KalmanConfig()
 
 
 class KalmanOptions(Strict):
@@ -32,29 +48,46 @@ class KalmanOptions(Strict):
         default=True, description="Filter the estimates (false: raw estimates only)."
     )
     mode: KalmanMode = Field(
-        default="tuned", description="'tuned' (gated) or 'paper' (the paper's)."
+        default=_KALMAN.mode, description="'tuned' (gated) or 'paper' (the paper's)."
     )
     process_noise: FiniteFloat = Field(
-        default=0.5, gt=0.0, le=1e6, description="White-noise acceleration variance, (m/s^2)^2."
+        default=_KALMAN.process_noise,
+        gt=0.0,
+        le=1e6,
+        description="White-noise acceleration variance, (m/s^2)^2.",
     )
     gate_chi2: FiniteFloat = Field(
-        default=9.21,
+        default=_KALMAN.gate_chi2,
         gt=0.0,
         le=1e9,
         description="Mahalanobis gate, chi-square with 2 dof (99 %: 9.21).",
     )
-    reinit_after: int = Field(
-        default=3,
+    reinit_after: Integer = Field(
+        default=_KALMAN.reinit_after,
         ge=1,
         le=1000,
         description="Re-initialise after this many consecutive rejections.",
     )
     initial_speed_std: FiniteFloat = Field(
-        default=1.0, gt=0.0, le=1e3, description="Velocity std at a (re)start, m/s."
+        default=_KALMAN.initial_speed_std,
+        gt=0.0,
+        le=1e3,
+        description="Velocity std at a (re)start, m/s.",
     )
     max_gap_s: FiniteFloat = Field(
-        default=60.0, gt=0.0, le=1e9, description="Restart after a silence longer than this, s."
+        default=_KALMAN.max_gap_s,
+        gt=0.0,
+        le=1e9,
+        description="Restart after a silence longer than this, s.",
     )
+
+    @classmethod
+    def of(cls, config: KalmanConfig, enabled: bool = True) -> KalmanOptions:
+        return cls(enabled=enabled, **asdict(config))
+
+    def config(self) -> KalmanConfig:
+        """The filter's configuration (everything but ``enabled``)."""
+        return KalmanConfig(**self.model_dump(exclude={"enabled"}))
 
 
 class Pose(Strict):
@@ -74,7 +107,7 @@ class SessionCreate(Strict):
         default=None, max_length=200, description="Model id (see GET /models)."
     )
     array: ArrayName | None = Field(default=None, description="Array configuration.")
-    n_antennas: int | None = Field(
+    n_antennas: Integer | None = Field(
         default=None, ge=1, le=64, description="Antennas the robot sends."
     )
     kalman: KalmanOptions = Field(default_factory=KalmanOptions)
@@ -114,32 +147,39 @@ CsiRows = Annotated[
     list[Annotated[list[float], Field(min_length=100, max_length=100)]],
     Field(min_length=1, max_length=64),
 ]
+ModulusRows = Annotated[
+    list[Annotated[list[Annotated[float, Field(ge=0.0)]], Field(min_length=100, max_length=100)]],
+    Field(min_length=1, max_length=64),
+]
 
 
-class CsiFrame(Strict):
-    """One frame's CSI: give modulus+argument or real+imag, each [A][100]."""
+class PolarCsi(Strict):
+    """One frame's CSI as modulus and argument, each [A][100]."""
 
-    modulus: CsiRows | None = None
-    argument: CsiRows | None = Field(default=None, description="radians")
-    real: CsiRows | None = None
-    imag: CsiRows | None = None
+    modulus: ModulusRows
+    argument: CsiRows = Field(description="radians")
+
+
+class CartesianCsi(Strict):
+    """One frame's CSI as real and imaginary parts, each [A][100]."""
+
+    real: CsiRows
+    imag: CsiRows
+
+
+CsiFrame = PolarCsi | CartesianCsi
+
+
+#: An identifier: not blank (at least one non-space character).
+Identifier = Annotated[str, Field(max_length=200, pattern=r"\S")]
 
 
 class LocateMeta(Strict):
-    session_id: str | None = Field(
-        default=None, max_length=200, description="Session (omit for a stateless raw estimate)."
+    session_id: Identifier | None = Field(
+        default=None, description="Session (omit for a stateless raw estimate)."
     )
-    model: str | None = Field(
-        default=None, max_length=200, description="Model id (stateless calls)."
-    )
+    model: Identifier | None = Field(default=None, description="Model id (stateless calls).")
     array: ArrayName | None = Field(default=None, description="Array (stateless).")
-
-    @field_validator("session_id", "model")
-    @classmethod
-    def _not_blank(cls, value: str | None) -> str | None:
-        if value is not None and not value.strip():
-            raise ValueError("must not be blank")
-        return value
 
 
 class FrameMeta(Strict):
