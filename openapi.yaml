@@ -41,7 +41,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -113,7 +114,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -171,7 +173,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -245,7 +248,89 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Body over the limit.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unsupported Content-Type.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '400':
+          description: The body is not JSON.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /sessions/{session_id}/odometry:
+    post:
+      summary: Session Odometry
+      description: 'An odometry-only update between CSI frames: the twist of nav_msgs/Odometry (v, omega
+
+        and their variances) at ``timestamp``, on the frames'' clock. The filter predicts to it and
+
+        applies the odometry (a robot''s first one switches its session to the unicycle model).'
+      operationId: session_odometry_sessions__session_id__odometry_post
+      security:
+      - {}
+      - APIKeyHeader: []
+      parameters:
+      - name: session_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Session Id
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/OdometryUpdate'
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/OdometryResult'
+        '401':
+          description: Missing or wrong API key (a server started with API keys).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: The session belongs to another API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Unknown session or model, or no model for the array and antenna count.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -281,7 +366,9 @@ paths:
 
         features with ``session_id``, ``model``, ``array``, ``timestamp`` and ``layout`` in the
 
-        query.'
+        query, and the robot''s odometry as ``odom_v``, ``odom_omega``, ``odom_v_var`` and
+
+        ``odom_omega_var`` (all four or none).'
       operationId: locate_locate_post
       requestBody:
         content:
@@ -326,7 +413,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -401,7 +489,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -461,7 +550,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -529,6 +619,40 @@ paths:
           description: Successful Response
 components:
   schemas:
+    AreaSpec:
+      properties:
+        box:
+          anyOf:
+          - prefixItems:
+            - type: number
+            - type: number
+            - type: number
+            - type: number
+            type: array
+            maxItems: 4
+            minItems: 4
+          - type: 'null'
+          title: Box
+          description: '[x_min, y_min, x_max, y_max], m.'
+        polygon:
+          anyOf:
+          - items:
+              prefixItems:
+              - type: number
+              - type: number
+              type: array
+              maxItems: 2
+              minItems: 2
+            type: array
+            maxItems: 1000
+            minItems: 3
+          - type: 'null'
+          title: Polygon
+          description: Vertices [[x, y], ...] in order (either orientation), m.
+      additionalProperties: false
+      type: object
+      title: AreaSpec
+      description: 'Where the robot can be: a box or a polygon, m; filtered positions stay inside.'
     FilteredState:
       properties:
         x:
@@ -543,6 +667,12 @@ components:
         vy:
           type: number
           title: Vy
+        heading:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Heading
+          description: rad, once the session has odometry (the unicycle model).
       type: object
       required:
       - x
@@ -571,7 +701,7 @@ components:
           exclusiveMinimum: 0.0
           title: Process Noise
           description: White-noise acceleration variance, (m/s^2)^2.
-          default: 0.5
+          default: 0.02
         gate_chi2:
           type: number
           maximum: 1000000000.0
@@ -784,6 +914,77 @@ components:
       - test_metrics
       - training
       title: ModelInfo
+    OdometryResult:
+      properties:
+        timestamp:
+          type: number
+          title: Timestamp
+        filtered:
+          anyOf:
+          - $ref: '#/components/schemas/FilteredState'
+          - type: 'null'
+          description: Kalman state (sessions with a filter).
+        covariance:
+          anyOf:
+          - items:
+              items:
+                type: number
+              type: array
+            type: array
+          - type: 'null'
+          title: Covariance
+          description: 2 x 2 position covariance, m^2.
+      type: object
+      required:
+      - timestamp
+      - filtered
+      - covariance
+      title: OdometryResult
+    OdometryUpdate:
+      properties:
+        v:
+          type: number
+          maximum: 10.0
+          minimum: -10.0
+          title: V
+          description: Forward speed, m/s.
+        omega:
+          type: number
+          maximum: 100.0
+          minimum: -100.0
+          title: Omega
+          description: Turn rate, rad/s, counter-clockwise.
+        v_var:
+          type: number
+          maximum: 1000000.0
+          exclusiveMinimum: 0.0
+          title: V Var
+          description: Variance of v, (m/s)^2.
+        omega_var:
+          type: number
+          maximum: 1000000.0
+          exclusiveMinimum: 0.0
+          title: Omega Var
+          description: Variance of omega, (rad/s)^2.
+        timestamp:
+          type: number
+          maximum: 1000000000000.0
+          minimum: 0.0
+          title: Timestamp
+          description: Time of the twist, s (the frames' clock).
+      additionalProperties: false
+      type: object
+      required:
+      - v
+      - omega
+      - v_var
+      - omega_var
+      - timestamp
+      title: OdometryUpdate
+      description: 'An odometry-only update of a session, between CSI frames (robots publish odometry
+        at
+
+        10-50 Hz and CSI at a few Hz).'
     Pose:
       properties:
         x:
@@ -806,6 +1007,14 @@ components:
           - type: 'null'
           title: Vy
           description: m/s (with vx)
+        yaw:
+          anyOf:
+          - type: number
+            maximum: 10.0
+            minimum: -10.0
+          - type: 'null'
+          title: Yaw
+          description: Heading, rad counter-clockwise from +x (for a robot that sends odometry).
       additionalProperties: false
       type: object
       required:
@@ -869,6 +1078,11 @@ components:
           - $ref: '#/components/schemas/Pose'
           - type: 'null'
           description: Start pose, taken as exact.
+        area:
+          anyOf:
+          - $ref: '#/components/schemas/AreaSpec'
+          - type: 'null'
+          description: The area the robot moves in; filtered positions stay inside.
       additionalProperties: false
       type: object
       title: SessionCreate
@@ -1026,6 +1240,12 @@ components:
           minimum: 0.0
           title: Timestamp
           type: number
+        odometry:
+          anyOf:
+          - $ref: '#/components/schemas/Odometry'
+          - type: 'null'
+          default: null
+          description: The robot's wheel odometry at the frame's time.
         csi:
           anyOf:
           - $ref: '#/components/schemas/PolarCsi'
@@ -1046,6 +1266,12 @@ components:
           minimum: 0.0
           title: Timestamp
           type: number
+        odometry:
+          anyOf:
+          - $ref: '#/components/schemas/Odometry'
+          - type: 'null'
+          default: null
+          description: The robot's wheel odometry at the frame's time.
         csi:
           anyOf:
           - $ref: '#/components/schemas/PolarCsi'
@@ -1083,6 +1309,45 @@ components:
       required:
       - csi
       title: LocateRequest
+      type: object
+    Odometry:
+      additionalProperties: false
+      description: 'Wheel odometry as nav_msgs/Odometry''s twist carries it: forward speed and turn rate
+
+        (``twist.twist.linear.x``, ``twist.twist.angular.z``) with their variances
+
+        (``twist.covariance[0]`` and ``[35]``).'
+      properties:
+        v:
+          description: Forward speed, m/s.
+          maximum: 10.0
+          minimum: -10.0
+          title: V
+          type: number
+        omega:
+          description: Turn rate, rad/s, counter-clockwise.
+          maximum: 100.0
+          minimum: -100.0
+          title: Omega
+          type: number
+        v_var:
+          description: Variance of v, (m/s)^2.
+          exclusiveMinimum: 0.0
+          maximum: 1000000.0
+          title: V Var
+          type: number
+        omega_var:
+          description: Variance of omega, (rad/s)^2.
+          exclusiveMinimum: 0.0
+          maximum: 1000000.0
+          title: Omega Var
+          type: number
+      required:
+      - v
+      - omega
+      - v_var
+      - omega_var
+      title: Odometry
       type: object
     PolarCsi:
       additionalProperties: false

@@ -48,6 +48,12 @@ class OutOfOrderError(ValueError):
     """A frame is older than the last frame the filter processed."""
 
 
+def check_order(last: float | None, t: float) -> None:
+    """Frames of a session come in timestamp order: raise :class:`OutOfOrderError` if not."""
+    if last is not None and t < last:
+        raise OutOfOrderError(f"frame timestamp {t} s is older than the last one, {last} s")
+
+
 class NotInitialisedError(ValueError):
     """Odometry alone cannot start a filter: it needs a CSI fix or a pose first."""
 
@@ -265,8 +271,7 @@ class TrackFilter:
         covariance for this frame.
         """
         last = self.state.t
-        if last is not None and t < last:
-            raise OutOfOrderError(f"frame timestamp {t} s is older than the last one, {last} s")
+        check_order(last, t)
         zv = None if z is None else np.asarray(z, dtype=float).reshape(2)
         Rz = self.R if R is None or self.paper else np.asarray(R, dtype=float)
         dt = 0.0 if last is None else t - last

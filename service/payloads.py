@@ -14,7 +14,7 @@ Everything wrong raises :class:`PayloadError` with a message that says what to f
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, cast
 
 import msgpack
@@ -24,7 +24,9 @@ from pydantic import ValidationError
 
 from csi.features import FEATURE_LAYOUTS, FeatureLayout, convert_layout
 from csi.geometry import N_ANTENNAS, N_SUBCARRIERS
+from service.kalman import Odometry
 from service.schemas import FrameMeta, LocateMeta
+from service.schemas import Odometry as OdometryModel
 
 JSON = "application/json"
 MSGPACK = ("application/msgpack", "application/x-msgpack")
@@ -49,6 +51,7 @@ class Frame:
     timestamp: float
     features: np.ndarray
     layout: FeatureLayout = "polar"
+    odometry: Odometry | None = None  # the robot's twist at the frame's time
 
     @property
     def n_antennas(self) -> int:
@@ -135,7 +138,8 @@ def _frame(obj: Any, where: str) -> Frame:
     except ValidationError as exc:
         raise PayloadError(_errors(exc, where)) from None
     features, layout = _csi(obj["csi"])
-    return Frame(timestamp=meta.timestamp, features=features, layout=layout)
+    odometry = meta.odometry.to_filter() if meta.odometry is not None else None
+    return Frame(timestamp=meta.timestamp, features=features, layout=layout, odometry=odometry)
 
 
 def _decode(body: bytes, content_type: str) -> Any:
@@ -208,19 +212,46 @@ def _float(value: str, name: str) -> float:
         raise PayloadError(_errors(exc).replace("timestamp", name)) from None
 
 
+#: The query parameters of a binary frame's odometry: ``odom_v``, ``odom_omega``, ...
+ODOMETRY_QUERY = tuple(f"odom_{name}" for name in OdometryModel.model_fields)
+_FRAME_KEYS = ("timestamp", "csi", "odometry")
+
+
+def _query_odometry(query: Mapping[str, str]) -> Odometry | None:
+    """A binary frame's odometry from the query: all of ``odom_v``, ``odom_omega``,
+    ``odom_v_var``, ``odom_omega_var``, or none."""
+    given = [k for k in ODOMETRY_QUERY if k in query]
+    if not given:
+        return None
+    if len(given) != len(ODOMETRY_QUERY):
+        missing = sorted(set(ODOMETRY_QUERY) - set(given))
+        raise PayloadError(f"odometry in the query needs all of {list(ODOMETRY_QUERY)}: {missing}")
+    values: dict[str, float] = {}
+    for key in ODOMETRY_QUERY:
+        try:
+            values[key.removeprefix("odom_")] = float(query[key])
+        except ValueError:
+            raise PayloadError(f"{key} must be a number, got {query[key]!r}") from None
+    try:
+        return OdometryModel.model_validate(values).to_filter()
+    except ValidationError as exc:
+        raise PayloadError(_errors(exc, "odom")) from None
+
+
 def parse_locate(
     body: bytes, content_type: str, query: Mapping[str, str]
 ) -> tuple[LocateMeta, Frame]:
-    """The body of ``POST /locate`` -> metadata and one frame."""
+    """The body of ``POST /locate`` -> metadata and one frame (with its odometry)."""
     if content_type == OCTET:
         meta = _meta(query, _META_KEYS)
         ts = _float(query.get("timestamp", "0"), "timestamp")
-        return meta, _binary_frames(body, query, [ts])[0]
+        frame = _binary_frames(body, query, [ts])[0]
+        return meta, replace(frame, odometry=_query_odometry(query))
     obj = _decode(body, content_type)
     if not isinstance(obj, Mapping):
         raise PayloadError("the body must be an object")
-    _unknown(obj, {*_META_KEYS, "timestamp", "csi"})
-    return _meta(obj, _META_KEYS), _frame({k: obj[k] for k in ("timestamp", "csi") if k in obj}, "")
+    _unknown(obj, {*_META_KEYS, *_FRAME_KEYS})
+    return _meta(obj, _META_KEYS), _frame({k: obj[k] for k in _FRAME_KEYS if k in obj}, "")
 
 
 def parse_batch(
@@ -233,6 +264,11 @@ def parse_batch(
         if not raw:
             raise PayloadError("an octet-stream batch needs ?timestamps=t1,t2,... (one a frame)")
         ts = [_float(v, "timestamps") for v in raw.split(",")]
+        if any(k in query for k in ODOMETRY_QUERY):
+            raise PayloadError(
+                "odometry in the query is for one frame (POST /locate); a batch carries it per "
+                "frame in a JSON or msgpack body"
+            )
         if len(ts) > max_frames:
             raise PayloadError(f"at most {max_frames} frames per batch, got {len(ts)}", 413)
         return meta, _binary_frames(body, query, ts)
@@ -247,7 +283,7 @@ def parse_batch(
         raise PayloadError(f"at most {max_frames} frames per batch, got {len(frames)}", 413)
     for i, f in enumerate(frames):
         if isinstance(f, Mapping):
-            _unknown(f, {"timestamp", "csi"})
+            _unknown(f, set(_FRAME_KEYS))
         else:
             raise PayloadError(f"frames.{i} must be an object")
     return _meta(obj, _META_KEYS), [_frame(f, f"frames.{i}") for i, f in enumerate(frames)]

@@ -16,7 +16,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from csi.geometry import N_ANTENNAS
 from service.deps import AppState, Caller, State
 from service.inference import Model
-from service.kalman import OutOfOrderError, StepResult
+from service.kalman import FilterState, NotInitialisedError, OutOfOrderError, StepResult
 from service.observability import label_model
 from service.payloads import (
     BYTES_PER_ANTENNA,
@@ -36,13 +36,15 @@ from service.schemas import (
     LocateMeta,
     LocateResponse,
     ModelInfo,
+    OdometryResult,
+    OdometryUpdate,
     Problem,
     SessionCreate,
     SessionInfo,
     SessionReset,
 )
 from service.sessions import SessionNotFound, SessionRecord
-from service.tracking import apply_frames, new_session, reset
+from service.tracking import apply_frames, apply_odometry, new_session, reset
 
 router = APIRouter()
 
@@ -52,7 +54,8 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
         401: "Missing or wrong API key (a server started with API keys).",
         403: "The session belongs to another API key.",
         404: "Unknown session or model, or no model for the array and antenna count.",
-        409: "Out-of-order frame, or several models fit the request (name one).",
+        409: "Out-of-order frame, odometry before any position, or several models fit the "
+        "request (name one).",
         413: "Body over the limit.",
         415: "Unsupported Content-Type.",
         422: "Invalid request: the message says what to fix.",
@@ -136,7 +139,7 @@ async def _session(state: AppState, session_id: str, caller: str | None) -> Sess
 def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
     model = state.models.get(record.model_id)
     f = record.filter
-    x = f.x if record.kalman_enabled else None
+    x = f.position_velocity() if record.kalman_enabled else None
     return SessionInfo(
         session_id=record.session_id,
         model_id=record.model_id,
@@ -147,9 +150,14 @@ def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
         frames=record.frames,
         accepted=record.accepted,
         rejected=record.rejected,
-        state=FilteredState(x=x[0], y=x[1], vx=x[2], vy=x[3]) if x else None,
+        state=_filtered_state(x, f) if x else None,
         covariance=[row[:2] for row in f.P[:2]] if x and f.P else None,
     )
+
+
+def _filtered_state(x: list[float], f: FilterState) -> FilteredState:
+    heading = f.x[2] if f.model == "unicycle" and f.x is not None else None
+    return FilteredState(x=x[0], y=x[1], vx=x[2], vy=x[3], heading=heading)
 
 
 @asynccontextmanager
@@ -177,12 +185,19 @@ def _result(t: float, raw_m: np.ndarray, step: StepResult | None) -> dict[str, A
         "mahalanobis2": None,
     }
     if step is not None:
-        x = step.x
-        out["filtered"] = dict(zip(("x", "y", "vx", "vy"), map(float, x), strict=True))
+        out["filtered"] = _filtered(step)
         out["covariance"] = step.P[:2, :2].tolist()
         out["accepted"] = step.accepted
         out["reinitialised"] = step.reinitialised
         out["mahalanobis2"] = step.mahalanobis2
+    return out
+
+
+def _filtered(step: StepResult) -> dict[str, float]:
+    """The filtered state; ``heading`` only once the session has one (odometry)."""
+    out = dict(zip(("x", "y", "vx", "vy"), map(float, step.x), strict=True))
+    if step.heading is not None:
+        out["heading"] = step.heading
     return out
 
 
@@ -221,8 +236,9 @@ async def _locate_frames(
     if record is None:
         return model, [_result(t, z, None) for t, z in zip(times, raw_m, strict=True)]
     try:
+        odometry = [f.odometry for f in frames]
         steps = await state.store.update(
-            record.session_id, lambda rec: apply_frames(rec, model.r_m2, times, raw_m)
+            record.session_id, lambda rec: apply_frames(rec, model.r_m2, times, raw_m, odometry)
         )
     except OutOfOrderError as exc:
         raise HTTPException(409, str(exc)) from None
@@ -250,6 +266,8 @@ async def create_session(body: SessionCreate, state: State, caller: Caller) -> S
         kalman=body.kalman.config(),
         kalman_enabled=body.kalman.enabled,
         pose=body.initial_pose.as_list() if body.initial_pose is not None else None,
+        heading=body.initial_pose.yaw if body.initial_pose is not None else None,
+        area=body.area.to_area() if body.area is not None else None,
     )
     await state.store.create(record)
     return _session_info(record, state)
@@ -277,13 +295,47 @@ async def reset_session(
     set_pose)."""
     record = await _session(state, session_id, caller)
     model = _resolve_model(state, record.model_id, None, None)
-    pose = body.pose.as_list() if body is not None and body.pose is not None else None
-
+    given = body.pose if body is not None else None
+    pose = given.as_list() if given is not None else None
+    heading = given.yaw if given is not None else None
     try:
-        record = await state.store.update(session_id, lambda rec: reset(rec, model.r_m2, pose))
+        record = await state.store.update(
+            session_id, lambda rec: reset(rec, model.r_m2, pose, heading)
+        )
         return _session_info(record, state)
     except SessionNotFound:
         raise HTTPException(404, f"session {session_id!r} ended meanwhile") from None
+
+
+@router.post(
+    "/sessions/{session_id}/odometry",
+    response_model=OdometryResult,
+    responses=_PARSED_BODY_ERRORS,
+)
+async def session_odometry(
+    session_id: str, body: OdometryUpdate, state: State, caller: Caller
+) -> OdometryResult:
+    """An odometry-only update between CSI frames: the twist of nav_msgs/Odometry (v, omega
+    and their variances) at ``timestamp``, on the frames' clock. The filter predicts to it and
+    applies the odometry (a robot's first one switches its session to the unicycle model)."""
+    record = await _session(state, session_id, caller)
+    model = _resolve_model(state, record.model_id, None, None)
+    twist = body.to_filter()
+    try:
+        step = await state.store.update(
+            session_id, lambda rec: apply_odometry(rec, model.r_m2, body.timestamp, twist)
+        )
+    except (OutOfOrderError, NotInitialisedError) as exc:
+        raise HTTPException(409, str(exc)) from None
+    except SessionNotFound:
+        raise HTTPException(404, f"session {session_id!r} ended meanwhile") from None
+    if step is None:
+        return OdometryResult(timestamp=body.timestamp, filtered=None, covariance=None)
+    return OdometryResult(
+        timestamp=body.timestamp,
+        filtered=FilteredState.model_validate(_filtered(step)),
+        covariance=step.P[:2, :2].tolist(),
+    )
 
 
 # --- locate -----------------------------------------------------------------------------------
@@ -298,7 +350,8 @@ async def reset_session(
 async def locate(request: Request, state: State, caller: Caller) -> Response:
     """Locate one frame. JSON or msgpack body (see LocateRequest), or raw little-endian float32
     features with ``session_id``, ``model``, ``array``, ``timestamp`` and ``layout`` in the
-    query."""
+    query, and the robot's odometry as ``odom_v``, ``odom_omega``, ``odom_v_var`` and
+    ``odom_omega_var`` (all four or none)."""
     start = time.perf_counter()
     async with _in_flight(state):
         ctype = media_type(request.headers.get("content-type"))

@@ -12,9 +12,11 @@ from __future__ import annotations
 from dataclasses import asdict
 from typing import Annotated
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 from csi.paper import ArrayName
+from service import kalman
+from service.area import Area
 from service.kalman import KalmanConfig, KalmanMode
 
 
@@ -95,11 +97,63 @@ class Pose(Strict):
     y: FiniteFloat = Field(description="m")
     vx: FiniteFloat | None = Field(default=None, description="m/s (with vy)")
     vy: FiniteFloat | None = Field(default=None, description="m/s (with vx)")
+    yaw: FiniteFloat | None = Field(
+        default=None,
+        ge=-10.0,
+        le=10.0,
+        description="Heading, rad counter-clockwise from +x (for a robot that sends odometry).",
+    )
 
     def as_list(self) -> list[float]:
         if self.vx is not None and self.vy is not None:
             return [self.x, self.y, self.vx, self.vy]
         return [self.x, self.y]
+
+
+class Odometry(Strict):
+    """Wheel odometry as nav_msgs/Odometry's twist carries it: forward speed and turn rate
+    (``twist.twist.linear.x``, ``twist.twist.angular.z``) with their variances
+    (``twist.covariance[0]`` and ``[35]``)."""
+
+    v: FiniteFloat = Field(ge=-10.0, le=10.0, description="Forward speed, m/s.")
+    omega: FiniteFloat = Field(
+        ge=-100.0, le=100.0, description="Turn rate, rad/s, counter-clockwise."
+    )
+    v_var: FiniteFloat = Field(gt=0.0, le=1e6, description="Variance of v, (m/s)^2.")
+    omega_var: FiniteFloat = Field(gt=0.0, le=1e6, description="Variance of omega, (rad/s)^2.")
+
+    def to_filter(self) -> kalman.Odometry:
+        return kalman.Odometry(self.v, self.omega, self.v_var, self.omega_var)
+
+
+Point = tuple[FiniteFloat, FiniteFloat]
+
+
+class AreaSpec(Strict):
+    """Where the robot can be: a box or a polygon, m; filtered positions stay inside."""
+
+    box: tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat] | None = Field(
+        default=None, description="[x_min, y_min, x_max, y_max], m."
+    )
+    polygon: list[Point] | None = Field(
+        default=None,
+        min_length=3,
+        max_length=1000,
+        description="Vertices [[x, y], ...] in order (either orientation), m.",
+    )
+
+    @model_validator(mode="after")
+    def _one_shape(self) -> AreaSpec:
+        if (self.box is None) == (self.polygon is None):
+            raise ValueError("give exactly one of box or polygon")
+        self.to_area()  # a degenerate shape is refused here, with Area's message
+        return self
+
+    def to_area(self) -> Area:
+        if self.box is not None:
+            return Area.box(*self.box)
+        assert self.polygon is not None
+        return Area(tuple(self.polygon))
 
 
 class SessionCreate(Strict):
@@ -112,6 +166,9 @@ class SessionCreate(Strict):
     )
     kalman: KalmanOptions = Field(default_factory=KalmanOptions)
     initial_pose: Pose | None = Field(default=None, description="Start pose, taken as exact.")
+    area: AreaSpec | None = Field(
+        default=None, description="The area the robot moves in; filtered positions stay inside."
+    )
 
 
 class SessionReset(Strict):
@@ -125,6 +182,9 @@ class FilteredState(BaseModel):
     y: float
     vx: float
     vy: float
+    heading: float | None = Field(
+        default=None, description="rad, once the session has odometry (the unicycle model)."
+    )
 
 
 class SessionInfo(BaseModel):
@@ -182,8 +242,14 @@ class LocateMeta(Strict):
     array: ArrayName | None = Field(default=None, description="Array (stateless).")
 
 
+Timestamp = Annotated[FiniteFloat, Field(ge=0.0, le=1e12, description="s")]
+
+
 class FrameMeta(Strict):
-    timestamp: FiniteFloat = Field(default=0.0, ge=0.0, le=1e12, description="Frame time, s.")
+    timestamp: Timestamp = Field(default=0.0, description="Frame time, s.")
+    odometry: Odometry | None = Field(
+        default=None, description="The robot's wheel odometry at the frame's time."
+    )
 
 
 class LocateFrame(FrameMeta):
@@ -213,6 +279,19 @@ class LocateResult(BaseModel):
     accepted: bool | None = Field(description="Did the gate accept the measurement?")
     reinitialised: bool = False
     mahalanobis2: float | None = None
+
+
+class OdometryUpdate(Odometry):
+    """An odometry-only update of a session, between CSI frames (robots publish odometry at
+    10-50 Hz and CSI at a few Hz)."""
+
+    timestamp: Timestamp = Field(description="Time of the twist, s (the frames' clock).")
+
+
+class OdometryResult(BaseModel):
+    timestamp: float
+    filtered: FilteredState | None = Field(description="Kalman state (sessions with a filter).")
+    covariance: Matrix | None = Field(description="2 x 2 position covariance, m^2.")
 
 
 class LocateResponse(LocateResult):

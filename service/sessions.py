@@ -34,6 +34,8 @@ class SessionRecord(BaseModel):
     kalman_enabled: bool = True
     kalman: KalmanConfig = Field(default_factory=KalmanConfig)
     filter: FilterState = Field(default_factory=FilterState)
+    #: The area's polygon ``[[x, y], ...]`` (m), when the session was given one.
+    area: list[list[float]] | None = None
     created_at: float = Field(default_factory=time.time)
     frames: int = 0
     accepted: int = 0

@@ -1,4 +1,5 @@
-"""What frames and resets do to a robot's session record: the filter, the order rule, the counters.
+"""What frames, odometry and resets do to a robot's session record: the filter, the order rule,
+the counters.
 
 Plain functions over :class:`~service.sessions.SessionRecord` and :mod:`service.kalman`, with no
 HTTP in them: the routes translate requests into these calls and their exceptions into statuses.
@@ -13,8 +14,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from service.kalman import KalmanConfig, OutOfOrderError, StepResult, TrackFilter
+from service.area import Area
+from service.kalman import KalmanConfig, Odometry, StepResult, TrackFilter, check_order
 from service.sessions import SessionRecord
+
+
+def _filter(record: SessionRecord, r_m2: np.ndarray) -> TrackFilter:
+    area = Area(tuple((float(x), float(y)) for x, y in record.area)) if record.area else None
+    return TrackFilter(record.kalman, r_m2, record.filter, area=area)
 
 
 def new_session(
@@ -24,50 +31,86 @@ def new_session(
     kalman: KalmanConfig | None = None,
     kalman_enabled: bool = True,
     pose: list[float] | None = None,
+    heading: float | None = None,
+    area: Area | None = None,
 ) -> SessionRecord:
-    """A fresh session, started at ``pose`` ([x, y] or [x, y, vx, vy]) when one is given."""
+    """A fresh session, started at ``pose`` ([x, y] or [x, y, vx, vy], with an optional
+    ``heading``) when one is given, its filtered positions kept inside ``area``."""
     record = SessionRecord(
         model_id=model_id,
         owner=owner,
         kalman_enabled=kalman_enabled,
         kalman=kalman or KalmanConfig(),
+        area=[list(v) for v in area.vertices] if area is not None else None,
     )
     if pose is not None:
-        reset(record, r_m2, pose)
+        reset(record, r_m2, pose, heading)
     return record
 
 
-def reset(record: SessionRecord, r_m2: np.ndarray, pose: list[float] | None) -> SessionRecord:
-    """Re-initialise the filter at ``pose`` now, or at the next frame (``None``)."""
-    f = TrackFilter(record.kalman, r_m2, record.filter)
-    f.set_pose(pose)
+def reset(
+    record: SessionRecord,
+    r_m2: np.ndarray,
+    pose: list[float] | None,
+    heading: float | None = None,
+) -> SessionRecord:
+    """Re-initialise the filter at ``pose`` (and ``heading``) now, or at the next frame."""
+    f = _filter(record, r_m2)
+    f.set_pose(pose, heading=heading)
     record.filter = f.state
     return record
 
 
+def _advance_clock(record: SessionRecord, t: float) -> None:
+    """A session without a filter keeps only its clock (and the order rule)."""
+    check_order(record.filter.t, t)
+    record.filter.t = t
+
+
 def apply_frames(
-    record: SessionRecord, r_m2: np.ndarray, times: Sequence[float], positions_m: np.ndarray
+    record: SessionRecord,
+    r_m2: np.ndarray,
+    times: Sequence[float],
+    positions_m: np.ndarray,
+    odometry: Sequence[Odometry | None] | None = None,
+    covariances_m2: Sequence[np.ndarray | None] | None = None,
 ) -> list[StepResult | None]:
-    """Run measured positions [N, 2] (m) at ``times`` (s, in order) through the session.
+    """Run measured positions [N, 2] (m) at ``times`` (s, in order) through the session, each
+    with the robot's odometry and the fix's own covariance when given.
 
     With the filter on, every frame is a filter step; with it off, the frames only advance the
     session's clock (``None`` results). Either way a frame older than the session's last one
-    raises :class:`OutOfOrderError`.
+    raises :class:`~service.kalman.OutOfOrderError`.
     """
+    n = len(times)
+    odo = odometry if odometry is not None else [None] * n
+    cov = covariances_m2 if covariances_m2 is not None else [None] * n
     if record.kalman_enabled:
-        f = TrackFilter(record.kalman, r_m2, record.filter)
+        f = _filter(record, r_m2)
         steps: list[StepResult | None] = [
-            f.step(z, t) for t, z in zip(times, positions_m, strict=True)
+            f.step(z, t, o, R) for t, z, o, R in zip(times, positions_m, odo, cov, strict=True)
         ]
         record.filter = f.state
     else:
         for t in times:
-            last = record.filter.t
-            if last is not None and t < last:
-                raise OutOfOrderError(f"frame timestamp {t} s is older than the last one, {last} s")
-            record.filter.t = t
-        steps = [None] * len(times)
-    record.frames += len(times)
+            _advance_clock(record, t)
+        steps = [None] * n
+    record.frames += n
     record.accepted += sum(1 for s in steps if s is not None and s.accepted)
     record.rejected += sum(1 for s in steps if s is not None and not s.accepted)
     return steps
+
+
+def apply_odometry(
+    record: SessionRecord, r_m2: np.ndarray, t: float, odometry: Odometry
+) -> StepResult | None:
+    """An odometry-only update at ``t`` (between CSI frames); None for a session without a
+    filter (only its clock advances). A filter with no position yet raises
+    :class:`~service.kalman.NotInitialisedError`."""
+    if not record.kalman_enabled:
+        _advance_clock(record, t)
+        return None
+    f = _filter(record, r_m2)
+    step = f.step(None, t, odometry)
+    record.filter = f.state
+    return step

@@ -89,6 +89,14 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="Kalman options: off (raw), the paper's filter, our tuned filter",
     )
     sim.add_argument(
+        "--odometry",
+        nargs="+",
+        choices=("on", "off"),
+        default=["off"],
+        help="run the tuned filter without the robot's wheel odometry (off), with it, posted at "
+        "every simulator step (on), or both (on off: adds the 'tuned + odometry' rows)",
+    )
+    sim.add_argument(
         "--rate",
         type=_rate,
         default="paper",
@@ -110,6 +118,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         type=float,
         default=None,
         help="tuned filter's Mahalanobis gate, chi-square 2 dof (unset: the service's)",
+    )
+    sim.add_argument(
+        "--initial-speed-std",
+        type=float,
+        default=0.1,
+        help="the filters' speed std at the start pose, m/s (the e-puck2 cruises at 0.06 m/s)",
     )
     sim.add_argument(
         "--reinit-after",
@@ -174,6 +188,7 @@ def simulate_command(args: argparse.Namespace) -> int:
             process_noise=args.process_noise,
             gate_chi2=args.gate_chi2,
             reinit_after=args.reinit_after,
+            initial_speed_std=args.initial_speed_std,
         )
         overrides = {"tuned": tuned} if tuned != KalmanSpec.named("tuned") else {}
         config = ExperimentConfig(
@@ -186,6 +201,7 @@ def simulate_command(args: argparse.Namespace) -> int:
             array=args.array,
             initial_pose=not args.no_initial_pose,
             kalman_overrides=overrides,
+            odometry=tuple(sorted({choice == "on" for choice in args.odometry})),
         )
     except (ValueError, OSError, StoreError) as exc:
         return _fail("simulate", str(exc))

@@ -40,6 +40,7 @@ class KalmanSpec:
     process_noise: float | None = None
     gate_chi2: float | None = None
     reinit_after: int | None = None
+    initial_speed_std: float | None = None
 
     @classmethod
     def named(cls, name: str) -> KalmanSpec:
@@ -50,10 +51,26 @@ class KalmanSpec:
 
     def to_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {"enabled": self.enabled, "mode": self.mode}
-        for key in ("process_noise", "gate_chi2", "reinit_after"):
+        for key in ("process_noise", "gate_chi2", "reinit_after", "initial_speed_std"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         return out
+
+
+@dataclass(frozen=True)
+class Twist:
+    """Wheel odometry as nav_msgs/Odometry's twist carries it (the API's ``odometry``)."""
+
+    v: float  # m/s, twist.linear.x
+    omega: float  # rad/s, twist.angular.z
+    v_var: float  # (m/s)^2, twist.covariance[0]
+    omega_var: float  # (rad/s)^2, twist.covariance[35]
+
+    def to_json(self) -> dict[str, float]:
+        return {"v": self.v, "omega": self.omega, "v_var": self.v_var, "omega_var": self.omega_var}
+
+    def to_query(self) -> dict[str, str]:
+        return {f"odom_{k}": repr(float(v)) for k, v in self.to_json().items()}
 
 
 @dataclass(frozen=True)
@@ -143,8 +160,11 @@ class LocateClient:
         array: str = "ULA",
         model: str | None = None,
         initial_pose: tuple[float, float] | None = None,
+        initial_yaw: float | None = None,
+        area: list[tuple[float, float]] | None = None,
     ) -> str:
-        """A new robot session; returns its server-made id."""
+        """A new robot session; returns its server-made id. ``area``: the polygon (m) the
+        robot moves in; ``initial_yaw``: its heading at ``initial_pose`` (rad)."""
         body: dict[str, Any] = {"kalman": kalman.to_json()}
         if model is not None:
             body["model"] = model
@@ -152,6 +172,10 @@ class LocateClient:
             body.update(array=array, n_antennas=n_antennas)
         if initial_pose is not None:
             body["initial_pose"] = {"x": initial_pose[0], "y": initial_pose[1]}
+            if initial_yaw is not None:
+                body["initial_pose"]["yaw"] = initial_yaw
+        if area is not None:
+            body["area"] = {"polygon": [list(p) for p in area]}
         session_id: str = self._request("POST", "/sessions", json=body).json()["session_id"]
         return session_id
 
@@ -162,10 +186,23 @@ class LocateClient:
     def delete_session(self, session_id: str) -> None:
         self._request("DELETE", f"/sessions/{session_id}")
 
+    def odometry(self, session_id: str, timestamp: float, twist: Twist) -> dict[str, Any]:
+        """An odometry-only update of a session (between CSI frames); its filtered state."""
+        body = {"timestamp": float(timestamp), **twist.to_json()}
+        data: dict[str, Any] = orjson.loads(
+            self._request("POST", f"/sessions/{session_id}/odometry", json=body).content
+        )
+        return data
+
     def locate(
-        self, polar_features: np.ndarray, timestamp: float, session_id: str | None = None
+        self,
+        polar_features: np.ndarray,
+        timestamp: float,
+        session_id: str | None = None,
+        odometry: Twist | None = None,
     ) -> Estimate:
-        """Post one frame (polar features ``A1S1Mod, A1S1Arg, ...``) and parse the answer."""
+        """Post one frame (polar features ``A1S1Mod, A1S1Arg, ...``, with the robot's latest
+        odometry when given) and parse the answer."""
         f = np.ascontiguousarray(polar_features, dtype="<f4").reshape(-1)
         if f.size == 0 or f.size % (2 * N_SUBCARRIERS):
             raise ValueError(f"a frame has A * {2 * N_SUBCARRIERS} features, got {f.size}")
@@ -174,6 +211,8 @@ class LocateClient:
             params: dict[str, Any] = {"timestamp": repr(float(timestamp)), "layout": "polar"}
             if session_id is not None:
                 params["session_id"] = session_id
+            if odometry is not None:
+                params.update(odometry.to_query())
             response = self._request(
                 "POST",
                 "/locate",
@@ -192,6 +231,8 @@ class LocateClient:
             }
             if session_id is not None:
                 body["session_id"] = session_id
+            if odometry is not None:
+                body["odometry"] = odometry.to_json()
             response = self._request(
                 "POST",
                 "/locate",

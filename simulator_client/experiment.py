@@ -2,9 +2,12 @@
 
 For each (case, antennas) the clean frames are made once and each noise level draws its own
 noise from a generator seeded by (seed, case, antennas, noise), so every Kalman option sees the
-very same frames (common random numbers: the filters are compared on equal terms). Every frame
-is recorded: truth, raw and filtered estimates, the gate's verdict, server and round-trip
-latency. Records go to a tidy CSV and come back from it, so a report can be redrawn offline.
+very same frames (common random numbers: the filters are compared on equal terms). With
+odometry the tuned filter runs once more (option ``tuned+odometry``) on the same frames, the
+robot posting its wheel odometry at every simulator step: with each frame, and as an
+odometry-only update between frames. Every frame is recorded: truth, raw and filtered
+estimates, the gate's verdict, server and round-trip latency. Records go to a tidy CSV and
+come back from it, so a report can be redrawn offline.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import numpy as np
 
 from csi.noise import NOISE_LEVELS, PolarNoise
 from csi.paper import ANTENNA_COUNTS, CASES
-from simulator_client.client import KALMAN_CHOICES, KalmanSpec, LocateClient
+from simulator_client.client import KALMAN_CHOICES, KalmanSpec, LocateClient, Twist
 from simulator_client.csi_source import (
     CsiSource,
     RouteFrames,
@@ -26,8 +29,13 @@ from simulator_client.csi_source import (
     rate_for,
     route_frames,
 )
-from simulator_client.route import Route, simulate
-from simulator_client.world import load_case
+from simulator_client.route import OdometryTrack, Route, simulate, wheel_odometry
+from simulator_client.world import Case, load_case
+
+#: A Kalman option run with the robot's wheel odometry: ``tuned`` + this.
+WITH_ODOMETRY = "+odometry"
+#: The options odometry changes (the raw estimate and the paper's filter ignore it).
+ODOMETRY_OPTIONS = ("tuned",)
 
 #: Builds the noise model of one (antennas, level), e.g. fitted on the training store.
 NoiseFactory = Callable[[int, str], PolarNoise | None]
@@ -60,6 +68,10 @@ class RunRecord:
     def filtered(self) -> bool:
         return self.key.kalman != "off"
 
+    @property
+    def odometry(self) -> bool:
+        return self.key.kalman.endswith(WITH_ODOMETRY)
+
     def estimate_xy_m(self, which: str = "estimate") -> np.ndarray:
         """``raw``, ``filtered``, or ``estimate`` (the run's output: filtered when it has one)."""
         if which == "raw" or (which == "estimate" and not self.filtered):
@@ -83,6 +95,10 @@ class ExperimentConfig:
     #: Give the filter the true start pose, as the paper's filter had it (P0 = 0 on position).
     initial_pose: bool = True
     kalman_overrides: dict[str, KalmanSpec] = field(default_factory=dict)
+    #: Run without odometry (False), with it (True), or both.
+    odometry: Sequence[bool] = (False,)
+    #: Tell the filters the area the robot moves in (the arena's free floor).
+    area: bool = True
 
     def __post_init__(self) -> None:
         for name in self.cases:
@@ -92,8 +108,17 @@ class ExperimentConfig:
                 raise ValueError(f"unknown noise level {level!r}; expected {list(NOISE_LEVELS)}")
         for k in self.kalman:
             KalmanSpec.named(k)
+        if not self.odometry or not set(self.odometry) <= {True, False}:
+            raise ValueError(f"odometry must be some of (False, True), got {self.odometry}")
         for n in self.antennas:
             rate_for(n, self.rate)
+
+    def options(self) -> list[str]:
+        """The Kalman options of every cell: those asked for, and with odometry."""
+        out = list(self.kalman) if False in self.odometry else []
+        if True in self.odometry:
+            out += [k + WITH_ODOMETRY for k in self.kalman if k in ODOMETRY_OPTIONS]
+        return out
 
     def run_keys(self) -> list[RunKey]:
         return [
@@ -101,7 +126,7 @@ class ExperimentConfig:
             for c in self.cases
             for n in self.antennas
             for noise in self.noise_levels
-            for k in self.kalman
+            for k in self.options()
         ]
 
     def total_frames(self) -> int:
@@ -113,7 +138,8 @@ class ExperimentConfig:
         )
 
     def kalman_spec(self, name: str) -> KalmanSpec:
-        return self.kalman_overrides.get(name) or KalmanSpec.named(name)
+        base = name.removesuffix(WITH_ODOMETRY)
+        return self.kalman_overrides.get(base) or KalmanSpec.named(base)
 
 
 def make_frames(
@@ -146,10 +172,24 @@ def run_frames(
     *,
     array: str = "ULA",
     initial_pose: tuple[float, float] | None = None,
+    initial_yaw: float | None = None,
     kidnap_t_s: float | None = None,
+    area: list[tuple[float, float]] | None = None,
+    odometry: OdometryTrack | None = None,
 ) -> RunRecord:
-    """Stream one run's frames through a fresh session, in timestamp order."""
-    session = client.create_session(frames.n_antennas, spec, array=array, initial_pose=initial_pose)
+    """Stream one run's frames through a fresh session, in timestamp order.
+
+    With ``odometry`` (one twist per simulator step) every step posts its twist: with the
+    frame when the step has one, else alone.
+    """
+    session = client.create_session(
+        frames.n_antennas,
+        spec,
+        array=array,
+        initial_pose=initial_pose,
+        initial_yaw=initial_yaw,
+        area=area,
+    )
     n = len(frames)
     raw = np.empty((n, 2))
     filt = np.full((n, 2), np.nan)
@@ -157,9 +197,17 @@ def run_frames(
     reinit = np.zeros(n, dtype=bool)
     server = np.empty(n)
     rtt = np.empty(n)
+    frame_of_step = {int(k): i for i, k in enumerate(frames.steps)}
+    steps = range(len(odometry)) if odometry is not None else frames.steps
     try:
-        for i in range(n):
-            est = client.locate(frames.features[i], float(frames.t_s[i]), session)
+        for k in steps:
+            twist = None if odometry is None else _twist(odometry, int(k))
+            i = frame_of_step.get(int(k))
+            if i is None:
+                assert odometry is not None and twist is not None
+                client.odometry(session, float(odometry.t_s[k]), twist)
+                continue
+            est = client.locate(frames.features[i], float(frames.t_s[i]), session, twist)
             raw[i] = est.raw_xy
             if est.filtered is not None:
                 filt[i] = est.filtered[:2]
@@ -183,6 +231,21 @@ def run_frames(
     )
 
 
+def _twist(track: OdometryTrack, k: int) -> Twist:
+    return Twist(
+        float(track.v_m_s[k]),
+        float(track.omega_rad_s[k]),
+        float(track.v_var[k]),
+        float(track.omega_var[k]),
+    )
+
+
+def arena_polygon(case: Case) -> list[tuple[float, float]]:
+    """The free floor inside the walls, as the area a session is told."""
+    (x0, x1), (y0, y1) = case.arena.free_x, case.arena.free_y
+    return [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+
+
 def run_experiment(
     client: LocateClient,
     config: ExperimentConfig,
@@ -204,14 +267,23 @@ def run_experiment(
             )
         frames = frames_cache[fk]
         start = (case.start.x, case.start.y) if config.initial_pose else None
+        with_odometry = key.kalman.endswith(WITH_ODOMETRY)
+        odometry = None
+        if with_odometry:
+            rng = np.random.default_rng([config.seed, CASES.index(key.case), key.n_antennas, 99])
+            odometry = wheel_odometry(route, rng)
+        filtered = key.kalman != "off"
         record = run_frames(
             client,
             frames,
             key,
             config.kalman_spec(key.kalman),
             array=config.array,
-            initial_pose=start if key.kalman != "off" else None,
+            initial_pose=start if filtered else None,
+            initial_yaw=case.start.yaw if with_odometry and start is not None else None,
             kidnap_t_s=case.kidnap_t_s,
+            area=arena_polygon(case) if filtered and config.area else None,
+            odometry=odometry,
         )
         records.append(record)
         if progress:

@@ -22,9 +22,20 @@ from simulator_client.world import load_case
 
 RECOVERY_HOLD = 3
 RECOVERY_FLOOR_MM = 100.0
-_KALMAN_LABEL = {"off": "off (raw)", "paper": "paper", "tuned": "tuned"}
+_KALMAN_LABEL = {
+    "off": "off (raw)",
+    "paper": "paper",
+    "tuned": "tuned",
+    "tuned+odometry": "tuned + odometry",
+}
 _PAPER_KALMAN = {"off": False, "paper": True}  # which of the paper's rows each option matches
-_COLOURS = {"raw": "tab:red", "paper": "tab:orange", "tuned": "tab:green", "true": "tab:blue"}
+_COLOURS = {
+    "raw": "tab:red",
+    "paper": "tab:orange",
+    "tuned": "tab:green",
+    "tuned+odometry": "tab:purple",
+    "true": "tab:blue",
+}
 
 
 def recovery_time_s(record: RunRecord, which: str = "estimate") -> float | None:
@@ -67,7 +78,8 @@ def _index(records: Sequence[RunRecord]) -> dict[RunKey, RunRecord]:
 
 
 def _axes(records: Sequence[RunRecord]) -> tuple[list[str], list[str], list[int], list[str]]:
-    order = {"none": 0, "low": 1, "medium": 2, "high": 3, "off": 0, "paper": 1, "tuned": 2}
+    order = {"none": 0, "low": 1, "medium": 2, "high": 3}
+    order.update({"off": 0, "paper": 1, "tuned": 2, "tuned+odometry": 3})
     keys = [r.key for r in records]
     cases = sorted({k.case for k in keys})
     noises = sorted({k.noise for k in keys}, key=lambda n: order.get(n, 9))
@@ -126,23 +138,26 @@ def metric_table(records: Sequence[RunRecord], case: str, metric: str) -> str:
     return "\n".join(lines)
 
 
-def tuned_vs_raw(records: Sequence[RunRecord]) -> tuple[int, int, list[str]]:
-    """Cells where the tuned filter's mean error is at or below the raw one: (ok, total, misses)."""
+def tuned_vs_raw(
+    records: Sequence[RunRecord], option: str = "tuned", fraction: float = 1.0
+) -> tuple[int, int, list[str]]:
+    """Cells where ``option``'s mean error is at or below ``fraction`` x the raw one:
+    (ok, total, misses)."""
     idx = _index(records)
     ok, total, misses = 0, 0, []
     for key, rec in idx.items():
-        if key.kalman != "tuned":
+        if key.kalman != option:
             continue
         raw = idx.get(RunKey(key.case, key.noise, key.n_antennas, "off"))
         raw_mm = summarise(raw).mean_mm if raw else float(rec.errors_mm("raw").mean())
         tuned_mm = summarise(rec).mean_mm
         total += 1
-        if tuned_mm <= raw_mm:
+        if tuned_mm <= fraction * raw_mm:
             ok += 1
         else:
             misses.append(
                 f"{key.case} {key.noise} {key.n_antennas} antennas: "
-                f"tuned {tuned_mm:.1f} mm vs raw {raw_mm:.1f} mm"
+                f"{_KALMAN_LABEL.get(option, option)} {tuned_mm:.1f} mm vs raw {raw_mm:.1f} mm"
             )
     return ok, total, misses
 
@@ -433,8 +448,10 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
         f"- **CSI**: {context.get('csi', 'unknown source')}",
         f"- **Models**: {context.get('models', 'the bundles loaded by the service')}",
         "- **Robot and routes**: our kinematic e-puck2 simulator (exact unicycle integration, "
-        "0.086 s step, ray-cast IR sensors, the paper's avoidance rule with turn commitment), "
-        "not Webots: routes resemble the paper's but are not identical (lengths below).",
+        "0.086 s step, ray-cast IR sensors, the paper's avoidance rule at the paper's turn rate "
+        "but on an arc), not Webots: routes resemble the paper's but are not identical "
+        "(lengths below). Its wheel odometry: stepper counts (1,000 steps per turn), the "
+        "datasheet's 20.5 mm wheel radius against the world's 20 mm wheels, drifting slip.",
         f"- **Measured here**: every estimate and latency below was measured by posting frames "
         f"to the live service at {context.get('url', '?')} ({context.get('encoding', '?')} "
         f"bodies), on {context.get('machine', 'this machine')}.",
@@ -446,9 +463,12 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
         f"{context.get('noise_range', 'fitted on the training store')}); seed "
         f"{context.get('seed', '?')}.",
         "- Kalman 'off' = the raw HyNN estimate (the paper's 'no' rows); 'paper' = the service's "
-        "reproduction of the paper's filter (its 'yes' rows); 'tuned' = our gated filter (no "
-        f"counterpart in the paper), options {context.get('tuned', 'the service defaults')}. "
-        "The filters are given the true start pose, as the paper's was, unless stated.",
+        "reproduction of the paper's filter (its 'yes' rows); 'tuned' = our gated filter on "
+        "CSI alone (interacting constant-velocity models; no counterpart in the paper), options "
+        f"{context.get('tuned', 'the service defaults')}; 'tuned + odometry' = the same "
+        "session fed the robot's wheel odometry at every simulator step (the unicycle EKF). "
+        "The filters are given the true start pose (and, with odometry, heading), as the "
+        "paper's was, unless stated, and the tuned ones the arena as their area.",
         "",
         "## Routes",
         "",
@@ -460,7 +480,8 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
         route = simulate(case)
         frames = [r for r in records if r.key.case == case]
         per_run = sorted({len(r.t_s) for r in frames})
-        spinning = float(np.mean(route.wheels_rad_s[:, 0] == -route.wheels_rad_s[:, 1]))
+        left, right = route.wheels_rad_s.T
+        spinning = float(np.mean(np.sign(left) != np.sign(right)))
         out.append(
             f"| {case} | {load_case(case).duration_s:.0f} | "
             f"{', '.join(map(str, per_run))} | {1000 * route.path_length_m():.0f} | "
@@ -469,10 +490,10 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
         )
     out += [
         "",
-        "Where our path is shorter than the paper's, the robot spent longer turning on the spot: "
-        "the reactive rule, exact kinematics and no wheel slip or sensor noise make a narrow gap "
-        "(e.g. between the top wall and the boxes of TC2) a place it turns in rather than "
-        "pushes through. The routes are shown in `routes.png`.",
+        "Turning on the spot, as the paper's rule does, our frictionless robot spun among the "
+        "boxes of TC2 for most of its steps; turning at the paper's rate on an arc it crosses "
+        "them as the paper's did. TC3 without the paper's spins is longer than the paper's "
+        "route. The routes are shown in `routes.png`.",
     ]
     for case in cases:
         out += [
@@ -496,11 +517,17 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
                 "",
                 metric_table(records, case, "recovery"),
             ]
-    ok, total, misses = tuned_vs_raw(records)
-    if total:
+    targets = (
+        ("tuned", 1.0, "tuned filter (CSI only) at or below the raw error"),
+        ("tuned+odometry", 0.5, "tuned filter with odometry at or below 0.5 x the raw error"),
+    )
+    for option, fraction, title in targets:
+        ok, total, misses = tuned_vs_raw(records, option, fraction)
+        if not total:
+            continue
         out += [
             "",
-            "## Target: tuned filter at or below the raw error",
+            f"## Target: {title}",
             "",
             f"Met in {ok} of {total} cells." + ("" if not misses else " Missed:"),
         ]
@@ -508,12 +535,12 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
         recov = [
             summarise(r).recovery_s
             for r in records
-            if r.key.kalman == "tuned" and r.kidnap_t_s is not None
+            if r.key.kalman == option and r.kidnap_t_s is not None
         ]
         if recov:
             within = sum(1 for s in recov if s is not None and s <= 2.0)
             out.append(
-                f"\nKidnapping: the tuned filter recovered within 2 s in {within} of "
+                f"\nKidnapping: {_KALMAN_LABEL[option]} recovered within 2 s in {within} of "
                 f"{len(recov)} TC3 runs."
             )
     out += [

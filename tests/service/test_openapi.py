@@ -25,6 +25,7 @@ def test_schema_documents_every_route_and_body_format() -> None:
         "/sessions",
         "/sessions/{session_id}",
         "/sessions/{session_id}/reset",
+        "/sessions/{session_id}/odometry",
         "/locate",
         "/locate/batch",
         "/models",

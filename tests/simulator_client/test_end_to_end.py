@@ -72,6 +72,31 @@ def test_simulate_writes_frames_report_and_plots(
         assert f"]({name})" in report
 
 
+def test_simulate_with_odometry_adds_its_rows_on_the_same_frames(
+    service_url: str, tiny_store: CsiStore, tmp_path: Path
+) -> None:
+    out = tmp_path / "results"
+    argv = ["simulate", "--url", service_url, "--cases", "TC3", "--antennas", "8"]
+    argv += ["--noise", "none", "--rate", "2", "--store", str(tiny_store.path)]
+    argv += ["--odometry", "on", "off", "--encoding", "json", "--out", str(out)]
+    assert main(argv) == 0
+    by_key = {r.key: r for r in read_frames_csv(out / "frames.csv")}
+    kalman = {k.kalman for k in by_key}
+    assert kalman == {"off", "paper", "tuned", "tuned+odometry"}
+    with_odometry = by_key[RunKey("TC3", "none", 8, "tuned+odometry")]
+    raw = by_key[RunKey("TC3", "none", 8, "off")]
+    assert with_odometry.odometry and not raw.odometry
+    assert len(with_odometry.t_s) == 80  # the frames only: odometry went in between
+    np.testing.assert_allclose(with_odometry.raw_xy_m, raw.raw_xy_m, atol=1e-4)
+    assert np.isfinite(with_odometry.filtered_xy_m).all()
+    # the arena is the session's area: every filtered position lies on its floor
+    x, y = with_odometry.filtered_xy_m.T
+    assert ((x >= -1.437) & (x <= -0.187) & (y >= 2.779) & (y <= 4.029)).all()
+    report = (out / "report.md").read_text()
+    assert "| none | tuned + odometry |" in report
+    assert "with odometry at or below 0.5 x the raw error" in report
+
+
 def test_route_then_replay(
     service_url: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -117,7 +142,7 @@ def test_service_errors_reach_the_caller(service_url: str, tiny_store: CsiStore)
     with LocateClient(service_url) as client:
         with pytest.raises(ServiceError) as wrong:
             client.locate(tiny_store.features(np.array([0]), 16)[0], 0.0)
-        assert wrong.value.status == 422 and "antennas" in wrong.value.detail
+        assert wrong.value.status == 404 and "antennas" in wrong.value.detail
         sid = client.create_session(8, KalmanSpec.named("tuned"))
         client.locate(tiny_store.features(np.array([0]), 8)[0], 5.0, sid)
         with pytest.raises(ServiceError) as late:

@@ -1,0 +1,190 @@
+"""The tracking API: odometry in every body format, odometry-only updates, a session's area,
+a pose with a heading, and the 4xx of bad values."""
+
+from __future__ import annotations
+
+import httpx
+import msgpack
+import numpy as np
+import pytest
+
+from service.area import Area
+from service.kalman import KalmanConfig, Odometry, TrackFilter
+from tests.service.conftest import Server
+from tests.service.frames import csi_json, features_bytes, frames_at, locate_msgpack
+
+KNN16 = "ula-16-knn"
+TWIST = {"v": 0.06, "omega": 0.1, "v_var": 1e-6, "omega_var": 1e-4}
+
+
+@pytest.fixture(scope="module")
+def client(server: Server) -> httpx.Client:
+    with server.client() as c:
+        yield c  # type: ignore[misc]
+
+
+def _session(client: httpx.Client, **body: object) -> str:
+    r = client.post("/sessions", json={"model": KNN16, **body})
+    assert r.status_code == 201, r.text
+    return str(r.json()["session_id"])
+
+
+def _frames(n: int) -> np.ndarray:
+    route = np.stack([-1000.0 + 6.0 * np.arange(n), 3500.0 + 0.0 * np.arange(n)], axis=1)
+    return frames_at(route, 16, seed=3)
+
+
+def test_the_three_body_formats_carry_odometry_to_the_same_filter(client: httpx.Client) -> None:
+    h = _frames(9)
+    pose = {"x": -1.0, "y": 3.5, "yaw": 0.0}
+    sids = [_session(client, initial_pose=pose) for _ in range(3)]
+    answers: list[list[dict[str, object]]] = [[], [], []]
+    for i, frame in enumerate(h):
+        t = 0.1 * (i + 1)
+        bodies = [
+            client.post(
+                "/locate",
+                json={
+                    "session_id": sids[0],
+                    "timestamp": t,
+                    "csi": csi_json(frame),
+                    "odometry": TWIST,
+                },
+            ),  # fmt: skip
+            client.post(
+                "/locate",
+                content=locate_msgpack(frame, session_id=sids[1], timestamp=t, odometry=TWIST),
+                headers={"content-type": "application/msgpack"},
+            ),
+            client.post(
+                "/locate",
+                params={"session_id": sids[2], "timestamp": t}
+                | {f"odom_{k}": v for k, v in TWIST.items()},
+                content=features_bytes(frame),
+                headers={"content-type": "application/octet-stream"},
+            ),
+        ]
+        for out, r in zip(answers, bodies, strict=True):
+            assert r.status_code == 200, r.text
+            out.append(r.json())
+    for a, b in zip(answers[0], answers[1], strict=True):  # msgpack CSI is float32: close
+        assert a["filtered"]["heading"] == pytest.approx(b["filtered"]["heading"], abs=1e-6)
+    raw = np.array([[r["raw"]["x"], r["raw"]["y"]] for r in answers[2]])
+    # the service's filter is exactly service.kalman on the raw estimates with that odometry
+    r_mm2 = next(m for m in client.get("/models").json() if m["model_id"] == KNN16)[
+        "validation_error_covariance_mm2"
+    ]
+    f = TrackFilter(KalmanConfig(), np.array(r_mm2) / 1e6)
+    f.set_pose([-1.0, 3.5], heading=0.0)
+    twist = Odometry(**TWIST)
+    for i, (z, got) in enumerate(zip(raw, answers[2], strict=True)):
+        step = f.step(z, 0.1 * (i + 1), twist)
+        assert got["filtered"]["x"] == pytest.approx(step.x[0], abs=1e-9)
+        assert got["filtered"]["heading"] == pytest.approx(step.heading, abs=1e-9)
+    info = client.get(f"/sessions/{sids[2]}").json()
+    assert info["state"]["heading"] == pytest.approx(answers[2][-1]["filtered"]["heading"])
+
+
+def test_odometry_only_updates_move_the_pose_between_frames(client: httpx.Client) -> None:
+    sid = _session(client, initial_pose={"x": -1.0, "y": 3.5, "yaw": np.pi / 2})
+    r = client.post(f"/sessions/{sid}/odometry", json={"timestamp": 0.0, **TWIST, "omega": 0.0})
+    assert r.status_code == 200, r.text  # the pose's time: the session's clock starts here
+    r = client.post(f"/sessions/{sid}/odometry", json={"timestamp": 1.0, **TWIST, "omega": 0.0})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    # a second at 6 cm/s towards +y (the heading), no CSI needed
+    assert body["filtered"]["y"] == pytest.approx(3.56, abs=1e-3)
+    assert body["filtered"]["x"] == pytest.approx(-1.0, abs=1e-3)
+    assert body["filtered"]["heading"] == pytest.approx(np.pi / 2, abs=1e-3)
+    late = client.post(f"/sessions/{sid}/odometry", json={"timestamp": 0.5, **TWIST})
+    assert late.status_code == 409 and "older" in late.json()["detail"]
+    fresh = _session(client)  # no pose and no frame yet: odometry alone cannot place it
+    r = client.post(f"/sessions/{fresh}/odometry", json={"timestamp": 0.0, **TWIST})
+    assert r.status_code == 409 and "no position" in r.json()["detail"]
+    off = _session(client, kalman={"enabled": False})
+    r = client.post(f"/sessions/{off}/odometry", json={"timestamp": 0.0, **TWIST})
+    assert r.status_code == 200 and r.json()["filtered"] is None
+
+
+def test_a_sessions_area_keeps_filtered_positions_inside(client: httpx.Client) -> None:
+    area = Area.box(-1.2, 3.3, -0.9, 3.45)  # the frames are at y = 3.5, outside
+    sid = _session(client, area={"box": [-1.2, 3.3, -0.9, 3.45]})
+    for i, frame in enumerate(_frames(6)):
+        r = client.post(
+            "/locate",
+            json={"session_id": sid, "timestamp": 0.25 * i, "csi": csi_json(frame)},
+        )
+        assert r.status_code == 200, r.text
+        got = r.json()["filtered"]
+        assert area.contains(got["x"], got["y"]), got
+    poly = _session(client, area={"polygon": [[-1.4, 2.8], [-0.2, 2.8], [-0.8, 4.0]]})
+    assert client.get(f"/sessions/{poly}").status_code == 200
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        {"area": {"box": [0, 0, -1, 1]}},  # min > max
+        {"area": {"polygon": [[0, 0], [1, 1], [2, 2]]}},  # no surface
+        {"area": {"box": [0, 0, 1, 1], "polygon": [[0, 0], [1, 0], [0, 1]]}},  # both
+        {"area": {}},
+        {"initial_pose": {"x": 0.0, "y": 0.0, "yaw": "north"}},
+    ],
+)
+def test_bad_sessions_are_422(client: httpx.Client, body: dict[str, object]) -> None:
+    r = client.post("/sessions", json={"model": KNN16, **body})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"]
+
+
+@pytest.mark.parametrize(
+    "twist",
+    [
+        {**TWIST, "v_var": 0.0},
+        {**TWIST, "omega_var": -1.0},
+        {**TWIST, "v": 1e9},
+        {k: v for k, v in TWIST.items() if k != "omega"},
+        {**TWIST, "spin": 1.0},
+    ],
+)
+def test_bad_odometry_is_422_in_every_format(client: httpx.Client, twist: dict[str, float]) -> None:
+    sid = _session(client)
+    frame = _frames(1)[0]
+    r = client.post(f"/sessions/{sid}/odometry", json={"timestamp": 0.0, **twist})
+    assert r.status_code == 422, r.text
+    r = client.post(
+        "/locate",
+        json={"session_id": sid, "timestamp": 0.0, "csi": csi_json(frame), "odometry": twist},
+    )
+    assert r.status_code == 422 and "odometry" in r.json()["detail"], r.text
+    r = client.post(
+        "/locate",
+        params={"session_id": sid, "timestamp": 0.0} | {f"odom_{k}": v for k, v in twist.items()},
+        content=features_bytes(frame),
+        headers={"content-type": "application/octet-stream"},
+    )
+    if set(twist) == set(TWIST):  # the query ignores unknown names, as for every parameter
+        assert r.status_code == 422 and "odom" in r.json()["detail"], r.text
+
+
+def test_batch_frames_carry_their_own_odometry(client: httpx.Client) -> None:
+    sid = _session(client, initial_pose={"x": -1.0, "y": 3.5, "yaw": 0.0})
+    frames = [
+        {"timestamp": 0.1 * (i + 1), "csi": csi_json(f), "odometry": TWIST}
+        for i, f in enumerate(_frames(4))
+    ]
+    r = client.post("/locate/batch", json={"session_id": sid, "frames": frames})
+    assert r.status_code == 200, r.text
+    assert all("heading" in x["filtered"] for x in r.json()["results"])
+    packed = msgpack.packb({"session_id": sid, "frames": frames[:1]})
+    r = client.post(
+        "/locate/batch", content=packed, headers={"content-type": "application/msgpack"}
+    )
+    assert r.status_code == 409  # older than the batch before: the order rule holds
+
+
+def test_reset_with_a_heading(client: httpx.Client) -> None:
+    sid = _session(client)
+    r = client.post(f"/sessions/{sid}/reset", json={"pose": {"x": -1.0, "y": 3.0, "yaw": 1.0}})
+    assert r.status_code == 200, r.text
+    assert r.json()["state"]["heading"] == pytest.approx(1.0)
