@@ -303,7 +303,9 @@ class TrackFilter:
         fix = [float(zv[0]), float(zv[1]), t, float(zv[0] - x[0]), float(zv[1] - x[1])]
         self.state.recent_fixes = [*self.state.recent_fixes, fix][-window:]
         self.state.rejections = 0 if accepted else self.state.rejections + 1
-        if self._kidnapped(P, Rz):
+        # With odometry the track is confident and a wrong re-localisation costs the most: the
+        # test weighs the fixes as the update does (a model errs alike at nearby places).
+        if self._kidnapped(P, Ru if self.state.model == "unicycle" else Rz):
             self._relocalise(x, P, Rz)
             return self._result(accepted=True, reinitialised=True, d2=d2)
         if accepted and self._bank is not None:
