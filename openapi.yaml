@@ -35,7 +35,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -108,7 +108,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -167,7 +167,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -242,7 +242,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -323,7 +323,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -407,7 +407,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -483,7 +483,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -544,7 +544,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: Unknown session or model, or no model for the array and antenna count.
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
           content:
             application/json:
               schema:
@@ -652,7 +652,10 @@ components:
       additionalProperties: false
       type: object
       title: AreaSpec
-      description: 'Where the robot can be: a box or a polygon, m; filtered positions stay inside.'
+      description: 'Where the robot can be: a box (``x_min < x_max``, ``y_min < y_max``) or a polygon
+        whose
+
+        vertices enclose a surface, m; filtered positions stay inside.'
     FilteredState:
       properties:
         x:
@@ -1066,8 +1069,8 @@ components:
         n_antennas:
           anyOf:
           - type: integer
-            ge: 1
-            le: 64
+            maximum: 64.0
+            minimum: 1.0
           - type: 'null'
           title: N Antennas
           description: Antennas the robot sends.
