@@ -142,7 +142,7 @@ def test_service_errors_reach_the_caller(service_url: str, tiny_store: CsiStore)
     with LocateClient(service_url) as client:
         with pytest.raises(ServiceError) as wrong:
             client.locate(tiny_store.features(np.array([0]), 16)[0], 0.0)
-        assert wrong.value.status == 404 and "antennas" in wrong.value.detail
+        assert wrong.value.status == 422 and "antennas" in wrong.value.detail
         sid = client.create_session(8, KalmanSpec.named("tuned"))
         client.locate(tiny_store.features(np.array([0]), 8)[0], 5.0, sid)
         with pytest.raises(ServiceError) as late:
