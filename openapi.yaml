@@ -41,7 +41,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -119,7 +120,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -183,7 +185,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -263,7 +266,95 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Body over the limit.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unsupported Content-Type.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'Invalid request: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '400':
+          description: The body is not JSON.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /sessions/{session_id}/odometry:
+    post:
+      summary: Session Odometry
+      description: 'An odometry-only update between CSI frames: the twist of nav_msgs/Odometry (v, omega
+
+        and their variances) at ``timestamp``, on the frames'' clock. The filter predicts to it and
+
+        applies the odometry (a robot''s first one switches its session to the unicycle model).'
+      operationId: session_odometry_sessions__session_id__odometry_post
+      security:
+      - {}
+      - APIKeyHeader: []
+      parameters:
+      - name: session_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Session Id
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/OdometryUpdate'
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/OdometryResult'
+        '401':
+          description: Missing or wrong API key (a server started with API keys).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: The session belongs to another API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -305,7 +396,9 @@ paths:
 
         features with ``session_id``, ``model``, ``array``, ``timestamp`` and ``layout`` in the
 
-        query.'
+        query, and the robot''s odometry as ``odom_v``, ``odom_omega``, ``odom_v_var`` and
+
+        ``odom_omega_var`` (all four or none).'
       operationId: locate_locate_post
       requestBody:
         content:
@@ -350,7 +443,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -431,7 +525,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -497,7 +592,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, or several models fit the request (name one).
+          description: Out-of-order frame, odometry before any position, or several models fit the request
+            (name one).
           content:
             application/json:
               schema:
@@ -571,6 +667,43 @@ paths:
           description: Successful Response
 components:
   schemas:
+    AreaSpec:
+      properties:
+        box:
+          anyOf:
+          - prefixItems:
+            - type: number
+            - type: number
+            - type: number
+            - type: number
+            type: array
+            maxItems: 4
+            minItems: 4
+          - type: 'null'
+          title: Box
+          description: '[x_min, y_min, x_max, y_max], m.'
+        polygon:
+          anyOf:
+          - items:
+              prefixItems:
+              - type: number
+              - type: number
+              type: array
+              maxItems: 2
+              minItems: 2
+            type: array
+            maxItems: 1000
+            minItems: 3
+          - type: 'null'
+          title: Polygon
+          description: Vertices [[x, y], ...] in order (either orientation), m.
+      additionalProperties: false
+      type: object
+      title: AreaSpec
+      description: 'Where the robot can be: a box (``x_min < x_max``, ``y_min < y_max``) or a polygon
+        whose
+
+        vertices enclose a surface, m; filtered positions stay inside.'
     FilteredState:
       properties:
         x:
@@ -585,6 +718,12 @@ components:
         vy:
           type: number
           title: Vy
+        heading:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Heading
+          description: rad, once the session has odometry (the unicycle model).
       type: object
       required:
       - x
@@ -613,7 +752,7 @@ components:
           exclusiveMinimum: 0.0
           title: Process Noise
           description: White-noise acceleration variance, (m/s^2)^2.
-          default: 0.5
+          default: 0.02
         gate_chi2:
           type: number
           maximum: 1000000000.0
@@ -678,6 +817,12 @@ components:
         raw:
           $ref: '#/components/schemas/Position'
           description: The HyNN estimate, m.
+        raw_std:
+          anyOf:
+          - $ref: '#/components/schemas/Position'
+          - type: 'null'
+          description: The estimate's per-axis standard deviation, m, from the bundle's own calibrated
+            uncertainty output (null for bundles without one); the filter's R.
         filtered:
           anyOf:
           - $ref: '#/components/schemas/FilteredState'
@@ -739,6 +884,12 @@ components:
         raw:
           $ref: '#/components/schemas/Position'
           description: The HyNN estimate, m.
+        raw_std:
+          anyOf:
+          - $ref: '#/components/schemas/Position'
+          - type: 'null'
+          description: The estimate's per-axis standard deviation, m, from the bundle's own calibrated
+            uncertainty output (null for bundles without one); the filter's R.
         filtered:
           anyOf:
           - $ref: '#/components/schemas/FilteredState'
@@ -826,6 +977,77 @@ components:
       - test_metrics
       - training
       title: ModelInfo
+    OdometryResult:
+      properties:
+        timestamp:
+          type: number
+          title: Timestamp
+        filtered:
+          anyOf:
+          - $ref: '#/components/schemas/FilteredState'
+          - type: 'null'
+          description: Kalman state (sessions with a filter).
+        covariance:
+          anyOf:
+          - items:
+              items:
+                type: number
+              type: array
+            type: array
+          - type: 'null'
+          title: Covariance
+          description: 2 x 2 position covariance, m^2.
+      type: object
+      required:
+      - timestamp
+      - filtered
+      - covariance
+      title: OdometryResult
+    OdometryUpdate:
+      properties:
+        v:
+          type: number
+          maximum: 10.0
+          minimum: -10.0
+          title: V
+          description: Forward speed, m/s.
+        omega:
+          type: number
+          maximum: 100.0
+          minimum: -100.0
+          title: Omega
+          description: Turn rate, rad/s, counter-clockwise.
+        v_var:
+          type: number
+          maximum: 1000000.0
+          exclusiveMinimum: 0.0
+          title: V Var
+          description: Variance of v, (m/s)^2.
+        omega_var:
+          type: number
+          maximum: 1000000.0
+          exclusiveMinimum: 0.0
+          title: Omega Var
+          description: Variance of omega, (rad/s)^2.
+        timestamp:
+          type: number
+          maximum: 1000000000000.0
+          minimum: 0.0
+          title: Timestamp
+          description: Time of the twist, s (the frames' clock).
+      additionalProperties: false
+      type: object
+      required:
+      - v
+      - omega
+      - v_var
+      - omega_var
+      - timestamp
+      title: OdometryUpdate
+      description: 'An odometry-only update of a session, between CSI frames (robots publish odometry
+        at
+
+        10-50 Hz and CSI at a few Hz).'
     Pose:
       properties:
         x:
@@ -848,6 +1070,14 @@ components:
           - type: 'null'
           title: Vy
           description: m/s (with vx)
+        yaw:
+          anyOf:
+          - type: number
+            maximum: 10.0
+            minimum: -10.0
+          - type: 'null'
+          title: Yaw
+          description: Heading, rad counter-clockwise from +x (for a robot that sends odometry).
       additionalProperties: false
       type: object
       required:
@@ -911,6 +1141,11 @@ components:
           - $ref: '#/components/schemas/Pose'
           - type: 'null'
           description: Start pose, taken as exact.
+        area:
+          anyOf:
+          - $ref: '#/components/schemas/AreaSpec'
+          - type: 'null'
+          description: The area the robot moves in; filtered positions stay inside.
       additionalProperties: false
       type: object
       title: SessionCreate
@@ -1068,6 +1303,12 @@ components:
           minimum: 0.0
           title: Timestamp
           type: number
+        odometry:
+          anyOf:
+          - $ref: '#/components/schemas/Odometry'
+          - type: 'null'
+          default: null
+          description: The robot's wheel odometry at the frame's time.
         csi:
           anyOf:
           - $ref: '#/components/schemas/PolarCsi'
@@ -1088,6 +1329,12 @@ components:
           minimum: 0.0
           title: Timestamp
           type: number
+        odometry:
+          anyOf:
+          - $ref: '#/components/schemas/Odometry'
+          - type: 'null'
+          default: null
+          description: The robot's wheel odometry at the frame's time.
         csi:
           anyOf:
           - $ref: '#/components/schemas/PolarCsi'
@@ -1125,6 +1372,45 @@ components:
       required:
       - csi
       title: LocateRequest
+      type: object
+    Odometry:
+      additionalProperties: false
+      description: 'Wheel odometry as nav_msgs/Odometry''s twist carries it: forward speed and turn rate
+
+        (``twist.twist.linear.x``, ``twist.twist.angular.z``) with their variances
+
+        (``twist.covariance[0]`` and ``[35]``).'
+      properties:
+        v:
+          description: Forward speed, m/s.
+          maximum: 10.0
+          minimum: -10.0
+          title: V
+          type: number
+        omega:
+          description: Turn rate, rad/s, counter-clockwise.
+          maximum: 100.0
+          minimum: -100.0
+          title: Omega
+          type: number
+        v_var:
+          description: Variance of v, (m/s)^2.
+          exclusiveMinimum: 0.0
+          maximum: 1000000.0
+          title: V Var
+          type: number
+        omega_var:
+          description: Variance of omega, (rad/s)^2.
+          exclusiveMinimum: 0.0
+          maximum: 1000000.0
+          title: Omega Var
+          type: number
+      required:
+      - v
+      - omega
+      - v_var
+      - omega_var
+      title: Odometry
       type: object
     PolarCsi:
       additionalProperties: false

@@ -70,10 +70,17 @@ class Model:
         executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"ort-{manifest.model_id}")
         return cls(manifest, bundle_dir, variant, session, executor)
 
+    @property
+    def outputs(self) -> list[str]:
+        """The position, then the per-axis 1-sigma when the bundle's graph has it."""
+        m = self.manifest
+        return [m.output_name] + ([m.uncertainty_output] if m.uncertainty_output else [])
+
     def run(self, features: np.ndarray) -> np.ndarray:
-        """features float32 [B, F] -> positions mm [B, 2] (blocking)."""
-        out = self.session.run([self.manifest.output_name], {self.manifest.input_name: features})[0]
-        return np.asarray(out, dtype=np.float32)
+        """features float32 [B, F] -> positions mm [B, 2], followed by the position's per-axis
+        standard deviation, mm, as columns 2-3 when the bundle has it ([B, 4]) (blocking)."""
+        out = self.session.run(self.outputs, {self.manifest.input_name: features})
+        return np.concatenate([np.asarray(o, dtype=np.float32) for o in out], axis=1)
 
     def warm_up(self) -> None:
         """One dummy run so the first real request does not pay for allocation and planning."""

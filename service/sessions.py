@@ -35,6 +35,8 @@ class SessionRecord(BaseModel):
     kalman_enabled: bool = True
     kalman: KalmanConfig = Field(default_factory=KalmanConfig)
     filter: FilterState = Field(default_factory=FilterState)
+    #: The area's polygon ``[[x, y], ...]`` (m), when the session was given one.
+    area: list[list[float]] | None = None
     created_at: float = Field(default_factory=time.time)
     frames: int = 0
     accepted: int = 0
@@ -42,6 +44,7 @@ class SessionRecord(BaseModel):
     #: What the last frame did to the filter (plain JSON), so that the same frame sent again
     #: (a client's or a proxy's retry) gets the same answer instead of a second filter step.
     last_step: dict[str, Any] | None = None
+    last_frame_t: float | None = None  # the timestamp of that frame, s
 
 
 class SessionNotFound(KeyError):

@@ -10,6 +10,8 @@ import pytest
 
 from csi.bundle import BundleError
 from service.inference import MicroBatcher, Model, discover_bundles
+from tests.service.conftest import in_process
+from tests.service.frames import csi_json, frames_at
 
 
 @pytest.fixture(scope="module")
@@ -103,3 +105,37 @@ def test_lone_request_does_not_wait_for_companions_that_cannot_come(model: Model
 
     asyncio.run(go())
     assert sizes == [1, 3]
+
+
+def test_a_bundle_with_uncertainty_gives_each_position_its_std(models_dir: Path) -> None:
+    hynn = Model.load(models_dir / "ula-8", threads=1)  # trained here: has position_std_mm
+    knn = Model.load(models_dir / "ula-16-knn", threads=1)  # an older contract: position only
+    assert hynn.manifest.uncertainty_output == "position_std_mm"
+    assert knn.manifest.uncertainty_output is None
+    out = hynn.run(np.zeros((3, hynn.manifest.n_features), dtype=np.float32))
+    assert out.shape == (3, 4) and (out[:, 2:] > 0).all()  # x, y, then 1-sigma per axis
+    assert knn.run(np.zeros((3, knn.manifest.n_features), dtype=np.float32)).shape == (3, 2)
+
+
+def test_locate_answers_carry_the_bundles_std_and_the_filter_uses_it(models_dir: Path) -> None:
+    h = frames_at(np.array([[-800.0, 1800.0]]), 8)[0]
+
+    async def run() -> tuple[dict, dict, dict]:
+        async with in_process(models_dir) as (_, client):
+            sid = (await client.post("/sessions", json={"model": "ula-8"})).json()["session_id"]
+            body = {"session_id": sid, "timestamp": 0.0, "csi": csi_json(h)}
+            with_std = (await client.post("/locate", json=body)).json()
+            knn = {
+                "model": "ula-16-knn",
+                "csi": csi_json(frames_at(np.array([[-800.0, 1800.0]]), 16)[0]),
+            }
+            without = (await client.post("/locate", json=knn)).json()
+            return with_std, without, (await client.get(f"/sessions/{sid}")).json()
+
+    with_std, without, session = asyncio.run(run())
+    std = with_std["raw_std"]
+    assert std["x"] > 0 and std["y"] > 0 and without["raw_std"] is None
+    # The session started at this fix with the fix's own R: its position covariance is R.
+    np.testing.assert_allclose(
+        np.diag(session["covariance"]), [std["x"] ** 2, std["y"] ** 2], rtol=1e-6
+    )

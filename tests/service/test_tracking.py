@@ -7,9 +7,9 @@ import asyncio
 import numpy as np
 import pytest
 
-from service.kalman import KalmanConfig, OutOfOrderError, TrackFilter
+from service.kalman import KalmanConfig, Odometry, OutOfOrderError, TrackFilter
 from service.sessions import MemorySessionStore
-from service.tracking import apply_frames, new_session, reset
+from service.tracking import apply_frames, apply_odometry, new_session, reset
 
 R = 0.01 * np.eye(2)  # m^2
 
@@ -112,3 +112,25 @@ def test_nothing_is_replayed_across_a_reset() -> None:
     reset(record, R, None)
     steps = apply_frames(record, R, times[-1:], z[-1:])
     assert steps[0] is not None and steps[0].reinitialised and record.frames == 4
+
+
+def test_the_stored_answer_is_plain_json_for_any_store() -> None:
+    times, z = _track(3)
+    record = new_session("m", R)
+    apply_frames(record, R, times, z)
+    again = type(record).model_validate_json(record.model_dump_json())  # as Redis stores it
+    assert again == record
+    replay = apply_frames(again, R, times[-1:], z[-1:])[0]
+    assert replay is not None and isinstance(replay.x, np.ndarray) and replay.x.shape == (4,)
+
+
+def test_a_frame_at_an_odometry_updates_time_is_a_new_frame_not_a_replay() -> None:
+    times, z = _track(3)
+    record = new_session("m", R)
+    apply_frames(record, R, times, z)
+    t = times[-1] + 0.1
+    apply_odometry(record, R, t, Odometry(v=0.5, omega=0.0, v_var=1e-4, omega_var=1e-4))
+    step = apply_frames(record, R, [t], z[-1:] + [0.05, 0.0])[0]
+    assert step is not None and record.frames == 4
+    again = apply_frames(record, R, [t], z[-1:])[0]  # that frame sent again: its stored answer
+    assert again is not None and np.array_equal(again.x, step.x) and record.frames == 4
