@@ -192,7 +192,7 @@ def describe_models(models: Sequence[dict[str, Any]], antennas: Sequence[int], a
         grid = store.get("grid") or {}
         data = (
             f"{store.get('source', '?')} store of {store.get('n_positions', '?')} positions "
-            f"({grid.get('pitch_mm', '?')} mm grid, {grid.get('squares', '?')})"
+            f"({grid.get('pitch_mm', '?')} mm grid)"
             if store
             else "an unrecorded store"
         )
