@@ -128,13 +128,14 @@ class Redis:
     process: subprocess.Popen[bytes]
 
 
-def _start_redis(tmp: Path) -> Redis:
+def start_redis(tmp: Path, port: int | None = None, appendonly: bool = False) -> Redis:
+    """A redis-server on loopback (a free port unless given), data in ``tmp``."""
     exe = shutil.which("redis-server")
     if exe is None:
         if os.environ.get("CI"):
             pytest.fail("redis-server is not installed, and CI must not skip the Redis tests")
         pytest.skip("redis-server is not installed (apt-get install -y redis-server)")
-    port = free_port()
+    port = port or free_port()
     proc = subprocess.Popen(
         [
             exe,
@@ -145,7 +146,7 @@ def _start_redis(tmp: Path) -> Redis:
             "--save",
             "",
             "--appendonly",
-            "no",
+            "yes" if appendonly else "no",
             "--dir",
             str(tmp),
         ],
@@ -168,7 +169,7 @@ def _start_redis(tmp: Path) -> Redis:
 @pytest.fixture
 def redis_server(tmp_path: Path) -> Iterator[Redis]:
     """A private redis-server on a free loopback port, stopped after the test."""
-    r = _start_redis(tmp_path)
+    r = start_redis(tmp_path)
     yield r
     r.process.terminate()
     r.process.wait(10)

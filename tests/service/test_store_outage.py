@@ -4,10 +4,6 @@ sessions resume (Redis with its append-only file) once it is back."""
 from __future__ import annotations
 
 import asyncio
-import shutil
-import socket
-import subprocess
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -15,7 +11,7 @@ from typing import Any
 import pytest
 
 from service.sessions import RedisSessionStore, SessionRecord, StoreUnavailable
-from tests.service.conftest import free_port, in_process
+from tests.service.conftest import free_port, in_process, start_redis
 from tests.service.frames import csi_json, frames_at
 
 HERE_MM = [[-800.0, 1800.0]]
@@ -63,43 +59,9 @@ def test_an_unreachable_store_is_a_503_with_retry_after_on_every_route(models_di
         assert "session store unreachable" in detail, path
 
 
-def _redis(port: int, tmp: Path) -> subprocess.Popen[bytes]:
-    exe = shutil.which("redis-server")
-    if exe is None:
-        pytest.skip("redis-server is not installed")  # conftest's Redis tests fail in CI instead
-    proc = subprocess.Popen(
-        [
-            exe,
-            "--port",
-            str(port),
-            "--bind",
-            "127.0.0.1",
-            "--save",
-            "",
-            "--appendonly",
-            "yes",
-            "--dir",
-            str(tmp),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5) as s:
-                s.sendall(b"PING\r\n")
-                if s.recv(16).startswith(b"+PONG"):
-                    return proc
-        except OSError:
-            time.sleep(0.05)
-    proc.kill()
-    raise RuntimeError("redis-server did not start")
-
-
 def test_a_redis_restart_raises_store_unavailable_then_the_session_resumes(tmp_path: Path) -> None:
     port = free_port()
-    proc = _redis(port, tmp_path)
+    proc = start_redis(tmp_path, port, appendonly=True).process
 
     async def run() -> None:
         nonlocal proc
@@ -111,7 +73,7 @@ def test_a_redis_restart_raises_store_unavailable_then_the_session_resumes(tmp_p
         for call in (store.get(record.session_id), store.ping(), store.count()):
             with pytest.raises(StoreUnavailable, match="session store unreachable"):
                 await call
-        proc = _redis(port, tmp_path)  # the same data directory: its append-only file
+        proc = start_redis(tmp_path, port, appendonly=True).process  # the same append-only file
         back = await store.get(record.session_id)
         assert back.frames == 7 and back.session_id == record.session_id
         await store.close()
