@@ -8,13 +8,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from service.sessions import RedisSessionStore, SessionRecord, StoreUnavailable
 from tests.service.conftest import free_port, in_process, start_redis
 from tests.service.frames import csi_json, frames_at
 
-HERE_MM = [[-800.0, 1800.0]]
+HERE_MM = np.array([[-800.0, 1800.0]])
 
 
 class AwayStore:
@@ -37,7 +38,7 @@ def test_an_unreachable_store_is_a_503_with_retry_after_on_every_route(models_di
 
     async def run() -> list[tuple[str, int, str | None, str]]:
         out = []
-        async with in_process(models_dir, store=AwayStore()) as (_, client):  # type: ignore[arg-type]
+        async with in_process(models_dir, store=AwayStore()) as (_, client):
             for method, path, body in (
                 ("POST", "/sessions", {"model": "ula-8"}),
                 ("GET", "/sessions/abc", None),
