@@ -14,7 +14,7 @@ from collections.abc import Iterator
 import numpy as np
 import torch
 
-from csi.features import FeatureLayout
+from csi.features import FeatureLayout, n_features
 from model_export.data import MinMaxFit
 from model_export.defaults import PROFILE_NAMES
 from model_export.gridnet import GRID_PROFILES, GridNet, GridProfile
@@ -52,7 +52,7 @@ def new_model(
 ) -> LocaliserNet:
     """The unfitted model of a profile: identity scalers, fresh weights, a std head."""
     spec = get_profile(profile)
-    n = 2 * n_antennas * 100
+    n = n_features(n_antennas)
     net: HyNN | GridNet
     if isinstance(spec, GridProfile):
         net = GridNet(n_antennas, spec, branches)

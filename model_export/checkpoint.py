@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from csi.features import n_features
 from model_export.build import new_model
 from model_export.hynn import HyNN, LocaliserNet
 from model_export.tinto import TintoMap, blur_stamp
@@ -40,7 +41,7 @@ def save_checkpoint(
             "state_dict": model.state_dict(),
             "profile": profile,
             "branches": model.net.branches,
-            "n_features": 2 * n_antennas * 100,
+            "n_features": n_features(n_antennas),
             "tinto_map": tinto.tinto_map.to_dict() if tinto is not None else None,
             "layout": layout,
             "n_antennas": n_antennas,
