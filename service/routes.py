@@ -5,9 +5,9 @@ from __future__ import annotations
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from functools import partial
 from typing import Any
 
-import numpy as np
 import orjson
 from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.responses import JSONResponse
@@ -15,16 +15,14 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from csi.geometry import N_ANTENNAS
 from service.deps import AppState, Caller, State
-from service.inference import Model
-from service.kalman import FilterState, NotInitialisedError, OutOfOrderError, StepResult
+from service.kalman import FilterState, NotInitialisedError, OutOfOrderError
+from service.locating import filtered_dict, locate_frames, resolve_model, session_of
 from service.observability import label_model
 from service.payloads import (
     BYTES_PER_ANTENNA,
     JSON,
     MSGPACK,
     OCTET,
-    Frame,
-    PayloadError,
     media_type,
     parse_batch,
     parse_locate,
@@ -33,7 +31,6 @@ from service.schemas import (
     FilteredState,
     KalmanOptions,
     LocateBatchResponse,
-    LocateMeta,
     LocateResponse,
     ModelInfo,
     OdometryResult,
@@ -44,7 +41,7 @@ from service.schemas import (
     SessionReset,
 )
 from service.sessions import SessionNotFound, SessionRecord, StoreUnavailable
-from service.tracking import apply_frames, apply_odometry, new_session, reset
+from service.tracking import apply_odometry, new_session, reset
 
 router = APIRouter()
 
@@ -101,48 +98,6 @@ _FRAMES = {
 # --- helpers ----------------------------------------------------------------------------------
 
 
-def _resolve_model(
-    state: AppState,
-    model_id: str | None,
-    array: str | None,
-    n_antennas: int | None,
-    unserved: int = 404,
-) -> Model:
-    """The named model, or the one model for the array and antenna count: several -> 409; none
-    -> ``unserved`` (404 when the request named them, 422 when a frame's shape implied them)."""
-    if not state.ready:
-        raise HTTPException(503, state.load_error or "models are still loading; retry shortly")
-    if model_id is not None:
-        model = state.models.get(model_id)
-        if model is None:
-            raise HTTPException(404, f"unknown model {model_id!r}; known: {sorted(state.models)}")
-        return model
-    found = [
-        m
-        for m in state.models.values()
-        if (array is None or m.manifest.array == array)
-        and (n_antennas is None or m.manifest.n_antennas == n_antennas)
-    ]
-    if len(found) != 1:
-        what = f"array={array}, antennas={n_antennas}"
-        known = [
-            (m.model_id, m.manifest.array, m.manifest.n_antennas) for m in state.models.values()
-        ]
-        status, reason = (unserved, "no model") if not found else (409, "several models")
-        raise HTTPException(status, f"{reason} for {what}; name one with 'model' (known: {known})")
-    return found[0]
-
-
-async def _session(state: AppState, session_id: str, caller: str | None) -> SessionRecord:
-    try:
-        record = await state.store.get(session_id)
-    except SessionNotFound:
-        raise HTTPException(404, f"unknown session {session_id!r} (expired or deleted?)") from None
-    if record.owner != caller:
-        raise HTTPException(403, "this session belongs to another API key")
-    return record
-
-
 def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
     model = state.models.get(record.model_id)
     f = record.filter
@@ -181,92 +136,6 @@ def _json(payload: dict[str, Any], status: int = 200) -> Response:
     return Response(body, status_code=status, media_type=JSON)
 
 
-def _result(
-    t: float, raw_m: np.ndarray, step: StepResult | None, std_m: np.ndarray | None = None
-) -> dict[str, Any]:
-    out: dict[str, Any] = {
-        "timestamp": t,
-        "raw": {"x": float(raw_m[0]), "y": float(raw_m[1])},
-        "raw_std": None if std_m is None else {"x": float(std_m[0]), "y": float(std_m[1])},
-        "filtered": None,
-        "covariance": None,
-        "accepted": None,
-        "reinitialised": False,
-        "mahalanobis2": None,
-    }
-    if step is not None:
-        out["filtered"] = _filtered(step)
-        out["covariance"] = step.P[:2, :2].tolist()
-        out["accepted"] = step.accepted
-        out["reinitialised"] = step.reinitialised
-        out["mahalanobis2"] = step.mahalanobis2
-    return out
-
-
-def _filtered(step: StepResult) -> dict[str, float]:
-    """The filtered state; ``heading`` only once the session has one (odometry)."""
-    out = dict(zip(("x", "y", "vx", "vy"), map(float, step.x), strict=True))
-    if step.heading is not None:
-        out["heading"] = step.heading
-    return out
-
-
-async def _locate_frames(
-    request: Request, state: AppState, caller: str | None, meta: LocateMeta, frames: list[Frame]
-) -> tuple[Model, list[dict[str, Any]]]:
-    """Infer all frames in one batch, then run them through the session's filter, in order."""
-    record = None
-    if meta.session_id is not None:
-        record = await _session(state, meta.session_id, caller)
-        if meta.model is not None and meta.model != record.model_id:
-            raise PayloadError(f"session uses model {record.model_id!r}, not {meta.model!r}")
-        model = _resolve_model(state, record.model_id, None, None)
-    else:
-        model = _resolve_model(state, meta.model, meta.array, frames[0].n_antennas, unserved=422)
-    label_model(request, model.model_id)
-    m = model.manifest
-    for i, frame in enumerate(frames):
-        if frame.n_antennas != m.n_antennas:
-            raise PayloadError(
-                f"frame {i} has {frame.n_antennas} antennas; model {m.model_id!r} needs "
-                f"{m.n_antennas} (antennas {m.antenna_indices[:4]}... of the {m.array})"
-            )
-    times = [f.timestamp for f in frames]
-    if any(b < a for a, b in zip(times, times[1:], strict=False)):
-        raise PayloadError("frames must be in timestamp order")
-    feats = np.stack([f.to_features(m.feature_layout) for f in frames]).astype(np.float32)
-    out_m = (await state.batchers[model.model_id].predict(feats)).astype(float) / 1000.0
-    raw_m, std_m = out_m[:, :2], (out_m[:, 2:4] if out_m.shape[1] >= 4 else None)
-    bad = ~np.isfinite(out_m).all(axis=1)
-    if bad.any():  # never feed the filter (or the client) a NaN
-        raise PayloadError(
-            f"the model gave no finite estimate for frame {int(np.argmax(bad))}: "
-            "are the CSI values in the range of the training data?"
-        )
-    state.metrics.frames.labels(model.model_id).inc(len(frames))
-    stds: list[np.ndarray | None] = [None] * len(frames) if std_m is None else list(std_m)
-    if record is None:
-        return model, [_result(t, z, None, s) for t, z, s in zip(times, raw_m, stds, strict=True)]
-    # The bundle's own per-frame uncertainty is the fix's R; else its validation covariance.
-    fix_r = None if std_m is None else [np.diag(s**2) for s in std_m]
-    try:
-        odometry = [f.odometry for f in frames]
-        steps = await state.store.update(
-            record.session_id,
-            lambda rec: apply_frames(rec, model.r_m2, times, raw_m, odometry, fix_r),
-        )
-    except OutOfOrderError as exc:
-        raise HTTPException(409, str(exc)) from None
-    except SessionNotFound:
-        raise HTTPException(404, f"session {record.session_id!r} ended meanwhile") from None
-    rejected = sum(1 for s in steps if s is not None and not s.accepted)
-    if rejected:
-        state.metrics.rejected.labels(model.model_id).inc(rejected)
-    return model, [
-        _result(t, z, step, s) for t, z, step, s in zip(times, raw_m, steps, stds, strict=True)
-    ]
-
-
 # --- sessions ---------------------------------------------------------------------------------
 
 
@@ -275,7 +144,7 @@ async def _locate_frames(
 )
 async def create_session(body: SessionCreate, state: State, caller: Caller) -> SessionInfo:
     """Start a robot session: which model, how to filter, optionally where it starts."""
-    model = _resolve_model(state, body.model, body.array, body.n_antennas)
+    model = resolve_model(state, body.model, body.array, body.n_antennas)
     record = new_session(
         model.model_id,
         model.r_m2,
@@ -292,12 +161,12 @@ async def create_session(body: SessionCreate, state: State, caller: Caller) -> S
 
 @router.get("/sessions/{session_id}", response_model=SessionInfo, responses=_ERRORS)
 async def get_session(session_id: str, state: State, caller: Caller) -> SessionInfo:
-    return _session_info(await _session(state, session_id, caller), state)
+    return _session_info(await session_of(state, session_id, caller), state)
 
 
 @router.delete("/sessions/{session_id}", status_code=204, responses=_ERRORS)
 async def delete_session(session_id: str, state: State, caller: Caller) -> Response:
-    await _session(state, session_id, caller)
+    await session_of(state, session_id, caller)
     await state.store.delete(session_id)
     return Response(status_code=204)
 
@@ -310,8 +179,8 @@ async def reset_session(
 ) -> SessionInfo:
     """Re-initialise the filter at a pose, or at the next frame (like robot_localization's
     set_pose)."""
-    record = await _session(state, session_id, caller)
-    model = _resolve_model(state, record.model_id, None, None)
+    record = await session_of(state, session_id, caller)
+    model = resolve_model(state, record.model_id, None, None)
     given = body.pose if body is not None else None
     pose = given.as_list() if given is not None else None
     heading = given.yaw if given is not None else None
@@ -335,8 +204,8 @@ async def session_odometry(
     """An odometry-only update between CSI frames: the twist of nav_msgs/Odometry (v, omega
     and their variances) at ``timestamp``, on the frames' clock. The filter predicts to it and
     applies the odometry (a robot's first one switches its session to the unicycle model)."""
-    record = await _session(state, session_id, caller)
-    model = _resolve_model(state, record.model_id, None, None)
+    record = await session_of(state, session_id, caller)
+    model = resolve_model(state, record.model_id, None, None)
     twist = body.to_filter()
     try:
         step = await state.store.update(
@@ -350,7 +219,7 @@ async def session_odometry(
         return OdometryResult(timestamp=body.timestamp, filtered=None, covariance=None)
     return OdometryResult(
         timestamp=body.timestamp,
-        filtered=FilteredState.model_validate(_filtered(step)),
+        filtered=FilteredState.model_validate(filtered_dict(step)),
         covariance=step.P[:2, :2].tolist(),
     )
 
@@ -373,7 +242,9 @@ async def locate(request: Request, state: State, caller: Caller) -> Response:
     async with _in_flight(state):
         ctype = media_type(request.headers.get("content-type"))
         meta, frame = parse_locate(await request.body(), ctype, request.query_params)
-        model, results = await _locate_frames(request, state, caller, meta, [frame])
+        model, results = await locate_frames(
+            state, caller, meta, [frame], partial(label_model, request)
+        )
     out = results[0]
     out.update(
         model_id=model.model_id,
@@ -398,7 +269,9 @@ async def locate_batch(request: Request, state: State, caller: Caller) -> Respon
         meta, frames = parse_batch(
             await request.body(), ctype, request.query_params, state.settings.max_batch_frames
         )
-        model, results = await _locate_frames(request, state, caller, meta, frames)
+        model, results = await locate_frames(
+            state, caller, meta, frames, partial(label_model, request)
+        )
     return _json(
         {
             "model_id": model.model_id,

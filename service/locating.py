@@ -1,0 +1,158 @@
+"""Locating frames, whatever carried them: model choice, inference, the session's filter.
+
+The HTTP routes (and any other transport) translate their input into :class:`LocateMeta` and
+:class:`Frame` objects and call :func:`locate_frames`; errors are ``HTTPException`` (status and
+message) or :class:`~service.payloads.PayloadError`, which every transport reports the same way.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from fastapi import HTTPException
+
+from service.deps import AppState
+from service.inference import Model
+from service.kalman import OutOfOrderError, StepResult
+from service.payloads import Frame, PayloadError
+from service.schemas import LocateMeta
+from service.sessions import SessionNotFound, SessionRecord
+from service.tracking import apply_frames
+
+
+def resolve_model(
+    state: AppState,
+    model_id: str | None,
+    array: str | None,
+    n_antennas: int | None,
+    unserved: int = 404,
+) -> Model:
+    """The named model, or the one model for the array and antenna count: several -> 409; none
+    -> ``unserved`` (404 when the request named them, 422 when a frame's shape implied them)."""
+    if not state.ready:
+        raise HTTPException(503, state.load_error or "models are still loading; retry shortly")
+    if model_id is not None:
+        model = state.models.get(model_id)
+        if model is None:
+            raise HTTPException(404, f"unknown model {model_id!r}; known: {sorted(state.models)}")
+        return model
+    found = [
+        m
+        for m in state.models.values()
+        if (array is None or m.manifest.array == array)
+        and (n_antennas is None or m.manifest.n_antennas == n_antennas)
+    ]
+    if len(found) != 1:
+        what = f"array={array}, antennas={n_antennas}"
+        known = [
+            (m.model_id, m.manifest.array, m.manifest.n_antennas) for m in state.models.values()
+        ]
+        status, reason = (unserved, "no model") if not found else (409, "several models")
+        raise HTTPException(status, f"{reason} for {what}; name one with 'model' (known: {known})")
+    return found[0]
+
+
+async def session_of(state: AppState, session_id: str, caller: str | None) -> SessionRecord:
+    try:
+        record = await state.store.get(session_id)
+    except SessionNotFound:
+        raise HTTPException(404, f"unknown session {session_id!r} (expired or deleted?)") from None
+    if record.owner != caller:
+        raise HTTPException(403, "this session belongs to another API key")
+    return record
+
+
+def _result(
+    t: float, raw_m: np.ndarray, step: StepResult | None, std_m: np.ndarray | None = None
+) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "timestamp": t,
+        "raw": {"x": float(raw_m[0]), "y": float(raw_m[1])},
+        "raw_std": None if std_m is None else {"x": float(std_m[0]), "y": float(std_m[1])},
+        "filtered": None,
+        "covariance": None,
+        "accepted": None,
+        "reinitialised": False,
+        "mahalanobis2": None,
+    }
+    if step is not None:
+        out["filtered"] = filtered_dict(step)
+        out["covariance"] = step.P[:2, :2].tolist()
+        out["accepted"] = step.accepted
+        out["reinitialised"] = step.reinitialised
+        out["mahalanobis2"] = step.mahalanobis2
+    return out
+
+
+def filtered_dict(step: StepResult) -> dict[str, float]:
+    """The filtered state; ``heading`` only once the session has one (odometry)."""
+    out = dict(zip(("x", "y", "vx", "vy"), map(float, step.x), strict=True))
+    if step.heading is not None:
+        out["heading"] = step.heading
+    return out
+
+
+async def locate_frames(
+    state: AppState,
+    caller: str | None,
+    meta: LocateMeta,
+    frames: list[Frame],
+    on_model: Callable[[str], None] | None = None,
+) -> tuple[Model, list[dict[str, Any]]]:
+    """Infer all frames in one batch, then run them through the session's filter, in order.
+
+    ``on_model`` hears which model serves the frames as soon as it is known (the metrics
+    label), before any check that may refuse them."""
+    record = None
+    if meta.session_id is not None:
+        record = await session_of(state, meta.session_id, caller)
+        if meta.model is not None and meta.model != record.model_id:
+            raise PayloadError(f"session uses model {record.model_id!r}, not {meta.model!r}")
+        model = resolve_model(state, record.model_id, None, None)
+    else:
+        model = resolve_model(state, meta.model, meta.array, frames[0].n_antennas, unserved=422)
+    if on_model is not None:
+        on_model(model.model_id)
+    m = model.manifest
+    for i, frame in enumerate(frames):
+        if frame.n_antennas != m.n_antennas:
+            raise PayloadError(
+                f"frame {i} has {frame.n_antennas} antennas; model {m.model_id!r} needs "
+                f"{m.n_antennas} (antennas {m.antenna_indices[:4]}... of the {m.array})"
+            )
+    times = [f.timestamp for f in frames]
+    if any(b < a for a, b in zip(times, times[1:], strict=False)):
+        raise PayloadError("frames must be in timestamp order")
+    feats = np.stack([f.to_features(m.feature_layout) for f in frames]).astype(np.float32)
+    out_m = (await state.batchers[model.model_id].predict(feats)).astype(float) / 1000.0
+    raw_m, std_m = out_m[:, :2], (out_m[:, 2:4] if out_m.shape[1] >= 4 else None)
+    bad = ~np.isfinite(out_m).all(axis=1)
+    if bad.any():  # never feed the filter (or the client) a NaN
+        raise PayloadError(
+            f"the model gave no finite estimate for frame {int(np.argmax(bad))}: "
+            "are the CSI values in the range of the training data?"
+        )
+    state.metrics.frames.labels(model.model_id).inc(len(frames))
+    stds: list[np.ndarray | None] = [None] * len(frames) if std_m is None else list(std_m)
+    if record is None:
+        return model, [_result(t, z, None, s) for t, z, s in zip(times, raw_m, stds, strict=True)]
+    # The bundle's own per-frame uncertainty is the fix's R; else its validation covariance.
+    fix_r = None if std_m is None else [np.diag(s**2) for s in std_m]
+    try:
+        odometry = [f.odometry for f in frames]
+        steps = await state.store.update(
+            record.session_id,
+            lambda rec: apply_frames(rec, model.r_m2, times, raw_m, odometry, fix_r),
+        )
+    except OutOfOrderError as exc:
+        raise HTTPException(409, str(exc)) from None
+    except SessionNotFound:
+        raise HTTPException(404, f"session {record.session_id!r} ended meanwhile") from None
+    rejected = sum(1 for s in steps if s is not None and not s.accepted)
+    if rejected:
+        state.metrics.rejected.labels(model.model_id).inc(rejected)
+    return model, [
+        _result(t, z, step, s) for t, z, step, s in zip(times, raw_m, steps, stds, strict=True)
+    ]
