@@ -56,45 +56,91 @@ def dependency_solver(dependant: Dependant, where: str) -> Solver:
     honours the app's ``dependency_overrides``. Raises ``TypeError`` for what it cannot resolve
     as FastAPI would: a query, header, path, cookie or body parameter, a special argument other
     than the request, a sync or a generator (``yield``) dependency.
-    """
-    used = [name for name in _UNSUPPORTED if getattr(dependant, name)]
-    if used:
-        raise TypeError(f"{where}: a DirectRoute cannot supply {', '.join(used)}")
-    subs: list[tuple[str, Callable[..., Any], bool, Solver]] = []
-    for sub in dependant.dependencies:
-        call = _checked(sub.call, where)
-        label = getattr(call, "__name__", type(call).__name__)
-        subs.append(
-            (sub.name or "", call, sub.use_cache, dependency_solver(sub, f"{where} -> {label}"))
-        )
-    request_names = [
-        n for n in (dependant.request_param_name, dependant.http_connection_param_name) if n
-    ]
-    overridden: dict[Callable[..., Any], Solver] = {}
 
-    def override_solver(call: Callable[..., Any]) -> Solver:
-        if call not in overridden:
-            override = get_dependant(path=dependant.path or "", call=_checked(call, where))
-            overridden[call] = dependency_solver(override, f"{where} (override)")
-        return overridden[call]
+    The dependency tree is compiled into a flat list of calls in the order they must run (a
+    plan), once per set of overrides: a request then costs one loop, not a recursive walk.
+    """
+    plans: dict[tuple[Any, ...], _Plan] = {(): _Plan.compile(dependant, {}, where)}
 
     async def solve(request: Request, cache: dict[Any, Any]) -> dict[str, Any]:
-        values: dict[str, Any] = dict.fromkeys(request_names, request)
         overrides = getattr(request.app, "dependency_overrides", None)
-        for name, call, use_cache, sub_solve in subs:
-            if overrides and call in overrides:
-                call = overrides[call]
-                sub_solve = override_solver(call)
-            if use_cache and call in cache:
-                values[name] = cache[call]
-                continue
-            value = await call(**await sub_solve(request, cache))
-            if use_cache:
-                cache[call] = value
-            values[name] = value
-        return values
+        key = tuple(overrides.items()) if overrides else ()
+        plan = plans.get(key)
+        if plan is None:
+            plan = plans[key] = _Plan.compile(dependant, dict(key), f"{where} (override)")
+        return await plan.run(request, cache)
 
     return solve
+
+
+#: An argument's source in a plan: the request, or the value of an earlier step.
+_REQUEST = -1
+
+
+class _Plan:
+    """The calls behind an endpoint's arguments, in dependency order.
+
+    Each step is ``(call, cache key or None, [(parameter, source), ...])``; a source is
+    :data:`_REQUEST` or the index of the step whose value it takes. The endpoint's own
+    arguments are the last entry, ``top``.
+    """
+
+    def __init__(self) -> None:
+        self.steps: list[tuple[Callable[..., Any], Any, list[tuple[str, int]]]] = []
+        self.top: list[tuple[str, int]] = []
+
+    @classmethod
+    def compile(cls, dependant: Dependant, overrides: dict[Any, Any], where: str) -> _Plan:
+        plan = cls()
+        plan.top = plan._arguments(dependant, overrides, where, {})
+        return plan
+
+    def _arguments(
+        self,
+        dependant: Dependant,
+        overrides: dict[Any, Any],
+        where: str,
+        cached: dict[Any, int],
+    ) -> list[tuple[str, int]]:
+        used = [name for name in _UNSUPPORTED if getattr(dependant, name)]
+        if used:
+            raise TypeError(f"{where}: a DirectRoute cannot supply {', '.join(used)}")
+        args = [
+            (n, _REQUEST)
+            for n in (dependant.request_param_name, dependant.http_connection_param_name)
+            if n
+        ]
+        for sub in dependant.dependencies:
+            call = _checked(sub.call, where)
+            label = getattr(call, "__name__", type(call).__name__)
+            name, use_cache = sub.name or "", sub.use_cache
+            if call in overrides:
+                call = _checked(overrides[call], where)
+                sub = get_dependant(path=dependant.path or "", call=call)
+            if use_cache and call in cached:
+                args.append((name, cached[call]))
+                continue
+            inner = self._arguments(sub, overrides, f"{where} -> {label}", cached)
+            self.steps.append((call, call if use_cache else None, inner))
+            if use_cache:
+                cached[call] = len(self.steps) - 1
+            args.append((name, len(self.steps) - 1))
+        return args
+
+    async def run(self, request: Request, cache: dict[Any, Any]) -> dict[str, Any]:
+        """Call every step once, in order; ``cache`` holds values already known by call."""
+        values: list[Any] = []
+        for call, key, args in self.steps:
+            if key is not None and key in cache:
+                values.append(cache[key])
+                continue
+            value = await call(
+                **{n: request if src == _REQUEST else values[src] for n, src in args}
+            )
+            if key is not None:
+                cache[key] = value
+            values.append(value)
+        return {n: request if src == _REQUEST else values[src] for n, src in self.top}
 
 
 def _checked(call: Callable[..., Any] | None, where: str) -> Callable[..., Any]:

@@ -125,7 +125,7 @@ async def locate_frames(
     times = [f.timestamp for f in frames]
     if any(b < a for a, b in zip(times, times[1:], strict=False)):
         raise PayloadError("frames must be in timestamp order")
-    feats = np.stack([f.to_features(m.feature_layout) for f in frames]).astype(np.float32)
+    feats = np.stack([f.to_features(m.feature_layout) for f in frames])  # float32
     out_m = (await state.batchers[model.model_id].predict(feats)).astype(float) / 1000.0
     raw_m, std_m = out_m[:, :2], (out_m[:, 2:4] if out_m.shape[1] >= 4 else None)
     bad = ~np.isfinite(out_m).all(axis=1)
@@ -134,7 +134,7 @@ async def locate_frames(
             f"the model gave no finite estimate for frame {int(np.argmax(bad))}: "
             "are the CSI values in the range of the training data?"
         )
-    state.metrics.frames.labels(model.model_id).inc(len(frames))
+    state.metrics.child(state.metrics.frames, model.model_id).inc(len(frames))
     stds: list[np.ndarray | None] = [None] * len(frames) if std_m is None else list(std_m)
     if record is None:
         return model, [_result(t, z, None, s) for t, z, s in zip(times, raw_m, stds, strict=True)]
@@ -152,7 +152,7 @@ async def locate_frames(
         raise HTTPException(404, f"session {record.session_id!r} ended meanwhile") from None
     rejected = sum(1 for s in steps if s is not None and not s.accepted)
     if rejected:
-        state.metrics.rejected.labels(model.model_id).inc(rejected)
+        state.metrics.child(state.metrics.rejected, model.model_id).inc(rejected)
     return model, [
         _result(t, z, step, s) for t, z, step, s in zip(times, raw_m, steps, stds, strict=True)
     ]

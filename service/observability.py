@@ -18,6 +18,7 @@ from prometheus_client import (
     Histogram,
     disable_created_metrics,
 )
+from prometheus_client.metrics import MetricWrapperBase
 from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -68,10 +69,20 @@ class Metrics:
             registry=r,
         )
         self.sessions = Gauge("hynn_sessions_live", "Live robot sessions.", registry=r)
+        self._children: dict[tuple[MetricWrapperBase, tuple[str, ...]], Any] = {}
+
+    def child(self, metric: MetricWrapperBase, *labels: str) -> Any:
+        """``metric.labels(*labels)``, remembered: prometheus_client's own lookup takes a lock
+        and checks the labels on every call, a few microseconds on every request's path."""
+        key = (metric, labels)
+        found = self._children.get(key)
+        if found is None:
+            found = self._children[key] = metric.labels(*labels)
+        return found
 
     def observe_inference(self, model_id: str, batch: int, seconds: float) -> None:
-        self.batch_size.labels(model_id).observe(batch)
-        self.inference.labels(model_id).observe(seconds)
+        self.child(self.batch_size, model_id).observe(batch)
+        self.child(self.inference, model_id).observe(seconds)
 
 
 _MODEL_KEY = "hynn_model_id"
@@ -114,8 +125,9 @@ class MetricsMiddleware:
             route = getattr(scope.get("route"), "path", "unmatched")
             model = str(scope.get("state", {}).get(_MODEL_KEY, ""))
             seconds = time.perf_counter() - start
-            self.metrics.requests.labels(route, scope["method"], str(status), model).inc()
-            self.metrics.latency.labels(route, model).observe(seconds)
+            metrics = self.metrics
+            metrics.child(metrics.requests, route, scope["method"], str(status), model).inc()
+            metrics.child(metrics.latency, route, model).observe(seconds)
             if self.access_log:
                 log.info(
                     "request",

@@ -14,7 +14,7 @@ Everything wrong raises :class:`PayloadError` with a message that says what to f
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, cast
 
 import msgpack
@@ -179,7 +179,12 @@ def _unknown(obj: Mapping[str, Any], allowed: set[str]) -> None:
 _META_KEYS = tuple(LocateMeta.model_fields)
 
 
-def _binary_frames(body: bytes, query: Mapping[str, str], timestamps: list[float]) -> list[Frame]:
+def _binary_frames(
+    body: bytes,
+    query: Mapping[str, str],
+    timestamps: list[float],
+    odometry: Odometry | None = None,
+) -> list[Frame]:
     name = query.get("layout", "polar")
     if name not in FEATURE_LAYOUTS:
         raise PayloadError(f"layout must be one of {', '.join(FEATURE_LAYOUTS)}, got {name!r}")
@@ -196,7 +201,8 @@ def _binary_frames(body: bytes, query: Mapping[str, str], timestamps: list[float
     if not np.isfinite(feats).all():
         raise PayloadError("the features contain NaN or Inf")
     return [
-        Frame(timestamp=t, features=f.astype(np.float32), layout=layout)
+        # views of the body (read-only): Frame.to_features copies into the model's layout
+        Frame(timestamp=t, features=f, layout=layout, odometry=odometry)
         for t, f in zip(timestamps, feats, strict=True)
     ]
 
@@ -245,8 +251,7 @@ def parse_locate(
     if content_type == OCTET:
         meta = _meta(query, _META_KEYS)
         ts = _float(query.get("timestamp", "0"), "timestamp")
-        frame = _binary_frames(body, query, [ts])[0]
-        return meta, replace(frame, odometry=_query_odometry(query))
+        return meta, _binary_frames(body, query, [ts], _query_odometry(query))[0]
     obj = _decode(body, content_type)
     if not isinstance(obj, Mapping):
         raise PayloadError("the body must be an object")

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import time
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
 from functools import partial
 from typing import Any
 
@@ -122,13 +120,20 @@ def _filtered_state(x: list[float], f: FilterState) -> FilteredState:
     return FilteredState(x=x[0], y=x[1], vx=x[2], vy=x[3], heading=heading)
 
 
-@asynccontextmanager
-async def _in_flight(state: AppState) -> AsyncIterator[None]:
-    state.in_flight += 1
-    try:
-        yield
-    finally:
-        state.in_flight -= 1
+class _InFlight:
+    """Counts a /locate request as in flight (a hint for the micro-batchers) while it runs; a
+    plain class: ``asynccontextmanager``'s generator costs microseconds on every frame."""
+
+    __slots__ = ("state",)
+
+    def __init__(self, state: AppState) -> None:
+        self.state = state
+
+    async def __aenter__(self) -> None:
+        self.state.in_flight += 1
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.state.in_flight -= 1
 
 
 def _json(payload: dict[str, Any], status: int = 200) -> Response:
@@ -239,7 +244,7 @@ async def locate(request: Request, state: State, caller: Caller) -> Response:
     query, and the robot's odometry as ``odom_v``, ``odom_omega``, ``odom_v_var`` and
     ``odom_omega_var`` (all four or none)."""
     start = time.perf_counter()
-    async with _in_flight(state):
+    async with _InFlight(state):
         ctype = media_type(request.headers.get("content-type"))
         meta, frame = parse_locate(await request.body(), ctype, request.query_params)
         model, results = await locate_frames(
@@ -264,7 +269,7 @@ async def locate_batch(request: Request, state: State, caller: Caller) -> Respon
     """Locate many frames at once: stateless, or one session's frames in timestamp order.
     Raw float32 bodies hold the frames back to back, with ``?timestamps=t1,t2,...``."""
     start = time.perf_counter()
-    async with _in_flight(state):
+    async with _InFlight(state):
         ctype = media_type(request.headers.get("content-type"))
         meta, frames = parse_batch(
             await request.body(), ctype, request.query_params, state.settings.max_batch_frames

@@ -256,6 +256,8 @@ def test_solver_supplies_nested_dependencies_once_per_request_and_honours_overri
     assert _post(app) == (200, "1,10,1,POST")  # _dep_calls ran once for three users
     app.dependency_overrides[_two] = _seven
     assert _post(app) == (200, "1,7,1,POST")
+    app.dependency_overrides.clear()  # the plan without overrides again
+    assert _post(app) == (200, "1,10,1,POST")
 
 
 def _sync_dep() -> int:
