@@ -25,6 +25,20 @@ from service.kalman import FilterState, KalmanConfig
 log = logging.getLogger("service.sessions")
 T = TypeVar("T")
 
+#: What one row of a session's trail holds, in order (None where it does not apply): the frame's
+#: number in the session, the service's wall clock when it was filtered (s), the frame's
+#: timestamp (s), the raw fix and its std (m), the filtered position (m), the filtered 2 x 2
+#: covariance (m^2: xx, xy, yy), :data:`TRAIL_FLAGS` and the model's time for the frame (ms).
+TRAIL_FIELDS = (
+    "seq", "wall", "t", "raw_x", "raw_y", "raw_sx", "raw_sy",
+    "x", "y", "pxx", "pxy", "pyy", "flags", "inference_ms",
+)  # fmt: skip
+#: Bits of a trail row's ``flags``: the gate accepted / rejected the fix, the filter re-localised.
+TRAIL_FLAGS = {"accepted": 1, "rejected": 2, "reinitialised": 4}
+#: Rows a session keeps: enough for a map polling a few times a second at robot rates, and short
+#: because the record is serialised into the store on every frame.
+TRAIL_LENGTH = 20
+
 
 class SessionRecord(BaseModel):
     """One robot's session as stored."""
@@ -45,6 +59,15 @@ class SessionRecord(BaseModel):
     #: (a client's or a proxy's retry) gets the same answer instead of a second filter step.
     last_step: dict[str, Any] | None = None
     last_frame_t: float | None = None  # the timestamp of that frame, s
+    relocalisations: int = 0  # frames at which the filter re-initialised on the fixes
+    #: The latest results, oldest first, one compact row per frame (:data:`TRAIL_FIELDS`): the
+    #: store is the one place that sees every frame of every worker, so the live map reads it.
+    trail: list[list[float | None]] = Field(default_factory=list)
+
+    def remember(self, rows: list[list[float | None]]) -> None:
+        """Append result rows to the trail, keeping the last :data:`TRAIL_LENGTH`."""
+        self.trail.extend(rows)
+        del self.trail[:-TRAIL_LENGTH]
 
 
 class SessionNotFound(KeyError):
@@ -66,6 +89,11 @@ class SessionStore(Protocol):
     async def delete(self, session_id: str) -> bool: ...
     async def update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
         """Apply ``change`` (which mutates the record) atomically; an exception aborts it."""
+        ...
+
+    async def sessions_of(self, owner: str | None, limit: int = 100) -> list[SessionRecord]:
+        """The live sessions of ``owner`` (None: those made without an API key), the most
+        recently used first, at most ``limit``; reading them keeps none of them alive."""
         ...
 
     async def count(self) -> int: ...
@@ -126,6 +154,16 @@ class MemorySessionStore:
         self._records[session_id] = (self.clock(), record)
         return result
 
+    async def sessions_of(self, owner: str | None, limit: int = 100) -> list[SessionRecord]:
+        self._expire()
+        found: list[SessionRecord] = []
+        for _, record in reversed(self._records.values()):
+            if len(found) >= limit:
+                break
+            if record.owner == owner:
+                found.append(record.model_copy(deep=True))
+        return found
+
     async def count(self) -> int:
         self._expire()
         return len(self._records)
@@ -138,7 +176,8 @@ class MemorySessionStore:
 
 
 class RedisSessionStore:
-    """Redis store: one key per session, and a sorted set of last-use times for the LRU cap.
+    """Redis store: one key per session, a sorted set of last-use times for the LRU cap, and
+    one per owner (last create or update) to list an owner's sessions without a scan.
 
     A session is idle-expired by its last use in the sorted set, read with ``clock`` (wall time
     by default: every worker and replica must agree on it), so that tests can move time; the
@@ -166,6 +205,9 @@ class RedisSessionStore:
     def _key(self, session_id: str) -> str:
         return f"{self.prefix}:session:{session_id}"
 
+    def _owner_key(self, owner: str | None) -> str:
+        return f"{self.prefix}:owner:{owner or '-'}"  # owners are hex digests: '-' is no owner
+
     @asynccontextmanager
     async def _reachable(self) -> AsyncIterator[None]:
         """Redis's connection and timeout errors become :class:`StoreUnavailable`."""
@@ -188,6 +230,8 @@ class RedisSessionStore:
         async with self._redis.pipeline(transaction=True) as pipe:
             pipe.set(self._key(record.session_id), record.model_dump_json(), px=self._ttl_ms)
             pipe.zadd(self._index, {record.session_id: now})
+            pipe.zadd(self._owner_key(record.owner), {record.session_id: now})
+            pipe.pexpire(self._owner_key(record.owner), self._ttl_ms)
             pipe.zremrangebyscore(self._index, "-inf", now - self.idle_s)
             pipe.zcard(self._index)
             *_, size = await pipe.execute()
@@ -212,9 +256,13 @@ class RedisSessionStore:
 
     async def _delete(self, session_id: str) -> bool:
         async with self._redis.pipeline(transaction=True) as pipe:
+            pipe.get(self._key(session_id))
             pipe.delete(self._key(session_id))
             pipe.zrem(self._index, session_id)
-            removed, _ = await pipe.execute()
+            raw, removed, _ = await pipe.execute()
+        if raw is not None:
+            owner = SessionRecord.model_validate_json(raw).owner
+            await self._redis.zrem(self._owner_key(owner), session_id)
         return bool(removed)
 
     async def _update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
@@ -236,11 +284,27 @@ class RedisSessionStore:
                     pipe.multi()
                     pipe.set(key, record.model_dump_json(), px=self._ttl_ms)
                     pipe.zadd(self._index, {session_id: now})
+                    pipe.zadd(self._owner_key(record.owner), {session_id: now})
+                    pipe.pexpire(self._owner_key(record.owner), self._ttl_ms)
                     await pipe.execute()
                     return result
                 except redis.exceptions.WatchError:
                     await asyncio.sleep(0)  # another worker wrote it first: read again
         raise RuntimeError(f"session {session_id} is under too much contention")
+
+    async def _sessions_of(self, owner: str | None, limit: int) -> list[SessionRecord]:
+        key, now = self._owner_key(owner), self.clock()
+        async with self._redis.pipeline(transaction=True) as pipe:
+            pipe.zremrangebyscore(key, "-inf", now - self.idle_s)
+            pipe.zrevrange(key, 0, limit - 1)
+            _, ids = await pipe.execute()
+        if not ids:
+            return []
+        raws = await self._redis.mget([self._key(sid.decode()) for sid in ids])
+        gone = [sid for sid, raw in zip(ids, raws, strict=True) if raw is None]
+        if gone:  # evicted or expired meanwhile: their index entries go too
+            await self._redis.zrem(key, *gone)
+        return [SessionRecord.model_validate_json(raw) for raw in raws if raw is not None]
 
     async def _count(self) -> int:
         now = self.clock()
@@ -269,6 +333,10 @@ class RedisSessionStore:
     async def update(self, session_id: str, change: Callable[[SessionRecord], T]) -> T:
         async with self._reachable():
             return await self._update(session_id, change)
+
+    async def sessions_of(self, owner: str | None, limit: int = 100) -> list[SessionRecord]:
+        async with self._reachable():
+            return await self._sessions_of(owner, limit)
 
     async def count(self) -> int:
         async with self._reachable():

@@ -8,6 +8,7 @@ import pytest
 
 from service.kalman import OutOfOrderError
 from service.sessions import (
+    TRAIL_LENGTH,
     MemorySessionStore,
     RedisSessionStore,
     SessionNotFound,
@@ -50,6 +51,29 @@ async def _common_contract(store: SessionStore) -> None:
         await store.get(b.session_id)
     with pytest.raises(SessionNotFound):
         await store.update(b.session_id, _bump)
+    await _listing_contract(store, a)
+
+
+def _ids(records: list[SessionRecord]) -> list[str]:
+    return [r.session_id for r in records]
+
+
+async def _listing_contract(store: SessionStore, a: SessionRecord) -> None:
+    """An owner's live sessions, the latest first, at most ``limit``; never another owner's."""
+    mine, c = SessionRecord(model_id="m", owner="k1"), SessionRecord(model_id="m")
+    await store.create(mine)
+    await store.create(c)
+    assert _ids(await store.sessions_of(None)) == [c.session_id, a.session_id]
+    assert _ids(await store.sessions_of("k1")) == [mine.session_id]
+    assert await store.sessions_of("k2") == []
+    rows: list[list[float | None]] = [[float(i), 0.0] for i in range(1, TRAIL_LENGTH + 6)]
+    await store.update(a.session_id, lambda rec: rec.remember(rows))  # a is now the latest
+    listed = await store.sessions_of(None)
+    assert _ids(listed) == [a.session_id, c.session_id]
+    assert listed[0].trail == rows[-TRAIL_LENGTH:]  # the trail is bounded, and stored
+    assert _ids(await store.sessions_of(None, limit=1)) == [a.session_id]
+    assert await store.delete(mine.session_id)
+    assert await store.sessions_of("k1") == []
 
 
 def test_memory_store_contract_lru_and_expiry() -> None:
@@ -67,7 +91,10 @@ def test_memory_store_contract_lru_and_expiry() -> None:
             await store.get(recs[1].session_id)
         clock.now = 5.0
         await store.get(recs[2].session_id)
-        clock.now = 12.0  # recs[0] idle 12 s > 10 s; recs[2] idle 7 s
+        clock.now = 9.0
+        assert _ids(await store.sessions_of(None)) == [recs[2].session_id, recs[0].session_id]
+        clock.now = 12.0  # recs[0] idle 12 s > 10 s (listing it at 9 s kept it no longer alive)
+        assert _ids(await store.sessions_of(None)) == [recs[2].session_id]
         assert await store.count() == 1
         with pytest.raises(SessionNotFound):
             await store.get(recs[0].session_id)
@@ -100,6 +127,7 @@ def test_redis_store_contract_cap_expiry_and_concurrent_updates(redis_server: Re
             await capped.create(r)
             clock.now += 1.0
         assert await capped.count() == 3
+        assert _ids(await capped.sessions_of(None)) == [r.session_id for r in recs[:1:-1]]
         with pytest.raises(SessionNotFound):
             await capped.get(recs[0].session_id)  # the oldest went first
         await capped.close()
@@ -114,6 +142,8 @@ def test_redis_store_contract_cap_expiry_and_concurrent_updates(redis_server: Re
         await short.update(recs[2].session_id, _bump)  # and at 5 s
         clock.now = 12.0  # recs[0] idle 12 s > 10 s; the others 7 s
         assert await short.count() == 2
+        # listed: updated within idle_s (recs[1] was only read, which does not count as activity)
+        assert _ids(await short.sessions_of(None)) == [recs[2].session_id]
         with pytest.raises(SessionNotFound):
             await short.get(recs[0].session_id)
         clock.now = 16.0  # recs[1] and recs[2] idle 11 s
