@@ -29,6 +29,7 @@ from service.payloads import PayloadError
 from service.routes import router
 from service.sessions import SessionStore, StoreUnavailable, open_store
 from service.settings import Settings
+from service.ui import router as ui_router
 
 log = logging.getLogger("service.app")
 
@@ -143,6 +144,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.state.hynn = state
     app.openapi = lambda: openapi_schema(app)  # type: ignore[method-assign]
     app.include_router(router)
+    app.include_router(ui_router)  # the live map
     # /locate and /locate/batch first in the routes: one path, without FastAPI's request handler
     for path in DIRECT_PATHS:
         app.router.routes.insert(0, DirectRoute(_api_route(path), "POST"))

@@ -7,7 +7,8 @@ message) or :class:`~service.payloads.PayloadError`, which every transport repor
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -15,10 +16,10 @@ from fastapi import HTTPException
 
 from service.deps import AppState
 from service.inference import Model
-from service.kalman import OutOfOrderError, StepResult
+from service.kalman import Odometry, OutOfOrderError, StepResult
 from service.payloads import Frame, PayloadError
 from service.schemas import LocateMeta
-from service.sessions import SessionNotFound, SessionRecord
+from service.sessions import TRAIL_FLAGS, SessionNotFound, SessionRecord
 from service.tracking import apply_frames
 
 
@@ -126,7 +127,9 @@ async def locate_frames(
     if any(b < a for a, b in zip(times, times[1:], strict=False)):
         raise PayloadError("frames must be in timestamp order")
     feats = np.stack([f.to_features(m.feature_layout) for f in frames])  # float32
+    started = time.perf_counter()
     out_m = (await state.batchers[model.model_id].predict(feats)).astype(float) / 1000.0
+    inference_ms = (time.perf_counter() - started) * 1000.0
     raw_m, std_m = out_m[:, :2], (out_m[:, 2:4] if out_m.shape[1] >= 4 else None)
     bad = ~np.isfinite(out_m).all(axis=1)
     if bad.any():  # never feed the filter (or the client) a NaN
@@ -144,7 +147,9 @@ async def locate_frames(
         odometry = [f.odometry for f in frames]
         steps = await state.store.update(
             record.session_id,
-            lambda rec: apply_frames(rec, model.r_m2, times, raw_m, odometry, fix_r),
+            lambda rec: _filter_and_remember(
+                rec, model.r_m2, times, raw_m, odometry, fix_r, stds, inference_ms
+            ),
         )
     except OutOfOrderError as exc:
         raise HTTPException(409, str(exc)) from None
@@ -156,3 +161,42 @@ async def locate_frames(
     return model, [
         _result(t, z, step, s) for t, z, step, s in zip(times, raw_m, steps, stds, strict=True)
     ]
+
+
+def _filter_and_remember(
+    record: SessionRecord,
+    r_m2: np.ndarray,
+    times: list[float],
+    raw_m: np.ndarray,
+    odometry: Sequence[Odometry | None],
+    fix_r: list[np.ndarray] | None,
+    stds: Sequence[np.ndarray | None],
+    inference_ms: float,
+) -> list[StepResult | None]:
+    """:func:`apply_frames`, then the new frames' results on the session's trail (a frame sent
+    again is answered from the session and leaves no second row)."""
+    before = record.frames
+    steps = apply_frames(record, r_m2, times, raw_m, odometry, fix_r)
+    wall = round(time.time(), 3)
+    rows: list[list[float | None]] = []
+    first = len(times) - (record.frames - before)
+    for seq, i in enumerate(range(first, len(times)), start=before + 1):
+        step, std = steps[i], stds[i]
+        row: list[float | None] = [seq, wall, times[i]]
+        row += [round(float(v), 4) for v in raw_m[i]]
+        row += [None, None] if std is None else [round(float(v), 4) for v in std]
+        if step is None:
+            row += [None] * 5 + [0]
+        else:
+            p = step.P
+            row += [round(float(step.x[0]), 4), round(float(step.x[1]), 4)]
+            row += [round(float(v), 7) for v in (p[0, 0], p[0, 1], p[1, 1])]
+            flags = TRAIL_FLAGS["accepted" if step.accepted else "rejected"]
+            if step.reinitialised:
+                flags |= TRAIL_FLAGS["reinitialised"]
+                record.relocalisations += seq > 1  # the first fix only starts the filter
+            row.append(flags)
+        row.append(round(inference_ms, 3))
+        rows.append(row)
+    record.remember(rows)
+    return steps

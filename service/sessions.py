@@ -59,7 +59,7 @@ class SessionRecord(BaseModel):
     #: (a client's or a proxy's retry) gets the same answer instead of a second filter step.
     last_step: dict[str, Any] | None = None
     last_frame_t: float | None = None  # the timestamp of that frame, s
-    relocalisations: int = 0  # frames at which the filter re-initialised on the fixes
+    relocalisations: int = 0  # frames after the first that re-initialised the filter
     #: The latest results, oldest first, one compact row per frame (:data:`TRAIL_FIELDS`): the
     #: store is the one place that sees every frame of every worker, so the live map reads it.
     trail: list[list[float | None]] = Field(default_factory=list)

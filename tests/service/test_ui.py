@@ -1,0 +1,125 @@
+"""The live map over HTTP: the page and its files, and the /live feed (what each key sees, what a
+frame puts on a session's trail, the sessions that end, bad queries)."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+import orjson
+import pytest
+
+from service.sessions import TRAIL_FIELDS, TRAIL_LENGTH
+from service.ui import ASSETS, STATIC
+from tests.service.conftest import Server, ServerFactory
+from tests.service.frames import features_bytes, frames_at, straight_route_mm
+
+KNN8 = "ula-8-knn"
+ALPHA, BETA = "alpha-key", "beta-key"
+
+
+def events(response: httpx.Response) -> Iterator[tuple[str, Any]]:
+    """The Server-Sent Events of a streamed response, as (name, JSON payload)."""
+    name = None
+    for line in response.iter_lines():
+        if line.startswith("event: "):
+            name = line[7:]
+        elif line.startswith("data: "):
+            assert name is not None
+            yield name, orjson.loads(line[6:])
+            name = None
+
+
+def next_update(stream: Iterator[tuple[str, Any]]) -> dict[str, Any]:
+    for name, data in stream:
+        if name == "update":
+            return dict(data)
+    raise AssertionError("the feed ended")
+
+
+def post_frames(client: httpx.Client, session_id: str, times: list[float]) -> None:
+    """The frames of a straight route at ``times``, in one /locate/batch (one store update)."""
+    route = frames_at(straight_route_mm((-800.0, 1500.0), (10.0, 5.0), len(times)), 8)
+    r = client.post(
+        "/locate/batch",
+        content=features_bytes(route),
+        params={
+            "session_id": session_id,
+            "timestamps": ",".join(map(repr, times)),
+            "layout": "polar",
+        },
+        headers={"content-type": "application/octet-stream"},
+    )
+    assert r.status_code == 200, r.text
+
+
+def test_page_and_its_files_are_served_and_need_nothing_online(server: Server) -> None:
+    with server.client() as c:
+        page = c.get("/ui")
+        assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+        assert '<canvas id="map"' in page.text and 'src="ui/map.js"' in page.text
+        for name, media in ASSETS.items():
+            r = c.get(f"/ui/{name}")
+            assert r.status_code == 200 and r.headers["content-type"].startswith(media)
+        missing = c.get("/ui/index.html.bak")
+        assert missing.status_code == 404 and "no such file" in missing.json()["detail"]
+    for path in STATIC.iterdir():  # offline: no CDN, no font or script from elsewhere
+        assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}/", path.read_text()), path
+
+
+def test_feed_refuses_bad_queries_and_missing_keys(server_factory: ServerFactory) -> None:
+    keyed = server_factory("--api-key", ALPHA)
+    with keyed.client() as c:
+        assert c.get("/live").status_code == 401
+        assert c.get("/ui").status_code == 200  # the page itself asks for the key
+        for query, field in (
+            ("interval=0", "interval"),
+            ("limit=0", "limit"),
+            ("limit=x", "limit"),
+        ):
+            r = c.get(f"/live?{query}", headers={"X-API-Key": ALPHA})
+            assert r.status_code == 422 and field in r.json()["detail"], r.text
+
+
+def test_feed_shows_each_key_its_own_sessions_with_every_new_result(
+    server_factory: ServerFactory,
+) -> None:
+    keyed = server_factory("--api-key", ALPHA, "--api-key", BETA)
+    with (
+        keyed.client(headers={"X-API-Key": ALPHA}) as a,
+        keyed.client(headers={"X-API-Key": BETA}) as b,
+    ):
+        mine = a.post("/sessions", json={"model": KNN8}).json()["session_id"]
+        theirs = b.post("/sessions", json={"model": KNN8}).json()["session_id"]
+        post_frames(a, mine, [0.0, 0.2, 0.4])
+        post_frames(a, mine, [0.4])  # the last frame again (a retry): no second row
+        post_frames(b, theirs, [0.0])
+        with a.stream("GET", "/live", params={"interval": 0.05}) as response:
+            assert response.status_code == 200
+            assert response.headers["content-type"].startswith("text/event-stream")
+            stream = events(response)
+            name, world = next(stream)
+            assert name == "map" and world["trail_fields"] == list(TRAIL_FIELDS)
+            assert len(world["squares"]) == 4 and len(world["models"][KNN8]["antennas"]) == 8
+            first = next_update(stream)
+            assert [s["session_id"] for s in first["sessions"]] == [mine]  # never theirs
+            (s,) = first["sessions"]
+            assert s["model_id"] == KNN8 and s["frames"] == 3 and s["skipped"] == 0
+            col = {f: i for i, f in enumerate(TRAIL_FIELDS)}
+            assert [r[col["seq"]] for r in s["rows"]] == [1, 2, 3]
+            assert [r[col["t"]] for r in s["rows"]] == pytest.approx([0.0, 0.2, 0.4])
+            for row in s["rows"]:
+                assert row[col["x"]] is not None and row[col["pxx"]] > 0
+                assert row[col["inference_ms"]] > 0 and row[col["flags"]] & 1  # accepted
+            # More frames at once than the trail keeps, then the session ends: only what is new
+            # comes, the frames that left the trail unseen are counted, the end is announced.
+            post_frames(a, mine, [0.6 + 0.2 * k for k in range(TRAIL_LENGTH + 5)])
+            later = next_update(stream)
+            (s,) = later["sessions"]
+            seqs = [r[col["seq"]] for r in s["rows"]]
+            assert seqs == list(range(9, TRAIL_LENGTH + 9)) and s["skipped"] == 5
+            assert a.delete(f"/sessions/{mine}").status_code == 204
+            end = next_update(stream)
+            assert end["sessions"] == [] and end["ended"] == [mine]
