@@ -1,0 +1,156 @@
+"""The live map in a real browser: headless Chromium (Debian's ``chromium`` and
+``chromium-driver``, driven by selenium with the driver's path given, so nothing is downloaded)
+watches ``/ui`` of a live ``hynn serve`` while the simulator's HTTP client drives TC3, the
+paper's route with a kidnapping, through a session."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+from csi.store import CsiStore
+from simulator_client.client import KalmanSpec, LocateClient
+from simulator_client.csi_source import open_source, route_frames
+from simulator_client.experiment import arena_polygon
+from simulator_client.route import simulate
+from simulator_client.world import load_case
+from tests.service.conftest import Server
+
+pytestmark = pytest.mark.slow
+
+#: The 16-antenna k-NN bundle: its fixes agree closely enough for the filter to re-localise
+#: after TC3's kidnapping (the 8-antenna one's scatter more than its R says: the gate only
+#: slides the track over).
+KNN16 = "ula-16-knn"
+#: The page's first session colour (map.js COLOURS[0]) as RGB, to find its marks on the canvas.
+FIRST_COLOUR = (0x1F, 0x77, 0xB4)
+COUNT_COLOUR = """
+const [r, g, b] = arguments[0];
+const c = document.getElementById("map");
+const d = c.getContext("2d").getImageData(0, 0, c.width, c.height).data;
+let n = 0;
+for (let i = 0; i < d.length; i += 4)
+  if (Math.abs(d[i] - r) + Math.abs(d[i + 1] - g) + Math.abs(d[i + 2] - b) < 90 && d[i + 3] > 100)
+    n++;
+return n;
+"""
+
+
+def _browser_paths() -> tuple[str, str]:
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    driver = shutil.which("chromedriver")
+    if chromium is None or driver is None:
+        why = "chromium and chromium-driver are missing (apt-get install chromium chromium-driver)"
+        if os.environ.get("CI"):
+            pytest.fail(f"{why}, and CI must not skip the browser test")
+        pytest.skip(why)
+    return chromium, driver
+
+
+@pytest.fixture
+def browser() -> Iterator[Any]:
+    """Headless Chromium through Debian's chromedriver (selenium-manager never runs)."""
+    chromium, driver_path = _browser_paths()
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        if os.environ.get("CI"):
+            pytest.fail("selenium is missing (it is in the dev extra)")
+        pytest.skip("selenium is not installed (pip install -e '.[dev]')")
+    options = webdriver.ChromeOptions()
+    options.binary_location = chromium
+    for flag in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu"):
+        options.add_argument(flag)
+    options.add_argument("--window-size=1500,1000")
+    driver = webdriver.Chrome(options=options, service=Service(executable_path=driver_path))
+    driver.set_page_load_timeout(20)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def wait_for(what: str, check: Callable[[], Any], timeout_s: float = 15.0) -> Any:
+    """Poll ``check`` until it returns something true; fail naming ``what``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = check()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"the page did not show {what} within {timeout_s} s")
+
+
+def test_live_map_shows_a_robot_moving_and_its_kidnapping(
+    server: Server, browser: Any, tiny_store: CsiStore
+) -> None:
+    from selenium.webdriver.common.by import By
+
+    case = load_case("TC3")
+    setup = open_source("channel", tiny_store.path)
+    frames = route_frames(simulate(case), setup.source, 16, None, 5.0, np.random.default_rng(0))
+    kidnap = int(np.searchsorted(frames.t_s, case.kidnap_t_s))
+
+    browser.get(f"{server.url}/ui?interval=0.1")
+    wait_for(
+        "the feed connected",
+        lambda: browser.find_element(By.ID, "status").get_attribute("data-state") == "live",
+    )
+    counters = browser.find_element(By.ID, "counters")
+
+    def row() -> Any:
+        rows = browser.find_elements(By.CSS_SELECTOR, "#sessions tbody tr")
+        return rows[0] if len(rows) == 1 else None
+
+    def number(element: Any, name: str) -> float:
+        return float(element.get_attribute(f"data-{name}"))
+
+    with LocateClient(server.url) as client:
+        session = client.create_session(
+            16,
+            KalmanSpec.named("tuned"),
+            model=KNN16,
+            initial_pose=(case.start.x, case.start.y),
+            area=arena_polygon(case),
+        )
+        wait_for(
+            "the new session",
+            lambda: row() is not None and row().get_attribute("data-session-id") == session,
+        )
+        assert row().find_elements(By.TAG_NAME, "td")[2].text == KNN16
+
+        for i in range(kidnap):  # before the kidnapping: the track grows, smoothly
+            client.locate(frames.features[i], float(frames.t_s[i]), session)
+            time.sleep(0.01)
+        wait_for("every fix before the kidnapping", lambda: number(row(), "points") == kidnap)
+        before_step = number(row(), "max-step")
+        assert before_step < 0.25, "no jump yet"
+        assert number(counters, "relocalisations") == 0
+        ink_before = browser.execute_script(COUNT_COLOUR, FIRST_COLOUR)
+        assert ink_before > 200, "the track is drawn in the session's colour"
+
+        for i in range(kidnap, len(frames)):  # the robot is carried off, then moves on
+            client.locate(frames.features[i], float(frames.t_s[i]), session)
+            time.sleep(0.01)
+        wait_for("every fix", lambda: number(row(), "points") == len(frames))
+        wait_for("a re-localisation", lambda: number(counters, "relocalisations") >= 1)
+        jump = float(np.hypot(*(frames.xy_m[kidnap] - frames.xy_m[kidnap - 1])))
+        assert number(row(), "max-step") > 0.5 * jump > 0.25, "the kidnapping shows as a jump"
+        assert number(row(), "relocalised") >= 1 and number(row(), "frames") == len(frames)
+        cells = [td.text for td in row().find_elements(By.TAG_NAME, "td")]
+        assert int(cells[5]) >= 1  # the service's own count of re-localisations
+        assert float(cells[6]) > 0 and float(cells[7]) > 0  # rate and latency
+        assert browser.execute_script(COUNT_COLOUR, FIRST_COLOUR) > ink_before  # it grew
+        if os.environ.get("HYNN_UI_SCREENSHOT"):
+            browser.save_screenshot(os.environ["HYNN_UI_SCREENSHOT"])
+
+        client.delete_session(session)
+        wait_for("the session ended", lambda: row().get_attribute("data-state") == "ended")
+        assert number(counters, "sessions") == 0
