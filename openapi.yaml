@@ -665,6 +665,81 @@ paths:
       responses:
         '200':
           description: Successful Response
+  /ui:
+    get:
+      summary: The live map (an HTML page)
+      description: 'The dataset''s area and every active session of the caller (raw fixes, filtered track,
+
+        covariance ellipse, rejected fixes, re-localisations) with a table of model, frames, rate
+
+        and latency, updating live. The page asks for the API key when the server wants one.'
+      operationId: ui_ui_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            text/html:
+              schema:
+                type: string
+  /live:
+    get:
+      summary: The live map's feed (Server-Sent Events)
+      description: "Server-Sent Events of the caller's sessions, read from the session store every\n`interval`\
+        \ seconds (so every worker's and replica's frames show):\n\n* `map` once: `squares` (the dataset's\
+        \ four squares, `[x0, y0, x1, y1]` m), `models` (per model:\n  array, antenna count, antenna positions\
+        \ `[[x, y], ...]` m), and the names of a trail row's\n  fields (`trail_fields`) and flag bits\
+        \ (`trail_flags`);\n* `update` when something changed: `sessions` (per session with new results:\
+        \ model, counters,\n  area, `rows`: the new trail rows, `skipped`: frames that left the trail\
+        \ before this feed saw\n  them) and `ended` (session ids gone since the last update);\n* `error`\
+        \ when the session store is unreachable (the feed keeps polling).\n\nA key sees only its own sessions;\
+        \ a server without keys shows every session. Send the key in\nthe `X-API-Key` header (read the\
+        \ stream with `fetch()`: `EventSource` cannot send headers)."
+      operationId: live_live_get
+      security:
+      - {}
+      - APIKeyHeader: []
+      parameters:
+      - name: interval
+        in: query
+        required: false
+        schema:
+          type: number
+          maximum: 10.0
+          minimum: 0.05
+          description: Seconds between two polls of the store.
+          default: 0.25
+          title: Interval
+        description: Seconds between two polls of the store.
+      - name: limit
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 500
+          minimum: 1
+          description: At most this many sessions, latest first.
+          default: 50
+          title: Limit
+        description: At most this many sessions, latest first.
+      responses:
+        '200':
+          description: An endless stream of events.
+          content:
+            text/event-stream:
+              schema:
+                type: string
+        '401':
+          description: Missing or wrong API key.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'Invalid query: the message says what to fix.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
 components:
   schemas:
     AreaSpec:

@@ -59,7 +59,7 @@ def map_of(state: AppState) -> dict[str, Any]:
 def session_update(record: SessionRecord, after_seq: int) -> dict[str, Any]:
     """A session's counters and the trail rows past ``after_seq``; ``skipped``: frames that
     left the trail before this feed saw them."""
-    rows = [row for row in record.trail if (row[0] or 0) > after_seq]
+    rows = [row for row in record.trail_rows() if (row[0] or 0) > after_seq]
     first = int(rows[0][0] or 0) if rows else record.frames + 1
     return {
         "session_id": record.session_id,
@@ -74,6 +74,11 @@ def session_update(record: SessionRecord, after_seq: int) -> dict[str, Any]:
         "rows": rows,
         "skipped": max(0, first - after_seq - 1) if rows else 0,
     }
+
+
+def _seq(row: str) -> int:
+    """A stored trail row's frame number: its first field."""
+    return int(float(row[1 : row.index(",")]))
 
 
 async def feed(
@@ -95,7 +100,7 @@ async def feed(
         changed = []
         for record in records:
             last = sent.get(record.session_id)
-            newest = int(record.trail[-1][0] or 0) if record.trail else 0
+            newest = _seq(record.trail[-1]) if record.trail else 0
             if last is None or newest > last:
                 changed.append(session_update(record, last or 0))
                 sent[record.session_id] = newest

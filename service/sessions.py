@@ -18,6 +18,7 @@ from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Any, Protocol, TypeVar
 
+import orjson
 from pydantic import BaseModel, Field
 
 from service.kalman import FilterState, KalmanConfig
@@ -60,14 +61,20 @@ class SessionRecord(BaseModel):
     last_step: dict[str, Any] | None = None
     last_frame_t: float | None = None  # the timestamp of that frame, s
     relocalisations: int = 0  # frames after the first that re-initialised the filter
-    #: The latest results, oldest first, one compact row per frame (:data:`TRAIL_FIELDS`): the
-    #: store is the one place that sees every frame of every worker, so the live map reads it.
-    trail: list[list[float | None]] = Field(default_factory=list)
+    #: The latest results, oldest first, one row per frame (:data:`TRAIL_FIELDS`), each kept as
+    #: its JSON text: the store is the one place that sees every frame of every worker, so the
+    #: live map reads it there, and strings keep the copy and the JSON round trip a record
+    #: takes on every frame cheap (a deep copy of numbers in lists cost 4 x more).
+    trail: list[str] = Field(default_factory=list)
 
     def remember(self, rows: list[list[float | None]]) -> None:
         """Append result rows to the trail, keeping the last :data:`TRAIL_LENGTH`."""
-        self.trail.extend(rows)
+        self.trail.extend(orjson.dumps(row).decode() for row in rows)
         del self.trail[:-TRAIL_LENGTH]
+
+    def trail_rows(self) -> list[list[float | None]]:
+        rows: list[list[float | None]] = [orjson.loads(row) for row in self.trail]
+        return rows
 
 
 class SessionNotFound(KeyError):

@@ -24,11 +24,11 @@ STATIC = Path(__file__).with_name("static")
 ASSETS = {"map.js": "text/javascript", "map.css": "text/css"}
 
 
-@router.get("/ui", response_class=HTMLResponse)
+@router.get("/ui", response_class=HTMLResponse, summary="The live map (an HTML page)")
 async def ui() -> HTMLResponse:
-    """The live map: the dataset's area and every active session of the caller (raw fixes,
-    filtered track, covariance ellipse, rejected fixes, re-localisations) with a table of
-    model, frames, rate and latency. The page asks for the API key when the server wants one."""
+    """The dataset's area and every active session of the caller (raw fixes, filtered track,
+    covariance ellipse, rejected fixes, re-localisations) with a table of model, frames, rate
+    and latency, updating live. The page asks for the API key when the server wants one."""
     return HTMLResponse((STATIC / "index.html").read_text())
 
 
@@ -40,23 +40,25 @@ async def ui_asset(asset: str) -> Response:
     return Response((STATIC / asset).read_bytes(), media_type=media_type)
 
 
-_FEED_DOC = """Server-Sent Events (``text/event-stream``) of the caller's sessions, read from
-the session store every ``interval`` seconds (so every worker's and replica's frames show):
+_FEED_DOC = """Server-Sent Events of the caller's sessions, read from the session store every
+`interval` seconds (so every worker's and replica's frames show):
 
-* ``map`` once: ``squares`` (the dataset's four squares, ``[x0, y0, x1, y1]`` m), ``models``
-  (per model: array, antenna count, antenna positions ``[[x, y], ...]`` m), and the names of a
-  trail row's fields (``trail_fields``) and flag bits (``trail_flags``);
-* ``update`` when something changed: ``sessions`` (per session with new results: model,
-  counters, area, ``rows``: the new trail rows, ``skipped``: frames that left the trail before
-  this feed saw them) and ``ended`` (session ids gone since the last update);
-* ``error`` when the session store is unreachable (the feed keeps polling).
+* `map` once: `squares` (the dataset's four squares, `[x0, y0, x1, y1]` m), `models` (per model:
+  array, antenna count, antenna positions `[[x, y], ...]` m), and the names of a trail row's
+  fields (`trail_fields`) and flag bits (`trail_flags`);
+* `update` when something changed: `sessions` (per session with new results: model, counters,
+  area, `rows`: the new trail rows, `skipped`: frames that left the trail before this feed saw
+  them) and `ended` (session ids gone since the last update);
+* `error` when the session store is unreachable (the feed keeps polling).
 
-A key sees only its own sessions; a server without keys shows every session."""
+A key sees only its own sessions; a server without keys shows every session. Send the key in
+the `X-API-Key` header (read the stream with `fetch()`: `EventSource` cannot send headers)."""
 
 
 @router.get(
     "/live",
     response_class=StreamingResponse,
+    summary="The live map's feed (Server-Sent Events)",
     description=_FEED_DOC,
     responses={
         200: {

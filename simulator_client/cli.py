@@ -131,6 +131,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         default=None,
         help="tuned filter re-initialises after this many rejections (unset: the service's)",
     )
+    sim.add_argument(
+        "--pace",
+        type=float,
+        default=None,
+        help="stream each run at this multiple of real time (1: as the robot drove), so that "
+        "the live map (/ui) shows the robots moving; unset: as fast as the service answers",
+    )
     sim.add_argument("--out", type=Path, default=Path("results"), help="output directory")
     sim.set_defaults(func=simulate_command)
 
@@ -202,6 +209,7 @@ def simulate_command(args: argparse.Namespace) -> int:
             initial_pose=not args.no_initial_pose,
             kalman_overrides=overrides,
             odometry=tuple(sorted({choice == "on" for choice in args.odometry})),
+            pace=args.pace,
         )
     except (ValueError, OSError, StoreError) as exc:
         return _fail("simulate", str(exc))

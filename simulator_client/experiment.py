@@ -13,6 +13,7 @@ come back from it, so a report can be redrawn offline.
 from __future__ import annotations
 
 import csv
+import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,6 +100,9 @@ class ExperimentConfig:
     odometry: Sequence[bool] = (False,)
     #: Tell the filters the area the robot moves in (the arena's free floor).
     area: bool = True
+    #: Stream each run at this multiple of real time (1: as the robot drove it), so that the
+    #: live map shows the robots moving; None: as fast as the service answers.
+    pace: float | None = None
 
     def __post_init__(self) -> None:
         for name in self.cases:
@@ -108,6 +112,8 @@ class ExperimentConfig:
                 raise ValueError(f"unknown noise level {level!r}; expected {list(NOISE_LEVELS)}")
         for k in self.kalman:
             KalmanSpec.named(k)
+        if self.pace is not None and not self.pace > 0:
+            raise ValueError(f"pace must be positive, got {self.pace}")
         if not self.odometry or not set(self.odometry) <= {True, False}:
             raise ValueError(f"odometry must be some of (False, True), got {self.odometry}")
         for n in self.antennas:
@@ -176,8 +182,10 @@ def run_frames(
     kidnap_t_s: float | None = None,
     area: list[tuple[float, float]] | None = None,
     odometry: OdometryTrack | None = None,
+    pace: float | None = None,
 ) -> RunRecord:
-    """Stream one run's frames through a fresh session, in timestamp order.
+    """Stream one run's frames through a fresh session, in timestamp order (at ``pace`` times
+    real time when given).
 
     With ``odometry`` (one twist per simulator step) every step posts its twist: with the
     frame when the step has one, else alone.
@@ -199,10 +207,14 @@ def run_frames(
     rtt = np.empty(n)
     frame_of_step = {int(k): i for i, k in enumerate(frames.steps)}
     steps = range(len(odometry)) if odometry is not None else frames.steps
+    started = time.monotonic()
     try:
         for k in steps:
             twist = None if odometry is None else _twist(odometry, int(k))
             i = frame_of_step.get(int(k))
+            if pace is not None:  # the step's time on the route, played at pace x real time
+                t = odometry.t_s[k] if odometry is not None else frames.t_s[frame_of_step[int(k)]]
+                time.sleep(max(0.0, started + float(t) / pace - time.monotonic()))
             if i is None:
                 assert odometry is not None and twist is not None
                 client.odometry(session, float(odometry.t_s[k]), twist)
@@ -284,6 +296,7 @@ def run_experiment(
             kidnap_t_s=case.kidnap_t_s,
             area=arena_polygon(case) if filtered and config.area else None,
             odometry=odometry,
+            pace=config.pace,
         )
         records.append(record)
         if progress:

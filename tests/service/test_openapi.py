@@ -32,6 +32,8 @@ def test_schema_documents_every_route_and_body_format() -> None:
         "/healthz",
         "/readyz",
         "/metrics",
+        "/ui",
+        "/live",
     }
     body = schema["paths"]["/locate"]["post"]["requestBody"]["content"]
     assert set(body) == {"application/json", "application/msgpack", "application/octet-stream"}

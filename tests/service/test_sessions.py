@@ -70,7 +70,7 @@ async def _listing_contract(store: SessionStore, a: SessionRecord) -> None:
     await store.update(a.session_id, lambda rec: rec.remember(rows))  # a is now the latest
     listed = await store.sessions_of(None)
     assert _ids(listed) == [a.session_id, c.session_id]
-    assert listed[0].trail == rows[-TRAIL_LENGTH:]  # the trail is bounded, and stored
+    assert listed[0].trail_rows() == rows[-TRAIL_LENGTH:]  # the trail is bounded, and stored
     assert _ids(await store.sessions_of(None, limit=1)) == [a.session_id]
     assert await store.delete(mine.session_id)
     assert await store.sessions_of("k1") == []
