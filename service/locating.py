@@ -182,7 +182,7 @@ def _filter_and_remember(
     first = len(times) - (record.frames - before)
     for seq, i in enumerate(range(first, len(times)), start=before + 1):
         step, std = steps[i], stds[i]
-        row: list[float | None] = [seq, wall, times[i]]
+        row: list[float | None] = [seq, wall, round(times[i], 6)]
         row += [round(float(v), 4) for v in raw_m[i]]
         row += [None, None] if std is None else [round(float(v), 4) for v in std]
         if step is None:

@@ -16,6 +16,9 @@ const statusEl = document.getElementById("status");
 const tbody = document.querySelector("#sessions tbody");
 const counters = document.getElementById("counters");
 const keyForm = document.getElementById("key-form");
+const fit = document.getElementById("fit");
+const query = new URLSearchParams(location.search);
+fit.checked = query.get("fit") === "1";
 
 let world = null; // the "map" event: squares, models' antennas, trail field names
 let F = null; // trail field name -> column
@@ -37,7 +40,8 @@ async function connect() {
   const headers = key ? { "X-API-Key": key } : {};
   let response;
   try {
-    response = await fetch("live", { headers, cache: "no-store" });
+    const interval = query.get("interval"); // seconds between the feed's polls of the store
+    response = await fetch(interval ? `live?interval=${encodeURIComponent(interval)}` : "live", { headers, cache: "no-store" });
   } catch (err) {
     setStatus(`offline (${err.message}): retrying`, "offline");
     return retry(2000);
@@ -221,12 +225,20 @@ function bounds() {
     b.x0 = Math.min(b.x0, x); b.x1 = Math.max(b.x1, x);
     b.y0 = Math.min(b.y0, y); b.y1 = Math.max(b.y1, y);
   };
-  for (const [x0, y0, x1, y1] of world.squares) { add(x0, y0); add(x1, y1); }
-  for (const entry of sessions.values()) {
-    for (const [x, y] of antennasOf(entry)) add(x, y);
-    for (const [x, y] of entry.info.area || []) add(x, y);
+  const live = [...sessions.values()].filter((entry) => !entry.endedAt && lastFiltered(entry));
+  if (fit.checked && live.length) { // the robots' areas and filtered tracks only
+    for (const entry of live) {
+      for (const [x, y] of entry.info.area || []) add(x, y);
+      for (const p of entry.points) if (p.x !== null) add(p.x, p.y);
+    }
+  } else { // the dataset's area and the antennas
+    for (const [x0, y0, x1, y1] of world.squares) { add(x0, y0); add(x1, y1); }
+    for (const entry of sessions.values()) {
+      for (const [x, y] of antennasOf(entry)) add(x, y);
+      for (const [x, y] of entry.info.area || []) add(x, y);
+    }
   }
-  const m = 0.25;
+  const m = fit.checked ? 0.1 : 0.25;
   return { x0: b.x0 - m, y0: b.y0 - m, x1: b.x1 + m, y1: b.y1 + m };
 }
 
@@ -249,13 +261,14 @@ function drawGrid(b, P) {
   ctx.fillStyle = "#888";
   ctx.lineWidth = 1;
   ctx.font = "11px sans-serif";
-  for (let x = Math.ceil(b.x0 * 2) / 2; x <= b.x1; x += 0.5) {
+  const step = Math.max(b.x1 - b.x0, b.y1 - b.y0) < 2.5 ? 0.25 : 0.5; // m between grid lines
+  for (let x = Math.ceil(b.x0 / step) * step; x <= b.x1; x += step) {
     ctx.beginPath(); ctx.moveTo(P.px(x), P.py(b.y0)); ctx.lineTo(P.px(x), P.py(b.y1)); ctx.stroke();
-    ctx.fillText(`${x.toFixed(1)}`, P.px(x) + 2, P.py(b.y0) - 3);
+    ctx.fillText(`${x.toFixed(2)}`, P.px(x) + 2, P.py(b.y0) - 3);
   }
-  for (let y = Math.ceil(b.y0 * 2) / 2; y <= b.y1; y += 0.5) {
+  for (let y = Math.ceil(b.y0 / step) * step; y <= b.y1; y += step) {
     ctx.beginPath(); ctx.moveTo(P.px(b.x0), P.py(y)); ctx.lineTo(P.px(b.x1), P.py(y)); ctx.stroke();
-    ctx.fillText(`${y.toFixed(1)}`, P.px(b.x0) + 2, P.py(y) - 3);
+    ctx.fillText(`${y.toFixed(2)}`, P.px(b.x0) + 2, P.py(y) - 3);
   }
   ctx.fillText("x, y in m (dataset frame)", P.px(b.x1) - 140, P.py(b.y1) + 14);
 }
@@ -376,6 +389,7 @@ keyForm.addEventListener("submit", (ev) => {
   setStatus("connecting…", "connecting");
   connect();
 });
+fit.addEventListener("change", render);
 setInterval(render, 1000); // ended sessions fade out even when nothing new arrives
 render();
 connect();

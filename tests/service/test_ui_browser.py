@@ -30,6 +30,11 @@ pytestmark = pytest.mark.slow
 KNN16 = "ula-16-knn"
 #: The page's first session colour (map.js COLOURS[0]) as RGB, to find its marks on the canvas.
 FIRST_COLOUR = (0x1F, 0x77, 0xB4)
+TABLE = """
+return [...document.querySelectorAll("#sessions tbody tr")].map((tr) => ({
+  ...tr.dataset, cells: [...tr.cells].map((td) => td.textContent),
+}));
+"""
 COUNT_COLOUR = """
 const [r, g, b] = arguments[0];
 const c = document.getElementById("map");
@@ -96,6 +101,7 @@ def test_live_map_shows_a_robot_moving_and_its_kidnapping(
     case = load_case("TC3")
     setup = open_source("channel", tiny_store.path)
     frames = route_frames(simulate(case), setup.source, 16, None, 5.0, np.random.default_rng(0))
+    assert case.kidnap_t_s is not None
     kidnap = int(np.searchsorted(frames.t_s, case.kidnap_t_s))
 
     browser.get(f"{server.url}/ui?interval=0.1")
@@ -103,14 +109,20 @@ def test_live_map_shows_a_robot_moving_and_its_kidnapping(
         "the feed connected",
         lambda: browser.find_element(By.ID, "status").get_attribute("data-state") == "live",
     )
-    counters = browser.find_element(By.ID, "counters")
 
-    def row() -> Any:
-        rows = browser.find_elements(By.CSS_SELECTOR, "#sessions tbody tr")
-        return rows[0] if len(rows) == 1 else None
+    def counters() -> dict[str, Any]:
+        return dict(
+            browser.execute_script('return {...document.getElementById("counters").dataset};')
+        )
 
-    def number(element: Any, name: str) -> float:
-        return float(element.get_attribute(f"data-{name}"))
+    def row() -> dict[str, Any]:
+        """The table's one row as the page shows it now, read in one go (the page redraws
+        it), or {} while the table has not exactly one row."""
+        rows = browser.execute_script(TABLE)
+        return dict(rows[0]) if len(rows) == 1 else {}
+
+    def number(values: dict[str, Any], name: str) -> float:
+        return float(values.get(name, "nan"))
 
     with LocateClient(server.url) as client:
         session = client.create_session(
@@ -120,19 +132,16 @@ def test_live_map_shows_a_robot_moving_and_its_kidnapping(
             initial_pose=(case.start.x, case.start.y),
             area=arena_polygon(case),
         )
-        wait_for(
-            "the new session",
-            lambda: row() is not None and row().get_attribute("data-session-id") == session,
-        )
-        assert row().find_elements(By.TAG_NAME, "td")[2].text == KNN16
+        wait_for("the new session", lambda: row().get("sessionId") == session)
+        assert row()["cells"][2] == KNN16
 
         for i in range(kidnap):  # before the kidnapping: the track grows, smoothly
             client.locate(frames.features[i], float(frames.t_s[i]), session)
             time.sleep(0.01)
         wait_for("every fix before the kidnapping", lambda: number(row(), "points") == kidnap)
-        before_step = number(row(), "max-step")
+        before_step = number(row(), "maxStep")
         assert before_step < 0.25, "no jump yet"
-        assert number(counters, "relocalisations") == 0
+        assert number(counters(), "relocalisations") == 0
         ink_before = browser.execute_script(COUNT_COLOUR, FIRST_COLOUR)
         assert ink_before > 200, "the track is drawn in the session's colour"
 
@@ -140,11 +149,11 @@ def test_live_map_shows_a_robot_moving_and_its_kidnapping(
             client.locate(frames.features[i], float(frames.t_s[i]), session)
             time.sleep(0.01)
         wait_for("every fix", lambda: number(row(), "points") == len(frames))
-        wait_for("a re-localisation", lambda: number(counters, "relocalisations") >= 1)
+        wait_for("a re-localisation", lambda: number(counters(), "relocalisations") >= 1)
         jump = float(np.hypot(*(frames.xy_m[kidnap] - frames.xy_m[kidnap - 1])))
-        assert number(row(), "max-step") > 0.5 * jump > 0.25, "the kidnapping shows as a jump"
+        assert number(row(), "maxStep") > 0.5 * jump > 0.25, "the kidnapping shows as a jump"
         assert number(row(), "relocalised") >= 1 and number(row(), "frames") == len(frames)
-        cells = [td.text for td in row().find_elements(By.TAG_NAME, "td")]
+        cells = row()["cells"]
         assert int(cells[5]) >= 1  # the service's own count of re-localisations
         assert float(cells[6]) > 0 and float(cells[7]) > 0  # rate and latency
         assert browser.execute_script(COUNT_COLOUR, FIRST_COLOUR) > ink_before  # it grew
@@ -152,5 +161,5 @@ def test_live_map_shows_a_robot_moving_and_its_kidnapping(
             browser.save_screenshot(os.environ["HYNN_UI_SCREENSHOT"])
 
         client.delete_session(session)
-        wait_for("the session ended", lambda: row().get_attribute("data-state") == "ended")
-        assert number(counters, "sessions") == 0
+        wait_for("the session ended", lambda: row().get("state") == "ended")
+        assert number(counters(), "sessions") == 0
