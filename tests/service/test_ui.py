@@ -13,7 +13,7 @@ import pytest
 
 from service.sessions import TRAIL_FIELDS, TRAIL_LENGTH
 from service.ui import ASSETS, STATIC
-from tests.service.conftest import Server, ServerFactory
+from tests.service.conftest import Redis, Server, ServerFactory
 from tests.service.frames import features_bytes, frames_at, straight_route_mm
 
 KNN8 = "ula-8-knn"
@@ -123,3 +123,22 @@ def test_feed_shows_each_key_its_own_sessions_with_every_new_result(
             assert a.delete(f"/sessions/{mine}").status_code == 204
             end = next_update(stream)
             assert end["sessions"] == [] and end["ended"] == [mine]
+
+
+def test_feed_of_one_server_shows_the_frames_another_served(
+    server_factory: ServerFactory, redis_server: Redis
+) -> None:
+    """Two replicas sharing Redis: the store sees every frame, so either one's feed shows all."""
+    a = server_factory("--session-store", redis_server.url)
+    b = server_factory("--session-store", redis_server.url)
+    with a.client() as ca, b.client() as cb:
+        session = ca.post("/sessions", json={"model": KNN8}).json()["session_id"]
+        post_frames(ca, session, [0.0, 0.2])
+        with cb.stream("GET", "/live", params={"interval": 0.05}) as response:
+            stream = events(response)
+            assert next(stream)[0] == "map"
+            (s,) = next_update(stream)["sessions"]
+            assert s["session_id"] == session and s["frames"] == 2 and len(s["rows"]) == 2
+            post_frames(ca, session, [0.4])
+            (s,) = next_update(stream)["sessions"]
+            assert [row[0] for row in s["rows"]] == [3] and s["frames"] == 3
