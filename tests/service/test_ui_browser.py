@@ -1,7 +1,8 @@
 """The live map in a real browser: headless Chromium (Debian's ``chromium`` and
 ``chromium-driver``, driven by selenium with the driver's path given, so nothing is downloaded)
 watches ``/ui`` of a live ``hynn serve`` while the simulator's HTTP client drives TC3, the
-paper's route with a kidnapping, through a session."""
+paper's route with a kidnapping, through a session; and on a server with API keys the page asks
+for one and shows only that key's sessions."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from simulator_client.csi_source import open_source, route_frames
 from simulator_client.experiment import arena_polygon
 from simulator_client.route import simulate
 from simulator_client.world import load_case
-from tests.service.conftest import Server
+from tests.service.conftest import Server, ServerFactory
 
 pytestmark = pytest.mark.slow
 
@@ -163,3 +164,32 @@ def test_live_map_shows_a_robot_moving_and_its_kidnapping(
         client.delete_session(session)
         wait_for("the session ended", lambda: row().get("state") == "ended")
         assert number(counters(), "sessions") == 0
+
+
+def test_the_page_asks_for_a_key_and_shows_only_that_keys_sessions(
+    server_factory: ServerFactory, browser: Any
+) -> None:
+    from selenium.webdriver.common.by import By
+
+    server = server_factory("--api-key", "alpha", "--api-key", "beta")
+    browser.get(f"{server.url}/ui?interval=0.1")
+    status = browser.find_element(By.ID, "status")
+    wait_for("the key form", lambda: status.get_attribute("data-state") == "key")
+    field = browser.find_element(By.ID, "api-key")
+    field.send_keys("gamma\n")
+    wait_for("the wrong key refused", lambda: status.text == "wrong API key")
+    field.clear()
+    field.send_keys("alpha\n")
+    wait_for("the feed connected", lambda: status.get_attribute("data-state") == "live")
+    frame = np.zeros(16 * 200, dtype=np.float32)
+    sessions = {}
+    for key in ("alpha", "beta"):
+        with LocateClient(server.url, api_key=key) as client:
+            sessions[key] = client.create_session(16, KalmanSpec.named("tuned"), model=KNN16)
+            client.locate(frame, 0.0, sessions[key])
+    wait_for(
+        "alpha's session",
+        lambda: [r.get("sessionId") for r in browser.execute_script(TABLE)] == [sessions["alpha"]],
+    )
+    time.sleep(0.5)  # a few more polls: beta's session never shows
+    assert [r.get("sessionId") for r in browser.execute_script(TABLE)] == [sessions["alpha"]]
