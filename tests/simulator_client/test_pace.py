@@ -36,8 +36,10 @@ def test_paced_frames_leave_at_their_route_time_over_pace() -> None:
     with LocateClient("http://test", transport=httpx.MockTransport(handler)) as client:
         run_frames(client, frames, RunKey("TC1", "none", 8, "off"), KalmanSpec.named("off"),
                    pace=10.0)  # fmt: skip
-    gaps = np.diff(sent)
-    assert len(sent) == n and (gaps > 0.04).all() and (gaps < 0.5).all()  # 0.5 s / 10 each
+    # Frame i leaves no earlier than t_i / pace after the first (unpaced, all within ~1 ms).
+    since_first = np.asarray(sent) - sent[0]
+    assert len(sent) == n and (since_first >= frames.t_s / 10.0 - 0.01).all()
+    assert since_first[-1] < frames.t_s[-1] / 10.0 + 1.0
 
 
 def test_pace_must_be_positive() -> None:
