@@ -29,6 +29,7 @@ from service.payloads import PayloadError
 from service.routes import router
 from service.sessions import SessionStore, StoreUnavailable, open_store
 from service.settings import Settings
+from service.stream import router as stream_router
 
 log = logging.getLogger("service.app")
 
@@ -130,6 +131,9 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
         title="HyNN-Locate",
         version="0.1.0",
         summary="Indoor robot localisation from Massive-MIMO CSI, with per-robot Kalman filtering.",
+        description="Besides these HTTP routes, `GET /stream` upgrades to a WebSocket: one robot "
+        "session's binary frames in, the answers of /locate out in order. OpenAPI cannot describe "
+        "it: its protocol is in service/README.md, section 'WebSocket /stream'.",
         lifespan=lifespan,
         # /metrics is the service's telemetry; FastAPI's OpenTelemetry hook looked up the global
         # providers (reading os.environ) on every request: 7 % of the GIL at 1,900 frames/s.
@@ -143,6 +147,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.state.hynn = state
     app.openapi = lambda: openapi_schema(app)  # type: ignore[method-assign]
     app.include_router(router)
+    app.include_router(stream_router)  # WebSocket /stream: not in OpenAPI, see the description
     # /locate and /locate/batch first in the routes: one path, without FastAPI's request handler
     for path in DIRECT_PATHS:
         app.router.routes.insert(0, DirectRoute(_api_route(path), "POST"))

@@ -179,11 +179,17 @@ def _unknown(obj: Mapping[str, Any], allowed: set[str]) -> None:
 _META_KEYS = tuple(LocateMeta.model_fields)
 
 
-def _binary_frames(body: bytes, query: Mapping[str, str], timestamps: list[float]) -> list[Frame]:
+def octet_query(query: Mapping[str, str]) -> tuple[LocateMeta, FeatureLayout]:
+    """The metadata and feature layout of raw float32 frames, from a query string (the binary
+    ``/locate`` bodies and a ``/stream`` connection)."""
+    meta = _meta(query, _META_KEYS)
     name = query.get("layout", "polar")
     if name not in FEATURE_LAYOUTS:
         raise PayloadError(f"layout must be one of {', '.join(FEATURE_LAYOUTS)}, got {name!r}")
-    layout = cast(FeatureLayout, name)
+    return meta, cast(FeatureLayout, name)
+
+
+def _binary_frames(body: bytes, layout: FeatureLayout, timestamps: list[float]) -> list[Frame]:
     n = len(timestamps)
     if not body or len(body) % (n * BYTES_PER_ANTENNA):
         raise PayloadError(
@@ -206,8 +212,12 @@ def _float(value: str, name: str) -> float:
         out = float(value)
     except ValueError:
         raise PayloadError(f"{name} must be a number, got {value!r}") from None
+    return _timestamp(out, name)
+
+
+def _timestamp(value: float, name: str = "timestamp") -> float:
     try:
-        return FrameMeta(timestamp=out).timestamp
+        return FrameMeta(timestamp=value).timestamp
     except ValidationError as exc:
         raise PayloadError(_errors(exc).replace("timestamp", name)) from None
 
@@ -232,10 +242,27 @@ def _query_odometry(query: Mapping[str, str]) -> Odometry | None:
             values[key.removeprefix("odom_")] = float(query[key])
         except ValueError:
             raise PayloadError(f"{key} must be a number, got {query[key]!r}") from None
+    return _odometry(values)
+
+
+def _odometry(values: Mapping[str, float]) -> Odometry:
     try:
         return OdometryModel.model_validate(values).to_filter()
     except ValidationError as exc:
         raise PayloadError(_errors(exc, "odom")) from None
+
+
+def octet_frame(
+    features: bytes,
+    layout: FeatureLayout,
+    timestamp: float,
+    odometry: Mapping[str, float] | None = None,
+) -> Frame:
+    """One frame of raw float32 features with its timestamp and odometry (``v``, ``omega``,
+    ``v_var``, ``omega_var``), checked as the binary ``/locate`` body is (a ``/stream``
+    message)."""
+    frame = _binary_frames(features, layout, [_timestamp(timestamp)])[0]
+    return frame if odometry is None else replace(frame, odometry=_odometry(odometry))
 
 
 def parse_locate(
@@ -243,9 +270,9 @@ def parse_locate(
 ) -> tuple[LocateMeta, Frame]:
     """The body of ``POST /locate`` -> metadata and one frame (with its odometry)."""
     if content_type == OCTET:
-        meta = _meta(query, _META_KEYS)
+        meta, layout = octet_query(query)
         ts = _float(query.get("timestamp", "0"), "timestamp")
-        frame = _binary_frames(body, query, [ts])[0]
+        frame = _binary_frames(body, layout, [ts])[0]
         return meta, replace(frame, odometry=_query_odometry(query))
     obj = _decode(body, content_type)
     if not isinstance(obj, Mapping):
@@ -259,7 +286,7 @@ def parse_batch(
 ) -> tuple[LocateMeta, list[Frame]]:
     """The body of ``POST /locate/batch`` -> metadata and its frames (at most ``max_frames``)."""
     if content_type == OCTET:
-        meta = _meta(query, _META_KEYS)
+        meta, layout = octet_query(query)
         raw = query.get("timestamps")
         if not raw:
             raise PayloadError("an octet-stream batch needs ?timestamps=t1,t2,... (one a frame)")
@@ -271,7 +298,7 @@ def parse_batch(
             )
         if len(ts) > max_frames:
             raise PayloadError(f"at most {max_frames} frames per batch, got {len(ts)}", 413)
-        return meta, _binary_frames(body, query, ts)
+        return meta, _binary_frames(body, layout, ts)
     obj = _decode(body, content_type)
     if not isinstance(obj, Mapping):
         raise PayloadError("the body must be an object")

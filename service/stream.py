@@ -1,0 +1,214 @@
+"""``/stream``: one WebSocket per robot session; binary frames in, ``/locate``'s answers out.
+
+The connection's query names the session (``session_id``; or ``model``/``array`` for
+stateless raw estimates) and the features' ``layout``, as the binary ``/locate`` query does;
+``X-API-Key`` is checked as on HTTP, and a refused handshake answers the HTTP status (401, 403,
+404, 422) with ``{"detail": ...}``. Each binary message is a :data:`HEADER` (timestamp and
+optional odometry) followed by the float32 features of the binary ``/locate`` body. Each
+message gets one text message back, in order: ``/locate``'s JSON plus ``seq`` (the message's
+index on the connection), or ``{"seq", "status", "detail"}`` with HTTP's 4xx status and text;
+a bad frame never closes the connection.
+
+Frames a client sends without waiting queue up while the previous ones are located; the next
+batch takes all that wait (one inference, the session's filter in order). Should the batch as
+a whole be refused, its frames are located one by one, so each error belongs to its frame.
+The protocol is described in ``service/README.md``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import struct
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import orjson
+from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
+from fastapi.responses import JSONResponse
+
+from csi.features import FeatureLayout
+from service.deps import API_KEY_HEADER, AppState, get_caller
+from service.locating import locate_frames, session_of
+from service.payloads import Frame, PayloadError, octet_frame, octet_query
+from service.schemas import LocateMeta
+from service.sessions import StoreUnavailable
+
+log = logging.getLogger("service.stream")
+router = APIRouter()
+
+#: Little-endian: magic ``HYNS``, version (uint8), flags (uint8), reserved (uint16, 0),
+#: timestamp (float64, s), odometry v, omega, v_var, omega_var (float32; read when flag 1 is set).
+HEADER = struct.Struct("<4sBBHd4f")
+MAGIC = b"HYNS"
+VERSION = 1
+FLAG_ODOMETRY = 1
+_DENIAL = "websocket.http.response"  # the ASGI extension for an HTTP answer to a handshake
+
+
+def parse_message(data: bytes, layout: FeatureLayout) -> Frame:
+    """One binary message -> a frame, checked as the binary ``/locate`` body is."""
+    if len(data) < HEADER.size:
+        raise PayloadError(
+            f"a /stream message starts with a {HEADER.size}-byte header; got {len(data)} bytes"
+        )
+    magic, version, flags, _, timestamp, v, omega, v_var, omega_var = HEADER.unpack_from(data)
+    if magic != MAGIC or version != VERSION:
+        raise PayloadError(
+            f"a /stream message starts with {MAGIC!r} and version {VERSION}; "
+            f"got {magic!r} and version {version}"
+        )
+    if flags & ~FLAG_ODOMETRY:
+        raise PayloadError(f"unknown header flags {flags:#x} (1: odometry)")
+    odometry = None
+    if flags & FLAG_ODOMETRY:
+        odometry = {"v": v, "omega": omega, "v_var": v_var, "omega_var": omega_var}
+    return octet_frame(data[HEADER.size :], layout, timestamp, odometry)
+
+
+def problem(exc: Exception) -> tuple[int, str]:
+    """The HTTP status and text of an error, as the HTTP routes would answer it."""
+    if isinstance(exc, HTTPException):
+        return exc.status_code, str(exc.detail)
+    if isinstance(exc, PayloadError):
+        return exc.status, str(exc)
+    if isinstance(exc, StoreUnavailable):
+        return 503, str(exc)
+    log.error("unhandled error on /stream", exc_info=exc)
+    return 500, "internal error (logged)"
+
+
+@dataclass
+class _Message:
+    seq: int
+    received: float  # perf_counter when it arrived: the answer's latency starts here
+    data: bytes | None  # None: a text message
+
+
+@dataclass
+class _Connection:
+    """One accepted stream: who it is, what it names, and the frames waiting to be located."""
+
+    websocket: WebSocket
+    state: AppState
+    caller: str | None
+    meta: LocateMeta
+    layout: FeatureLayout
+    queue: asyncio.Queue[_Message | None] = field(default_factory=lambda: asyncio.Queue(64))
+    open: bool = True
+
+    async def send(self, payload: dict[str, Any]) -> None:
+        if not self.open:
+            return
+        try:
+            body = orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+            await self.websocket.send_text(body)
+        except (WebSocketDisconnect, RuntimeError, OSError):  # the client went away
+            self.open = False
+
+    async def answer(self) -> None:
+        """Locate what waits, batch by batch, until the receiver puts ``None``."""
+        limit = self.state.settings.max_batch_frames
+        while True:
+            first = await self.queue.get()
+            if first is None:
+                return
+            batch = [first]
+            while len(batch) < limit and not self.queue.empty():
+                item = self.queue.get_nowait()
+                if item is None:
+                    await self._answer_batch(batch)
+                    return
+                batch.append(item)
+            await self._answer_batch(batch)
+
+    async def _answer_batch(self, batch: list[_Message]) -> None:
+        if not self.open:  # nobody to answer: drop the frames unlocated
+            return
+        outcome: dict[int, dict[str, Any] | Exception] = {}
+        frames: dict[int, Frame] = {}
+        for m in batch:
+            try:
+                if m.data is None:
+                    raise PayloadError("/stream reads binary messages (header + float32 features)")
+                frames[m.seq] = parse_message(m.data, self.layout)
+            except PayloadError as exc:
+                outcome[m.seq] = exc
+        if frames:
+            outcome.update(await self._locate(frames))
+        for m in batch:
+            result = outcome[m.seq]
+            if isinstance(result, Exception):
+                status, detail = problem(result)
+                await self.send({"seq": m.seq, "status": status, "detail": detail})
+            else:
+                result["latency_ms"] = (time.perf_counter() - m.received) * 1000.0
+                await self.send(result)
+
+    async def _locate(self, frames: dict[int, Frame]) -> dict[int, dict[str, Any] | Exception]:
+        """All frames at once; if that is refused and there are several, each on its own."""
+        try:
+            self.state.in_flight += 1  # a hint for the micro-batchers, as an HTTP request is
+            try:
+                model, results = await locate_frames(
+                    self.state, self.caller, self.meta, list(frames.values())
+                )
+            finally:
+                self.state.in_flight -= 1
+        except Exception as exc:
+            if len(frames) == 1:
+                return dict.fromkeys(frames, exc)
+            out: dict[int, dict[str, Any] | Exception] = {}
+            for seq, frame in frames.items():
+                out.update(await self._locate({seq: frame}))
+            return out
+        for seq, result in zip(frames, results, strict=True):
+            result.update(model_id=model.model_id, session_id=self.meta.session_id, seq=seq)
+        return dict(zip(frames, results, strict=True))
+
+    async def receive(self) -> None:
+        """Queue every message (waiting while the queue is full) until the client leaves."""
+        seq = 0
+        try:
+            while True:
+                message = await self.websocket.receive()
+                if message["type"] == "websocket.disconnect":
+                    return
+                data = message.get("bytes")
+                await self.queue.put(_Message(seq, time.perf_counter(), data))
+                seq += 1
+        finally:
+            self.open = False
+            await self.queue.put(None)
+
+
+async def _refuse(websocket: WebSocket, status: int, detail: str) -> None:
+    """Answer the handshake with the HTTP status, or (a server without the denial extension)
+    accept and close at once with code 4000 + status and the text as the reason."""
+    if _DENIAL in websocket.scope.get("extensions", {}):
+        await websocket.send_denial_response(JSONResponse({"detail": detail}, status))
+        return
+    await websocket.accept()
+    await websocket.close(code=4000 + status, reason=detail[:120])
+
+
+@router.websocket("/stream")
+async def stream(websocket: WebSocket) -> None:
+    """One robot's frames over a WebSocket (see the module docstring and service/README.md)."""
+    state: AppState = websocket.app.state.hynn
+    try:
+        caller = await get_caller(state, websocket.headers.get(API_KEY_HEADER))
+        meta, layout = octet_query(websocket.query_params)
+        if meta.session_id is not None:
+            await session_of(state, meta.session_id, caller)
+    except (HTTPException, PayloadError, StoreUnavailable) as exc:
+        await _refuse(websocket, *problem(exc))
+        return
+    await websocket.accept()
+    connection = _Connection(websocket, state, caller, meta, layout)
+    worker = asyncio.create_task(connection.answer())
+    try:
+        await connection.receive()
+    finally:
+        await worker
