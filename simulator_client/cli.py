@@ -5,9 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from csi.paper import ANTENNA_COUNTS, CASES, NOISE_LEVELS
+
+if TYPE_CHECKING:
+    from simulator_client.client import LocateClient
+    from simulator_client.experiment import RunRecord
 
 _HELP = argparse.ArgumentDefaultsHelpFormatter
 _NOISE = tuple(NOISE_LEVELS)
@@ -37,8 +41,22 @@ def _service_arguments(p: argparse.ArgumentParser) -> None:
         default="binary",
         help="/locate body: raw float32 features or JSON modulus+argument arrays",
     )
+    p.add_argument(
+        "--transport",
+        choices=("http", "ws"),
+        default="http",
+        help="frames as one HTTP /locate request each, or over one WebSocket (/stream) per "
+        "session (binary features either way with ws)",
+    )
     p.add_argument("--timeout", type=float, default=30.0, help="HTTP timeout per request, s")
     p.add_argument("--array", default="ULA", choices=("ULA", "URA", "DIS"), help="array")
+    p.add_argument(
+        "--mcap",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="also write the run(s) as an MCAP recording of ROS 2 messages (Foxglove)",
+    )
 
 
 def _source_arguments(p: argparse.ArgumentParser) -> None:
@@ -171,11 +189,41 @@ def _fail(command: str, message: str, code: int = 2) -> int:
     return code
 
 
+def _client(args: argparse.Namespace) -> LocateClient:
+    from simulator_client.client import LocateClient
+
+    return LocateClient(
+        args.url,
+        api_key=args.api_key,
+        timeout_s=args.timeout,
+        encoding=args.encoding,
+        protocol=args.transport,
+    )
+
+
+def _write_mcap(
+    records: list[RunRecord], path: Path, models: list[dict[str, Any]], array: str
+) -> None:
+    """The recording; a raw fix without the bundle's own std gets the validation covariance of
+    the array's model for its antenna count (the one the sessions were made with)."""
+    import numpy as np
+
+    from simulator_client.recording import write_mcap
+
+    fix_cov = {
+        int(m["n_antennas"]): np.asarray(m["validation_error_covariance_mm2"]) / 1e6
+        for m in models
+        if m["array"] == array and m.get("validation_error_covariance_mm2")
+    }
+    counts = write_mcap(records, path, fix_cov)
+    print(f"wrote {path} ({sum(counts.values())} messages on {len(counts)} topics)")
+
+
 def simulate_command(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from csi.store import StoreError
-    from simulator_client.client import KalmanSpec, LocateClient, ServiceError
+    from simulator_client.client import KalmanSpec, ServiceError
     from simulator_client.csi_source import open_source
     from simulator_client.experiment import ExperimentConfig, run_experiment, write_frames_csv
     from simulator_client.report import describe_models, machine, write_report
@@ -206,9 +254,7 @@ def simulate_command(args: argparse.Namespace) -> int:
     except (ValueError, OSError, StoreError) as exc:
         return _fail("simulate", str(exc))
     try:
-        with LocateClient(
-            args.url, api_key=args.api_key, timeout_s=args.timeout, encoding=args.encoding
-        ) as client:
+        with _client(args) as client:
             client.wait_ready(timeout_s=args.timeout)
             models = client.models()
             with tqdm(total=config.total_frames(), unit="frame", desc="simulate") as bar:
@@ -223,11 +269,13 @@ def simulate_command(args: argparse.Namespace) -> int:
         return _fail("simulate", str(exc), 1)
     args.out.mkdir(parents=True, exist_ok=True)
     write_frames_csv(records, args.out / "frames.csv")
+    if args.mcap is not None:
+        _write_mcap(records, args.mcap, models, args.array)
     context: dict[str, Any] = {
         "csi": setup.description,
         "models": describe_models(models, args.antennas, args.array),
         "url": args.url,
-        "encoding": args.encoding,
+        "encoding": args.encoding if args.transport == "http" else "WebSocket /stream, binary",
         "machine": machine(),
         "rate": "the paper's 5/4/4/3 frames/s for 8/16/32/64 antennas"
         if args.rate == "paper"
@@ -247,7 +295,7 @@ def replay_command(args: argparse.Namespace) -> int:
     from csi.features import N_SUBCARRIERS
     from csi.store import StoreError
     from csi.tidy import read_tidy_csv
-    from simulator_client.client import KalmanSpec, LocateClient, ServiceError
+    from simulator_client.client import KalmanSpec, ServiceError
     from simulator_client.csi_source import RouteFrames, rate_for
     from simulator_client.experiment import RunKey, run_frames, write_frames_csv
 
@@ -271,14 +319,15 @@ def replay_command(args: argparse.Namespace) -> int:
     )
     key = RunKey(args.csv.stem, "recorded", n_antennas, args.kalman)
     try:
-        with LocateClient(
-            args.url, api_key=args.api_key, timeout_s=args.timeout, encoding=args.encoding
-        ) as client:
+        with _client(args) as client:
+            models = client.models()
             record = run_frames(
                 client, frames, key, KalmanSpec.named(args.kalman), array=args.array
             )
     except ServiceError as exc:
         return _fail("replay", str(exc), 1)
+    if args.mcap is not None:
+        _write_mcap([record], args.mcap, models, args.array)
     raw = record.errors_mm("raw")
     print(f"{len(frames)} frames of {n_antennas} antennas at {rate:g} frames/s")
     print(f"raw error:      mean {raw.mean():.1f} mm, p90 {np.percentile(raw, 90):.1f} mm")

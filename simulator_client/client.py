@@ -1,21 +1,27 @@
-"""A small synchronous httpx client of the localisation service, as a robot would use it.
+"""A small synchronous client of the localisation service, as a robot would use it.
 
-It speaks HTTP only (never imports ``service``): sessions with Kalman options, and ``/locate``
-with either a JSON body (modulus + argument arrays) or the compact binary body (little-endian
-float32 features, metadata in the query), which costs far less to encode and parse.
+It speaks the service's public protocol only (never imports ``service``): sessions with Kalman
+options, and ``/locate`` with either a JSON body (modulus + argument arrays) or the compact
+binary body (little-endian float32 features, metadata in the query), which costs far less to
+encode and parse; or, with ``protocol="ws"``, each session's frames over one WebSocket
+(``/stream``, :class:`FrameStream`), the rest over HTTP.
 Positions are metres in the dataset frame, timestamps seconds, as the API defines them.
 
 It rides out a short outage (a replica restarting, the session store coming back): a 503 is
 retried after its ``Retry-After``, and a lost connection is retried for requests that are safe
 to repeat (reads, deletes and ``/locate``, which the service answers once per session and
-timestamp), until ``retry_s`` has passed.
+timestamp), until ``retry_s`` has passed. A lost WebSocket is not re-opened: its frames' fate
+is unknown, so the error goes to the caller.
 """
 
 from __future__ import annotations
 
+import struct
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass
 from typing import Any, Literal
+from urllib.parse import urlencode
 
 import httpx
 import numpy as np
@@ -24,6 +30,9 @@ import orjson
 from csi.geometry import N_SUBCARRIERS
 
 Encoding = Literal["binary", "json"]
+#: How frames travel: one HTTP request each, or one WebSocket per session (``/stream``).
+Protocol = Literal["http", "ws"]
+PROTOCOLS: tuple[str, ...] = ("http", "ws")
 KALMAN_CHOICES: tuple[str, ...] = ("off", "paper", "tuned")
 #: Longest wait between two tries, s (a server's Retry-After is capped to it).
 MAX_RETRY_WAIT_S = 2.0
@@ -80,6 +89,29 @@ class Twist:
         return {f"odom_{k}": repr(float(v)) for k, v in self.to_json().items()}
 
 
+#: The header of a ``/stream`` message (service/README.md): little-endian magic ``HYNS``,
+#: version 1, flags (1: odometry), reserved, timestamp (float64, s), v, omega, v_var, omega_var
+#: (float32). The frame's float32 features follow, as in a binary ``/locate`` body.
+STREAM_HEADER = struct.Struct("<4sBBHd4f")
+
+
+def stream_message(features: bytes, timestamp: float, odometry: Twist | None = None) -> bytes:
+    """One binary ``/stream`` message: header + little-endian float32 features."""
+    if odometry is None:
+        head = STREAM_HEADER.pack(b"HYNS", 1, 0, 0, timestamp, 0.0, 0.0, 0.0, 0.0)
+    else:
+        twist = (odometry.v, odometry.omega, odometry.v_var, odometry.omega_var)
+        head = STREAM_HEADER.pack(b"HYNS", 1, 1, 0, timestamp, *twist)
+    return head + features
+
+
+def _features(polar_features: np.ndarray) -> np.ndarray:
+    f = np.ascontiguousarray(polar_features, dtype="<f4").reshape(-1)
+    if f.size == 0 or f.size % (2 * N_SUBCARRIERS):
+        raise ValueError(f"a frame has A * {2 * N_SUBCARRIERS} features, got {f.size}")
+    return f
+
+
 @dataclass(frozen=True)
 class Estimate:
     """One answer of ``/locate``: positions in m, covariance in m^2, latencies in ms."""
@@ -92,6 +124,96 @@ class Estimate:
     reinitialised: bool
     server_latency_ms: float
     round_trip_ms: float
+    raw_std: tuple[float, float] | None = None  # the bundle's 1-sigma per axis, m
+    heading: float | None = None  # rad, once the session has odometry
+
+    @classmethod
+    def of(cls, data: dict[str, Any], round_trip_ms: float) -> Estimate:
+        """An answer of ``/locate`` (or ``/stream``)."""
+        filt, std = data.get("filtered"), data.get("raw_std")
+        return cls(
+            timestamp=float(data["timestamp"]),
+            raw_xy=(float(data["raw"]["x"]), float(data["raw"]["y"])),
+            filtered=(
+                None
+                if filt is None
+                else (float(filt["x"]), float(filt["y"]), float(filt["vx"]), float(filt["vy"]))
+            ),
+            covariance=data.get("covariance"),
+            accepted=data.get("accepted"),
+            reinitialised=bool(data.get("reinitialised", False)),
+            server_latency_ms=float(data["latency_ms"]),
+            round_trip_ms=round_trip_ms,
+            raw_std=None if std is None else (float(std["x"]), float(std["y"])),
+            heading=None if filt is None or "heading" not in filt else float(filt["heading"]),
+        )
+
+
+class FrameStream:
+    """One session's WebSocket (``/stream``): :meth:`send` frames, :meth:`receive` the answers
+    in the order sent. Frames may be sent ahead of their answers (pipelining); the service then
+    locates the waiting ones as one batch."""
+
+    def __init__(
+        self, base_url: str, query: dict[str, str], api_key: str | None, timeout_s: float
+    ) -> None:
+        from websockets.exceptions import InvalidStatus, WebSocketException
+        from websockets.sync.client import connect
+
+        scheme, rest = base_url.split("://", 1)
+        self.url = f"{'wss' if scheme == 'https' else 'ws'}://{rest}/stream?{urlencode(query)}"
+        self.timeout_s = timeout_s
+        headers = {"X-API-Key": api_key} if api_key else None
+        self._exit = ExitStack()  # websockets wants its connections entered as contexts
+        try:
+            self._ws = self._exit.enter_context(
+                connect(
+                    self.url,
+                    additional_headers=headers,
+                    open_timeout=timeout_s,
+                    compression=None,
+                    proxy=None,
+                )
+            )
+        except InvalidStatus as exc:
+            raise ServiceError(
+                exc.response.status_code, _detail(bytes(exc.response.body or b"")), "/stream"
+            ) from None
+        except (OSError, TimeoutError, WebSocketException) as exc:
+            raise ServiceError(0, f"cannot open {self.url}: {exc}", "/stream") from None
+
+    def __enter__(self) -> FrameStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._exit.close()
+
+    def send(
+        self, polar_features: np.ndarray, timestamp: float, odometry: Twist | None = None
+    ) -> None:
+        """Send one frame (polar features, the robot's odometry when given); do not wait."""
+        message = stream_message(_features(polar_features).tobytes(), float(timestamp), odometry)
+        self._ws.send(message)
+
+    def receive(self) -> dict[str, Any]:
+        """The next answer, as ``/locate``'s JSON plus ``seq``; an error raises ServiceError."""
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            data: dict[str, Any] = orjson.loads(self._ws.recv(timeout=self.timeout_s))
+        except ConnectionClosed as exc:
+            close = exc.rcvd
+            code, reason = (close.code, close.reason) if close else (0, "connection lost")
+            status = code - 4000 if 4000 <= code < 5000 else 0  # a refusal after accepting
+            raise ServiceError(status, reason or f"closed with code {code}", "/stream") from None
+        except TimeoutError:
+            raise ServiceError(0, f"no answer within {self.timeout_s:g} s", "/stream") from None
+        if "status" in data:
+            raise ServiceError(int(data["status"]), str(data["detail"]), "/stream")
+        return data
 
 
 class LocateClient:
@@ -106,14 +228,21 @@ class LocateClient:
         encoding: Encoding = "binary",
         retry_s: float = 10.0,
         transport: httpx.BaseTransport | None = None,
+        protocol: Protocol = "http",
     ) -> None:
         if encoding not in ("binary", "json"):
             raise ValueError(f"encoding must be 'binary' or 'json', got {encoding!r}")
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
         if retry_s < 0:
             raise ValueError(f"retry_s must be >= 0, got {retry_s}")
         headers = {"X-API-Key": api_key} if api_key else {}
         self.encoding = encoding
+        self.protocol = protocol
         self.retry_s = retry_s
+        self.api_key = api_key
+        self.timeout_s = timeout_s
+        self._streams: dict[str, FrameStream] = {}  # protocol "ws": each session's WebSocket
         #: How many tries were repeated (503s and lost connections), for reports and tests.
         self.retries = 0
         self._http = httpx.Client(
@@ -127,6 +256,9 @@ class LocateClient:
         self.close()
 
     def close(self) -> None:
+        for stream in self._streams.values():
+            stream.close()
+        self._streams.clear()
         self._http.close()
 
     # --- plumbing -------------------------------------------------------------------------
@@ -156,11 +288,7 @@ class LocateClient:
             self.retries += 1
             time.sleep(wait)
         if response.status_code >= 400:
-            try:
-                detail = str(response.json().get("detail", response.text))
-            except ValueError:
-                detail = response.text
-            raise ServiceError(response.status_code, detail, route)
+            raise ServiceError(response.status_code, _detail(response.content), route)
         return response
 
     # --- service --------------------------------------------------------------------------
@@ -216,7 +344,21 @@ class LocateClient:
         return data
 
     def delete_session(self, session_id: str) -> None:
+        stream = self._streams.pop(session_id, None)
+        if stream is not None:
+            stream.close()
         self._request("DELETE", f"/sessions/{session_id}")
+
+    def stream(
+        self, session_id: str | None = None, *, model: str | None = None, layout: str = "polar"
+    ) -> FrameStream:
+        """A WebSocket for one session's frames (or stateless ones of ``model``)."""
+        query = {"layout": layout}
+        if session_id is not None:
+            query["session_id"] = session_id
+        if model is not None:
+            query["model"] = model
+        return FrameStream(str(self._http.base_url), query, self.api_key, self.timeout_s)
 
     def odometry(self, session_id: str, timestamp: float, twist: Twist) -> dict[str, Any]:
         """An odometry-only update of a session (between CSI frames); its filtered state."""
@@ -234,11 +376,17 @@ class LocateClient:
         odometry: Twist | None = None,
     ) -> Estimate:
         """Post one frame (polar features ``A1S1Mod, A1S1Arg, ...``, with the robot's latest
-        odometry when given) and parse the answer."""
-        f = np.ascontiguousarray(polar_features, dtype="<f4").reshape(-1)
-        if f.size == 0 or f.size % (2 * N_SUBCARRIERS):
-            raise ValueError(f"a frame has A * {2 * N_SUBCARRIERS} features, got {f.size}")
+        odometry when given) and parse the answer. With protocol ``ws`` a session's frames go
+        over its own WebSocket, opened at its first frame."""
+        f = _features(polar_features)
         start = time.perf_counter()
+        if self.protocol == "ws" and session_id is not None:
+            stream = self._streams.get(session_id)
+            if stream is None:
+                stream = self._streams[session_id] = self.stream(session_id)
+            stream.send(f, timestamp, odometry)
+            data = stream.receive()
+            return Estimate.of(data, (time.perf_counter() - start) * 1000.0)
         if self.encoding == "binary":
             params: dict[str, Any] = {"timestamp": repr(float(timestamp)), "layout": "polar"}
             if session_id is not None:
@@ -274,22 +422,7 @@ class LocateClient:
                 headers={"Content-Type": "application/json"},
             )
         round_trip_ms = (time.perf_counter() - start) * 1000.0
-        data = orjson.loads(response.content)
-        filt = data.get("filtered")
-        return Estimate(
-            timestamp=float(data["timestamp"]),
-            raw_xy=(float(data["raw"]["x"]), float(data["raw"]["y"])),
-            filtered=(
-                None
-                if filt is None
-                else (float(filt["x"]), float(filt["y"]), float(filt["vx"]), float(filt["vy"]))
-            ),
-            covariance=data.get("covariance"),
-            accepted=data.get("accepted"),
-            reinitialised=bool(data.get("reinitialised", False)),
-            server_latency_ms=float(data["latency_ms"]),
-            round_trip_ms=round_trip_ms,
-        )
+        return Estimate.of(orjson.loads(response.content), round_trip_ms)
 
 
 def _retry_after(response: httpx.Response) -> float:
@@ -298,3 +431,12 @@ def _retry_after(response: httpx.Response) -> float:
         return min(max(float(response.headers.get("Retry-After", "")), 0.05), MAX_RETRY_WAIT_S)
     except ValueError:
         return MAX_RETRY_WAIT_S / 4
+
+
+def _detail(body: bytes) -> str:
+    """The ``detail`` of an error body ``{"detail": ...}``, else the body as text."""
+    try:
+        data = orjson.loads(body)
+    except orjson.JSONDecodeError:
+        return body.decode(errors="replace")
+    return str(data.get("detail", data)) if isinstance(data, dict) else str(data)

@@ -63,6 +63,12 @@ class RunRecord:
     server_latency_ms: np.ndarray  # [F]
     round_trip_ms: np.ndarray  # [F]
     kidnap_t_s: float | None = None
+    # What a recording needs beyond the CSV (simulator_client.recording); None when not known.
+    raw_std_m: np.ndarray | None = None  # [F, 2], the bundle's 1-sigma per axis, NaN if none
+    covariance_m2: np.ndarray | None = None  # [F, 2, 2], the filter's, NaN without one
+    heading_rad: np.ndarray | None = None  # [F], the filter's, NaN before it has odometry
+    true_yaw_rad: np.ndarray | None = None  # [F]
+    twists: OdometryTrack | None = None  # the wheel odometry the robot posted, one per step
 
     @property
     def filtered(self) -> bool:
@@ -192,6 +198,9 @@ def run_frames(
     )
     n = len(frames)
     raw = np.empty((n, 2))
+    raw_std = np.full((n, 2), np.nan)
+    cov = np.full((n, 2, 2), np.nan)
+    heading = np.full(n, np.nan)
     filt = np.full((n, 2), np.nan)
     accepted = np.full(n, -1, dtype=np.int8)
     reinit = np.zeros(n, dtype=bool)
@@ -209,8 +218,14 @@ def run_frames(
                 continue
             est = client.locate(frames.features[i], float(frames.t_s[i]), session, twist)
             raw[i] = est.raw_xy
+            if est.raw_std is not None:
+                raw_std[i] = est.raw_std
             if est.filtered is not None:
                 filt[i] = est.filtered[:2]
+            if est.covariance is not None:
+                cov[i] = est.covariance
+            if est.heading is not None:
+                heading[i] = est.heading
             if est.accepted is not None:
                 accepted[i] = int(est.accepted)
             reinit[i] = est.reinitialised
@@ -228,6 +243,10 @@ def run_frames(
         server_latency_ms=server,
         round_trip_ms=rtt,
         kidnap_t_s=kidnap_t_s,
+        raw_std_m=raw_std,
+        covariance_m2=cov,
+        heading_rad=heading,
+        twists=odometry,
     )
 
 
@@ -285,6 +304,7 @@ def run_experiment(
             area=arena_polygon(case) if filtered and config.area else None,
             odometry=odometry,
         )
+        record.true_yaw_rad = route.yaw_rad[frames.steps]
         records.append(record)
         if progress:
             progress(key, len(frames))
