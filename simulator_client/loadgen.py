@@ -1,4 +1,4 @@
-"""A lean HTTP/1.1 load generator: pre-built requests on raw keep-alive sockets, one event loop.
+"""A lean HTTP/1.1 and WebSocket load generator: pre-built requests on raw sockets, one loop.
 
 On a 2-core machine the client shares the CPU with the server, so it must cost far less than
 the server per request: one async httpx process saturates its own core near 800 requests/s, while
@@ -9,14 +9,21 @@ a response is read by its Content-Length only. Two modes:
 - open loop: requests are due at a fixed rate whatever the server does, and latency is counted
   from the moment each was due (no coordinated omission); a request waits for a free connection.
 
+:func:`run_ws_load` drives WebSockets (``/stream``) in closed loop, each connection keeping
+``depth`` messages in flight (pipelining). Its frames are masked with the zero key (legal
+framing that leaves the payload as it is), so a message costs a header and one copy.
+
 Only loopback addresses are accepted: load is never sent anywhere else.
 """
 
 from __future__ import annotations
 
+import base64
 import ipaddress
+import os
 import selectors
 import socket
+import struct
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -86,6 +93,8 @@ class LoadResult:
     concurrency: int = 0
     #: Open loop: requests that fell due but found no free connection before the end.
     unsent: int = 0
+    #: Messages each connection keeps in flight (WebSocket pipelining; HTTP: 1).
+    depth: int = 1
 
     @property
     def completed(self) -> int:
@@ -109,6 +118,7 @@ class LoadResult:
         return {
             "mode": self.mode,
             "concurrency": self.concurrency,
+            "depth": self.depth,
             "offered_rate": self.offered_rate,
             "completed": self.completed,
             "errors": self.errors,
@@ -264,3 +274,188 @@ def run_load(
             c.close()
         selector.close()
     return result
+
+
+# --- WebSocket ------------------------------------------------------------------------------
+
+
+def ws_frame(payload: bytes, opcode: int = 0x2) -> bytes:
+    """One final client frame (binary by default), masked with the zero key."""
+    n = len(payload)
+    if n < 126:
+        head = struct.pack("!BB", 0x80 | opcode, 0x80 | n)
+    elif n < 1 << 16:
+        head = struct.pack("!BBH", 0x80 | opcode, 0x80 | 126, n)
+    else:
+        head = struct.pack("!BBQ", 0x80 | opcode, 0x80 | 127, n)
+    return head + b"\0\0\0\0" + payload
+
+
+class _WsConnection:
+    """One WebSocket with up to ``depth`` messages in flight, answered in order."""
+
+    def __init__(self, target: Target, index: int, path: str, headers: dict[str, str]) -> None:
+        self.index = index
+        self.messages_sent = 0
+        self.sent_at: deque[float] = deque()
+        self.buffer = bytearray()
+        self.outgoing = b""
+        key = base64.b64encode(os.urandom(16)).decode()
+        lines = [
+            f"GET {path} HTTP/1.1",
+            f"Host: {target.host}:{target.port}",
+            "Upgrade: websocket",
+            "Connection: Upgrade",
+            f"Sec-WebSocket-Key: {key}",
+            "Sec-WebSocket-Version: 13",
+            *(f"{k}: {v}" for k, v in headers.items()),
+            "",
+            "",
+        ]
+        self.sock = socket.create_connection((target.host, target.port), timeout=5)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock.sendall("\r\n".join(lines).encode())
+        head = b""
+        while b"\r\n\r\n" not in head:
+            chunk = self.sock.recv(4096)
+            if not chunk:
+                raise LoadError(f"the server closed the WebSocket handshake of {path}")
+            head += chunk
+        head, _, rest = head.partition(b"\r\n\r\n")
+        status = head.split(b"\r\n", 1)[0].decode("latin-1")
+        if status.split()[1:2] != ["101"]:
+            raise LoadError(f"WebSocket handshake of {path} refused: {status}: {rest[:200]!r}")
+        self.buffer += rest
+        self.sock.setblocking(False)
+
+    def send(self, payload: bytes, now: float) -> None:
+        self.messages_sent += 1
+        self.sent_at.append(now)
+        self.outgoing += ws_frame(payload)
+        self.flush()
+
+    def flush(self) -> None:
+        while self.outgoing:
+            try:
+                sent = self.sock.send(self.outgoing)
+            except BlockingIOError:
+                return
+            self.outgoing = self.outgoing[sent:]
+
+    def read_messages(self) -> list[bytes]:
+        """The whole data messages that have arrived (pings answered, close an error)."""
+        while True:
+            try:
+                chunk = self.sock.recv(1 << 16)
+            except BlockingIOError:
+                break
+            if not chunk:
+                raise LoadError("the server closed a WebSocket")
+            self.buffer += chunk
+            if len(chunk) < (1 << 16):
+                break
+        out = []
+        buf = self.buffer
+        while len(buf) >= 2:
+            n, offset = buf[1] & 0x7F, 2
+            if n == 126:
+                n, offset = int.from_bytes(buf[2:4], "big"), 4
+            elif n == 127:
+                n, offset = int.from_bytes(buf[2:10], "big"), 10
+            if len(buf) < offset + n:
+                break
+            opcode, payload = buf[0] & 0x0F, bytes(buf[offset : offset + n])
+            if not buf[0] & 0x80 or buf[1] & 0x80:
+                raise LoadError("a fragmented or masked server frame (not expected here)")
+            del buf[: offset + n]
+            if opcode == 0x8:
+                raise LoadError(f"the server closed a WebSocket: {payload[2:]!r}")
+            if opcode == 0x9:  # ping -> pong
+                self.outgoing += ws_frame(payload, 0xA)
+                self.flush()
+            elif opcode in (0x1, 0x2):
+                out.append(payload)
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+#: Builds the next message of one WebSocket: (connection index, messages it has sent so far).
+MessageFactory = Callable[[int, int], bytes]
+
+
+def run_ws_load(
+    target: Target,
+    paths: Sequence[str],
+    messages: MessageFactory,
+    *,
+    duration_s: float,
+    depth: int = 1,
+    headers: dict[str, str] | None = None,
+    max_messages: int = 200_000,
+) -> LoadResult:
+    """Closed loop over one WebSocket per path, ``depth`` messages in flight on each.
+
+    An answer is an error when it has a ``"status"`` (``/stream``'s error messages); latency
+    runs from a message's sending to its answer."""
+    if duration_s <= 0 or depth < 1 or not paths:
+        raise ValueError("duration, depth and the paths must be positive / non-empty")
+    result = LoadResult(mode="closed", concurrency=len(paths), depth=depth)
+    try:
+        connections = [_WsConnection(target, i, p, headers or {}) for i, p in enumerate(paths)]
+    except OSError as exc:
+        raise LoadError(f"cannot connect to {target.host}:{target.port}: {exc}") from None
+    selector = selectors.DefaultSelector()
+    for c in connections:
+        selector.register(c.sock, selectors.EVENT_READ, c)
+    cpu0, t0 = time.process_time(), time.perf_counter()
+    end = t0 + duration_s
+    sent = in_flight = 0
+
+    def top_up(c: _WsConnection, now: float) -> None:
+        nonlocal sent, in_flight
+        while len(c.sent_at) < depth and now < end and sent < max_messages:
+            c.send(messages(c.index, c.messages_sent), now)
+            sent += 1
+            in_flight += 1
+
+    try:
+        now = time.perf_counter()
+        for c in connections:
+            top_up(c, now)
+        while in_flight:
+            for key, _ in selector.select(0.05):
+                c = key.data
+                c.flush()
+                answers = c.read_messages()
+                done = time.perf_counter()
+                for answer in answers:
+                    started = c.sent_at.popleft()
+                    in_flight -= 1
+                    status = _ws_status(answer)
+                    result.status_counts[status] = result.status_counts.get(status, 0) + 1
+                    if status == 200:
+                        result.latencies_s.append(done - started)
+                    else:
+                        result.errors += 1
+                top_up(c, done)
+            if time.perf_counter() > end + 30:  # answers that never come are errors
+                result.errors += in_flight
+                break
+    finally:
+        result.wall_s = time.perf_counter() - t0
+        result.client_cpu_s = time.process_time() - cpu0
+        for c in connections:
+            c.close()
+        selector.close()
+    return result
+
+
+def _ws_status(answer: bytes) -> int:
+    """200 for an answer, the ``status`` of an error message."""
+    marker = answer.find(b'"status":')
+    if marker < 0:
+        return 200
+    digits = answer[marker + 9 : marker + 12]
+    return int(digits) if digits.isdigit() else 0

@@ -6,6 +6,12 @@ of :mod:`simulator_client.loadgen`. Against ``--url`` it measures the server as 
 ``--spawn MODELS`` it starts ``hynn serve`` itself for each server configuration (fp32 or int8,
 with or without micro-batching), so that one command fills the whole table, and reads the
 server's CPU time from /proc. The paper's 5/4/4/3 predictions/s stand beside every figure.
+
+With ``--transports http ws`` it compares instead how robots' frames travel: each of
+``--robots`` connections is one robot's session (the tuned filter), over HTTP (binary bodies,
+one frame in flight per robot: its frames must stay in order) or over a WebSocket (``/stream``,
+``--depth`` frames in flight per robot). Rounds alternate HTTP and WS (``--rounds`` of each), so
+that the ratio is measured under the same load on a shared machine.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from csi.paper import ANTENNA_COUNTS
 from csi.paper import RATES_HZ as PAPER_RATE
 
 _FMT = argparse.ArgumentDefaultsHelpFormatter
+OCTET = "application/octet-stream"
 CONFIGS = ("fp32-batched", "fp32-unbatched", "int8-batched")
 
 
@@ -95,6 +102,26 @@ def register(subparsers: Any) -> None:
         default=None,
         help="open-loop rate in frames/s instead (e.g. a target: can the server hold it?)",
     )
+    p.add_argument(
+        "--transports",
+        nargs="+",
+        choices=["http", "ws"],
+        default=None,
+        help="compare robots' sessions over HTTP binary bodies and WebSocket /stream instead",
+    )
+    p.add_argument(
+        "--robots",
+        nargs="+",
+        type=int,
+        default=[8],
+        help="with --transports: sessions (one connection each)",
+    )
+    p.add_argument(
+        "--depth", type=int, default=4, help="with --transports: frames in flight per WebSocket"
+    )
+    p.add_argument(
+        "--rounds", type=int, default=3, help="with --transports: alternating rounds per transport"
+    )
     p.add_argument("--duration", type=float, default=5.0, help="seconds per measurement")
     p.add_argument(
         "--max-requests", type=int, default=100_000, help="most requests per measurement"
@@ -132,7 +159,7 @@ def frame_bodies(
     if encoding == "binary":
         feats = to_features(csi, layout)  # type: ignore[arg-type]
         bodies = [f.astype("<f4").tobytes() for f in feats]
-        return f"/locate?model={model_id}&layout={layout}", "application/octet-stream", bodies
+        return f"/locate?model={model_id}&layout={layout}", OCTET, bodies
     bodies = [
         orjson.dumps(
             {"model": model_id, "csi": {"modulus": np.abs(h), "argument": np.angle(h)}},
@@ -210,6 +237,112 @@ def measure(
     return points
 
 
+def _drive_sessions(
+    transport: str,
+    url: str,
+    sessions: list[str],
+    bodies: list[bytes],
+    layout: str,
+    args: argparse.Namespace,
+) -> Any:
+    """One closed-loop round: each session's frames (5 frames/s of simulated time) on its own
+    connection, over HTTP binary bodies or a WebSocket."""
+    from simulator_client.client import stream_message
+    from simulator_client.loadgen import Target, build_request, run_load, run_ws_load
+
+    target = Target.from_url(url)
+    if transport == "ws":
+        return run_ws_load(
+            target,
+            [f"/stream?session_id={sid}&layout={layout}" for sid in sessions],
+            lambda i, k: stream_message(bodies[k % len(bodies)], 0.2 * k),
+            duration_s=args.duration,
+            depth=args.depth,
+            max_messages=args.max_requests,
+        )
+
+    def request(i: int, k: int) -> bytes:
+        path = f"/locate?session_id={sessions[i]}&timestamp={0.2 * k!r}&layout={layout}"
+        return build_request(target, "POST", path, bodies[k % len(bodies)], OCTET)
+
+    return run_load(
+        target,
+        request,
+        duration_s=args.duration,
+        concurrency=len(sessions),
+        max_requests=args.max_requests,
+    )
+
+
+def measure_transports(
+    url: str, config: str, args: argparse.Namespace, server_pid: int | None, progress: Any
+) -> list[Point]:
+    """Robots' sessions over each transport, rounds alternating, for every antenna count."""
+    from simulator_client.client import KalmanSpec, LocateClient
+
+    models = served_models(url)
+    points = []
+    for n in args.antennas:
+        if n not in models:
+            raise SystemExit(
+                f"hynn loadtest: the service has no {n}-antenna model (it has {sorted(models)})"
+            )
+        model = models[n]
+        _, _, bodies = frame_bodies(model["model_id"], n, model["feature_layout"], "binary")
+        tuned = KalmanSpec.named("tuned")
+        for robots, round_, transport in (
+            (r, i, t) for r in args.robots for i in range(args.rounds) for t in args.transports
+        ):
+            with LocateClient(url) as client:
+                sessions = [
+                    client.create_session(n, tuned, model=model["model_id"]) for _ in range(robots)
+                ]
+                cpu0 = cpu_seconds(server_pid) if server_pid else None
+                result = _drive_sessions(
+                    transport, url, sessions, bodies, model["feature_layout"], args
+                )
+                share = None
+                if server_pid and cpu0 is not None:
+                    share = (cpu_seconds(server_pid) - cpu0) / result.wall_s
+                for sid in sessions:
+                    client.delete_session(sid)
+            summary = {**result.summary(), "round": round_}
+            points.append(Point(config, n, transport, summary, share))
+            progress.update(1)
+    return points
+
+
+def transport_table(points: list[Point]) -> str:
+    """Median frames/s of the rounds per transport, the WS/HTTP ratio, and the tails."""
+    import numpy as np
+
+    lines = [
+        "| antennas | robots | WS depth | HTTP frames/s | WS frames/s | WS / HTTP "
+        "| HTTP p99 ms | WS p99 ms | rounds | errors |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for n, robots in sorted({(p.n_antennas, p.summary["concurrency"]) for p in points}):
+        sel = [p for p in points if (p.n_antennas, p.summary["concurrency"]) == (n, robots)]
+        by = {t: [p.summary for p in sel if p.encoding == t] for t in ("http", "ws")}
+        if not by["http"] or not by["ws"]:
+            continue
+        fps = {t: float(np.median([s["frames_per_s"] for s in v])) for t, v in by.items()}
+        p99 = {t: float(np.median([s["p99_ms"] for s in v])) for t, v in by.items()}
+        errors = sum(s["errors"] for v in by.values() for s in v)
+        lines.append(
+            f"| {n} | {robots} | {by['ws'][0]['depth']} | {fps['http']:.0f} | {fps['ws']:.0f} "
+            f"| {fps['ws'] / fps['http']:.2f} | {p99['http']:.2f} | {p99['ws']:.2f} "
+            f"| {len(by['ws'])} | {errors} |"
+        )
+    lines += [
+        "",
+        "Each robot is one session (the tuned filter): HTTP keeps one frame in flight per robot "
+        "(its frames must stay in order), WS keeps 'WS depth' frames in flight on the robot's "
+        "/stream. Medians of the rounds, which alternate HTTP and WS.",
+    ]
+    return "\n".join(lines)
+
+
 def _markdown(points: list[Point], generator: str) -> str:
     lines = [
         "| config | antennas | body | mode | conc. | offered /s | frames/s | p50 ms | p95 ms "
@@ -243,7 +376,10 @@ def _plot(points: list[Point], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    encodings = [e for e in ("binary", "json") if any(p.encoding == e for p in points)]
+    # bodies (binary, json) or, with --transports, robots' sessions (http, ws)
+    encodings = [
+        e for e in ("binary", "json", "http", "ws") if any(p.encoding == e for p in points)
+    ]
     fig, axes = plt.subplots(
         1, len(encodings), figsize=(5.5 * len(encodings), 4.2), sharey=True, squeeze=False
     )
@@ -259,7 +395,8 @@ def _plot(points: list[Point], path: Path) -> None:
             xs = [p.summary["frames_per_s"] for p in sel]
             ys = [p.summary["p99_ms"] for p in sel]
             ax.plot(xs, ys, marker="o", label=f"{key[1]} ant., {key[0]}")
-        ax.set_title(f"{encoding} bodies (closed loop, concurrency 1..N)")
+        what = "bodies" if encoding in ("binary", "json") else "sessions"
+        ax.set_title(f"{encoding} {what} (closed loop, concurrency 1..N)")
         ax.set_xlabel("frames/s")
         ax.set_yscale("log")
         ax.grid(True, alpha=0.3)
@@ -282,6 +419,16 @@ def _command(args: argparse.Namespace) -> int:
         return 2
     generator = "simulator_client.loadgen (raw keep-alive HTTP/1.1 sockets, one process)"
     per_config = len(args.antennas) * len(args.encodings) * (len(args.concurrency) + 1)
+    run = measure
+    if args.transports:
+        if args.depth < 1 or args.rounds < 1 or min(args.robots) < 1:
+            print(
+                "hynn loadtest: error: --depth, --rounds and --robots must be >= 1", file=sys.stderr
+            )
+            return 2
+        generator = "simulator_client.loadgen (raw HTTP/1.1 and WebSocket sockets, one process)"
+        per_config = len(args.antennas) * len(args.robots) * args.rounds * len(args.transports)
+        run = measure_transports
     configs = args.configs if args.spawn else ["as-running"]
     points: list[Point] = []
     try:
@@ -291,9 +438,9 @@ def _command(args: argparse.Namespace) -> int:
             for config in configs:
                 if args.spawn:
                     with local_service(args.spawn, extra_args=_spawn_args(config)) as (url, pid):
-                        points += measure(url, config, args, pid, bar)
+                        points += run(url, config, args, pid, bar)
                 else:
-                    points += measure(args.url, config, args, args.server_pid, bar)
+                    points += run(args.url, config, args, args.server_pid, bar)
     except (LoadError, ServerError) as exc:
         print(f"hynn loadtest: error: {exc}", file=sys.stderr)
         return 2
@@ -312,6 +459,8 @@ def _command(args: argparse.Namespace) -> int:
         + "\n"
     )
     table = _markdown(points, generator)
+    if args.transports:
+        table = transport_table(points) + "\n\n" + table
     (args.out / "loadtest.md").write_text(table + "\n\n![throughput vs latency](loadtest.png)\n")
     _plot(points, args.out / "loadtest.png")
     print(table)

@@ -117,3 +117,24 @@ def test_replay_over_ws_writes_one_robot(service_url: str, tmp_path: Path) -> No
     assert main([*argv, "--mcap", str(mcap)]) == 0
     counts = {topic: len(m) for topic, m in read_back(mcap).items()}
     assert counts == {f"/epuck2/{name}": 24 for name in ("ground_truth", "csi_fix", "pose")}
+
+
+def test_loadtest_compares_the_transports_round_by_round(service_url: str, tmp_path: Path) -> None:
+    import json
+
+    argv = ["loadtest", "--url", service_url, "--antennas", "8", "--transports", "http", "ws"]
+    argv += ["--robots", "2", "--depth", "3", "--rounds", "2", "--duration", "0.5"]
+    assert main([*argv, "--out", str(tmp_path)]) == 0
+    points = json.loads((tmp_path / "loadtest.json").read_text())["points"]
+    assert [(p["encoding"], p["summary"]["round"]) for p in points] == [
+        ("http", 0),
+        ("ws", 0),
+        ("http", 1),
+        ("ws", 1),
+    ]
+    for p in points:
+        s = p["summary"]
+        assert s["errors"] == 0 and s["completed"] > 0 and s["concurrency"] == 2
+        assert s["depth"] == (3 if p["encoding"] == "ws" else 1)
+    table = (tmp_path / "loadtest.md").read_text()
+    assert "| WS / HTTP |" in table and "\n| 8 | 2 | 3 |" in table
