@@ -328,11 +328,11 @@ class _WsConnection:
         self.buffer += rest
         self.sock.setblocking(False)
 
-    def send(self, payload: bytes, now: float) -> None:
+    def queue(self, payload: bytes, now: float) -> None:
+        """Frame a message for the next :meth:`flush` (one write for all that are queued)."""
         self.messages_sent += 1
         self.sent_at.append(now)
         self.outgoing += ws_frame(payload)
-        self.flush()
 
     def flush(self) -> None:
         while self.outgoing:
@@ -416,9 +416,10 @@ def run_ws_load(
     def top_up(c: _WsConnection, now: float) -> None:
         nonlocal sent, in_flight
         while len(c.sent_at) < depth and now < end and sent < max_messages:
-            c.send(messages(c.index, c.messages_sent), now)
+            c.queue(messages(c.index, c.messages_sent), now)
             sent += 1
             in_flight += 1
+        c.flush()
 
     try:
         now = time.perf_counter()
