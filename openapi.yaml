@@ -2,6 +2,9 @@ openapi: 3.1.0
 info:
   title: HyNN-Locate
   summary: Indoor robot localisation from Massive-MIMO CSI, with per-robot Kalman filtering.
+  description: 'Besides these HTTP routes, `GET /stream` upgrades to a WebSocket: one robot session''s
+    binary frames in, the answers of /locate out in order. OpenAPI cannot describe it: its protocol is
+    in service/README.md, section ''WebSocket /stream''.'
   version: 0.1.0
 paths:
   /sessions:
