@@ -132,24 +132,15 @@ class LoadResult:
         }
 
 
-class _Connection:
-    """One keep-alive socket with at most one request in flight."""
+class _Socket:
+    """A TCP connection to the target: what is queued in ``outgoing`` goes out as the socket
+    takes it, what arrives collects in ``buffer``."""
 
-    def __init__(self, target: Target, index: int) -> None:
-        self.index = index
-        self.requests_sent = 0
+    def __init__(self, target: Target) -> None:
         self.sock = socket.create_connection((target.host, target.port), timeout=5)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.sock.setblocking(False)
-        self.buffer = b""
-        self.outgoing = memoryview(b"")
-        self.started = 0.0  # when the request in flight was due
-
-    def send(self, request: bytes, due: float) -> None:
-        self.requests_sent += 1
-        self.started = due
-        self.outgoing = memoryview(request)
-        self.flush()
+        self.buffer = bytearray()
+        self.outgoing: bytes | memoryview = b""
 
     def flush(self) -> None:
         while self.outgoing:
@@ -159,18 +150,42 @@ class _Connection:
                 return
             self.outgoing = self.outgoing[sent:]
 
-    def read_response(self) -> int | None:
-        """Read what is there; the status once a whole response has arrived, else None."""
+    def receive(self, closed: str) -> None:
+        """Append what has arrived to ``buffer``; ``closed``: the error if the server hung up."""
         while True:
             try:
                 chunk = self.sock.recv(1 << 16)
             except BlockingIOError:
                 break
             if not chunk:
-                raise LoadError("the server closed a keep-alive connection")
+                raise LoadError(closed)
             self.buffer += chunk
             if len(chunk) < (1 << 16):
                 break
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class _Connection(_Socket):
+    """One keep-alive socket with at most one request in flight."""
+
+    def __init__(self, target: Target, index: int) -> None:
+        super().__init__(target)
+        self.sock.setblocking(False)
+        self.index = index
+        self.requests_sent = 0
+        self.started = 0.0  # when the request in flight was due
+
+    def send(self, request: bytes, due: float) -> None:
+        self.requests_sent += 1
+        self.started = due
+        self.outgoing = memoryview(request)
+        self.flush()
+
+    def read_response(self) -> int | None:
+        """Read what is there; the status once a whole response has arrived, else None."""
+        self.receive("the server closed a keep-alive connection")
         head_end = self.buffer.find(b"\r\n\r\n")
         if head_end < 0:
             return None
@@ -183,11 +198,8 @@ class _Connection:
         total = head_end + 4 + length
         if len(self.buffer) < total:
             return None
-        self.buffer = self.buffer[total:]
+        del self.buffer[:total]
         return int(head[0].split()[1])
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 #: Builds the next request of one connection: (connection index, requests it has sent so far).
@@ -291,15 +303,14 @@ def ws_frame(payload: bytes, opcode: int = 0x2) -> bytes:
     return head + b"\0\0\0\0" + payload
 
 
-class _WsConnection:
+class _WsConnection(_Socket):
     """One WebSocket with up to ``depth`` messages in flight, answered in order."""
 
     def __init__(self, target: Target, index: int, path: str, headers: dict[str, str]) -> None:
+        super().__init__(target)
         self.index = index
         self.messages_sent = 0
         self.sent_at: deque[float] = deque()
-        self.buffer = bytearray()
-        self.outgoing = b""
         key = base64.b64encode(os.urandom(16)).decode()
         lines = [
             f"GET {path} HTTP/1.1",
@@ -312,8 +323,6 @@ class _WsConnection:
             "",
             "",
         ]
-        self.sock = socket.create_connection((target.host, target.port), timeout=5)
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.sock.sendall("\r\n".join(lines).encode())
         head = b""
         while b"\r\n\r\n" not in head:
@@ -332,28 +341,11 @@ class _WsConnection:
         """Frame a message for the next :meth:`flush` (one write for all that are queued)."""
         self.messages_sent += 1
         self.sent_at.append(now)
-        self.outgoing += ws_frame(payload)
-
-    def flush(self) -> None:
-        while self.outgoing:
-            try:
-                sent = self.sock.send(self.outgoing)
-            except BlockingIOError:
-                return
-            self.outgoing = self.outgoing[sent:]
+        self.outgoing = bytes(self.outgoing) + ws_frame(payload)
 
     def read_messages(self) -> list[bytes]:
         """The whole data messages that have arrived (pings answered, close an error)."""
-        while True:
-            try:
-                chunk = self.sock.recv(1 << 16)
-            except BlockingIOError:
-                break
-            if not chunk:
-                raise LoadError("the server closed a WebSocket")
-            self.buffer += chunk
-            if len(chunk) < (1 << 16):
-                break
+        self.receive("the server closed a WebSocket")
         out = []
         buf = self.buffer
         while len(buf) >= 2:
@@ -371,14 +363,11 @@ class _WsConnection:
             if opcode == 0x8:
                 raise LoadError(f"the server closed a WebSocket: {payload[2:]!r}")
             if opcode == 0x9:  # ping -> pong
-                self.outgoing += ws_frame(payload, 0xA)
+                self.outgoing = bytes(self.outgoing) + ws_frame(payload, 0xA)
                 self.flush()
             elif opcode in (0x1, 0x2):
                 out.append(payload)
         return out
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 #: Builds the next message of one WebSocket: (connection index, messages it has sent so far).

@@ -186,6 +186,14 @@ def cpu_seconds(pid: int) -> float:
     return ticks / os.sysconf("SC_CLK_TCK")
 
 
+def _model_for(models: dict[int, dict[str, Any]], n: int) -> dict[str, Any]:
+    if n not in models:
+        raise SystemExit(
+            f"hynn loadtest: the service has no {n}-antenna model (it has {sorted(models)})"
+        )
+    return models[n]
+
+
 def _spawn_args(config: str) -> list[str]:
     variant, batching = config.split("-")
     args = ["--variant", variant, "--log-level", "warning"]
@@ -202,11 +210,7 @@ def measure(
     models = served_models(url)
     points = []
     for n in args.antennas:
-        if n not in models:
-            raise SystemExit(
-                f"hynn loadtest: the service has no {n}-antenna model (it has {sorted(models)})"
-            )
-        model = models[n]
+        model = _model_for(models, n)
         for encoding in args.encodings:
             path, ctype, bodies = frame_bodies(
                 model["model_id"], n, model["feature_layout"], encoding
@@ -283,11 +287,7 @@ def measure_transports(
     models = served_models(url)
     points = []
     for n in args.antennas:
-        if n not in models:
-            raise SystemExit(
-                f"hynn loadtest: the service has no {n}-antenna model (it has {sorted(models)})"
-            )
-        model = models[n]
+        model = _model_for(models, n)
         _, _, bodies = frame_bodies(model["model_id"], n, model["feature_layout"], "binary")
         tuned = KalmanSpec.named("tuned")
         for robots, round_, transport in (
