@@ -28,6 +28,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 from urllib.parse import urlsplit
 
 import numpy as np
@@ -108,6 +109,22 @@ class LoadResult:
     def client_cpu_share(self) -> float:
         """Fraction of one core the generator itself used."""
         return self.client_cpu_s / self.wall_s if self.wall_s else 0.0
+
+    def count(self, status: int, latency_s: float) -> None:
+        """One answer: its latency when it succeeded, else an error."""
+        self.status_counts[status] = self.status_counts.get(status, 0) + 1
+        if 200 <= status < 300:
+            self.latencies_s.append(latency_s)
+        else:
+            self.errors += 1
+
+    def finish(self, t0: float, cpu0: float, sockets: Sequence[_Socket], selector: Any) -> None:
+        """Stop the clocks and close the sockets."""
+        self.wall_s = time.perf_counter() - t0
+        self.client_cpu_s = time.process_time() - cpu0
+        for c in sockets:
+            c.close()
+        selector.close()
 
     def percentile_ms(self, q: float) -> float:
         if not self.latencies_s:
@@ -268,11 +285,7 @@ def run_load(
                     continue
                 done = time.perf_counter()
                 in_flight -= 1
-                result.status_counts[status] = result.status_counts.get(status, 0) + 1
-                if 200 <= status < 300:
-                    result.latencies_s.append(done - c.started)
-                else:
-                    result.errors += 1
+                result.count(status, done - c.started)
                 idle.append(c)
             if time.perf_counter() > end + 30:  # answers that never come are errors
                 result.errors += in_flight
@@ -280,11 +293,7 @@ def run_load(
         if rate is not None:
             result.unsent = max(0, min(max_requests, int(duration_s * rate)) - sent)
     finally:
-        result.wall_s = time.perf_counter() - t0
-        result.client_cpu_s = time.process_time() - cpu0
-        for c in connections:
-            c.close()
-        selector.close()
+        result.finish(t0, cpu0, connections, selector)
     return result
 
 
@@ -423,22 +432,13 @@ def run_ws_load(
                 for answer in answers:
                     started = c.sent_at.popleft()
                     in_flight -= 1
-                    status = _ws_status(answer)
-                    result.status_counts[status] = result.status_counts.get(status, 0) + 1
-                    if status == 200:
-                        result.latencies_s.append(done - started)
-                    else:
-                        result.errors += 1
+                    result.count(_ws_status(answer), done - started)
                 top_up(c, done)
             if time.perf_counter() > end + 30:  # answers that never come are errors
                 result.errors += in_flight
                 break
     finally:
-        result.wall_s = time.perf_counter() - t0
-        result.client_cpu_s = time.process_time() - cpu0
-        for c in connections:
-            c.close()
-        selector.close()
+        result.finish(t0, cpu0, connections, selector)
     return result
 
 
