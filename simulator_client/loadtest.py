@@ -312,33 +312,52 @@ def measure_transports(
     return points
 
 
-def transport_table(points: list[Point]) -> str:
-    """Median frames/s of the rounds per transport, the WS/HTTP ratio, and the tails."""
+def _median(points: list[Point], key: str) -> float:
     import numpy as np
 
+    return float(np.median([p.summary[key] for p in points]))
+
+
+def _cpu_ms(points: list[Point]) -> str:
+    """The server's CPU time per frame answered, median of the rounds (n/a without a pid)."""
+    import numpy as np
+
+    ms = [
+        1000.0 * p.server_cpu_share / p.summary["frames_per_s"]
+        for p in points
+        if p.server_cpu_share is not None and p.summary["frames_per_s"]
+    ]
+    return f"{np.median(ms):.2f}" if len(ms) == len(points) else "n/a"
+
+
+def transport_table(points: list[Point]) -> str:
+    """Median frames/s of the rounds per transport, the WS/HTTP ratio, and the tails."""
     lines = [
         "| antennas | robots | WS depth | HTTP frames/s | WS frames/s | WS / HTTP "
-        "| HTTP p99 ms | WS p99 ms | rounds | errors |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| HTTP p99 ms | WS p99 ms | server CPU ms/frame HTTP | WS | rounds | errors |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for n, robots in sorted({(p.n_antennas, p.summary["concurrency"]) for p in points}):
         sel = [p for p in points if (p.n_antennas, p.summary["concurrency"]) == (n, robots)]
-        by = {t: [p.summary for p in sel if p.encoding == t] for t in ("http", "ws")}
+        by = {t: [p for p in sel if p.encoding == t] for t in ("http", "ws")}
         if not by["http"] or not by["ws"]:
             continue
-        fps = {t: float(np.median([s["frames_per_s"] for s in v])) for t, v in by.items()}
-        p99 = {t: float(np.median([s["p99_ms"] for s in v])) for t, v in by.items()}
-        errors = sum(s["errors"] for v in by.values() for s in v)
+        fps = {t: _median(by[t], "frames_per_s") for t in by}
+        p99 = {t: _median(by[t], "p99_ms") for t in by}
+        errors = sum(p.summary["errors"] for v in by.values() for p in v)
         lines.append(
-            f"| {n} | {robots} | {by['ws'][0]['depth']} | {fps['http']:.0f} | {fps['ws']:.0f} "
-            f"| {fps['ws'] / fps['http']:.2f} | {p99['http']:.2f} | {p99['ws']:.2f} "
+            f"| {n} | {robots} | {by['ws'][0].summary['depth']} | {fps['http']:.0f} "
+            f"| {fps['ws']:.0f} | {fps['ws'] / fps['http']:.2f} | {p99['http']:.2f} "
+            f"| {p99['ws']:.2f} | {_cpu_ms(by['http'])} | {_cpu_ms(by['ws'])} "
             f"| {len(by['ws'])} | {errors} |"
         )
     lines += [
         "",
         "Each robot is one session (the tuned filter): HTTP keeps one frame in flight per robot "
         "(its frames must stay in order), WS keeps 'WS depth' frames in flight on the robot's "
-        "/stream. Medians of the rounds, which alternate HTTP and WS.",
+        "/stream. Medians of the rounds, which alternate HTTP and WS; 'server CPU ms/frame': "
+        "the server process's CPU time per frame answered (from /proc: what a frame costs, "
+        "whatever else shares the machine).",
     ]
     return "\n".join(lines)
 
