@@ -10,7 +10,8 @@ server's CPU time from /proc. The paper's 5/4/4/3 predictions/s stand beside eve
 With ``--transports http ws`` it compares instead how robots' frames travel: each of
 ``--robots`` connections is one robot's session (the tuned filter), over HTTP (binary bodies,
 one frame in flight per robot: its frames must stay in order) or over a WebSocket (``/stream``,
-``--depth`` frames in flight per robot). Rounds alternate HTTP and WS (``--rounds`` of each), so
+``--depth`` frames in flight per robot; several depths are several WS legs). Rounds alternate
+HTTP and WS (``--rounds`` of each), so
 that the ratio is measured under the same load on a shared machine.
 """
 
@@ -117,7 +118,11 @@ def register(subparsers: Any) -> None:
         help="with --transports: sessions (one connection each)",
     )
     p.add_argument(
-        "--depth", type=int, default=4, help="with --transports: frames in flight per WebSocket"
+        "--depth",
+        nargs="+",
+        type=int,
+        default=[4],
+        help="with --transports: frames in flight per WebSocket (one WS leg per depth)",
     )
     p.add_argument(
         "--rounds", type=int, default=3, help="with --transports: alternating rounds per transport"
@@ -248,6 +253,7 @@ def _drive_sessions(
     bodies: list[bytes],
     layout: str,
     args: argparse.Namespace,
+    depth: int,
 ) -> Any:
     """One closed-loop round: each session's frames (5 frames/s of simulated time) on its own
     connection, over HTTP binary bodies or a WebSocket."""
@@ -261,7 +267,7 @@ def _drive_sessions(
             [f"/stream?session_id={sid}&layout={layout}" for sid in sessions],
             lambda i, k: stream_message(bodies[k % len(bodies)], 0.2 * k),
             duration_s=args.duration,
-            depth=args.depth,
+            depth=depth,
             max_messages=args.max_requests,
         )
 
@@ -278,6 +284,12 @@ def _drive_sessions(
     )
 
 
+def _legs(args: argparse.Namespace) -> list[tuple[str, int]]:
+    """What one round measures: HTTP (one frame in flight per robot), WS at each depth."""
+    legs = [("http", 1)] if "http" in args.transports else []
+    return legs + ([("ws", d) for d in args.depth] if "ws" in args.transports else [])
+
+
 def measure_transports(
     url: str, config: str, args: argparse.Namespace, server_pid: int | None, progress: Any
 ) -> list[Point]:
@@ -290,8 +302,8 @@ def measure_transports(
         model = _model_for(models, n)
         _, _, bodies = frame_bodies(model["model_id"], n, model["feature_layout"], "binary")
         tuned = KalmanSpec.named("tuned")
-        for robots, round_, transport in (
-            (r, i, t) for r in args.robots for i in range(args.rounds) for t in args.transports
+        for robots, round_, (transport, depth) in (
+            (r, i, leg) for r in args.robots for i in range(args.rounds) for leg in _legs(args)
         ):
             with LocateClient(url) as client:
                 sessions = [
@@ -299,7 +311,7 @@ def measure_transports(
                 ]
                 cpu0 = cpu_seconds(server_pid) if server_pid else None
                 result = _drive_sessions(
-                    transport, url, sessions, bodies, model["feature_layout"], args
+                    transport, url, sessions, bodies, model["feature_layout"], args, depth
                 )
                 share = None
                 if server_pid and cpu0 is not None:
@@ -337,16 +349,24 @@ def transport_table(points: list[Point]) -> str:
         "| HTTP p99 ms | WS p99 ms | server CPU ms/frame HTTP | WS | rounds | errors |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for n, robots in sorted({(p.n_antennas, p.summary["concurrency"]) for p in points}):
+    ws_keys = {
+        (p.n_antennas, p.summary["concurrency"], p.summary["depth"])
+        for p in points
+        if p.encoding == "ws"
+    }
+    for n, robots, depth in sorted(ws_keys):
         sel = [p for p in points if (p.n_antennas, p.summary["concurrency"]) == (n, robots)]
-        by = {t: [p for p in sel if p.encoding == t] for t in ("http", "ws")}
+        by = {
+            "http": [p for p in sel if p.encoding == "http"],
+            "ws": [p for p in sel if p.encoding == "ws" and p.summary["depth"] == depth],
+        }
         if not by["http"] or not by["ws"]:
             continue
         fps = {t: _median(by[t], "frames_per_s") for t in by}
         p99 = {t: _median(by[t], "p99_ms") for t in by}
         errors = sum(p.summary["errors"] for v in by.values() for p in v)
         lines.append(
-            f"| {n} | {robots} | {by['ws'][0].summary['depth']} | {fps['http']:.0f} "
+            f"| {n} | {robots} | {depth} | {fps['http']:.0f} "
             f"| {fps['ws']:.0f} | {fps['ws'] / fps['http']:.2f} | {p99['http']:.2f} "
             f"| {p99['ws']:.2f} | {_cpu_ms(by['http'])} | {_cpu_ms(by['ws'])} "
             f"| {len(by['ws'])} | {errors} |"
@@ -440,13 +460,13 @@ def _command(args: argparse.Namespace) -> int:
     per_config = len(args.antennas) * len(args.encodings) * (len(args.concurrency) + 1)
     run = measure
     if args.transports:
-        if args.depth < 1 or args.rounds < 1 or min(args.robots) < 1:
+        if min(args.depth) < 1 or args.rounds < 1 or min(args.robots) < 1:
             print(
                 "hynn loadtest: error: --depth, --rounds and --robots must be >= 1", file=sys.stderr
             )
             return 2
         generator = "simulator_client.loadgen (raw HTTP/1.1 and WebSocket sockets, one process)"
-        per_config = len(args.antennas) * len(args.robots) * args.rounds * len(args.transports)
+        per_config = len(args.antennas) * len(args.robots) * args.rounds * len(_legs(args))
         run = measure_transports
     configs = args.configs if args.spawn else ["as-running"]
     points: list[Point] = []

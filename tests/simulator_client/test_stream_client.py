@@ -123,18 +123,14 @@ def test_loadtest_compares_the_transports_round_by_round(service_url: str, tmp_p
     import json
 
     argv = ["loadtest", "--url", service_url, "--antennas", "8", "--transports", "http", "ws"]
-    argv += ["--robots", "2", "--depth", "3", "--rounds", "2", "--duration", "0.5"]
+    argv += ["--robots", "2", "--depth", "1", "3", "--rounds", "2", "--duration", "0.5"]
     assert main([*argv, "--out", str(tmp_path)]) == 0
     points = json.loads((tmp_path / "loadtest.json").read_text())["points"]
-    assert [(p["encoding"], p["summary"]["round"]) for p in points] == [
-        ("http", 0),
-        ("ws", 0),
-        ("http", 1),
-        ("ws", 1),
-    ]
+    legs = [(p["encoding"], p["summary"]["depth"], p["summary"]["round"]) for p in points]
+    assert legs == [(t, d, r) for r in (0, 1) for t, d in (("http", 1), ("ws", 1), ("ws", 3))]
     for p in points:
         s = p["summary"]
         assert s["errors"] == 0 and s["completed"] > 0 and s["concurrency"] == 2
-        assert s["depth"] == (3 if p["encoding"] == "ws" else 1)
     table = (tmp_path / "loadtest.md").read_text()
-    assert "| WS / HTTP |" in table and "\n| 8 | 2 | 3 |" in table
+    assert "| WS / HTTP |" in table
+    assert "\n| 8 | 2 | 1 |" in table and "\n| 8 | 2 | 3 |" in table
