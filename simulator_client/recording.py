@@ -11,7 +11,9 @@ runs in one file, each under its own namespace ``/<case>_<noise>_a<antennas>_<ka
   as orientation once the session has odometry;
 - ``odom``: the wheel odometry the robot sent (runs with odometry), ``nav_msgs/msg/Odometry``
   in ``odom`` for ``base_link``: the twist and its variances, and the pose dead-reckoned from
-  the twists since the start (its covariance is not estimated: zero).
+  the twists since the start (its covariance is not estimated: zero); ``/tf_static`` places
+  ``odom`` in ``map`` at the true start pose (with several runs: ``<run>/odom``, one transform
+  a run), so that a viewer shows the odometry beside the other tracks.
 
 Stamps are the simulated time (the frames' timestamps); positions are metres. Only the x, y
 (and yaw) entries of a 6x6 covariance are known; the rest are zero.
@@ -33,6 +35,7 @@ from simulator_client.route import OdometryTrack
 ROBOT = "epuck2"
 POSE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
+TF = "tf2_msgs/msg/TFMessage"
 
 # The message definitions as ROS 2 (Humble) ships them, dependencies after a separator line:
 # the schema every MCAP reader decodes the CDR bytes with.
@@ -47,6 +50,7 @@ _POSE = (
     f"{_SEP}MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n"
     f"{_SEP}MSG: geometry_msgs/Quaternion\nfloat64 x\nfloat64 y\nfloat64 z\nfloat64 w\n"
 )
+_VECTOR3 = f"{_SEP}MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n"
 MSGDEFS = {
     POSE: "std_msgs/Header header\ngeometry_msgs/PoseWithCovariance pose\n" + _HEADER + _POSE,
     ODOMETRY: (
@@ -56,7 +60,16 @@ MSGDEFS = {
         + _POSE
         + f"{_SEP}MSG: geometry_msgs/TwistWithCovariance\nTwist twist\nfloat64[36] covariance\n"
         + f"{_SEP}MSG: geometry_msgs/Twist\nVector3 linear\nVector3 angular\n"
-        + f"{_SEP}MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n"
+        + _VECTOR3
+    ),
+    TF: (
+        "geometry_msgs/TransformStamped[] transforms\n"
+        f"{_SEP}MSG: geometry_msgs/TransformStamped\n"
+        "std_msgs/Header header\nstring child_frame_id\nTransform transform\n"
+        + _HEADER
+        + f"{_SEP}MSG: geometry_msgs/Transform\nVector3 translation\nQuaternion rotation\n"
+        + _VECTOR3
+        + f"{_SEP}MSG: geometry_msgs/Quaternion\nfloat64 x\nfloat64 y\nfloat64 z\nfloat64 w\n"
     ),
 }
 
@@ -76,12 +89,16 @@ def covariance6(xy: np.ndarray | None = None, yaw_var: float = 0.0) -> list[floa
     return [float(v) for v in out.reshape(-1)]
 
 
-def _pose(x: float, y: float, yaw: float | None, cov: list[float]) -> dict[str, Any]:
+def _quaternion(yaw: float | None) -> dict[str, float]:
     half = 0.0 if yaw is None or math.isnan(yaw) else yaw / 2.0
+    return {"x": 0.0, "y": 0.0, "z": math.sin(half), "w": math.cos(half)}
+
+
+def _pose(x: float, y: float, yaw: float | None, cov: list[float]) -> dict[str, Any]:
     return {
         "pose": {
             "position": {"x": float(x), "y": float(y), "z": 0.0},
-            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(half), "w": math.cos(half)},
+            "orientation": _quaternion(yaw),
         },
         "covariance": cov,
     }
@@ -93,13 +110,16 @@ def _stamped(
     return {"header": {"stamp": stamp(t_s), "frame_id": frame_id}, "pose": _pose(x, y, yaw, cov)}
 
 
-def namespace(record: RunRecord, several: bool) -> str:
-    """``/epuck2``, or ``/<run>/epuck2`` when the file holds several runs."""
-    if not several:
-        return f"/{ROBOT}"
+def run_name(record: RunRecord) -> str:
+    """``tc3_none_a8_tuned_odometry``: the run as a ROS name token."""
     k = record.key
     run = re.sub(r"[^a-z0-9]+", "_", f"{k.case}_{k.noise}_a{k.n_antennas}_{k.kalman}".lower())
-    return f"/{run.strip('_')}/{ROBOT}"
+    return run.strip("_")
+
+
+def namespace(record: RunRecord, several: bool) -> str:
+    """``/epuck2``, or ``/<run>/epuck2`` when the file holds several runs."""
+    return f"/{run_name(record)}/{ROBOT}" if several else f"/{ROBOT}"
 
 
 def pose_messages(
@@ -129,8 +149,9 @@ def pose_messages(
     return out
 
 
-def odometry_messages(track: OdometryTrack) -> list[tuple[float, dict[str, Any]]]:
-    """nav_msgs/Odometry per step: the twist sent, the pose dead-reckoned from the twists."""
+def odometry_messages(track: OdometryTrack, prefix: str = "") -> list[tuple[float, dict[str, Any]]]:
+    """nav_msgs/Odometry per step: the twist sent, the pose dead-reckoned from the twists, in
+    ``<prefix>odom`` for ``<prefix>base_link``."""
     x = y = yaw = 0.0
     out = []
     for k, t in enumerate(map(float, track.t_s)):
@@ -143,8 +164,8 @@ def odometry_messages(track: OdometryTrack) -> list[tuple[float, dict[str, Any]]
         twist_cov = np.zeros((6, 6))
         twist_cov[0, 0], twist_cov[5, 5] = track.v_var[k], track.omega_var[k]
         message = {
-            "header": {"stamp": stamp(t), "frame_id": "odom"},
-            "child_frame_id": "base_link",
+            "header": {"stamp": stamp(t), "frame_id": f"{prefix}odom"},
+            "child_frame_id": f"{prefix}base_link",
             "pose": _pose(x, y, yaw, covariance6()),
             "twist": {
                 "twist": {
@@ -156,6 +177,22 @@ def odometry_messages(track: OdometryTrack) -> list[tuple[float, dict[str, Any]]
         }
         out.append((t, message))
     return out
+
+
+def odom_in_map(record: RunRecord, prefix: str = "") -> dict[str, Any] | None:
+    """geometry_msgs/TransformStamped ``map`` -> ``<prefix>odom``: the true pose where the
+    odometry starts (the first frame's, at t = 0), or None when it is not known."""
+    if record.twists is None or record.true_yaw_rad is None or float(record.t_s[0]) != 0.0:
+        return None
+    x, y = map(float, record.true_xy_m[0])
+    return {
+        "header": {"stamp": stamp(0.0), "frame_id": "map"},
+        "child_frame_id": f"{prefix}odom",
+        "transform": {
+            "translation": {"x": x, "y": y, "z": 0.0},
+            "rotation": _quaternion(float(record.true_yaw_rad[0])),
+        },
+    }
 
 
 def write_mcap(
@@ -189,12 +226,20 @@ def write_mcap(
                 )
                 counts[topic] = counts.get(topic, 0) + 1
 
+        several = len(runs) > 1
+        transforms = []
         for record in runs:
-            ns = namespace(record, len(runs) > 1)
+            ns = namespace(record, several)
             fallback = (fix_cov_m2 or {}).get(record.key.n_antennas)
             for suffix, messages in pose_messages(record, fallback).items():
                 write(f"{ns}/{suffix}", POSE, messages)
             if record.twists is not None:
-                write(f"{ns}/odom", ODOMETRY, odometry_messages(record.twists))
+                prefix = f"{run_name(record)}/" if several else ""
+                write(f"{ns}/odom", ODOMETRY, odometry_messages(record.twists, prefix))
+                transform = odom_in_map(record, prefix)
+                if transform is not None:
+                    transforms.append(transform)
+        if transforms:
+            write("/tf_static", TF, [(0.0, {"transforms": transforms})])
         writer.finish()
     return counts

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from simulator_client.experiment import RunKey, RunRecord
-from simulator_client.recording import ODOMETRY, POSE, write_mcap
+from simulator_client.recording import ODOMETRY, POSE, TF, write_mcap
 from simulator_client.route import OdometryTrack
 
 
@@ -34,7 +34,7 @@ def read_back(path: Path) -> dict[str, list[tuple[int, str, Any, Any]]]:
 
 
 def record(kalman: str = "tuned", n: int = 4, with_std: bool = True) -> RunRecord:
-    t = 0.25 * np.arange(n) + 0.125
+    t = 0.25 * np.arange(n) + (0.0 if kalman.endswith("+odometry") else 0.125)
     true_xy = np.stack([np.linspace(-1.0, -0.5, n), np.full(n, 1.8)], 1)
     cov = np.array([[[0.01 + i, 0.002], [0.002, 0.02 + i]] for i in range(n)])
     std = np.tile([0.05, 0.07], (n, 1)) if with_std else np.full((n, 2), np.nan)
@@ -76,7 +76,7 @@ def test_one_run_on_the_robots_topics_with_stamps_and_covariances(tmp_path: Path
     counts = write_mcap([run], tmp_path / "run.mcap")
     topics = read_back(tmp_path / "run.mcap")
     expected = {"/epuck2/ground_truth": 4, "/epuck2/csi_fix": 4, "/epuck2/pose": 4}
-    assert counts == {**expected, "/epuck2/odom": 3}
+    assert counts == {**expected, "/epuck2/odom": 3, "/tf_static": 1}
     assert {k: len(v) for k, v in topics.items()} == counts
     for topic in expected:
         for i, (log_ns, schema, msg, decoded) in enumerate(topics[topic]):
@@ -111,6 +111,13 @@ def test_one_run_on_the_robots_topics_with_stamps_and_covariances(tmp_path: Path
     twist_cov = np.asarray(odom[1].twist.covariance).reshape(6, 6)
     assert twist_cov[0, 0] == pytest.approx(1e-4) and twist_cov[5, 5] == pytest.approx(2e-3)
     assert np.count_nonzero(twist_cov) == 2
+    # odom sits in map at the true start pose
+    ((_, schema, tf, _),) = topics["/tf_static"]
+    (transform,) = tf.transforms
+    assert schema == TF and transform.header.frame_id == "map"
+    assert transform.child_frame_id == "odom"
+    assert (transform.transform.translation.x, transform.transform.translation.y) == (-1.0, 1.8)
+    assert transform.transform.rotation.z == pytest.approx(1.0)  # yaw pi
     # dead reckoning: 0.03 m straight, then 0.03 m on a quarter-radian arc
     assert odom[1].pose.pose.position.x == pytest.approx(0.03)
     assert odom[2].pose.pose.position.x == pytest.approx(0.03 + 0.03 * np.cos(0.125))
@@ -118,7 +125,7 @@ def test_one_run_on_the_robots_topics_with_stamps_and_covariances(tmp_path: Path
 
 
 def test_several_runs_each_under_its_namespace(tmp_path: Path) -> None:
-    runs = [record("off", with_std=False), record("tuned", n=3)]
+    runs = [record("off", with_std=False), record("tuned", n=3), record("tuned+odometry", n=2)]
     fallback = {8: np.array([[0.004, 0.001], [0.001, 0.009]])}
     counts = write_mcap(runs, tmp_path / "grid.mcap", fallback)
     assert counts == {
@@ -127,6 +134,10 @@ def test_several_runs_each_under_its_namespace(tmp_path: Path) -> None:
         "/tc3_none_a8_tuned/epuck2/ground_truth": 3,
         "/tc3_none_a8_tuned/epuck2/csi_fix": 3,
         "/tc3_none_a8_tuned/epuck2/pose": 3,
+        **{f"/tc3_none_a8_tuned_odometry/epuck2/{t}": 2 for t in ("ground_truth", "csi_fix")},
+        "/tc3_none_a8_tuned_odometry/epuck2/pose": 2,
+        "/tc3_none_a8_tuned_odometry/epuck2/odom": 3,
+        "/tf_static": 1,
     }
     topics = read_back(tmp_path / "grid.mcap")
     assert {k: len(v) for k, v in topics.items()} == counts
@@ -135,3 +146,10 @@ def test_several_runs_each_under_its_namespace(tmp_path: Path) -> None:
         np.testing.assert_allclose(cov2(msg), fallback[8])
     for _, _, msg, _ in topics["/tc3_none_a8_tuned/epuck2/csi_fix"]:
         np.testing.assert_allclose(cov2(msg), np.diag([0.05**2, 0.07**2]))
+    # each run's odometry has frames of its own, each placed in map
+    odom = [m for _, _, m, _ in topics["/tc3_none_a8_tuned_odometry/epuck2/odom"]]
+    assert {(m.header.frame_id, m.child_frame_id) for m in odom} == {
+        ("tc3_none_a8_tuned_odometry/odom", "tc3_none_a8_tuned_odometry/base_link")
+    }
+    (transform,) = topics["/tf_static"][0][2].transforms
+    assert transform.child_frame_id == "tc3_none_a8_tuned_odometry/odom"

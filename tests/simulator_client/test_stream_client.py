@@ -104,7 +104,13 @@ def test_simulate_over_ws_matches_http_and_records_every_message(
         if kalman == "tuned+odometry":
             odom = topics.pop(f"{ns}/odom")
             assert len(odom) == len(simulate("TC3"))  # one twist per simulator step
-            assert all(m.child_frame_id == "base_link" for _, _, m, _ in odom)
+            assert all(m.child_frame_id == f"{ns[1:-7]}/base_link" for _, _, m, _ in odom)
+    ((_, _, tf, _),) = topics.pop("/tf_static")  # the odometry run's odom frame in map
+    (transform,) = tf.transforms
+    start = records[RunKey("TC3", "none", 8, "tuned+odometry")].true_xy_m[0]
+    np.testing.assert_allclose(
+        [transform.transform.translation.x, transform.transform.translation.y], start
+    )
     assert not topics  # nothing else in the file
 
 
