@@ -240,3 +240,19 @@ def test_waiting_frames_are_one_inference_and_errors_stay_per_frame(models_dir: 
     assert (counts[1][0] - counts[0][0], counts[1][1] - counts[0][1]) == (6, 6)
     # batched: one inference of the six frames that parsed
     assert (counts[2][0] - counts[1][0], counts[2][1] - counts[1][1]) == (1, 6)
+
+
+def test_a_client_that_leaves_mid_stream_leaves_the_session_usable(client: TestClient) -> None:
+    sid = new_session(client)
+    bodies = route(8)
+    url = f"/stream?session_id={sid}&layout=cartesian"
+    with client.websocket_connect(url) as ws:
+        for i, body in enumerate(bodies[:6]):
+            ws.send_bytes(message(body, 0.25 * i))
+        ws.receive_json()  # then leave with answers unread
+    with client.websocket_connect(url) as ws:
+        ws.send_bytes(message(bodies[7], 10.0))
+        answer = ws.receive_json()
+    assert answer["seq"] == 0 and answer["filtered"] is not None
+    located = client.get(f"/sessions/{sid}").json()["frames"]
+    assert 2 <= located <= 7  # the first, maybe those queued before the close, and the last
