@@ -14,7 +14,7 @@ Everything wrong raises :class:`PayloadError` with a message that says what to f
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, cast
 
 import msgpack
@@ -189,7 +189,12 @@ def octet_query(query: Mapping[str, str]) -> tuple[LocateMeta, FeatureLayout]:
     return meta, cast(FeatureLayout, name)
 
 
-def _binary_frames(body: bytes, layout: FeatureLayout, timestamps: list[float]) -> list[Frame]:
+def _binary_frames(
+    body: bytes,
+    layout: FeatureLayout,
+    timestamps: list[float],
+    odometry: Odometry | None = None,
+) -> list[Frame]:
     n = len(timestamps)
     if not body or len(body) % (n * BYTES_PER_ANTENNA):
         raise PayloadError(
@@ -202,7 +207,8 @@ def _binary_frames(body: bytes, layout: FeatureLayout, timestamps: list[float]) 
     if not np.isfinite(feats).all():
         raise PayloadError("the features contain NaN or Inf")
     return [
-        Frame(timestamp=t, features=f.astype(np.float32), layout=layout)
+        # views of the body (read-only): Frame.to_features copies into the model's layout
+        Frame(timestamp=t, features=f, layout=layout, odometry=odometry)
         for t, f in zip(timestamps, feats, strict=True)
     ]
 
@@ -261,8 +267,8 @@ def octet_frame(
     """One frame of raw float32 features with its timestamp and odometry (``v``, ``omega``,
     ``v_var``, ``omega_var``), checked as the binary ``/locate`` body is (a ``/stream``
     message)."""
-    frame = _binary_frames(features, layout, [_timestamp(timestamp)])[0]
-    return frame if odometry is None else replace(frame, odometry=_odometry(odometry))
+    twist = None if odometry is None else _odometry(odometry)
+    return _binary_frames(features, layout, [_timestamp(timestamp)], twist)[0]
 
 
 def parse_locate(
@@ -272,8 +278,7 @@ def parse_locate(
     if content_type == OCTET:
         meta, layout = octet_query(query)
         ts = _float(query.get("timestamp", "0"), "timestamp")
-        frame = _binary_frames(body, layout, [ts])[0]
-        return meta, replace(frame, odometry=_query_odometry(query))
+        return meta, _binary_frames(body, layout, [ts], _query_odometry(query))[0]
     obj = _decode(body, content_type)
     if not isinstance(obj, Mapping):
         raise PayloadError("the body must be an object")
