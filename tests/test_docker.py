@@ -143,3 +143,12 @@ def test_hadolint_passes_the_dockerfile():
     tool = _require_tool("hadolint")
     result = subprocess.run([tool, str(DOCKER / "Dockerfile")], capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_the_proxy_passes_websocket_upgrades_for_stream():
+    nginx = (DOCKER / "nginx.conf").read_text()
+    block = re.search(r"location = /stream \{(.*?)\}", nginx, re.S)
+    assert block is not None
+    assert "proxy_set_header Upgrade $http_upgrade;" in block.group(1)
+    assert 'proxy_set_header Connection "upgrade";' in block.group(1)
+    assert "proxy_http_version 1.1;" in block.group(1)
