@@ -23,6 +23,7 @@ any store (in-process or Redis) and several workers can share it.
 from __future__ import annotations
 
 import math
+import statistics
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -127,8 +128,9 @@ class FilterState:
     t: float | None = None  # timestamp of the last processed frame, s
     rejections: int = 0  # consecutive fixes rejected by the gate
     model: MotionModel = "constant_velocity"
-    #: The newest fixes, ``[x, y, t, innovation x, innovation y]`` each (``2 * reinit_after``
-    #: of them): the evidence of a kidnapping (tuned mode).
+    #: The newest fixes, ``[x, y, t, innovation x, innovation y, R00, R01, R11]`` each
+    #: (``2 * reinit_after`` of them, with their own covariance): the evidence of a
+    #: kidnapping (tuned mode).
     recent_fixes: list[list[float]] = field(default_factory=list)
     #: The interacting models of the constant-velocity filter (tuned mode): each one's state,
     #: covariance and probability, cruising (low process noise) first.
@@ -282,7 +284,8 @@ class TrackFilter:
                 )
             self.state.t = t
             self._initialise(zv, position_cov=Rz)
-            self.state.recent_fixes = [[float(zv[0]), float(zv[1]), t, 0.0, 0.0]]
+            r = [float(Rz[0, 0]), float(Rz[0, 1]), float(Rz[1, 1])]
+            self.state.recent_fixes = [[float(zv[0]), float(zv[1]), t, 0.0, 0.0, *r, _CHI2_MEDIAN]]
             return self._result(accepted=True, reinitialised=True, d2=None)
         self.state.t = t
         x, P = np.asarray(self.state.x, dtype=float), np.asarray(self.state.P, dtype=float)
@@ -291,6 +294,8 @@ class TrackFilter:
             x, P = motion.imm_combine(*self._bank)  # the whole prediction is needed
         if odometry is not None and not self.paper:
             x, P = self._apply_odometry(x, P, odometry)
+            if self.state.model == "unicycle":
+                self._bank = None
         if zv is None:
             return self._finish(x, P, accepted=False, reinitialised=False, d2=None)
         if self.paper:
@@ -299,14 +304,13 @@ class TrackFilter:
         d2 = motion.mahalanobis2(x, P, zv, Rz)
         accepted = d2 <= self.config.gate_chi2
         Ru = self.tuning.fix_covariance_scale * Rz
-        window = 2 * self.config.reinit_after
+        window = _KEPT_FIXES * self.config.reinit_after
         fix = [float(zv[0]), float(zv[1]), t, float(zv[0] - x[0]), float(zv[1] - x[1])]
+        fix += [float(Rz[0, 0]), float(Rz[0, 1]), float(Rz[1, 1]), d2]
         self.state.recent_fixes = [*self.state.recent_fixes, fix][-window:]
         self.state.rejections = 0 if accepted else self.state.rejections + 1
-        # With odometry the track is confident and a wrong re-localisation costs the most: the
-        # test weighs the fixes as the update does (a model errs alike at nearby places).
-        if self._kidnapped(P, Ru if self.state.model == "unicycle" else Rz):
-            self._relocalise(x, P, Rz)
+        if self._kidnapped(P):
+            self._relocalise(x, P)
             return self._result(accepted=True, reinitialised=True, d2=d2)
         if accepted and self._bank is not None:
             x, P = self._imm_update(zv, Ru)
@@ -372,61 +376,85 @@ class TrackFilter:
     def _apply_odometry(
         self, x: np.ndarray, P: np.ndarray, odom: Odometry
     ) -> tuple[np.ndarray, np.ndarray]:
+        """The twist's update of the unicycle. A constant-velocity track becomes one only once
+        its velocity gives the heading (speed beyond 3 sigma): an EKF started with an unknown
+        heading spreads the position across the heading's tangent only and loses the robot."""
         if self.state.model != "unicycle":
-            known = float(P[2, 2] + P[3, 3]) < 1e-4 and math.hypot(x[2], x[3]) > 1e-3
-            var = 1e-4 if known else self.tuning.unknown_heading_var
-            x, P = motion.unicycle_from_cv(x, P, None, var)
+            speed2 = float(x[2] * x[2] + x[3] * x[3])
+            var = float(P[2, 2] + P[3, 3]) / 2
+            if speed2 <= _HEADING_SIGMAS**2 * var:
+                return x, P  # the fixes have to find the heading first
+            x, P = motion.unicycle_from_cv(x, P, None, var / speed2)
             self.state.model = "unicycle"
-            self._bank = None
             self.state.mode_x, self.state.mode_P, self.state.mode_mu = [], [], []
         z = np.array([odom.v, odom.omega])
         x, P, _, _ = motion.update(x, P, motion.TWIST, z, np.diag([odom.v_var, odom.omega_var]))
         return x, P
 
-    def _kidnapped(self, P: np.ndarray, R: np.ndarray) -> bool:
-        """The newest ``reinit_after`` fixes are rejected as a group, agree with each other,
-        and jumped away from the fixes before them.
+    def _kidnapped(self, P: np.ndarray) -> bool:
+        """The newest ``reinit_after`` fixes reject the track as a group, agree with each
+        other, and jumped away from the fixes before them.
 
-        Each fix is kept with its innovation (fix minus the predicted position), so the track
-        accounts for the motion between them. A group rejection (the mean innovation, for the
-        covariance of a mean of independent fixes) is a kidnapping only when the innovations
-        jumped: a model that errs the same way all along (a bias) is not, and neither is a run
-        of outliers whose innovations disagree with each other.
+        Each fix is kept with its innovation (fix minus the predicted position, so the track
+        accounts for the motion between fixes) and its own covariance (the bundle's per-frame
+        uncertainty). The group is judged by its information-weighted mean innovation; it
+        agrees when every pair of its innovations is within the pair's covariance. A model
+        that errs the same way all along (a bias) did not jump; a run of outliers whose
+        innovations scatter beyond their own covariances does not agree.
         """
         m = self.config.reinit_after
         fixes = self.state.recent_fixes
-        if len(fixes) <= m:
+        if len(fixes) <= m or self.state.rejections < m:
             return False
-        new, before = fixes[-m:], fixes[:-m]
+        # Compared with the fixes before the run of rejections (while the track held), when
+        # the kept ones reach back that far.
+        run = min(self.state.rejections, len(fixes) - 1)
+        new, before = fixes[-m:], fixes[: -max(m, run)]
         gate = self.tuning.kidnap_chi2
-        cx = sum(f[3] for f in new) / m
-        cy = sum(f[4] for f in new) / m
-        if motion.quadratic2(cx, cy, P[:2, :2] + R / m) <= gate:
-            return False
-        twice = 2 * R
+        k = _misfit(before)  # a kidnapping's own fixes must not set their scale
         for i in range(m):
             for j in range(i + 1, m):
-                if motion.quadratic2(new[j][3] - new[i][3], new[j][4] - new[i][4], twice) > gate:
+                a, b = new[i], new[j]
+                pair = (k * (a[5] + b[5]), k * (a[6] + b[6]), k * (a[7] + b[7]))
+                if motion.quadratic_sym(b[3] - a[3], b[4] - a[4], pair) > gate:
                     return False
-        bx = sum(f[3] for f in before) / len(before)
-        by = sum(f[4] for f in before) / len(before)
-        return motion.quadratic2(cx - bx, cy - by, R * (1 / m + 1 / len(before))) > gate
+        # Their errors are correlated (the model errs alike at nearby places): the mean of a
+        # group is taken as uncertain as one of its fixes, not m times less.
+        (cx, cy), cov = motion.fuse(new)
+        km = k * m
+        cov = (km * cov[0], km * cov[1], km * cov[2])
+        track = (cov[0] + float(P[0, 0]), cov[1] + float(P[0, 1]), cov[2] + float(P[1, 1]))
+        if motion.quadratic_sym(cx, cy, track) <= gate:
+            return False
+        (bx, by), bcov = motion.fuse(before)
+        kb = k * len(before)
+        jump = (cov[0] + kb * bcov[0], cov[1] + kb * bcov[1], cov[2] + kb * bcov[2])
+        return motion.quadratic_sym(cx - bx, cy - by, jump) > gate
 
-    def _relocalise(self, x: np.ndarray, P: np.ndarray, R: np.ndarray) -> None:
+    def _relocalise(self, x: np.ndarray, P: np.ndarray) -> None:
         """Restart where the newest fixes put the robot: the predicted position moved by their
-        mean innovation (the kidnapped robot's new place)."""
+        weighted mean innovation (the kidnapped robot's new place), as uncertain as one fix
+        (their errors are correlated).
+
+        The heading went with the pose: the constant-velocity track follows the fixes until
+        its velocity gives the heading back, and the odometry's twist then drives it again."""
         m = self.config.reinit_after
-        recent = np.asarray(self.state.recent_fixes[-m:])
-        position = x[:2] + recent[:, 3:5].mean(axis=0)
-        model: MotionModel = self.state.model
-        self._initialise(position, position_cov=R / m, model=model)
-        recent[:, 3:5] -= recent[:, 3:5].mean(axis=0)  # the new track explains them
-        self.state.recent_fixes = recent.tolist()
-        if model == "unicycle":
-            # the twist is still what the wheels say; only the pose was lost
-            xs, Ps = np.asarray(self.state.x), np.asarray(self.state.P)
-            xs[3:], Ps[3:, 3:] = x[3:], P[3:, 3:]
-            self._store(xs, Ps, "unicycle")
+        recent = self.state.recent_fixes[-m:]
+        (cx, cy), (a, b, c) = motion.fuse(recent)
+        position = x[:2] + np.array([cx, cy])
+        self._bank = None
+        self._initialise(position, position_cov=m * np.array([[a, b], [b, c]]))
+        # the new track explains them
+        self.state.recent_fixes = [
+            [
+                *f[:3],
+                f[3] - cx,
+                f[4] - cy,
+                *f[5:8],
+                motion.quadratic_sym(f[3] - cx, f[4] - cy, (f[5], f[6], f[7])),
+            ]
+            for f in recent
+        ]
 
     def _finish(
         self,
@@ -465,6 +493,22 @@ class TrackFilter:
             mahalanobis2=d2,
             heading=float(self.state.x[2]) if unicycle else None,
         )
+
+
+#: The kidnapping test keeps this many times ``reinit_after`` fixes.
+_KEPT_FIXES = 4
+#: A constant-velocity track's heading is known once its speed is this many sigmas.
+_HEADING_SIGMAS = 2.0
+#: Median of a chi-square with 2 degrees of freedom.
+_CHI2_MEDIAN = 2 * math.log(2)
+
+
+def _misfit(fixes: list[list[float]]) -> float:
+    """How much larger than their stated covariance the kept fixes' errors are (at least 1):
+    the median squared Mahalanobis distance over the chi-square's. The model's uncertainty
+    is calibrated on clean CSI; on noisy CSI its fixes err several times their stated
+    sigma, and the kidnapping test must not take a few such fixes for a jump."""
+    return max(1.0, statistics.median(f[8] for f in fixes) / _CHI2_MEDIAN)
 
 
 #: Longest unicycle prediction step, s.

@@ -59,6 +59,32 @@ def quadratic2(d0: float, d1: float, S: np.ndarray) -> float:
     return (d0 * d0 * e - d0 * d1 * (b + c) + d1 * d1 * a) / (a * e - b * c)
 
 
+def quadratic_sym(d0: float, d1: float, S: tuple[float, float, float]) -> float:
+    """``d' S^-1 d`` for a symmetric 2 x 2 ``S`` given as ``(S00, S01, S11)``."""
+    a, b, c = S
+    return (d0 * d0 * c - 2.0 * d0 * d1 * b + d1 * d1 * a) / (a * c - b * b)
+
+
+def fuse(
+    fixes: list[list[float]],
+) -> tuple[tuple[float, float], tuple[float, float, float]]:
+    """Information-weighted mean of 2-vectors with their own covariances, and its covariance.
+
+    Each row is ``[..., ..., ..., v0, v1, S00, S01, S11]`` (the filter's kept fixes: the
+    vector is the innovation). Both come back as plain floats, ``(S00, S01, S11)``."""
+    i00 = i01 = i11 = w0 = w1 = 0.0
+    for f in fixes:
+        a, b, c = f[5], f[6], f[7]
+        det = a * c - b * b
+        j00, j01, j11 = c / det, -b / det, a / det
+        i00, i01, i11 = i00 + j00, i01 + j01, i11 + j11
+        w0 += j00 * f[3] + j01 * f[4]
+        w1 += j01 * f[3] + j11 * f[4]
+    det = i00 * i11 - i01 * i01
+    s00, s01, s11 = i11 / det, -i01 / det, i00 / det
+    return (s00 * w0 + s01 * w1, s01 * w0 + s11 * w1), (s00, s01, s11)
+
+
 def mahalanobis2(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> float:
     """Squared Mahalanobis distance of a position fix from the prediction (no update)."""
     return quadratic2(float(z[0] - x[0]), float(z[1] - x[1]), P[:2, :2] + R)

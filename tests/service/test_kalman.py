@@ -132,23 +132,28 @@ def test_odometry_only_update_needs_a_position_first() -> None:
         Odometry(0.1, 0.0, 0.0, 1e-4)
 
 
-def test_relocalisation_keeps_the_wheels_twist() -> None:
-    """Kidnapped with odometry: re-localised at the new fixes, still driving at the odometry's
-    speed."""
+def test_relocalisation_finds_the_heading_again_then_drives_on_the_wheels_twist() -> None:
+    """Kidnapped with odometry: re-localised at the new fixes with the heading unknown (it went
+    with the pose), followed on the fixes until their velocity gives the heading, then driven
+    by the odometry's twist again."""
     rng = np.random.default_rng(7)
     dt = 0.086
-    f = TrackFilter(KalmanConfig(), R)
+    f = TrackFilter(KalmanConfig(), R, tuning=WHITE)
     f.set_pose([0.0, 0.0], t=0.0, heading=0.0)
-    reinit = []
-    for k in range(1, 200):
+    reinit, models, errors = [], [], []
+    for k in range(1, 400):
         tk = k * dt
         truth = np.array([0.06 * tk + (1.5 if k >= 100 else 0.0), 0.0])
         z = truth + rng.normal(0.0, SIGMA_M, 2) if k % 3 == 0 else None
         r = f.step(z, tk, Odometry(0.06, 0.0, 1e-6, 1e-6))
         reinit.append(r.reinitialised)
-    assert any(reinit[99:115]) and not any(reinit[:99])
-    assert np.linalg.norm(r.x[:2] - truth) < 3 * SIGMA_M
-    assert r.x[2] == pytest.approx(0.06, abs=0.01)
+        models.append(f.state.model)
+        errors.append(np.linalg.norm(r.x[:2] - truth))
+    first = reinit.index(True)
+    assert 99 <= first < 115 and sum(reinit) == 1
+    assert models[first] == "constant_velocity" and models[-1] == "unicycle"
+    assert max(errors[first:]) < 3 * SIGMA_M
+    assert np.hypot(*r.x[2:]) == pytest.approx(0.06, abs=0.01)
 
 
 def test_out_of_order_frame_refused_and_state_untouched() -> None:
