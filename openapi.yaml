@@ -766,7 +766,7 @@ components:
           minimum: 1.0
           title: Reinit After
           description: Re-initialise after this many consecutive rejections.
-          default: 3
+          default: 2
         initial_speed_std:
           type: number
           maximum: 1000.0

@@ -70,7 +70,7 @@ class KalmanConfig:
     #: 9.21 is the 99 % quantile).
     gate_chi2: float = 9.21
     #: Re-localise once this many rejected fixes agree with each other.
-    reinit_after: int = 3
+    reinit_after: int = 2
     #: Initial velocity standard deviation, m/s, when the filter starts from a measurement.
     initial_speed_std: float = 1.0
     #: After a silence longer than this (s) the prediction means nothing: restart at the frame.
@@ -285,7 +285,8 @@ class TrackFilter:
             self.state.t = t
             self._initialise(zv, position_cov=Rz)
             r = [float(Rz[0, 0]), float(Rz[0, 1]), float(Rz[1, 1])]
-            self.state.recent_fixes = [[float(zv[0]), float(zv[1]), t, 0.0, 0.0, *r, _CHI2_MEDIAN]]
+            start = [float(zv[0]), float(zv[1]), t, 0.0, 0.0, *r, _CHI2_MEDIAN, 0.0]
+            self.state.recent_fixes = [start]
             return self._result(accepted=True, reinitialised=True, d2=None)
         self.state.t = t
         x, P = np.asarray(self.state.x, dtype=float), np.asarray(self.state.P, dtype=float)
@@ -301,15 +302,22 @@ class TrackFilter:
         if self.paper:
             x, P, d2, _ = motion.update(x, P, motion.POSITION, zv, Rz)
             return self._finish(x, P, accepted=True, reinitialised=False, d2=d2)
-        d2 = motion.mahalanobis2(x, P, zv, Rz)
-        accepted = d2 <= self.config.gate_chi2
-        Ru = self.tuning.fix_covariance_scale * Rz
-        window = _KEPT_FIXES * self.config.reinit_after
+        # The bundle's uncertainty is calibrated on clean CSI; on noisy CSI the fixes err
+        # several times their stated sigma. How much, the fixes tell while the track held
+        # (before the current run of rejections, so that a kidnapping's fixes do not count).
+        kept = self.state.recent_fixes
+        held = kept[: len(kept) - min(self.state.rejections, len(kept) - 1)]
+        k = _misfit(held) if held else 1.0
+        d2 = motion.mahalanobis2(x, P, zv, Rz)  # kept unscaled: the misfit's evidence
+        accepted = motion.mahalanobis2(x, P, zv, k * Rz) <= self.config.gate_chi2
+        Ru = max(self.tuning.fix_covariance_scale, k) * Rz
+        window = max(_KEPT_FIXES, 2 * self.config.reinit_after)
         fix = [float(zv[0]), float(zv[1]), t, float(zv[0] - x[0]), float(zv[1] - x[1])]
-        fix += [float(Rz[0, 0]), float(Rz[0, 1]), float(Rz[1, 1]), d2]
-        self.state.recent_fixes = [*self.state.recent_fixes, fix][-window:]
+        spread = float(P[0, 0] + P[1, 1]) / float(Rz[0, 0] + Rz[1, 1])
+        fix += [float(Rz[0, 0]), float(Rz[0, 1]), float(Rz[1, 1]), d2, spread]
+        self.state.recent_fixes = [*kept, fix][-window:]
         self.state.rejections = 0 if accepted else self.state.rejections + 1
-        if self._kidnapped(P):
+        if self._kidnapped(P, k):
             self._relocalise(x, P)
             return self._result(accepted=True, reinitialised=True, d2=d2)
         if accepted and self._bank is not None:
@@ -391,7 +399,7 @@ class TrackFilter:
         x, P, _, _ = motion.update(x, P, motion.TWIST, z, np.diag([odom.v_var, odom.omega_var]))
         return x, P
 
-    def _kidnapped(self, P: np.ndarray) -> bool:
+    def _kidnapped(self, P: np.ndarray, k: float) -> bool:
         """The newest ``reinit_after`` fixes reject the track as a group, agree with each
         other, and jumped away from the fixes before them.
 
@@ -411,7 +419,6 @@ class TrackFilter:
         run = min(self.state.rejections, len(fixes) - 1)
         new, before = fixes[-m:], fixes[: -max(m, run)]
         gate = self.tuning.kidnap_chi2
-        k = _misfit(before)  # a kidnapping's own fixes must not set their scale
         for i in range(m):
             for j in range(i + 1, m):
                 a, b = new[i], new[j]
@@ -452,6 +459,7 @@ class TrackFilter:
                 f[4] - cy,
                 *f[5:8],
                 motion.quadratic_sym(f[3] - cx, f[4] - cy, (f[5], f[6], f[7])),
+                0.0,  # judged against their own covariance alone
             ]
             for f in recent
         ]
@@ -495,8 +503,8 @@ class TrackFilter:
         )
 
 
-#: The kidnapping test keeps this many times ``reinit_after`` fixes.
-_KEPT_FIXES = 4
+#: Fixes kept for the kidnapping test and the misfit (at least ``2 * reinit_after``).
+_KEPT_FIXES = 12
 #: A constant-velocity track's heading is known once its speed is this many sigmas.
 _HEADING_SIGMAS = 2.0
 #: Median of a chi-square with 2 degrees of freedom.
@@ -504,11 +512,16 @@ _CHI2_MEDIAN = 2 * math.log(2)
 
 
 def _misfit(fixes: list[list[float]]) -> float:
-    """How much larger than their stated covariance the kept fixes' errors are (at least 1):
-    the median squared Mahalanobis distance over the chi-square's. The model's uncertainty
-    is calibrated on clean CSI; on noisy CSI its fixes err several times their stated
-    sigma, and the kidnapping test must not take a few such fixes for a jump."""
-    return max(1.0, statistics.median(f[8] for f in fixes) / _CHI2_MEDIAN)
+    """How many times its stated covariance a fix's error covariance is (at least 1).
+
+    The bundle's uncertainty is calibrated on clean CSI; on noisy CSI its fixes err several
+    times their stated sigma. Each kept fix has its squared Mahalanobis distance ``d2`` from
+    the prediction (covariance ``P + R``) and the prediction's spread ``r = tr P / tr R``: if
+    the errors' covariance is ``k R``, ``d2`` is about ``(r + k) / (r + 1)`` times a chi-square,
+    which gives one ``k`` per fix; their median is robust to outliers.
+    """
+    per_fix = [(f[8] / _CHI2_MEDIAN) * (1.0 + f[9]) - f[9] for f in fixes]
+    return max(1.0, statistics.median(per_fix))
 
 
 #: Longest unicycle prediction step, s.

@@ -1,0 +1,95 @@
+"""Re-localisation: a kidnapping is followed within a few fixes, with and without odometry,
+while fixes that err far beyond their stated covariance (a model's uncertainty on noisy CSI)
+and scattered outliers never trigger it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.kalman import KalmanConfig, Odometry, TrackFilter
+
+DT = 0.086  # the simulator's step; odometry at every step
+FRAME_EVERY = 2  # a fix every other step: about 5.8 per second
+SPEED = 0.06  # m/s, the e-puck2's cruise
+STATED_M = 0.05  # the fixes' stated 1-sigma per axis (the bundle's uncertainty output)
+KIDNAP = np.array([0.7, 0.75])  # about 1 m, at step KIDNAP_STEP
+KIDNAP_STEP = 240
+
+
+def _truth(k: int, kidnapped: bool) -> np.ndarray:
+    xy = np.array([-1.3 + SPEED * DT * k, 3.2 + 0.2 * SPEED * DT * k])
+    return xy + KIDNAP if kidnapped and k >= KIDNAP_STEP else xy
+
+
+def _run(
+    error_m: float, odometry: bool, kidnapped: bool, seed: int, steps: int = 480
+) -> tuple[list[bool], np.ndarray, np.ndarray]:
+    """Fixes that err ``error_m`` per axis while stating ``STATED_M``; reinitialisations per
+    fix, the filtered and the raw errors (m) per fix."""
+    rng = np.random.default_rng(seed)
+    R = STATED_M**2 * np.eye(2)
+    f = TrackFilter(KalmanConfig(initial_speed_std=0.1), R)
+    heading = float(np.arctan2(0.2, 1.0))
+    f.set_pose(list(_truth(0, kidnapped)), t=0.0, heading=heading if odometry else None)
+    reinit, err, raw = [], [], []
+    v = SPEED * np.hypot(1.0, 0.2)
+    for k in range(1, steps):
+        truth = _truth(k, kidnapped)
+        twist = Odometry(v * (1 + rng.normal(0, 0.02)), 0.0, 1e-5, 1e-4) if odometry else None
+        if k % FRAME_EVERY:
+            if odometry:
+                f.step(None, k * DT, twist)
+            continue
+        z = truth + rng.normal(0.0, error_m, 2)
+        r = f.step(z, k * DT, twist, R)
+        reinit.append(r.reinitialised)
+        err.append(float(np.linalg.norm(r.x[:2] - truth)))
+        raw.append(float(np.linalg.norm(z - truth)))
+    return reinit, np.array(err), np.array(raw)
+
+
+@pytest.mark.parametrize("odometry", [False, True])
+@pytest.mark.parametrize("error_m", [STATED_M, 4 * STATED_M, 8 * STATED_M])
+def test_fixes_erring_beyond_their_stated_sigma_never_relocalise(
+    odometry: bool, error_m: float
+) -> None:
+    for seed in range(3):
+        reinit, err, raw = _run(error_m, odometry, kidnapped=False, seed=seed)
+        assert not any(reinit), (seed, reinit.index(True))
+        assert err[20:].mean() < (0.5 if odometry else 1.0) * raw[20:].mean()
+
+
+@pytest.mark.parametrize("odometry", [False, True])
+@pytest.mark.parametrize("error_m", [STATED_M, 2 * STATED_M])
+def test_a_kidnapping_is_followed_within_2_s(odometry: bool, error_m: float) -> None:
+    first = KIDNAP_STEP // FRAME_EVERY - 1  # index of the first fix after the jump
+    per_second = 1 / (FRAME_EVERY * DT)
+    for seed in range(3):
+        reinit, err, _ = _run(error_m, odometry, kidnapped=True, seed=seed)
+        assert not any(reinit[:first]), seed
+        assert any(reinit[first : first + int(2 * per_second)]), seed
+        settled = err[first + int(2 * per_second) :]
+        assert np.median(settled) < 2 * error_m, (seed, np.median(settled))
+
+
+def test_scattered_outliers_with_odometry_never_relocalise() -> None:
+    """Bursts of wild fixes, each somewhere else, against a confident dead-reckoned track.
+
+    (Two wild fixes that land within a few sigma of each other are, to this test, a kidnapping:
+    ``reinit_after=3`` asks for three.)"""
+    rng = np.random.default_rng(9)
+    R = STATED_M**2 * np.eye(2)
+    f = TrackFilter(KalmanConfig(), R)
+    f.set_pose(list(_truth(0, False)), t=0.0, heading=float(np.arctan2(0.2, 1.0)))
+    v = SPEED * np.hypot(1.0, 0.2)
+    angle = 0.0
+    for k in range(1, 400):
+        truth = _truth(k, False)
+        z = truth + rng.normal(0.0, STATED_M, 2)
+        if k % 100 < 8:  # four fixes in a burst, 0.5-1.5 m off, a quarter turn apart
+            angle = rng.uniform(0, 2 * np.pi) if k % 100 == 0 else angle + np.pi / 2
+            z = truth + rng.uniform(0.5, 1.5) * np.array([np.cos(angle), np.sin(angle)])
+        r = f.step(z if k % FRAME_EVERY == 0 else None, k * DT, Odometry(v, 0.0, 1e-5, 1e-4))
+        assert not r.reinitialised, k
+    assert np.linalg.norm(r.x[:2] - truth) < 2 * STATED_M
