@@ -752,7 +752,7 @@ components:
           exclusiveMinimum: 0.0
           title: Process Noise
           description: White-noise acceleration variance, (m/s^2)^2.
-          default: 0.02
+          default: 0.005
         gate_chi2:
           type: number
           maximum: 1000000000.0

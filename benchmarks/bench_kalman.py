@@ -2,7 +2,7 @@
 
 The service rebuilds the filter from the session's plain state on every frame, so each timed
 call is ``TrackFilter(config, R, state).step(...)`` on a state that went through JSON. Cases:
-a CSI fix without odometry (the interacting constant-velocity models), a fix with the frame's
+a CSI fix without odometry (the constant-velocity filter), a fix with the frame's
 odometry (the unicycle EKF), an odometry-only update, and the paper's filter. ``--tree`` times
 another checkout's ``service.kalman`` (e.g. main's) on the cases its API has, in the same run.
 
@@ -25,12 +25,14 @@ from typing import Any
 import numpy as np
 
 R = np.diag([0.05, 0.08]) ** 2
+VELOCITY = (0.06, -0.03)  # m/s along the timed route
+HEADING = float(np.arctan2(VELOCITY[1], VELOCITY[0]))
 
 
 def _route(n: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(0)
     t = 0.25 * np.arange(n)
-    truth = np.stack([-1.3 + 0.06 * t, 3.9 - 0.03 * t], axis=1)
+    truth = np.stack([-1.3 + VELOCITY[0] * t, 3.9 + VELOCITY[1] * t], axis=1)
     return t, truth + rng.normal(0.0, 0.05, truth.shape)
 
 
@@ -38,13 +40,17 @@ def _time_frames(kalman: Any, case: str, frames: int, repeats: int) -> float:
     """Best-of-``repeats`` mean microseconds per frame."""
     t, z = _route(frames + 1)
     has_odometry = hasattr(kalman, "Odometry")
-    odometry = kalman.Odometry(0.06, 0.0, 1e-6, 1e-4) if has_odometry else None
+    speed = float(np.hypot(*VELOCITY))
+    odometry = kalman.Odometry(speed, 0.0, 1e-6, 1e-4) if has_odometry else None
     mode = "paper" if case == "paper" else "tuned"
     config = kalman.KalmanConfig(mode=mode)
     best = float("inf")
     for _ in range(repeats):
         f = kalman.TrackFilter(config, R)
-        f.set_pose([float(z[0, 0]), float(z[0, 1])])
+        if "odometry" in case:  # a robot with odometry knows its heading: the unicycle runs
+            f.set_pose([float(z[0, 0]), float(z[0, 1])], heading=HEADING)
+        else:
+            f.set_pose([float(z[0, 0]), float(z[0, 1])])
         f.step(z[0], float(t[0]))
         stored = json.dumps(asdict(f.state))
         elapsed = 0.0

@@ -1,4 +1,4 @@
-"""The two motion models of the tracking filter, as plain explicit linear algebra on numpy.
+"""The two motion models of the tracking filter, as plain explicit linear algebra on floats.
 
 - constant velocity, state ``[x, y, vx, vy]`` (m, m/s): for robots that send CSI only;
 - unicycle, state ``[x, y, heading, v, omega]`` (m, rad, m/s, rad/s): for robots that send
@@ -6,15 +6,20 @@
   EKF in two dimensions). The heading is what odometry adds: it turns a measured speed into a
   displacement, so fixes only have to correct the drift.
 
-Every update observes two adjacent components of the state (``H`` a selection matrix), which
-lets it skip ``H``'s products: ``S = P[i, i] + R``, ``K = P[:, i] S^-1``. The 2 x 2 inverse is
-written out. ``tests/service/test_filter_motion.py`` checks each function against filterpy's
-Kalman filters; ``benchmarks/bench_kalman.py`` measures them.
+States are lists of floats and covariances lists of rows, as a session stores them: at four
+and five states, Python floats are several times faster than numpy's small-matrix calls (about
+1-2 us each). Every transition is the identity plus a few entries (``F = I + E``), so
+``F P F'`` is written out as a few row and column updates; every update observes two adjacent
+components (``H`` a selection matrix), so ``S = P[i, i] + R`` and ``K = P[:, i] S^-1``, with
+the 2 x 2 inverse written out. ``tests/service/test_filter_motion.py`` checks each function
+against filterpy's Kalman filter (the unicycle's Jacobian against finite differences);
+``benchmarks/bench_kalman.py`` measures them.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -22,72 +27,76 @@ import numpy as np
 POSITION = 0  # x, y
 TWIST = 3  # unicycle: v, omega
 
-
-def inverse2(S: np.ndarray) -> np.ndarray:
-    """The inverse of a 2 x 2 matrix (positive definite here: a covariance)."""
-    a, b, c, d = float(S[0, 0]), float(S[0, 1]), float(S[1, 0]), float(S[1, 1])
-    det = a * d - b * c
-    return np.array([[d / det, -b / det], [-c / det, a / det]])
+Vec = list[float]
+Mat = list[list[float]]
+#: A symmetric 2 x 2 matrix as ``(S00, S01, S11)``.
+Sym2 = tuple[float, float, float]
 
 
-def update(
-    x: np.ndarray, P: np.ndarray, first: int, z: np.ndarray, R: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """Kalman correction of the two observed components ``first, first + 1`` by ``z`` with
-    covariance ``R``.
-
-    Returns the posterior ``(x, P)``, the squared Mahalanobis distance of the innovation and
-    its likelihood ``N(y; 0, S)``. ``P - K S K'`` is symmetrised, which keeps it a covariance
-    at these sizes (checked against filterpy's Joseph form in the tests).
-    """
-    o = slice(first, first + 2)
-    y = z - x[o]
-    S = P[o, o] + R
-    det = float(S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0])
-    S_inv = inverse2(S)
-    d2 = float(y @ S_inv @ y)
-    PHt = P[:, o]
-    K = PHt @ S_inv
-    P = P - K @ PHt.T
-    P = 0.5 * (P + P.T)
-    return x + K @ y, P, d2, math.exp(-0.5 * d2) / (2 * math.pi * math.sqrt(det))
+def sym2(R: np.ndarray | Mat) -> Sym2:
+    """A 2 x 2 covariance as plain floats (its upper triangle)."""
+    return float(R[0][0]), float(R[0][1]), float(R[1][1])
 
 
-def quadratic2(d0: float, d1: float, S: np.ndarray) -> float:
-    """``d' S^-1 d`` for a 2-vector and a 2 x 2 covariance, in plain floats."""
-    a, b, c, e = float(S[0, 0]), float(S[0, 1]), float(S[1, 0]), float(S[1, 1])
-    return (d0 * d0 * e - d0 * d1 * (b + c) + d1 * d1 * a) / (a * e - b * c)
-
-
-def quadratic_sym(d0: float, d1: float, S: tuple[float, float, float]) -> float:
-    """``d' S^-1 d`` for a symmetric 2 x 2 ``S`` given as ``(S00, S01, S11)``."""
+def quadratic_sym(d0: float, d1: float, S: Sym2) -> float:
+    """``d' S^-1 d`` for a symmetric 2 x 2 ``S``."""
     a, b, c = S
     return (d0 * d0 * c - 2.0 * d0 * d1 * b + d1 * d1 * a) / (a * c - b * b)
 
 
-def fuse(
-    fixes: list[list[float]],
-) -> tuple[tuple[float, float], tuple[float, float, float]]:
+def fuse(vectors: Sequence[Sequence[float]]) -> tuple[tuple[float, float], Sym2]:
     """Information-weighted mean of 2-vectors with their own covariances, and its covariance.
 
-    Each row is ``[..., ..., ..., v0, v1, S00, S01, S11]`` (the filter's kept fixes: the
-    vector is the innovation). Both come back as plain floats, ``(S00, S01, S11)``."""
+    Each row is ``[v0, v1, S00, S01, S11, ...]`` (the filter's kept fixes: innovation and
+    covariance)."""
     i00 = i01 = i11 = w0 = w1 = 0.0
-    for f in fixes:
-        a, b, c = f[5], f[6], f[7]
+    for f in vectors:
+        a, b, c = f[2], f[3], f[4]
         det = a * c - b * b
         j00, j01, j11 = c / det, -b / det, a / det
         i00, i01, i11 = i00 + j00, i01 + j01, i11 + j11
-        w0 += j00 * f[3] + j01 * f[4]
-        w1 += j01 * f[3] + j11 * f[4]
+        w0 += j00 * f[0] + j01 * f[1]
+        w1 += j01 * f[0] + j11 * f[1]
     det = i00 * i11 - i01 * i01
     s00, s01, s11 = i11 / det, -i01 / det, i00 / det
     return (s00 * w0 + s01 * w1, s01 * w0 + s11 * w1), (s00, s01, s11)
 
 
-def mahalanobis2(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> float:
+def mahalanobis2(x: Vec, P: Mat, z: Sequence[float], R: Sym2) -> float:
     """Squared Mahalanobis distance of a position fix from the prediction (no update)."""
-    return quadratic2(float(z[0] - x[0]), float(z[1] - x[1]), P[:2, :2] + R)
+    S = (P[0][0] + R[0], P[0][1] + R[1], P[1][1] + R[2])
+    return quadratic_sym(z[0] - x[0], z[1] - x[1], S)
+
+
+def update(
+    x: Vec, P: Mat, first: int, z: Sequence[float], R: Sym2
+) -> tuple[Vec, Mat, float, float]:
+    """Kalman correction of the two observed components ``first, first + 1`` by ``z`` with
+    covariance ``R``.
+
+    Returns the posterior ``(x, P)``, the squared Mahalanobis distance of the innovation and
+    its likelihood ``N(y; 0, S)``. ``P - K S K'`` is made exactly symmetric, which keeps it a
+    covariance at these sizes (checked against filterpy's Joseph form in the tests).
+    """
+    i, j = first, first + 1
+    y0, y1 = z[0] - x[i], z[1] - x[j]
+    s00, s01, s11 = P[i][i] + R[0], P[i][j] + R[1], P[j][j] + R[2]
+    det = s00 * s11 - s01 * s01
+    a, b, c = s11 / det, -s01 / det, s00 / det  # S^-1
+    d2 = y0 * (a * y0 + b * y1) + y1 * (b * y0 + c * y1)
+    # u = P[:, (i, j)], K = u S^-1; P - K u'
+    u = [(row[i], row[j]) for row in P]
+    K = [(a * u0 + b * u1, b * u0 + c * u1) for u0, u1 in u]
+    x = [xr + k0 * y0 + k1 * y1 for xr, (k0, k1) in zip(x, K, strict=True)]
+    P = [
+        [p - k0 * u0 - k1 * u1 for p, (u0, u1) in zip(row, u, strict=True)]
+        for row, (k0, k1) in zip(P, K, strict=True)
+    ]
+    for r in range(1, len(P)):  # exactly symmetric: the upper triangle mirrored
+        Pr = P[r]
+        for q in range(r):
+            Pr[q] = P[q][r]
+    return x, P, d2, math.exp(-0.5 * d2) / (2 * math.pi * math.sqrt(det))
 
 
 # --- constant velocity ----------------------------------------------------------------------
@@ -107,16 +116,25 @@ def cv_process_noise(dt: float, variance: float) -> np.ndarray:
     return np.array([[a, 0, b, 0], [0, a, 0, b], [b, 0, c, 0], [0, b, 0, c]])
 
 
-def cv_predict(
-    x: np.ndarray, P: np.ndarray, dt: float, Q: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """``x = F x``, ``P = F P F' + Q`` with ``F`` written out."""
-    x = np.array([x[0] + dt * x[2], x[1] + dt * x[3], x[2], x[3]])
-    FP = P.copy()
-    FP[:2] += dt * P[2:]
-    FPF = FP.copy()
-    FPF[:, :2] += dt * FP[:, 2:]
-    return x, FPF + Q
+def cv_predict(x: Vec, P: Mat, dt: float, variance: float) -> tuple[Vec, Mat]:
+    """``x = F x``, ``P = F P F' + Q(dt)`` (:func:`cv_process_noise` of ``variance``)."""
+    p0, p1, p2, p3 = P
+    r0 = [a + dt * c for a, c in zip(p0, p2, strict=True)]
+    r1 = [b + dt * d for b, d in zip(p1, p3, strict=True)]
+    rows = [r0, r1, p2[:], p3[:]]
+    for row in rows:
+        row[0] += dt * row[2]
+        row[1] += dt * row[3]
+    a, b, c = dt**4 / 4 * variance, dt**3 / 2 * variance, dt**2 * variance
+    r0[0] += a
+    r0[2] += b
+    r1[1] += a
+    r1[3] += b
+    rows[2][0] += b
+    rows[2][2] += c
+    rows[3][1] += b
+    rows[3][3] += c
+    return [x[0] + dt * x[2], x[1] + dt * x[3], x[2], x[3]], rows
 
 
 # --- unicycle -------------------------------------------------------------------------------
@@ -128,116 +146,66 @@ def wrap(angle: float) -> float:
 
 
 def unicycle_predict(
-    x: np.ndarray, P: np.ndarray, dt: float, accel_var: float, alpha_var: float
-) -> tuple[np.ndarray, np.ndarray]:
+    x: Vec, P: Mat, dt: float, accel_var: float, alpha_var: float
+) -> tuple[Vec, Mat]:
     """EKF prediction over ``dt``: the pose moves along the heading at mid-step, ``v`` and
     ``omega`` are random walks driven by white acceleration (``accel_var``, (m/s^2)^2) and
     angular acceleration (``alpha_var``, (rad/s^2)^2)."""
-    px, py, th, v, w = (float(s) for s in x)
+    px, py, th, v, w = x
     mid = th + 0.5 * w * dt
     c, s = math.cos(mid), math.sin(mid)
-    x = np.array([px + v * c * dt, py + v * s * dt, wrap(th + w * dt), v, w])
-    vsdt, vcdt, half = v * s * dt, v * c * dt, 0.5 * dt
-    F = np.array(
-        [
-            [1.0, 0.0, -vsdt, c * dt, -vsdt * half],
-            [0.0, 1.0, vcdt, s * dt, vcdt * half],
-            [0.0, 0.0, 1.0, 0.0, dt],
-            [0.0, 0.0, 0.0, 1.0, 0.0],
-            [0.0, 0.0, 0.0, 0.0, 1.0],
-        ]
-    )
+    x = [px + v * c * dt, py + v * s * dt, wrap(th + w * dt), v, w]
+    # F = I + E with E's entries in rows 0-2: F P F' as those rows, then those columns
+    e02, e03, e04 = -v * s * dt, c * dt, -v * s * dt * 0.5 * dt
+    e12, e13, e14 = v * c * dt, s * dt, v * c * dt * 0.5 * dt
+    P0, P1, P2, P3, P4 = P
+    P = [
+        [a + e02 * b + e03 * d + e04 * f for a, b, d, f in zip(P0, P2, P3, P4, strict=True)],
+        [a + e12 * b + e13 * d + e14 * f for a, b, d, f in zip(P1, P2, P3, P4, strict=True)],
+        [b + dt * f for b, f in zip(P2, P4, strict=True)],
+        P3[:],
+        P4[:],
+    ]
+    for row in P:
+        r2, r3, r4 = row[2], row[3], row[4]
+        row[0] += e02 * r2 + e03 * r3 + e04 * r4
+        row[1] += e12 * r2 + e13 * r3 + e14 * r4
+        row[2] = r2 + dt * r4
     # v and omega: the white-noise-acceleration blocks of a (position, speed) pair, whose
     # position part is spread along the heading for v and on the heading for omega.
     q0, q1, q2 = dt**4 / 4, dt**3 / 2, dt**2
     a0, a1, a2 = accel_var * q0, accel_var * q1, accel_var * q2
     b0, b1, b2 = alpha_var * q0, alpha_var * q1, alpha_var * q2
-    Q = np.array(
-        [
-            [a0 * c * c, a0 * c * s, 0.0, a1 * c, 0.0],
-            [a0 * c * s, a0 * s * s, 0.0, a1 * s, 0.0],
-            [0.0, 0.0, b0, 0.0, b1],
-            [a1 * c, a1 * s, 0.0, a2, 0.0],
-            [0.0, 0.0, b1, 0.0, b2],
-        ]
-    )
-    return x, F @ P @ F.T + Q
+    P[0][0] += a0 * c * c
+    P[1][1] += a0 * s * s
+    P[0][1] += a0 * c * s
+    P[1][0] += a0 * c * s
+    P[0][3] += a1 * c
+    P[3][0] += a1 * c
+    P[1][3] += a1 * s
+    P[3][1] += a1 * s
+    P[3][3] += a2
+    P[2][2] += b0
+    P[2][4] += b1
+    P[4][2] += b1
+    P[4][4] += b2
+    return x, P
 
 
-def unicycle_from_cv(
-    x: np.ndarray, P: np.ndarray, heading: float | None, heading_var: float
-) -> tuple[np.ndarray, np.ndarray]:
+def unicycle_from_cv(x: Vec, P: Mat, heading: float | None, heading_var: float) -> tuple[Vec, Mat]:
     """A constant-velocity state as a unicycle one: the heading from the velocity (or given),
     the speed its norm, no turn; positions keep their covariance."""
-    vx, vy = float(x[2]), float(x[3])
+    vx, vy = x[2], x[3]
     th = math.atan2(vy, vx) if heading is None else heading
-    out = np.array([x[0], x[1], th, math.hypot(vx, vy), 0.0])
-    Pu = np.zeros((5, 5))
-    Pu[:2, :2] = P[:2, :2]
-    Pu[2, 2] = heading_var
-    Pu[3, 3] = float(P[2, 2] + P[3, 3]) / 2
-    Pu[4, 4] = 1.0
+    out = [x[0], x[1], th, math.hypot(vx, vy), 0.0]
+    Pu = [[0.0] * 5 for _ in range(5)]
+    Pu[0][0], Pu[0][1], Pu[1][0], Pu[1][1] = P[0][0], P[0][1], P[1][0], P[1][1]
+    Pu[2][2] = heading_var
+    Pu[3][3] = (P[2][2] + P[3][3]) / 2
+    Pu[4][4] = 1.0
     return out, Pu
 
 
-def unicycle_velocity(x: np.ndarray) -> tuple[float, float]:
+def unicycle_velocity(x: Sequence[float]) -> tuple[float, float]:
     """(vx, vy) of a unicycle state."""
     return float(x[3] * math.cos(x[2])), float(x[3] * math.sin(x[2]))
-
-
-# --- interacting multiple models (constant velocity, two process noises) ---------------------
-# The models' states are stacked, [2, 4] and [2, 4, 4], so each IMM step is a few numpy calls.
-
-
-def imm_mix(
-    X: np.ndarray, Ps: np.ndarray, mu: np.ndarray, switch: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The IMM's interaction step for two models that swap with probability ``switch``:
-    each model restarts from the mixture the other one's state contributes to; also returns
-    the predicted mode probabilities (``c_j``)."""
-    T = np.array([[1 - switch, switch], [switch, 1 - switch]])
-    c = T.T @ mu
-    W = T * mu[:, None] / c[None, :]  # W[i, j]: share of model i in model j's start
-    X0 = W.T @ X
-    D = X[None, :, :] - X0[:, None, :]  # D[j, i] = X[i] - X0[j]
-    spread = (D * W.T[:, :, None]).transpose(0, 2, 1) @ D  # sum_i W[i, j] D[j, i] D[j, i]'
-    n = X.shape[1]
-    return X0, (W.T @ Ps.reshape(2, -1)).reshape(2, n, n) + spread, c
-
-
-def cv_predict_models(
-    X: np.ndarray, Ps: np.ndarray, dt: float, Qs: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`cv_predict` of every model at once (``Qs`` [2, 4, 4])."""
-    F = cv_transition(dt)
-    return X @ F.T, F @ Ps @ F.T + Qs
-
-
-#: Signs of the adjugate of a 2 x 2 matrix.
-_ADJUGATE_SIGNS = np.array([[1.0, -1.0], [-1.0, 1.0]])
-
-
-def update_models(
-    X: np.ndarray, Ps: np.ndarray, z: np.ndarray, R: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`update` of every model's position by one fix; returns each one's likelihood."""
-    y = (z - X[:, :2])[:, :, None]
-    S = Ps[:, :2, :2] + R
-    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-    S_inv = S[:, ::-1, ::-1].transpose(0, 2, 1) * _ADJUGATE_SIGNS / det[:, None, None]
-    Sy = S_inv @ y
-    d2 = (y * Sy).sum(axis=(1, 2))
-    PHt = Ps[:, :, :2]
-    K = PHt @ S_inv
-    P = Ps - K @ PHt.transpose(0, 2, 1)
-    P = 0.5 * (P + P.transpose(0, 2, 1))
-    X = X + (PHt @ Sy)[:, :, 0]
-    return X, P, np.exp(-0.5 * d2) / (2 * math.pi * np.sqrt(det))
-
-
-def imm_combine(X: np.ndarray, Ps: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The moment-matched mixture of the models' estimates."""
-    x = mu @ X
-    D = X - x
-    n = X.shape[1]
-    return x, (mu @ Ps.reshape(2, -1)).reshape(n, n) + (D.T * mu) @ D
