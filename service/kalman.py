@@ -127,6 +127,7 @@ class FilterState:
     #: times that covariance its error looked (:func:`_misfit`). The evidence of a kidnapping
     #: and of the fixes' misfit.
     recent_fixes: list[list[float]] = field(default_factory=list)
+    fixes: int = 0  # fixes since the filter started (at a pose or a first fix)
 
     @property
     def initialised(self) -> bool:
@@ -287,6 +288,7 @@ class TrackFilter:
         fix = [zv[0] - x[0], zv[1] - x[1], *Rz, _fix_misfit(d2, P, Rz)]
         window = max(_KEPT_FIXES, 2 * self.config.reinit_after)
         self.state.recent_fixes = [*kept, fix][-window:]
+        self.state.fixes += 1
         self.state.rejections = 0 if accepted else self.state.rejections + 1
         if self._kidnapped(P, k):
             self._relocalise(x)
@@ -337,8 +339,8 @@ class TrackFilter:
         """
         m = self.config.reinit_after
         fixes = self.state.recent_fixes
-        if len(fixes) <= m or self.state.rejections < m:
-            return False
+        if len(fixes) <= m or self.state.rejections < m or self.state.fixes < 3 * m:
+            return False  # (a track just started is too short to have jumped from)
         # Compared with the fixes before the run of rejections (while the track held), when
         # the kept ones reach back that far.
         run = min(self.state.rejections, len(fixes) - 1)
