@@ -464,7 +464,8 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
         f"{context.get('seed', '?')}.",
         "- Kalman 'off' = the raw HyNN estimate (the paper's 'no' rows); 'paper' = the service's "
         "reproduction of the paper's filter (its 'yes' rows); 'tuned' = our gated filter on "
-        "CSI alone (interacting constant-velocity models; no counterpart in the paper), options "
+        "CSI alone (constant velocity, the fixes weighed by their misfit; no counterpart in "
+        "the paper), options "
         f"{context.get('tuned', 'the service defaults')}; 'tuned + odometry' = the same "
         "session fed the robot's wheel odometry at every simulator step (the unicycle EKF). "
         "The filters are given the true start pose (and, with odometry, heading), as the "
