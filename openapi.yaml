@@ -755,7 +755,7 @@ components:
           exclusiveMinimum: 0.0
           title: Process Noise
           description: White-noise acceleration variance, (m/s^2)^2.
-          default: 0.02
+          default: 0.005
         gate_chi2:
           type: number
           maximum: 1000000000.0
@@ -769,7 +769,7 @@ components:
           minimum: 1.0
           title: Reinit After
           description: Re-initialise after this many consecutive rejections.
-          default: 3
+          default: 2
         initial_speed_std:
           type: number
           maximum: 1000.0
