@@ -768,7 +768,8 @@ components:
           maximum: 1000.0
           minimum: 1.0
           title: Reinit After
-          description: Re-initialise after this many consecutive rejections.
+          description: Re-localise when this many consecutive fixes are rejected and agree with each other,
+            away from the track (a kidnapping); scattered outliers never do.
           default: 2
         initial_speed_std:
           type: number

@@ -71,7 +71,8 @@ class KalmanOptions(Strict):
         default=_KALMAN.reinit_after,
         ge=1,
         le=1000,
-        description="Re-initialise after this many consecutive rejections.",
+        description="Re-localise when this many consecutive fixes are rejected and agree with "
+        "each other, away from the track (a kidnapping); scattered outliers never do.",
     )
     initial_speed_std: FiniteFloat = Field(
         default=_KALMAN.initial_speed_std,

@@ -134,3 +134,26 @@ def test_a_frame_at_an_odometry_updates_time_is_a_new_frame_not_a_replay() -> No
     assert step is not None and record.frames == 4
     again = apply_frames(record, R, [t], z[-1:])[0]  # that frame sent again: its stored answer
     assert again is not None and np.array_equal(again.x, step.x) and record.frames == 4
+
+
+def test_a_session_stored_by_the_previous_filter_layout_loads_and_keeps_filtering() -> None:
+    """Sessions in Redis outlive an upgrade: the IMM's mode fields and kept fixes of the older
+    five-number layout are ignored, the track itself carries on."""
+    import orjson
+
+    from service.sessions import SessionRecord
+
+    times, z = _track()
+    record = new_session("m", R)
+    apply_frames(record, R, times[:4], z[:4])
+    stored = orjson.loads(record.model_dump_json())
+    stored["filter"]["mode_x"] = [[0.0] * 4, [0.0] * 4]
+    stored["filter"]["mode_P"] = [np.eye(4).tolist(), np.eye(4).tolist()]
+    stored["filter"]["mode_mu"] = [0.5, 0.5]
+    stored["filter"]["recent_fixes"] = [[0.1, 1.6, 0.6, 0.0, 0.0]]  # (x, y, t, ., .) of old
+    old = SessionRecord.model_validate_json(orjson.dumps(stored))
+    assert old.filter.x == record.filter.x and old.frames == 4
+    steps = apply_frames(old, R, times[4:], z[4:])
+    assert all(s is not None and s.accepted for s in steps)
+    assert old.frames == 8
+    assert all(len(f) != 5 for f in old.filter.recent_fixes)
