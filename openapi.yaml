@@ -830,7 +830,7 @@ components:
           exclusiveMinimum: 0.0
           title: Process Noise
           description: White-noise acceleration variance, (m/s^2)^2.
-          default: 0.02
+          default: 0.005
         gate_chi2:
           type: number
           maximum: 1000000000.0
@@ -843,8 +843,9 @@ components:
           maximum: 1000.0
           minimum: 1.0
           title: Reinit After
-          description: Re-initialise after this many consecutive rejections.
-          default: 3
+          description: Re-localise when this many consecutive fixes are rejected and agree with each other,
+            away from the track (a kidnapping); scattered outliers never do.
+          default: 2
         initial_speed_std:
           type: number
           maximum: 1000.0
