@@ -50,8 +50,10 @@ def client(models_dir: Path) -> Iterator[TestClient]:
         yield c
 
 
-def new_session(client: TestClient, key: str = KEY) -> str:
-    body = {"model": KNN16, "kalman": {"enabled": True, "mode": "tuned"}}
+def new_session(client: TestClient, key: str = KEY, pose: dict[str, float] | None = None) -> str:
+    body: dict[str, Any] = {"model": KNN16, "kalman": {"enabled": True, "mode": "tuned"}}
+    if pose is not None:
+        body["initial_pose"] = pose
     r = client.post("/sessions", json=body, headers={"X-API-Key": key})
     assert r.status_code == 201, r.text
     return str(r.json()["session_id"])
@@ -88,7 +90,9 @@ def assert_same_answer(ws: dict[str, Any], http: dict[str, Any]) -> None:
 def test_pipelined_frames_answer_in_order_as_http_does(client: TestClient) -> None:
     bodies = route()
     odometry = [ODOMETRY if i % 2 else None for i in range(len(bodies))]
-    ws_sid, http_sid = new_session(client), new_session(client)
+    # a start pose with its heading: the odometry drives the unicycle from the first frame
+    start = {"x": -0.9, "y": 1.7, "yaw": 0.0}
+    ws_sid, http_sid = new_session(client, pose=start), new_session(client, pose=start)
     with client.websocket_connect(f"/stream?session_id={ws_sid}&layout=cartesian") as ws:
         for i, (body, odo) in enumerate(zip(bodies, odometry, strict=True)):
             ws.send_bytes(message(body, 0.25 * i, odo))  # all sent before any answer is read
