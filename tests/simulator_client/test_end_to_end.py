@@ -14,7 +14,7 @@ from csi.store import CsiStore
 from hynn.cli import main
 from simulator_client.client import KalmanSpec, LocateClient, ServiceError
 from simulator_client.experiment import RunKey, read_frames_csv
-from simulator_client.local_server import ServerError, local_service
+from tests.simulator_client.live_service import serve
 
 pytestmark = pytest.mark.slow
 
@@ -25,12 +25,7 @@ def service_url(tiny_store: CsiStore, tmp_path_factory: pytest.TempPathFactory) 
     train = pytest.importorskip("model_export.pipeline")
     models = tmp_path_factory.mktemp("models")
     train.train_bundle(tiny_store, 8, models, profile="tiny", epochs=2, progress=False, int8=False)
-    log = models.parent / "serve.log"
-    try:
-        with local_service(models, log=log) as (url, _pid):
-            yield url
-    except ServerError as exc:
-        pytest.fail(f"{exc}:\n{log.read_text()[-3000:]}")
+    yield from serve(models)
 
 
 def test_simulate_writes_frames_report_and_plots(

@@ -13,8 +13,8 @@ from csi.store import CsiStore
 from hynn.cli import main
 from simulator_client.client import KalmanSpec, LocateClient, ServiceError
 from simulator_client.experiment import RunKey, read_frames_csv
-from simulator_client.local_server import ServerError, local_service
 from simulator_client.route import simulate
+from tests.simulator_client.live_service import serve
 from tests.simulator_client.test_recording import read_back
 
 pytestmark = pytest.mark.slow
@@ -27,12 +27,7 @@ def service_url(tiny_store: CsiStore, tmp_path_factory: pytest.TempPathFactory) 
 
     models = tmp_path_factory.mktemp("models")
     write_knn_bundle(tiny_store, 8, models / "ula-8-knn", layout="polar")
-    log = models.parent / "serve.log"
-    try:
-        with local_service(models, log=log) as (url, _pid):
-            yield url
-    except ServerError as exc:
-        pytest.fail(f"{exc}:\n{log.read_text()[-3000:]}")
+    yield from serve(models)
 
 
 def test_pipelined_stream_answers_in_order_and_survives_a_bad_frame(
