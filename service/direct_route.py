@@ -81,8 +81,8 @@ class _Plan:
     """The calls behind an endpoint's arguments, in dependency order.
 
     Each step is ``(call, cache key or None, [(parameter, source), ...])``; a source is
-    :data:`_REQUEST` or the index of the step whose value it takes. The endpoint's own
-    arguments are the last entry, ``top``.
+    :data:`_REQUEST` or the index of the step whose value it takes. ``top`` lists the
+    endpoint's own arguments the same way.
     """
 
     def __init__(self) -> None:
