@@ -12,6 +12,7 @@ import numpy as np
 
 from csi.features import FeatureLayout, convert_layout
 from csi.noise import NOISE_LEVELS, PolarNoise
+from model_export.prepare import Prepared
 
 #: Training rows the modulus range is taken from (the extremes settle within a few per mille).
 RANGE_ROWS = 4096
@@ -58,3 +59,9 @@ class NoiseAugmenter:
                 noise = PolarNoise(self.modulus_range, level)
                 out[rows] = add_noise(out[rows], self.layout, noise, rng)
         return out
+
+
+def noisy_rows(prep: Prepared, rows: np.ndarray, level: str, seed: int = 0) -> np.ndarray:
+    """Raw features of ``rows`` with the paper's noise at ``level`` (seeded, repeatable)."""
+    noise = PolarNoise(modulus_range(prep.x, prep.layout, prep.split.train), level)
+    return add_noise(prep.x[rows], prep.layout, noise, np.random.default_rng(seed))

@@ -1,7 +1,8 @@
 """Checkpoints: a trained model for ``hynn export``, and the training state for resuming.
 
 ``checkpoint.pt`` holds everything needed to rebuild the graph without the store (weights,
-profile, TINTO map, a probe of raw test rows for the parity check). The training state
+profile, TINTO maps, the noise gate's threshold, a probe of raw test rows for the parity
+check). The training state
 (``training-state.pt``, written after every epoch and removed when training ends) holds the
 optimiser, schedule and RNG states so an interrupted ``hynn train`` continues where it stopped.
 """
@@ -17,15 +18,32 @@ import torch
 
 from csi.features import n_features
 from model_export.build import new_model
-from model_export.hynn import HyNN, LocaliserNet
+from model_export.hynn import HyNN, Localiser, LocaliserNet, NoiseGatedLocaliser
+from model_export.inputs import DelaySpread
 from model_export.tinto import TintoMap, blur_stamp
 
 CHECKPOINT_FILE = "checkpoint.pt"
 TRAINING_STATE_FILE = "training-state.pt"
 
 
+def _tinto_map(model: LocaliserNet) -> dict[str, Any] | None:
+    tinto = model.net.tinto if isinstance(model.net, HyNN) else None
+    return tinto.tinto_map.to_dict() if tinto is not None else None
+
+
+def _load_tinto_map(saved: dict[str, Any] | None) -> TintoMap | None:
+    if saved is None:
+        return None
+    return TintoMap(
+        rows=np.asarray(saved["rows"], dtype=np.int64),
+        cols=np.asarray(saved["cols"], dtype=np.int64),
+        stamp=blur_stamp(),
+        pixels=int(saved["pixels"]),
+    )
+
+
 def save_checkpoint(
-    model: LocaliserNet,
+    model: Localiser,
     path: Path,
     *,
     profile: str,
@@ -34,38 +52,44 @@ def save_checkpoint(
     array: str,
     probe: np.ndarray,
 ) -> None:
-    """Everything ``hynn export`` needs; ``probe``: raw rows the re-export checks parity on."""
-    tinto = model.net.tinto if isinstance(model.net, HyNN) else None
-    torch.save(
-        {
-            "state_dict": model.state_dict(),
-            "profile": profile,
-            "branches": model.net.branches,
-            "n_features": n_features(n_antennas),
-            "tinto_map": tinto.tinto_map.to_dict() if tinto is not None else None,
-            "layout": layout,
-            "n_antennas": n_antennas,
-            "array": array,
-            "probe": np.asarray(probe, dtype=np.float32),
-        },
-        path,
-    )
+    """Everything ``hynn export`` needs; ``probe``: raw rows the re-export checks parity on.
+
+    A noise-gated model keeps both networks (same profile and branches) and the threshold.
+    """
+    clean = model.clean if isinstance(model, NoiseGatedLocaliser) else model
+    ckpt: dict[str, Any] = {
+        "state_dict": model.state_dict(),
+        "profile": profile,
+        "branches": clean.net.branches,
+        "n_features": n_features(n_antennas),
+        "tinto_map": _tinto_map(clean),
+        "layout": layout,
+        "n_antennas": n_antennas,
+        "array": array,
+        "probe": np.asarray(probe, dtype=np.float32),
+    }
+    if isinstance(model, NoiseGatedLocaliser):
+        ckpt["noise_gate"] = {
+            "threshold": float(model.threshold),
+            "expert_tinto_map": _tinto_map(model.expert),
+        }
+    torch.save(ckpt, path)
 
 
-def load_checkpoint(path: Path) -> tuple[LocaliserNet, dict[str, Any]]:
+def load_checkpoint(path: Path) -> tuple[Localiser, dict[str, Any]]:
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    tmap = ckpt.get("tinto_map")
-    tinto_map = None
-    if tmap is not None:
-        tinto_map = TintoMap(
-            rows=np.asarray(tmap["rows"], dtype=np.int64),
-            cols=np.asarray(tmap["cols"], dtype=np.int64),
-            stamp=blur_stamp(),
-            pixels=int(tmap["pixels"]),
-        )
-    model = new_model(
-        ckpt["profile"], int(ckpt["n_antennas"]), ckpt["layout"], ckpt["branches"], tinto_map
-    )
+    n, layout = int(ckpt["n_antennas"]), ckpt["layout"]
+
+    def network(saved_tinto: dict[str, Any] | None) -> LocaliserNet:
+        tinto = _load_tinto_map(saved_tinto)
+        return new_model(ckpt["profile"], n, layout, ckpt["branches"], tinto)
+
+    clean = network(ckpt.get("tinto_map"))
+    model: Localiser = clean
+    gate = ckpt.get("noise_gate")
+    if gate is not None:
+        expert = network(gate["expert_tinto_map"])
+        model = NoiseGatedLocaliser(DelaySpread(layout, n), clean, expert, gate["threshold"])
     model.load_state_dict(ckpt["state_dict"])
     return model.eval(), ckpt
 

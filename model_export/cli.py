@@ -16,6 +16,7 @@ from model_export.defaults import (
     DEFAULT_BATCH_SIZE,
     DEFAULT_EPOCHS,
     DEFAULT_LEARNING_RATE,
+    DEFAULT_NOISE_EXPERT,
     DEFAULT_PROFILE,
     DEFAULT_SCHEDULE,
     DEFAULT_THREADS,
@@ -32,6 +33,19 @@ _METHODS = ("hynn", "knn", "mlp", "cnn")
 
 def _training_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", type=Path, required=True, help="CSI store directory (hynn data ...)")
+    _model_options(p)
+    _fit_options(p)
+    p.add_argument(
+        "--augment",
+        nargs="*",
+        choices=list(NOISE_LEVELS),
+        default=list(DEFAULT_AUGMENT),
+        help="train the clean network with the paper's noise too: each row gets one of these "
+        "levels (none: clean)",
+    )
+
+
+def _model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--antennas",
         type=int,
@@ -49,18 +63,21 @@ def _training_options(p: argparse.ArgumentParser) -> None:
         "without the normalisation; 'paper' = the published HyNN (polar, TINTO), 'compact' = "
         "a narrower HyNN; 'tiny', 'grid-tiny' = smoke tests only",
     )
-    p.add_argument(
-        "--epochs",
-        type=int,
-        default=DEFAULT_EPOCHS,
-        help="epochs of the schedule (early stopping, patience 10, may stop sooner)",
-    )
     p.add_argument("--seed", type=int, default=0, help="seed of the split, weights and batches")
     p.add_argument(
         "--layout",
         choices=("polar", "cartesian"),
         default="polar",
         help="feature layout: modulus/argument (the paper) or real/imaginary",
+    )
+
+
+def _fit_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--epochs",
+        type=int,
+        default=DEFAULT_EPOCHS,
+        help="epochs of the schedule (early stopping, patience 10, may stop sooner)",
     )
     p.add_argument("--device", default="auto", help="'auto' (GPU when present), 'cpu', 'cuda:0'")
     p.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE, help="batch size")
@@ -80,11 +97,13 @@ def _training_options(p: argparse.ArgumentParser) -> None:
         help="learning-rate schedule: warm-up + cosine decay (one-cycle) or constant",
     )
     p.add_argument(
-        "--augment",
+        "--noise-expert",
         nargs="*",
-        choices=list(NOISE_LEVELS),
-        default=list(DEFAULT_AUGMENT),
-        help="train with the paper's noise: each row gets one of these levels (none: clean)",
+        choices=[level for level in NOISE_LEVELS if level != "none"],
+        default=list(DEFAULT_NOISE_EXPERT),
+        help="train a second network on these noise levels; the bundle's graph sends each "
+        "frame to it or to the clean network by the frame's own delay spread (no levels: one "
+        "network)",
     )
     p.add_argument(
         "--threads",
@@ -116,6 +135,23 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--no-int8", action="store_true", help="skip the int8 variant")
     p.set_defaults(func=_train)
+
+    p = subparsers.add_parser(
+        "add-noise-expert",
+        help="give bundles trained with one network their noise expert",
+        description="Train the noise expert of each BUNDLE on the store, split, seed and "
+        "layout it was trained on, and rewrite the bundle with both networks and the gate "
+        "(its clean network is unchanged). Training options as for hynn train.",
+        formatter_class=_FMT,
+    )
+    p.add_argument("bundles", type=Path, nargs="+", help="bundle directories (hynn train)")
+    p.add_argument(
+        "--data", type=Path, required=True, help="the CSI store the bundles were trained on"
+    )
+    _fit_options(p)
+    p.add_argument("--no-int8", action="store_true", help="skip the int8 variant")
+    # The seed is the bundle's; the clean network's augmentation is not retrained.
+    p.set_defaults(func=_add_noise_expert, seed=0, augment=[])
 
     p = subparsers.add_parser(
         "evaluate",
@@ -183,9 +219,7 @@ def _config(args: argparse.Namespace) -> Any:
 
 
 def _train(args: argparse.Namespace) -> int:
-    import json
-
-    from csi.store import MANIFEST_FILE, CsiStore, StoreError
+    from csi.store import CsiStore, StoreError
 
     try:
         store = CsiStore.open(args.data)
@@ -205,22 +239,54 @@ def _train(args: argparse.Namespace) -> int:
                 layout=args.layout,
                 config=config,
                 int8=not args.no_int8,
+                noise_expert=tuple(args.noise_expert),
             )
         except (StoreError, ValueError) as exc:
             return _fail("train", str(exc))
-        manifest = json.loads((bundle / MANIFEST_FILE).read_text())
-        fp32 = manifest["test_metrics"]["fp32"]
-        high = manifest["test_metrics"]["noise"]["high"]["mean_error_mm"]
-        cover = manifest["test_metrics"]["uncertainty"]
-        timings = manifest["training"]["timings_s"]
-        print(
-            f"{bundle}: test mean error {fp32['mean_error_mm']:.1f} mm "
-            f"(median {fp32['median_error_mm']:.1f}, p95 {fp32['p95_error_mm']:.1f}; "
-            f"high noise {high:.1f}); 1/2-sigma ellipses hold "
-            f"{100 * cover['within_1_sigma']:.0f} / {100 * cover['within_2_sigma']:.0f} % "
-            f"(39 / 86 expected); trained {manifest['training']['epochs_run']} epochs in "
-            f"{timings['train']:.0f} s"
-        )
+        _print_bundle(bundle)
+    return 0
+
+
+def _print_bundle(bundle: Path) -> None:
+    import json
+
+    from csi.store import MANIFEST_FILE
+
+    manifest = json.loads((bundle / MANIFEST_FILE).read_text())
+    fp32 = manifest["test_metrics"]["fp32"]
+    noise = manifest["test_metrics"]["noise"]
+    by_level = " / ".join(f"{noise[level]['mean_error_mm']:.1f}" for level in NOISE_LEVELS)
+    cover = manifest["test_metrics"]["uncertainty"]
+    timings = manifest["training"]["timings_s"]
+    print(
+        f"{bundle}: test mean error {fp32['mean_error_mm']:.1f} mm "
+        f"(median {fp32['median_error_mm']:.1f}, p95 {fp32['p95_error_mm']:.1f}; "
+        f"{' / '.join(NOISE_LEVELS)} noise {by_level}); 1/2-sigma ellipses hold "
+        f"{100 * cover['within_1_sigma']:.0f} / {100 * cover['within_2_sigma']:.0f} % "
+        f"(39 / 86 expected); trained {manifest['training']['epochs_run']} epochs in "
+        f"{timings['train']:.0f} s"
+    )
+
+
+def _add_noise_expert(args: argparse.Namespace) -> int:
+    from csi.bundle import BundleError
+    from csi.store import CsiStore, StoreError
+
+    try:
+        store = CsiStore.open(args.data)
+        config = _config(args)
+    except (StoreError, ValueError) as exc:
+        return _fail("add-noise-expert", str(exc))
+    from model_export.pipeline import add_noise_expert
+
+    for bundle in args.bundles:
+        try:
+            add_noise_expert(
+                bundle, store, tuple(args.noise_expert), config=config, int8=not args.no_int8
+            )
+        except (StoreError, BundleError, FileNotFoundError, ValueError) as exc:
+            return _fail("add-noise-expert", str(exc))
+        _print_bundle(bundle)
     return 0
 
 
@@ -248,6 +314,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             layout=args.layout,
             plots=not args.no_plots,
             noise_levels=args.noise,
+            noise_expert=tuple(args.noise_expert),
         )
     except (StoreError, BundleError, ValueError) as exc:
         return _fail("evaluate", str(exc))

@@ -22,3 +22,6 @@ DEFAULT_PATIENCE = 10
 DEFAULT_THREADS = 0
 #: Noise levels (csi.noise.NOISE_LEVELS) drawn per training row as augmentation; () = none.
 DEFAULT_AUGMENT: tuple[str, ...] = ()
+#: Noise levels the noise expert of a bundle is trained on (its gate picks it per frame);
+#: () = one network only.
+DEFAULT_NOISE_EXPERT: tuple[str, ...] = ("low", "medium", "high")

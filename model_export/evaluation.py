@@ -22,16 +22,18 @@ from csi.bundle import BundleManifest
 from csi.features import FeatureLayout
 from csi.paper import TEST_MEAN_ERROR_MM
 from csi.store import MANIFEST_FILE, CsiStore
+from model_export.augment import noisy_rows
 from model_export.baselines import KnnRegressor
 from model_export.build import build_model
 from model_export.data import SplitName
 from model_export.defaults import DEFAULT_PROFILE
 from model_export.export import ort_predict, ort_session
-from model_export.hynn import LocaliserNet
+from model_export.hynn import Localiser, LocaliserNet
 from model_export.metrics import localisation_metrics, plot_error_cdf, plot_error_map
-from model_export.pipeline import FP32_FILE, bundle_name, noisy_rows, predict_mm, train_model
+from model_export.noise_expert import train_noise_expert
+from model_export.pipeline import FP32_FILE, bundle_name
 from model_export.prepare import Prepared, prepare
-from model_export.training import TrainConfig
+from model_export.training import TrainConfig, predict_mm, train_model
 
 METHODS = ("hynn", "knn", "mlp", "cnn")
 METHOD_TITLES = {"hynn": "HyNN", "knn": "k-NN", "mlp": "MLP only", "cnn": "CNN only"}
@@ -50,7 +52,11 @@ class MethodResult:
 
 
 def _matching_bundle(
-    models_dir: Path | None, prep: Prepared, seed: int, profile: str
+    models_dir: Path | None,
+    prep: Prepared,
+    seed: int,
+    profile: str,
+    noise_expert: Sequence[str],
 ) -> Path | None:
     if models_dir is None:
         return None
@@ -65,6 +71,7 @@ def _matching_bundle(
         and t.get("profile", {}).get("name") == profile
         and m.feature_layout == prep.layout
         and t.get("store", {}).get("manifest") == prep.store.manifest
+        and t.get("noise_expert", {}).get("levels", []) == list(noise_expert)
     )
     return bundle if same else None
 
@@ -89,10 +96,13 @@ def run_method(
     profile: str,
     config: TrainConfig,
     models_dir: Path | None = None,
+    noise_expert: Sequence[str] = (),
 ) -> list[MethodResult]:
     """Fit (or load) one method on ``prep``'s train/val rows; score it on each noisy test set.
 
-    ``test_features``: noise level -> raw features of the test rows at that level.
+    ``test_features``: noise level -> raw features of the test rows at that level. The HyNN
+    gets a noise expert on ``noise_expert`` levels, as ``hynn train`` gives it; the one-branch
+    ablations (``mlp``, ``cnn``) are single networks.
     """
     truth = prep.xy_mm[prep.split.test]
     start = time.perf_counter()
@@ -112,7 +122,9 @@ def run_method(
 
     elif method in ("hynn", "mlp", "cnn"):
         bundle = (
-            _matching_bundle(models_dir, prep, config.seed, profile) if method == "hynn" else None
+            _matching_bundle(models_dir, prep, config.seed, profile, noise_expert)
+            if method == "hynn"
+            else None
         )
         if bundle is not None:
             detail["source"] = str(bundle)
@@ -134,9 +146,18 @@ def run_method(
                 train_seconds=result.seconds,
                 learning_curve=[round(h["val_mean_error_mm"], 1) for h in result.history],
             )
+            served: Localiser = model
+            if method == "hynn" and noise_expert:
+                served, expert = train_noise_expert(prep, model, profile, config, noise_expert)
+                detail["train_seconds"] = result.seconds + expert["train_seconds"]
+                detail["noise_expert"] = {
+                    "levels": expert["levels"],
+                    "threshold": expert["threshold"],
+                    "learning_curve": [round(h["val_mean_error_mm"], 1) for h in expert["history"]],
+                }
 
             def predict(raw: np.ndarray) -> np.ndarray:
-                return predict_mm(model, raw)
+                return predict_mm(served, raw)
 
     else:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -203,6 +224,7 @@ def evaluate(
     layout: FeatureLayout = "polar",
     plots: bool = True,
     noise_levels: Sequence[str] = ("none",),
+    noise_expert: Sequence[str] = (),
 ) -> list[MethodResult]:
     """Every method x split x antenna count x test noise level; writes ``evaluation.md``/``.json``
     and plots (of the noise-free test set)."""
@@ -217,7 +239,13 @@ def evaluate(
             r
             for m in methods
             for r in run_method(
-                m, prep, tests, profile=profile, config=config, models_dir=models_dir
+                m,
+                prep,
+                tests,
+                profile=profile,
+                config=config,
+                models_dir=models_dir,
+                noise_expert=noise_expert,
             )
         ]
         results.extend(every)

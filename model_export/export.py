@@ -17,19 +17,21 @@ from csi.bundle import (
     BundleError,
     BundleManifest,
 )
-from model_export.hynn import LocaliserNet
+from model_export.hynn import Localiser
 
 OPSET = 17
 
 
-def export_onnx(model: LocaliserNet, n_features: int, path: Path) -> Path:
+def export_onnx(model: Localiser, n_features: int, path: Path) -> Path:
     """One self-contained graph, dynamic batch axis: raw features [B, F] -> mm [B, 2].
 
-    A model with a ``std_head`` gets the second output ``position_std_mm`` [B, 2].
+    A model that also returns standard deviations gets the output ``position_std_mm`` [B, 2].
     """
     model = model.cpu().eval()
-    outputs = [OUTPUT_NAME] + ([UNCERTAINTY_OUTPUT_NAME] if model.std_head is not None else [])
     dummy = torch.zeros(2, n_features, dtype=torch.float32)
+    with torch.no_grad():
+        with_std = isinstance(model(dummy), tuple)
+    outputs = [OUTPUT_NAME] + ([UNCERTAINTY_OUTPUT_NAME] if with_std else [])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
@@ -46,22 +48,29 @@ def export_onnx(model: LocaliserNet, n_features: int, path: Path) -> Path:
     return path
 
 
-def _tinto_matmuls(model_path: Path) -> list[str]:
-    """MatMul nodes of the TINTO painting (constant stamps): keep them exact, in fp32.
+#: Module paths whose MatMuls multiply by constant transforms, not learned weights.
+_EXACT_MODULES = ("/tinto/", "/spread/")
 
-    The exporter names nodes after the module path, so they are the ``/net/tinto/`` ones.
+
+def _exact_matmuls(model_path: Path) -> list[str]:
+    """MatMul nodes of constant transforms (the TINTO painting, the noise gate's delay taps):
+    keep them exact, in fp32. The exporter names nodes after the module path.
     """
     import onnx
 
     graph = onnx.load(str(model_path), load_external_data=False).graph
-    return [n.name for n in graph.node if n.op_type == "MatMul" and "/tinto/" in n.name]
+    return [
+        n.name
+        for n in graph.node
+        if n.op_type == "MatMul" and any(part in n.name for part in _EXACT_MODULES)
+    ]
 
 
 def quantise_int8(fp32_path: Path, int8_path: Path) -> Path:
     """Dynamic int8 quantisation of MatMul/Gemm weights only.
 
     Convolutions stay fp32: quantised Conv becomes ConvInteger, which the CPU provider lacks.
-    The TINTO layer's constant matrices stay fp32 too, so the image is still exact.
+    Constant transforms (TINTO's stamps, the noise gate's taps) stay fp32 too, so they are exact.
     """
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
@@ -74,7 +83,7 @@ def quantise_int8(fp32_path: Path, int8_path: Path) -> Path:
             str(int8_path),
             op_types_to_quantize=["MatMul", "Gemm"],
             weight_type=QuantType.QInt8,
-            nodes_to_exclude=_tinto_matmuls(fp32_path),
+            nodes_to_exclude=_exact_matmuls(fp32_path),
         )
     finally:
         root.setLevel(level)

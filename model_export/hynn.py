@@ -277,3 +277,43 @@ class LocaliserNet(nn.Module):
 
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
+
+
+class NoiseGatedLocaliser(nn.Module):
+    """Two localisers and a switch: clean frames go to ``clean``, noisy ones to ``expert``.
+
+    No single network is best both on clean CSI and under the paper's noise (a network trained
+    on noisy rows loses precision on clean ones, a clean one fails on noisy ones), and a frame
+    says which it is: ``spread`` (:class:`model_export.inputs.DelaySpread`) above ``threshold``
+    sends the row to the expert. Both return ``(position, std)``; so does this module.
+    """
+
+    threshold: torch.Tensor
+
+    def __init__(
+        self, spread: nn.Module, clean: LocaliserNet, expert: LocaliserNet, threshold: float
+    ) -> None:
+        super().__init__()
+        self.spread = spread
+        self.clean = clean
+        self.expert = expert
+        self.register_buffer("threshold", torch.tensor(float(threshold)))
+
+    def noisy(self, features: torch.Tensor) -> torch.Tensor:
+        """Which rows the expert answers: bool [B]."""
+        return self.spread(features) > self.threshold
+
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        noisy = self.noisy(features).unsqueeze(1)
+        position, std = self.clean(features)
+        expert_position, expert_std = self.expert(features)
+        return torch.where(noisy, expert_position, position), torch.where(noisy, expert_std, std)
+
+
+Localiser = LocaliserNet | NoiseGatedLocaliser
+
+
+def positions(model: nn.Module, features: torch.Tensor) -> torch.Tensor:
+    """The position output (mm) of a localiser, with or without its std output."""
+    out = model(features)
+    return out[0] if isinstance(out, tuple) else out

@@ -4,8 +4,10 @@ Clients send the flat vector of :mod:`csi.features` (modulus/argument or real/im
 antenna and subcarrier). The array is not phase-calibrated and every frame has its own common
 phase and gain, and the polar argument wraps at +-pi, so the raw vector is a poor fingerprint.
 :class:`FrameNormaliser` rebuilds the complex frame and removes the common phase and gain;
-:func:`angle_delay` turns a frame into its angle-delay magnitudes. Both are plain tensor
-algebra (cos, sin, sums, constant matrix products), so they export to ONNX with the network.
+:class:`AngleDelay` turns a frame into its angle-delay magnitudes, and :class:`DelaySpread`
+measures how much of a frame's energy lies away from the line of sight (how noisy it is). All
+are plain tensor algebra (cos, sin, sums, constant matrix products), so they export to ONNX
+with the network.
 """
 
 from __future__ import annotations
@@ -102,6 +104,42 @@ class AngleDelay(nn.Module):
         dr = torch.matmul(ar, self.fs_re) - torch.matmul(ai, self.fs_im)
         di = torch.matmul(ar, self.fs_im) + torch.matmul(ai, self.fs_re)
         return torch.sqrt(dr * dr + di * di + _EPS).unsqueeze(1)
+
+
+#: Delay taps around tap 0 that hold a clean frame's line of sight and first reflections:
+#: 94 % of the synthetic channel's energy is in tap 0, 97.6 % of the real samples' in taps -2..2.
+LINE_OF_SIGHT_TAPS = (-2, -1, 0, 1, 2)
+
+
+class DelaySpread(nn.Module):
+    """Raw features [B, F] -> share of each frame's energy outside the line-of-sight taps [B].
+
+    An inverse DFT over the subcarriers (unitary, so the frame's energy is unchanged) of only
+    the taps in :data:`LINE_OF_SIGHT_TAPS`: a clean frame keeps 95-99.7 % of its energy there,
+    while the paper's noise spreads evenly over all 100 taps (shares measured in README.md).
+    Common phase and gain change nothing.
+    """
+
+    fs_re: torch.Tensor
+    fs_im: torch.Tensor
+
+    def __init__(self, layout: FeatureLayout, n_antennas: int) -> None:
+        super().__init__()
+        self.layout: FeatureLayout = layout
+        self.n_antennas = n_antennas
+        fs_re, fs_im = _dft(N_SUBCARRIERS, 1.0)
+        taps = [t % N_SUBCARRIERS for t in LINE_OF_SIGHT_TAPS]
+        self.register_buffer("fs_re", torch.from_numpy(np.ascontiguousarray(fs_re[:, taps])))
+        self.register_buffer("fs_im", torch.from_numpy(np.ascontiguousarray(fs_im[:, taps])))
+
+    def forward(self, raw: torch.Tensor) -> torch.Tensor:
+        h = to_complex(raw, self.layout, self.n_antennas)
+        re, im = h[..., 0], h[..., 1]
+        dr = torch.matmul(re, self.fs_re) - torch.matmul(im, self.fs_im)
+        di = torch.matmul(re, self.fs_im) + torch.matmul(im, self.fs_re)
+        near = (dr * dr + di * di).sum(dim=(1, 2))
+        total = (re * re + im * im).sum(dim=(1, 2))
+        return 1.0 - near / (total + _EPS)
 
 
 class Standardise(nn.Module):

@@ -6,6 +6,8 @@
 
 It writes ``models/ula-8/`` with ``model.onnx``, ``model.int8.onnx``, ``manifest.json`` (the
 :class:`csi.bundle.BundleManifest` contract) and ``checkpoint.pt`` (for ``hynn export``).
+By default the graph holds two networks, one for clean frames and a noise expert, and a gate
+(noise_expert.py); :func:`add_noise_expert` gives an existing bundle its expert.
 Preparation, model building, training and checkpoints live in their own modules.
 """
 
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import shutil
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -23,10 +26,10 @@ import torch
 from csi.bundle import UNCERTAINTY_OUTPUT_NAME, BundleError, BundleManifest
 from csi.features import FeatureLayout, feature_names
 from csi.geometry import antenna_indices
-from csi.noise import NOISE_LEVELS, PolarNoise
+from csi.noise import NOISE_LEVELS
 from csi.store import CsiStore
-from model_export.augment import NoiseAugmenter, add_noise, modulus_range
-from model_export.build import build_model, get_profile
+from model_export.augment import noisy_rows
+from model_export.build import get_profile
 from model_export.checkpoint import (
     CHECKPOINT_FILE,
     TRAINING_STATE_FILE,
@@ -34,76 +37,31 @@ from model_export.checkpoint import (
     save_checkpoint,
 )
 from model_export.data import SplitName
-from model_export.defaults import DEFAULT_PROFILE
+from model_export.defaults import DEFAULT_NOISE_EXPERT, DEFAULT_PROFILE
 from model_export.export import export_onnx, ort_predict, ort_session, quantise_int8
-from model_export.hynn import Branches, LocaliserNet, count_parameters
+from model_export.hynn import Localiser, NoiseGatedLocaliser, count_parameters
 from model_export.metrics import error_covariance_mm2, localisation_metrics
+from model_export.noise_expert import train_noise_expert
 from model_export.prepare import Prepared, prepare
 from model_export.provenance import git_commit
-from model_export.training import TrainConfig, TrainResult, fit
+from model_export.training import TrainConfig, predict_mm, train_model
 from model_export.uncertainty import ellipse_coverage, fit_std_head
 
 FP32_FILE = "model.onnx"
 INT8_FILE = "model.int8.onnx"
+#: The noise expert's resumable training state (beside the clean network's).
+EXPERT_STATE_FILE = "training-state.expert.pt"
 #: Raw test rows kept in the checkpoint for the re-export parity check.
 PROBE_ROWS = 64
 #: Largest ONNX-vs-PyTorch difference (mm) a re-export accepts.
 PARITY_TOLERANCE_MM = 0.1
 
 
-def train_model(
-    prep: Prepared,
-    profile: str,
-    config: TrainConfig,
-    branches: Branches = "hybrid",
-    state_path: Path | None = None,
-) -> tuple[LocaliserNet, TrainResult]:
-    """Train a network of ``profile`` on ``prep``; the result maps raw features -> mm."""
-    torch.manual_seed(config.seed)  # initial weights depend on the seed only
-    model = build_model(prep, profile, branches, config.seed)
-    augment = None
-    if config.augment:
-        span = modulus_range(prep.x, prep.layout, prep.split.train)
-        augment = NoiseAugmenter(prep.layout, span, config.augment)
-    tag = {"profile": profile, "branches": branches, "split": prep.split.name}
-    result = fit(
-        model,
-        prep.x,
-        prep.y,
-        prep.split.train,
-        prep.split.val,
-        prep.target_span_mm,
-        config,
-        desc=f"{profile} {branches} {prep.n_antennas} ant",
-        augment=augment,
-        state_path=state_path,
-        tag=tag,
-    )
-    return model.cpu().eval(), result
-
-
-@torch.no_grad()
-def predict_mm(model: LocaliserNet, raw_x: np.ndarray, batch: int = 1024) -> np.ndarray:
-    """PyTorch eval predictions (mm) of raw feature rows."""
-    model.eval()
-    out = []
-    for i in range(0, len(raw_x), batch):
-        xb = torch.from_numpy(np.ascontiguousarray(raw_x[i : i + batch]))
-        out.append(model.target_unscaler(model.scaled(xb)).numpy())
-    return np.concatenate(out).astype(np.float64)
-
-
-def noisy_rows(prep: Prepared, rows: np.ndarray, level: str, seed: int = 0) -> np.ndarray:
-    """Raw features of ``rows`` with the paper's noise at ``level`` (seeded, repeatable)."""
-    noise = PolarNoise(modulus_range(prep.x, prep.layout, prep.split.train), level)
-    return add_noise(prep.x[rows], prep.layout, noise, np.random.default_rng(seed))
-
-
 def bundle_name(array: str, n_antennas: int) -> str:
     return f"{array.lower()}-{n_antennas}"
 
 
-def _write_graphs(model: LocaliserNet, n_features: int, bundle: Path, int8: bool) -> dict[str, str]:
+def _write_graphs(model: Localiser, n_features: int, bundle: Path, int8: bool) -> dict[str, str]:
     export_onnx(model, n_features, bundle / FP32_FILE)
     variants = {"fp32": FP32_FILE}
     if int8:
@@ -112,7 +70,15 @@ def _write_graphs(model: LocaliserNet, n_features: int, bundle: Path, int8: bool
     return variants
 
 
-def _test_metrics(bundle: Path, prep: Prepared, variants: dict[str, str]) -> dict[str, Any]:
+@torch.no_grad()
+def _expert_share(model: NoiseGatedLocaliser, raw: np.ndarray) -> float:
+    """Share of rows the gate sends to the noise expert."""
+    return float(model.noisy(torch.from_numpy(np.ascontiguousarray(raw))).float().mean())
+
+
+def _test_metrics(
+    bundle: Path, prep: Prepared, variants: dict[str, str], model: Localiser
+) -> dict[str, Any]:
     """What the served graphs do on the test split: each variant, each noise level, the std."""
     test = prep.split.test
     truth = prep.xy_mm[test]
@@ -125,11 +91,66 @@ def _test_metrics(bundle: Path, prep: Prepared, variants: dict[str, str]) -> dic
     out["uncertainty"] = ellipse_coverage(
         ort_predict(fp32, raw), ort_predict(fp32, raw, output=UNCERTAINTY_OUTPUT_NAME), truth
     )
-    out["noise"] = {
-        level: localisation_metrics(ort_predict(fp32, noisy_rows(prep, test, level)), truth)
-        for level in NOISE_LEVELS
-    }
+    out["noise"] = {}
+    for level in NOISE_LEVELS:
+        noisy = noisy_rows(prep, test, level)
+        metrics: dict[str, Any] = dict(localisation_metrics(ort_predict(fp32, noisy), truth))
+        metrics["uncertainty"] = ellipse_coverage(
+            ort_predict(fp32, noisy),
+            ort_predict(fp32, noisy, output=UNCERTAINTY_OUTPUT_NAME),
+            truth,
+        )
+        if isinstance(model, NoiseGatedLocaliser):
+            metrics["expert_share"] = _expert_share(model, noisy)
+        out["noise"][level] = metrics
     return out
+
+
+def _write_bundle(
+    model: Localiser,
+    prep: Prepared,
+    bundle: Path,
+    training: dict[str, Any],
+    *,
+    profile: str,
+    int8: bool,
+    started: float,
+    earlier_s: float = 0.0,
+) -> Path:
+    """Graphs, checkpoint, test metrics and the manifest of a trained ``model``.
+
+    ``started`` (``time.perf_counter()``) and ``earlier_s`` make the manifest's total time.
+    """
+    t_export = time.perf_counter()
+    variants = _write_graphs(model, prep.n_features, bundle, int8)
+    training["timings_s"]["export"] = time.perf_counter() - t_export
+    store = prep.store
+    save_checkpoint(
+        model,
+        bundle / CHECKPOINT_FILE,
+        profile=profile,
+        n_antennas=prep.n_antennas,
+        layout=prep.layout,
+        array=store.array,
+        probe=prep.x[prep.split.test[:PROBE_ROWS]],
+    )
+    val = prep.split.val
+    val_pred = predict_mm(model, prep.x[val])
+    test_metrics = _test_metrics(bundle, prep, variants, model)
+    test_metrics["validation"] = localisation_metrics(val_pred, prep.xy_mm[val])
+    training["timings_s"]["total"] = earlier_s + time.perf_counter() - started
+    BundleManifest(
+        model_id=bundle.name,
+        array=store.array,
+        antenna_indices=list(antenna_indices(store.array, prep.n_antennas)),
+        feature_layout=prep.layout,
+        validation_error_covariance_mm2=error_covariance_mm2(val_pred, prep.xy_mm[val]),
+        variants=variants,
+        uncertainty_output=UNCERTAINTY_OUTPUT_NAME,
+        test_metrics=test_metrics,
+        training=training,
+    ).write(bundle)
+    return bundle
 
 
 def train_bundle(
@@ -142,15 +163,16 @@ def train_bundle(
     layout: FeatureLayout = "polar",
     config: TrainConfig | None = None,
     int8: bool = True,
+    noise_expert: Sequence[str] = DEFAULT_NOISE_EXPERT,
     **overrides: Any,
 ) -> Path:
     """Train a network on ``store`` and write the bundle ``out_dir/<array>-<n_antennas>/``.
 
     ``config`` (default: ``hynn train``'s defaults) with ``overrides`` replaced, e.g.
-    ``epochs=2, progress=False``. Training resumes from the bundle directory's training
-    state when one of the same configuration is there. Test metrics are those of the exported
-    fp32 graph (what the service runs); the covariance and the std calibration come from
-    validation rows.
+    ``epochs=2, progress=False``. ``noise_expert``: the noise levels of the second network
+    (() = none). Training resumes from the bundle directory's training states when they are
+    of the same configuration. Test metrics are those of the exported fp32 graph (what the
+    service runs); the covariance and the std calibration come from validation rows.
     """
     config = replace(config or TrainConfig(), **overrides)
     t0 = time.perf_counter()
@@ -159,66 +181,100 @@ def train_bundle(
     )
     bundle = Path(out_dir) / bundle_name(store.array, n_antennas)
     bundle.mkdir(parents=True, exist_ok=True)
-    state_path = bundle / TRAINING_STATE_FILE
-    model, result = train_model(prep, profile, config, state_path=state_path)
+    state_paths = [bundle / TRAINING_STATE_FILE, bundle / EXPERT_STATE_FILE]
+    model, result = train_model(prep, profile, config, state_path=state_paths[0])
     val = prep.split.val
     uncertainty = fit_std_head(model, prep.x[val], prep.y[val], prep.target_span_mm, config.seed)
-    t_export = time.perf_counter()
-    variants = _write_graphs(model, prep.n_features, bundle, int8)
-    export_s = time.perf_counter() - t_export
-    save_checkpoint(
-        model,
-        bundle / CHECKPOINT_FILE,
-        profile=profile,
-        n_antennas=n_antennas,
-        layout=layout,
-        array=store.array,
-        probe=prep.x[prep.split.test[:PROBE_ROWS]],
-    )
-    val_pred = predict_mm(model, prep.x[val])
-    test_metrics = _test_metrics(bundle, prep, variants)
-    test_metrics["validation"] = localisation_metrics(val_pred, prep.xy_mm[val])
     names = feature_names(n_antennas, layout)
-    manifest = BundleManifest(
-        model_id=bundle.name,
-        array=store.array,
-        antenna_indices=list(antenna_indices(store.array, n_antennas)),
-        feature_layout=layout,
-        validation_error_covariance_mm2=error_covariance_mm2(val_pred, prep.xy_mm[val]),
-        variants=variants,
-        uncertainty_output=UNCERTAINTY_OUTPUT_NAME,
-        test_metrics=test_metrics,
-        training={
-            "method": "hynn",
-            "profile": get_profile(profile).to_dict(),
-            "parameters": count_parameters(model),
-            "seed": config.seed,
-            "split": {"name": split, **prep.split.sizes()},
-            "epochs_max": config.epochs,
-            "epochs_run": result.epochs_run,
-            "best_epoch": result.best_epoch,
-            "resumed_from_epoch": result.resumed_from_epoch,
-            "batch_size": config.batch_size,
-            "learning_rate": config.learning_rate,
-            "weight_decay": config.weight_decay,
-            "schedule": config.schedule,
-            "augment": list(config.augment),
-            "device": result.device,
-            "threads": config.threads or torch.get_num_threads(),
-            "history": result.history,
-            "uncertainty": uncertainty,
-            "feature_order": f"{names[0]}, {names[1]}, ... (csi.features order)",
-            "store": {"path": str(store.path), "manifest": store.manifest},
-            "code": git_commit(),
-            "timings_s": {
-                "prepare": prep.seconds,
-                "train": result.seconds,
-                "export": export_s,
-                "total": time.perf_counter() - t0,
-            },
-        },
+    training: dict[str, Any] = {
+        "method": "hynn",
+        "profile": get_profile(profile).to_dict(),
+        "parameters": count_parameters(model),
+        "seed": config.seed,
+        "split": {"name": split, **prep.split.sizes()},
+        "epochs_max": config.epochs,
+        "epochs_run": result.epochs_run,
+        "best_epoch": result.best_epoch,
+        "resumed_from_epoch": result.resumed_from_epoch,
+        "batch_size": config.batch_size,
+        "learning_rate": config.learning_rate,
+        "weight_decay": config.weight_decay,
+        "schedule": config.schedule,
+        "augment": list(config.augment),
+        "device": result.device,
+        "threads": config.threads or torch.get_num_threads(),
+        "history": result.history,
+        "uncertainty": uncertainty,
+        "feature_order": f"{names[0]}, {names[1]}, ... (csi.features order)",
+        "store": {"path": str(store.path), "manifest": store.manifest},
+        "code": git_commit(),
+        "timings_s": {"prepare": prep.seconds, "train": result.seconds},
+    }
+    served: Localiser = model
+    if noise_expert:
+        served, training["noise_expert"] = train_noise_expert(
+            prep, model, profile, config, noise_expert, state_paths[1]
+        )
+        training["parameters"] = count_parameters(served)
+        training["timings_s"]["train"] += training["noise_expert"]["train_seconds"]
+    _write_bundle(served, prep, bundle, training, profile=profile, int8=int8, started=t0)
+    for path in state_paths:
+        path.unlink(missing_ok=True)
+    return bundle
+
+
+def add_noise_expert(
+    bundle: Path,
+    store: CsiStore,
+    levels: Sequence[str] = DEFAULT_NOISE_EXPERT,
+    *,
+    config: TrainConfig | None = None,
+    int8: bool = True,
+    **overrides: Any,
+) -> Path:
+    """Give a one-network bundle its noise expert, trained on the store it was trained on.
+
+    The split, seed and layout are the bundle's; ``config`` (default: ``hynn train``'s) sets
+    the expert's training. The bundle is rewritten in place; its clean network is unchanged.
+    """
+    bundle = Path(bundle)
+    manifest = BundleManifest.load(bundle)
+    trained = manifest.training
+    model, ckpt = load_checkpoint(bundle / CHECKPOINT_FILE)
+    if isinstance(model, NoiseGatedLocaliser):
+        raise BundleError(f"{bundle} already has a noise expert")
+    if trained.get("store", {}).get("manifest") != store.manifest:
+        raise ValueError(f"{bundle} was not trained on the store {store.path}")
+    config = replace(config or TrainConfig(), seed=int(trained["seed"]), **overrides)
+    t0 = time.perf_counter()
+    prep = prepare(
+        store,
+        int(ckpt["n_antennas"]),
+        split=trained["split"]["name"],
+        seed=config.seed,
+        layout=manifest.feature_layout,
+        progress=config.progress,
     )
-    manifest.write(bundle)
+    state_path = bundle / EXPERT_STATE_FILE
+    gated, info = train_noise_expert(prep, model, ckpt["profile"], config, levels, state_path)
+    training = dict(trained)
+    training.update(
+        noise_expert={**info, "added_by": "add_noise_expert", "code": git_commit()},
+        parameters=count_parameters(gated),
+    )
+    timings = dict(trained.get("timings_s", {}))
+    timings["train"] = timings.get("train", 0.0) + info["train_seconds"]
+    training["timings_s"] = timings
+    _write_bundle(
+        gated,
+        prep,
+        bundle,
+        training,
+        profile=ckpt["profile"],
+        int8=int8,
+        started=t0,
+        earlier_s=float(timings.get("total", 0.0)),
+    )
     state_path.unlink(missing_ok=True)
     return bundle
 

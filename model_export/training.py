@@ -1,4 +1,4 @@
-"""Training loop: AdamW, a one-cycle schedule, early stopping on validation error in mm.
+"""Training: AdamW, a one-cycle schedule, early stopping on validation error in mm.
 
 The model reads raw feature rows, exactly as served (its input transforms are part of it),
 so noise augmentation acts on what a client would send. After every epoch the whole state is
@@ -20,6 +20,8 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from model_export.augment import NoiseAugmenter, modulus_range
+from model_export.build import build_model
 from model_export.checkpoint import load_state, save_state
 from model_export.defaults import (
     DEFAULT_AUGMENT,
@@ -32,7 +34,8 @@ from model_export.defaults import (
     DEFAULT_WEIGHT_DECAY,
     SCHEDULES,
 )
-from model_export.hynn import LocaliserNet
+from model_export.hynn import Branches, LocaliserNet, positions
+from model_export.prepare import Prepared
 
 Augment = Callable[[np.ndarray, np.random.Generator], np.ndarray]
 
@@ -111,6 +114,55 @@ def predict_scaled(
     return torch.cat(outs).numpy().astype(np.float64)
 
 
+def train_model(
+    prep: Prepared,
+    profile: str,
+    config: TrainConfig,
+    branches: Branches = "hybrid",
+    state_path: Path | None = None,
+    x_val: np.ndarray | None = None,
+) -> tuple[LocaliserNet, TrainResult]:
+    """Train a network of ``profile`` on ``prep``; the result maps raw features -> mm.
+
+    ``config.augment`` adds the paper's noise to training rows; ``x_val`` replaces the
+    validation rows' features (see :func:`fit`).
+    """
+    torch.manual_seed(config.seed)  # initial weights depend on the seed only
+    model = build_model(prep, profile, branches, config.seed)
+    augment = None
+    if config.augment:
+        span = modulus_range(prep.x, prep.layout, prep.split.train)
+        augment = NoiseAugmenter(prep.layout, span, config.augment)
+    tag = {"profile": profile, "branches": branches, "split": prep.split.name}
+    result = fit(
+        model,
+        prep.x,
+        prep.y,
+        prep.split.train,
+        prep.split.val,
+        prep.target_span_mm,
+        config,
+        desc=f"{profile} {branches} {prep.n_antennas} ant"
+        + (f" +{'/'.join(config.augment)}" if config.augment else ""),
+        augment=augment,
+        state_path=state_path,
+        tag=tag,
+        x_val=x_val,
+    )
+    return model.cpu().eval(), result
+
+
+@torch.no_grad()
+def predict_mm(model: nn.Module, raw_x: np.ndarray, batch: int = 1024) -> np.ndarray:
+    """PyTorch eval predictions (mm) of raw feature rows, by any localiser."""
+    model.eval()
+    out = []
+    for i in range(0, len(raw_x), batch):
+        xb = torch.from_numpy(np.ascontiguousarray(raw_x[i : i + batch]))
+        out.append(positions(model, xb).numpy())
+    return np.concatenate(out).astype(np.float64)
+
+
 def fit(
     model: LocaliserNet,
     x: np.ndarray,
@@ -123,12 +175,15 @@ def fit(
     augment: Augment | None = None,
     state_path: Path | None = None,
     tag: dict[str, Any] | None = None,
+    x_val: np.ndarray | None = None,
 ) -> TrainResult:
     """Train ``model`` (raw features -> scaled targets) in place; best weights are restored.
 
     ``x`` holds raw features of every row (shared, never copied whole); ``target_range_mm``
     turns scaled residuals into millimetres for the validation error that drives early
-    stopping. ``tag`` joins the configuration in the fingerprint of a resumable state.
+    stopping. ``x_val``: the validation rows' features when they are not ``x[val_rows]``
+    (noisy ones, for a network trained on noise). ``tag`` joins the configuration in the
+    fingerprint of a resumable state.
     """
     seed_everything(config.seed)
     device = resolve_device(config.device)
@@ -137,9 +192,8 @@ def fit(
         torch.set_num_threads(config.threads)
     fingerprint = {**config.fingerprint(), **(tag or {}), "rows": int(len(train_rows))}
     try:
-        return _Loop(model, x, y, train_rows, val_rows, target_range_mm, config, device).run(
-            desc, augment, state_path, fingerprint
-        )
+        loop = _Loop(model, x, y, train_rows, val_rows, target_range_mm, config, device, x_val)
+        return loop.run(desc, augment, state_path, fingerprint)
     finally:
         torch.set_num_threads(previous_threads)  # the caller's process keeps its setting
 
@@ -155,12 +209,13 @@ class _Loop:
         target_range_mm: np.ndarray,
         config: TrainConfig,
         device: torch.device,
+        x_val: np.ndarray | None = None,
     ) -> None:
         self.model = model.to(device)
         self.x, self.config, self.device = x, config, device
         self.yt = torch.from_numpy(np.ascontiguousarray(y, dtype=np.float32))
         self.train_rows = np.asarray(train_rows, dtype=np.int64)
-        self.xv = x[np.asarray(val_rows)]
+        self.xv = x[np.asarray(val_rows)] if x_val is None else x_val
         self.yv = np.asarray(y[val_rows], dtype=np.float64)
         self.span = np.asarray(target_range_mm, dtype=np.float64)
         self.batch = min(config.batch_size, len(self.train_rows))
