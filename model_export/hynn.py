@@ -285,7 +285,9 @@ class NoiseGatedLocaliser(nn.Module):
     No single network is best both on clean CSI and under the paper's noise (a network trained
     on noisy rows loses precision on clean ones, a clean one fails on noisy ones), and a frame
     says which it is: ``spread`` (:class:`model_export.inputs.DelaySpread`) above ``threshold``
-    sends the row to the expert. Both return ``(position, std)``; so does this module.
+    sends the row to the expert. Both return ``(position, std)``; so does this module. Each
+    row goes through its network only (gathered, then put back in order), so a batch costs
+    about one network, not two.
     """
 
     threshold: torch.Tensor
@@ -304,10 +306,16 @@ class NoiseGatedLocaliser(nn.Module):
         return self.spread(features) > self.threshold
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        noisy = self.noisy(features).unsqueeze(1)
-        position, std = self.clean(features)
-        expert_position, expert_std = self.expert(features)
-        return torch.where(noisy, expert_position, position), torch.where(noisy, expert_std, std)
+        noisy = self.noisy(features)
+        clean_rows = torch.nonzero(~noisy).squeeze(1)
+        expert_rows = torch.nonzero(noisy).squeeze(1)
+        position, std = self.clean(features.index_select(0, clean_rows))
+        expert_position, expert_std = self.expert(features.index_select(0, expert_rows))
+        order = torch.argsort(torch.cat([clean_rows, expert_rows]))
+        return (
+            torch.cat([position, expert_position]).index_select(0, order),
+            torch.cat([std, expert_std]).index_select(0, order),
+        )
 
 
 Localiser = LocaliserNet | NoiseGatedLocaliser

@@ -64,7 +64,7 @@ class FrameNormaliser(nn.Module):
             rms = torch.sqrt((re * re + im * im).mean(dim=(1, 2), keepdim=True) + _EPS)
             scale = norm * rms
             h = torch.stack([(re * sr + im * si) / scale, (im * sr - re * si) / scale], dim=-1)
-        return h.reshape(raw.shape[0], -1)
+        return h.reshape(-1, 2 * self.n_antennas * N_SUBCARRIERS)
 
 
 def _dft(n: int, sign: float) -> tuple[np.ndarray, np.ndarray]:
@@ -111,13 +111,18 @@ class AngleDelay(nn.Module):
 LINE_OF_SIGHT_TAPS = (-2, -1, 0, 1, 2)
 
 
+#: Antennas the spread is measured on (the first ones): the noise is independent per element,
+#: so 800 elements estimate the share as well as 6,400, at an eighth of the cost.
+SPREAD_ANTENNAS = 8
+
+
 class DelaySpread(nn.Module):
     """Raw features [B, F] -> share of each frame's energy outside the line-of-sight taps [B].
 
     An inverse DFT over the subcarriers (unitary, so the frame's energy is unchanged) of only
-    the taps in :data:`LINE_OF_SIGHT_TAPS`: a clean frame keeps 95-99.7 % of its energy there,
-    while the paper's noise spreads evenly over all 100 taps (shares measured in README.md).
-    Common phase and gain change nothing.
+    the taps in :data:`LINE_OF_SIGHT_TAPS`, on the first :data:`SPREAD_ANTENNAS` antennas: a
+    clean frame keeps 95-99.7 % of its energy there, while the paper's noise spreads evenly
+    over all 100 taps (shares measured in README.md). Common phase and gain change nothing.
     """
 
     fs_re: torch.Tensor
@@ -126,14 +131,15 @@ class DelaySpread(nn.Module):
     def __init__(self, layout: FeatureLayout, n_antennas: int) -> None:
         super().__init__()
         self.layout: FeatureLayout = layout
-        self.n_antennas = n_antennas
+        self.n_antennas = min(n_antennas, SPREAD_ANTENNAS)
         fs_re, fs_im = _dft(N_SUBCARRIERS, 1.0)
         taps = [t % N_SUBCARRIERS for t in LINE_OF_SIGHT_TAPS]
         self.register_buffer("fs_re", torch.from_numpy(np.ascontiguousarray(fs_re[:, taps])))
         self.register_buffer("fs_im", torch.from_numpy(np.ascontiguousarray(fs_im[:, taps])))
 
     def forward(self, raw: torch.Tensor) -> torch.Tensor:
-        h = to_complex(raw, self.layout, self.n_antennas)
+        first = raw[:, : 2 * self.n_antennas * N_SUBCARRIERS]  # features are antenna-major
+        h = to_complex(first, self.layout, self.n_antennas)
         re, im = h[..., 0], h[..., 1]
         dr = torch.matmul(re, self.fs_re) - torch.matmul(im, self.fs_im)
         di = torch.matmul(re, self.fs_im) + torch.matmul(im, self.fs_re)

@@ -57,6 +57,28 @@ def validate_levels(levels: Sequence[str]) -> tuple[str, ...]:
     return levels
 
 
+def fit_gate(
+    prep: Prepared, levels: Sequence[str], seed: int = 0
+) -> tuple[DelaySpread, float, dict[str, float]]:
+    """The gate's statistic and its threshold, from clean training rows and the same rows
+    with the lowest of ``levels``; also the spreads the threshold was fitted on."""
+    spread = DelaySpread(prep.layout, prep.n_antennas)
+    train = prep.split.train
+    rows = np.sort(
+        np.random.default_rng(seed).choice(train, min(THRESHOLD_ROWS, len(train)), replace=False)
+    )
+    lowest = min(validate_levels(levels), key=lambda level: NOISE_LEVELS[level])
+    clean = delay_spread(spread, prep.x[rows])
+    noisy = delay_spread(spread, noisy_rows(prep, rows, lowest, seed))
+    spreads = {
+        "clean_p99.9": float(np.percentile(clean, 99.9)),
+        "clean_max": float(clean.max()),
+        f"{lowest}_p0.1": float(np.percentile(noisy, 0.1)),
+        f"{lowest}_min": float(noisy.min()),
+    }
+    return spread, fit_threshold(clean, noisy), spreads
+
+
 def train_noise_expert(
     prep: Prepared,
     clean: LocaliserNet,
@@ -82,22 +104,11 @@ def train_noise_expert(
     expert, result = train_model(prep, profile, expert_config, branches, state_path, x_val)
     uncertainty = fit_std_head(expert, x_val, prep.y[val], prep.target_span_mm, config.seed)
 
-    spread = DelaySpread(prep.layout, prep.n_antennas)
-    rng = np.random.default_rng(config.seed)
-    rows = np.sort(rng.choice(train, min(THRESHOLD_ROWS, len(train)), replace=False))
-    lowest = min(levels, key=lambda level: NOISE_LEVELS[level])
-    clean_spread = delay_spread(spread, prep.x[rows])
-    noisy_spread = delay_spread(spread, noisy_rows(prep, rows, lowest, config.seed))
-    threshold = fit_threshold(clean_spread, noisy_spread)
+    spread, threshold, spreads = fit_gate(prep, levels, config.seed)
     info = {
         "levels": list(levels),
         "threshold": threshold,
-        "spread": {
-            "clean_p99.9": float(np.percentile(clean_spread, 99.9)),
-            "clean_max": float(clean_spread.max()),
-            f"{lowest}_p0.1": float(np.percentile(noisy_spread, 0.1)),
-            f"{lowest}_min": float(noisy_spread.min()),
-        },
+        "spread": spreads,
         "epochs_run": result.epochs_run,
         "best_epoch": result.best_epoch,
         "best_val_mean_error_mm": result.best_val_mean_error_mm,

@@ -17,7 +17,7 @@ from model_export.build import build_model
 from model_export.checkpoint import CHECKPOINT_FILE, load_checkpoint
 from model_export.export import ort_predict, ort_session, verify_bundle
 from model_export.hynn import NoiseGatedLocaliser, positions
-from model_export.inputs import LINE_OF_SIGHT_TAPS, DelaySpread
+from model_export.inputs import LINE_OF_SIGHT_TAPS, SPREAD_ANTENNAS, DelaySpread
 from model_export.noise_expert import delay_spread, fit_threshold, validate_levels
 from model_export.pipeline import EXPERT_STATE_FILE, FP32_FILE, add_noise_expert, train_bundle
 from model_export.prepare import Prepared, prepare
@@ -46,6 +46,15 @@ def test_delay_spread_matches_numpys_inverse_fft(layout: str) -> None:
     rotated = h * (3.0 * np.exp(0.7j))  # a common phase and gain change nothing
     again = delay_spread(DelaySpread(layout, 8), to_features(rotated, layout))  # type: ignore[arg-type]
     np.testing.assert_allclose(again, got, atol=1e-5)
+
+
+def test_delay_spread_reads_the_first_antennas_only() -> None:
+    rng = np.random.default_rng(1)
+    h = (rng.normal(size=(4, 64, 100)) + 1j * rng.normal(size=(4, 64, 100))).astype(np.complex64)
+    h[:, :SPREAD_ANTENNAS] = 1.0  # clean first antennas, noise on the rest
+    got = delay_spread(DelaySpread("polar", 64), to_features(h, "polar"))
+    np.testing.assert_allclose(got, _numpy_spread(h[:, :SPREAD_ANTENNAS]), atol=1e-5)
+    assert np.all(got < 1e-5)
 
 
 def test_the_papers_noise_separates_from_clean_frames(prep: Prepared) -> None:
