@@ -111,8 +111,9 @@ class AngleDelay(nn.Module):
 LINE_OF_SIGHT_TAPS = (-2, -1, 0, 1, 2)
 
 
-#: Antennas the spread is measured on (the first ones): the noise is independent per element,
-#: so 800 elements estimate the share as well as 6,400, at an eighth of the cost.
+#: Antennas the spread is measured on, evenly spaced over the array (edge elements see more
+#: delay spread than central ones): the noise is independent per element, so 800 elements
+#: estimate the share as well as 6,400 do, at an eighth of the cost.
 SPREAD_ANTENNAS = 8
 
 
@@ -120,7 +121,7 @@ class DelaySpread(nn.Module):
     """Raw features [B, F] -> share of each frame's energy outside the line-of-sight taps [B].
 
     An inverse DFT over the subcarriers (unitary, so the frame's energy is unchanged) of only
-    the taps in :data:`LINE_OF_SIGHT_TAPS`, on the first :data:`SPREAD_ANTENNAS` antennas: a
+    the taps in :data:`LINE_OF_SIGHT_TAPS`, on :data:`SPREAD_ANTENNAS` of the antennas: a
     clean frame keeps 95-99.7 % of its energy there, while the paper's noise spreads evenly
     over all 100 taps (shares measured in README.md). Common phase and gain change nothing.
     """
@@ -131,15 +132,17 @@ class DelaySpread(nn.Module):
     def __init__(self, layout: FeatureLayout, n_antennas: int) -> None:
         super().__init__()
         self.layout: FeatureLayout = layout
-        self.n_antennas = min(n_antennas, SPREAD_ANTENNAS)
+        self.n_antennas = n_antennas
+        self.stride = max(1, n_antennas // SPREAD_ANTENNAS)
+        self.n_read = len(range(0, n_antennas, self.stride))
         fs_re, fs_im = _dft(N_SUBCARRIERS, 1.0)
         taps = [t % N_SUBCARRIERS for t in LINE_OF_SIGHT_TAPS]
         self.register_buffer("fs_re", torch.from_numpy(np.ascontiguousarray(fs_re[:, taps])))
         self.register_buffer("fs_im", torch.from_numpy(np.ascontiguousarray(fs_im[:, taps])))
 
     def forward(self, raw: torch.Tensor) -> torch.Tensor:
-        first = raw[:, : 2 * self.n_antennas * N_SUBCARRIERS]  # features are antenna-major
-        h = to_complex(first, self.layout, self.n_antennas)
+        per_antenna = raw.reshape(-1, self.n_antennas, 2 * N_SUBCARRIERS)  # antenna-major
+        h = to_complex(per_antenna[:, :: self.stride], self.layout, self.n_read)
         re, im = h[..., 0], h[..., 1]
         dr = torch.matmul(re, self.fs_re) - torch.matmul(im, self.fs_im)
         di = torch.matmul(re, self.fs_im) + torch.matmul(im, self.fs_re)

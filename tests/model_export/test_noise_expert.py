@@ -48,12 +48,13 @@ def test_delay_spread_matches_numpys_inverse_fft(layout: str) -> None:
     np.testing.assert_allclose(again, got, atol=1e-5)
 
 
-def test_delay_spread_reads_the_first_antennas_only() -> None:
+def test_delay_spread_reads_evenly_spaced_antennas_only() -> None:
     rng = np.random.default_rng(1)
     h = (rng.normal(size=(4, 64, 100)) + 1j * rng.normal(size=(4, 64, 100))).astype(np.complex64)
-    h[:, :SPREAD_ANTENNAS] = 1.0  # clean first antennas, noise on the rest
+    read = slice(0, 64, 64 // SPREAD_ANTENNAS)
+    h[:, read] = 1.0  # clean on the antennas it reads, noise on the others
     got = delay_spread(DelaySpread("polar", 64), to_features(h, "polar"))
-    np.testing.assert_allclose(got, _numpy_spread(h[:, :SPREAD_ANTENNAS]), atol=1e-5)
+    np.testing.assert_allclose(got, _numpy_spread(h[:, read]), atol=1e-5)
     assert np.all(got < 1e-5)
 
 
