@@ -846,6 +846,15 @@ components:
           description: Re-localise when this many consecutive fixes are rejected and agree with each other,
             away from the track (a kidnapping); scattered outliers never do.
           default: 2
+        jump_chi2:
+          type: number
+          maximum: 1000000000000.0
+          exclusiveMinimum: 0.0
+          title: Jump Chi2
+          description: 'Re-localise at a single rejected fix this far from the track (squared Mahalanobis
+            distance, chi-square with 2 dof), when it also jumped away from the fixes before it; 1e12:
+            never.'
+          default: 200.0
         initial_speed_std:
           type: number
           maximum: 1000.0

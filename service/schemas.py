@@ -74,6 +74,14 @@ class KalmanOptions(Strict):
         description="Re-localise when this many consecutive fixes are rejected and agree with "
         "each other, away from the track (a kidnapping); scattered outliers never do.",
     )
+    jump_chi2: FiniteFloat = Field(
+        default=_KALMAN.jump_chi2,
+        gt=0.0,
+        le=1e12,
+        description="Re-localise at a single rejected fix this far from the track (squared "
+        "Mahalanobis distance, chi-square with 2 dof), when it also jumped away from the fixes "
+        "before it; 1e12: never.",
+    )
     initial_speed_std: FiniteFloat = Field(
         default=_KALMAN.initial_speed_std,
         gt=0.0,

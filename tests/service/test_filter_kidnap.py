@@ -1,6 +1,6 @@
 """Re-localisation: a kidnapping is followed within a few fixes, with and without odometry,
 while fixes that err far beyond their stated covariance (a model's uncertainty on noisy CSI)
-and scattered outliers never trigger it."""
+and scattered outliers never trigger it; a single fix beyond ``jump_chi2`` does, at once."""
 
 from __future__ import annotations
 
@@ -23,13 +23,19 @@ def _truth(k: int, kidnapped: bool) -> np.ndarray:
 
 
 def _run(
-    error_m: float, odometry: bool, kidnapped: bool, seed: int, steps: int = 480
+    error_m: float,
+    odometry: bool,
+    kidnapped: bool,
+    seed: int,
+    steps: int = 480,
+    config: KalmanConfig | None = None,
+    outlier_at: int | None = None,
 ) -> tuple[list[bool], np.ndarray, np.ndarray]:
-    """Fixes that err ``error_m`` per axis while stating ``STATED_M``; reinitialisations per
-    fix, the filtered and the raw errors (m) per fix."""
+    """Fixes that err ``error_m`` per axis while stating ``STATED_M`` (the one at step
+    ``outlier_at`` 1 m off); reinitialisations per fix, the filtered and the raw errors (m)."""
     rng = np.random.default_rng(seed)
     R = STATED_M**2 * np.eye(2)
-    f = TrackFilter(KalmanConfig(initial_speed_std=0.1), R)
+    f = TrackFilter(config or KalmanConfig(initial_speed_std=0.1), R)
     heading = float(np.arctan2(0.2, 1.0))
     f.set_pose(list(_truth(0, kidnapped)), t=0.0, heading=heading if odometry else None)
     reinit, err, raw = [], [], []
@@ -42,6 +48,8 @@ def _run(
                 f.step(None, k * DT, twist)
             continue
         z = truth + rng.normal(0.0, error_m, 2)
+        if k == outlier_at:
+            z = truth + np.array([0.6, -0.8])
         r = f.step(z, k * DT, twist, R)
         reinit.append(r.reinitialised)
         err.append(float(np.linalg.norm(r.x[:2] - truth)))
@@ -73,14 +81,39 @@ def test_a_kidnapping_is_followed_within_2_s(odometry: bool, error_m: float) -> 
         assert np.median(settled) < 2 * error_m, (seed, np.median(settled))
 
 
+@pytest.mark.parametrize("odometry", [False, True])
+def test_one_fix_beyond_jump_chi2_relocalises_at_once(odometry: bool) -> None:
+    """A kidnapping by 1 m against fixes of 5 cm is 400 chi-square units away: the first fix
+    after it moves the track; with the rule off (``jump_chi2`` 1e12) the second does."""
+    first = KIDNAP_STEP // FRAME_EVERY - 1
+    off = KalmanConfig(initial_speed_std=0.1, jump_chi2=1e12)
+    for seed in range(3):
+        reinit, err, raw = _run(STATED_M, odometry, kidnapped=True, seed=seed)
+        assert reinit.index(True) == first and err[first] == pytest.approx(raw[first]), seed
+        reinit, _, _ = _run(STATED_M, odometry, kidnapped=True, seed=seed, config=off)
+        assert reinit.index(True) == first + 1, seed
+
+
+def test_a_single_wild_fix_costs_one_frame() -> None:
+    """The price of the single-fix rule: a confident fix 1 m off (20 sigma; the bundles' own
+    fixes never went beyond 12) moves the track, and the next fix moves it back."""
+    at = 200  # a fix step
+    i = at // FRAME_EVERY - 1
+    for seed in range(3):
+        reinit, err, raw = _run(STATED_M, False, kidnapped=False, seed=seed, outlier_at=at)
+        assert [j for j, r in enumerate(reinit) if r] == [i, i + 1], seed
+        assert err[i] > 0.5 and np.all(err[i + 1 : i + 20] < 4 * STATED_M), seed
+
+
 def test_scattered_outliers_with_odometry_never_relocalise() -> None:
     """Bursts of wild fixes, each somewhere else, against a confident dead-reckoned track.
 
     (Two wild fixes that land within a few sigma of each other are, to this test, a kidnapping:
-    ``reinit_after=3`` asks for three.)"""
+    ``reinit_after=3`` asks for three; and each is 10-30 sigma off, so the single-fix rule is
+    off here: ``jump_chi2`` 1e12.)"""
     rng = np.random.default_rng(9)
     R = STATED_M**2 * np.eye(2)
-    f = TrackFilter(KalmanConfig(), R)
+    f = TrackFilter(KalmanConfig(jump_chi2=1e12), R)
     f.set_pose(list(_truth(0, False)), t=0.0, heading=float(np.arctan2(0.2, 1.0)))
     v = SPEED * np.hypot(1.0, 0.2)
     angle = 0.0

@@ -64,7 +64,8 @@ def test_kidnap_recovered_in_a_few_frames_by_tuned_not_by_paper() -> None:
     t, truth = straight_route(n=80)
     truth[40:] += [2.0, 1.5]  # kidnapped at frame 40
     z = truth + rng.normal(0.0, SIGMA_M, truth.shape)
-    cfg = KalmanConfig(process_noise=0.05, reinit_after=3, initial_speed_std=1.0)
+    # the rule of three agreeing fixes (a single far fix: test_filter_kidnap.py)
+    cfg = KalmanConfig(process_noise=0.05, reinit_after=3, initial_speed_std=1.0, jump_chi2=1e12)
     est, accepted = run(TrackFilter(cfg, R, tuning=WHITE), t, z)
     err = np.linalg.norm(est - truth, axis=1)
     assert not any(accepted[40:42])  # the jump is first gated out...
@@ -75,13 +76,15 @@ def test_kidnap_recovered_in_a_few_frames_by_tuned_not_by_paper() -> None:
 
 
 def test_scattered_outliers_never_relocalise() -> None:
-    """Runs of wild fixes that disagree with each other are gated, not followed."""
+    """Runs of wild fixes that disagree with each other are gated, not followed (they are up
+    to 40 sigma off, beyond ``jump_chi2``: the single-fix rule is off here)."""
     rng = np.random.default_rng(4)
     t, truth = straight_route(n=120)
     z = truth + rng.normal(0.0, SIGMA_M, truth.shape)
     for start in (30, 60, 90):  # bursts of 4 outliers, each somewhere else
         z[start : start + 4] = truth[start : start + 4] + rng.uniform(-3, 3, (4, 2))
-    f = TrackFilter(KalmanConfig(process_noise=0.05, initial_speed_std=1.0), R, tuning=WHITE)
+    config = KalmanConfig(process_noise=0.05, initial_speed_std=1.0, jump_chi2=1e12)
+    f = TrackFilter(config, R, tuning=WHITE)
     results = [f.step(zi, float(ti)) for zi, ti in zip(z, t, strict=True)]
     assert not any(r.reinitialised for r in results[1:])
     err = np.linalg.norm(np.array([r.x[:2] for r in results]) - truth, axis=1)
