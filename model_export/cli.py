@@ -218,12 +218,18 @@ def _config(args: argparse.Namespace) -> Any:
     )
 
 
+def _store_and_config(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The store at ``--data`` and the training options (StoreError, ValueError if bad)."""
+    from csi.store import CsiStore
+
+    return CsiStore.open(args.data), _config(args)
+
+
 def _train(args: argparse.Namespace) -> int:
-    from csi.store import CsiStore, StoreError
+    from csi.store import StoreError
 
     try:
-        store = CsiStore.open(args.data)
-        config = _config(args)
+        store, config = _store_and_config(args)
     except (StoreError, ValueError) as exc:
         return _fail("train", str(exc))
     from model_export.pipeline import train_bundle
@@ -270,11 +276,10 @@ def _print_bundle(bundle: Path) -> None:
 
 def _add_noise_expert(args: argparse.Namespace) -> int:
     from csi.bundle import BundleError
-    from csi.store import CsiStore, StoreError
+    from csi.store import StoreError
 
     try:
-        store = CsiStore.open(args.data)
-        config = _config(args)
+        store, config = _store_and_config(args)
     except (StoreError, ValueError) as exc:
         return _fail("add-noise-expert", str(exc))
     from model_export.pipeline import add_noise_expert
@@ -292,11 +297,10 @@ def _add_noise_expert(args: argparse.Namespace) -> int:
 
 def _evaluate(args: argparse.Namespace) -> int:
     from csi.bundle import BundleError
-    from csi.store import CsiStore, StoreError
+    from csi.store import StoreError
 
     try:
-        store = CsiStore.open(args.data)
-        config = _config(args)
+        store, config = _store_and_config(args)
     except (StoreError, ValueError) as exc:
         return _fail("evaluate", str(exc))
     from model_export.evaluation import evaluate
