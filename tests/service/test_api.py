@@ -153,13 +153,20 @@ def test_kidnap_recovered_within_a_few_frames(client: httpx.Client) -> None:
     after = straight_route_mm((400.0, 3100.0), (40.0, 20.0), 12)  # carried to another square
     route = np.concatenate([before, after])
     t = 0.1 * np.arange(len(route))
-    sid = _session(client, model=KNN16, kalman={"reinit_after": 3})
+    # three agreeing fixes (the single-fix rule off) ...
+    sid = _session(client, model=KNN16, kalman={"reinit_after": 3, "jump_chi2": 1e12})
     _, filt, accepted = _drive(client, sid, frames_at(route, 16, seed=5), t)
     err = np.linalg.norm(filt - route / 1000.0, axis=1)
     assert not accepted[12]  # the jump is gated out first...
     assert err[12 + 4 :].max() < 0.8, err  # ...and the filter is back on the robot soon after
     info = client.get(f"/sessions/{sid}").json()
     assert info["frames"] == 24 and info["rejected"] >= 2
+    # ... or, by default, the first fix after a jump of 2.4 m against fixes of a few cm
+    sid = _session(client, model=KNN16)
+    _, filt, accepted = _drive(client, sid, frames_at(route, 16, seed=5), t)
+    err = np.linalg.norm(filt - route / 1000.0, axis=1)
+    assert err[12] < 0.3 and err[12:].max() < 0.8, err
+    assert client.get(f"/sessions/{sid}").json()["rejected"] == 0
 
 
 def test_session_lifecycle_reset_and_out_of_order(client: httpx.Client) -> None:
@@ -316,7 +323,7 @@ def test_metrics_count_routes_models_batches_and_sessions(client: httpx.Client) 
             straight_route_mm((400.0, 3100.0), (40.0, 20.0), 2),  # a jump the gate rejects
         ]
     )
-    sid = _session(client, model=KNN16, kalman={"reinit_after": 3})
+    sid = _session(client, model=KNN16, kalman={"reinit_after": 3, "jump_chi2": 1e12})
     live = _metrics(client)[("hynn_sessions_live", frozenset())]
     _, _, accepted = _drive(client, sid, frames_at(route, 16, seed=5), 0.1 * np.arange(8))
     after = _metrics(client)

@@ -22,11 +22,12 @@ def _track(n: int = 8) -> tuple[list[float], np.ndarray]:
 
 def test_frames_are_the_filters_steps_and_counted() -> None:
     times, z = _track()
-    z[5] += [3.0, 3.0]  # one wild estimate: gated out
-    record = new_session("m", R, kalman=KalmanConfig(process_noise=0.05))
+    z[5] += [3.0, 3.0]  # one wild estimate: gated out (the single-fix rule off: 42 sigma)
+    config = KalmanConfig(process_noise=0.05, jump_chi2=1e12)
+    record = new_session("m", R, kalman=config)
     steps = apply_frames(record, R, times[:4], z[:4])
     steps += apply_frames(record, R, times[4:], z[4:])  # resumes from the stored state
-    reference = TrackFilter(KalmanConfig(process_noise=0.05), R)
+    reference = TrackFilter(config, R)
     for step, t, zi in zip(steps, times, z, strict=True):
         expected = reference.step(zi, t)
         assert step is not None and np.array_equal(step.x, expected.x)

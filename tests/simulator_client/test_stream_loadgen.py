@@ -57,11 +57,14 @@ def test_pipelined_messages_are_framed_answered_and_counted(
     result = run_ws_load(target, ["/a", "/b"], message, duration_s=30, depth=3, max_messages=40)
     assert result.completed + result.errors == 40 == len(received)
     bad = sum(m.startswith(b"bad") for _, m in received)
+    assert bad >= 1  # one connection sent at least 20, so its sixth message went out
     assert result.errors == bad and result.status_counts == {200: 40 - bad, 422: bad}
     assert result.depth == 3 and result.concurrency == 2
-    for i, p in enumerate(("/a", "/b")):  # each connection's messages arrive whole, in order
+    # Each connection's messages arrive whole, in order; each sends its first `depth` (all three
+    # length encodings) at once, how the rest split between them is the scheduler's choice.
+    for i, p in enumerate(("/a", "/b")):
         mine = [m for q, m in received if q == p]
-        assert mine == [message(i, k) for k in range(len(mine))] and len(mine) > 5
+        assert mine == [message(i, k) for k in range(len(mine))] and len(mine) >= 3
     assert 0 < result.percentile_ms(50) <= result.percentile_ms(100)
 
 
