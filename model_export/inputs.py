@@ -122,7 +122,7 @@ class DelaySpread(nn.Module):
 
     An inverse DFT over the subcarriers (unitary, so the frame's energy is unchanged) of only
     the taps in :data:`LINE_OF_SIGHT_TAPS`, on :data:`SPREAD_ANTENNAS` of the antennas: a
-    clean frame keeps 95-99.7 % of its energy there, while the paper's noise spreads evenly
+    clean frame keeps 94-99.7 % of its energy there, while the paper's noise spreads evenly
     over all 100 taps (shares measured in README.md). Common phase and gain change nothing.
     """
 

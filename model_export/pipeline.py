@@ -245,7 +245,8 @@ def add_noise_expert(
         raise BundleError(f"{bundle} already has a noise expert")
     if trained.get("store", {}).get("manifest") != store.manifest:
         raise ValueError(f"{bundle} was not trained on the store {store.path}")
-    config = replace(config or TrainConfig(), seed=int(trained["seed"]), **overrides)
+    overrides["seed"] = int(trained["seed"])  # the split and the weights follow the bundle's
+    config = replace(config or TrainConfig(), **overrides)
     t0 = time.perf_counter()
     prep = prepare(
         store,
