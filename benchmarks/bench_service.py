@@ -22,6 +22,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 
 import numpy as np
@@ -132,6 +133,32 @@ async def _asgi_call(app: object, method: str, path: str, query: bytes, body: by
     return status[0]
 
 
+async def _best_call_s(
+    app: object, calls: list[tuple[str, str, str, bytes, bytes]], name: str, rounds: int, n: int
+) -> float:
+    """Seconds per call of ``name``, the best of ``rounds`` runs of ``n`` calls."""
+    _, method, path, query, body = next(c for c in calls if c[0] == name)
+    assert await _asgi_call(app, method, path, query, body) == 200, name
+    best = np.inf
+    for _ in range(rounds):
+        t = time.perf_counter()
+        for _ in range(n):
+            await _asgi_call(app, method, path, query, body)
+        best = min(best, (time.perf_counter() - t) / n)
+    return float(best)
+
+
+def _first_answer_again(predict: Callable[[np.ndarray], Awaitable[np.ndarray]]) -> Callable:
+    answers: list[np.ndarray] = []
+
+    async def cached(features: np.ndarray) -> np.ndarray:
+        if not answers:
+            answers.append(await predict(features))
+        return answers[0]
+
+    return cached
+
+
 def asgi_costs(models: Path, antennas: list[int]) -> None:
     """Framework cost per call, in process and one at a time: routes without a model, and
     /locate (including one batch-1 ONNX Runtime run in its thread)."""
@@ -163,15 +190,14 @@ def asgi_costs(models: Path, antennas: list[int]) -> None:
                     )
                 )
             print("\nin-process ASGI calls, one at a time (best of 5 x 300):")
-            for name, method, path, query, body in calls:
-                assert await _asgi_call(app, method, path, query, body) == 200, name
-                best = np.inf
-                for _ in range(5):
-                    t = time.perf_counter()
-                    for _ in range(300):
-                        await _asgi_call(app, method, path, query, body)
-                    best = min(best, (time.perf_counter() - t) / 300)
-                print(f"  {name:28s} {best * 1e6:8.1f} us")
+            for name, *_ in calls:
+                print(f"  {name:28s} {await _best_call_s(app, calls, name, 5, 300) * 1e6:8.1f} us")
+            # The Python of a /locate alone: each model answers with its first answer again.
+            for batcher in app.state.hynn.batchers.values():
+                batcher.predict = _first_answer_again(batcher.predict)  # type: ignore[method-assign]
+            print("in-process /locate, the model's answer cached (best of 7 x 1000):")
+            for name, *_ in calls[2:]:
+                print(f"  {name:28s} {await _best_call_s(app, calls, name, 7, 1000) * 1e6:8.1f} us")
 
     asyncio.run(run())
 

@@ -21,7 +21,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from csi.bundle import BundleError
 from service.deps import AppState
-from service.direct_route import DirectRoute
+from service.direct_route import DirectDispatch, DirectRoute
 from service.inference import MicroBatcher, Model, discover_bundles
 from service.observability import MetricsMiddleware
 from service.openapi import openapi_schema
@@ -150,9 +150,9 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.include_router(router)
     app.include_router(stream_router)  # WebSocket /stream: not in OpenAPI, see the description
     app.include_router(ui_router)  # the live map
-    # /locate and /locate/batch first in the routes: one path, without FastAPI's request handler
-    for path in DIRECT_PATHS:
-        app.router.routes.insert(0, DirectRoute(_api_route(path), "POST"))
+    if settings.direct_routes:  # the innermost middleware: /locate without per-request layers
+        direct = [DirectRoute(_api_route(path), "POST") for path in DIRECT_PATHS]
+        app.add_middleware(DirectDispatch, routes=direct, handlers=app.exception_handlers)
     # The last added is the outermost: metrics count what the body limit refuses, too.
     app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=state.metrics, access_log=settings.access_log)
@@ -160,7 +160,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     return app
 
 
-#: The hot routes (every frame of every robot), served by a :class:`DirectRoute`.
+#: The hot routes (every frame of every robot), served by :class:`DirectDispatch`.
 DIRECT_PATHS = ("/locate", "/locate/batch")
 
 

@@ -1,4 +1,5 @@
-"""``DirectRoute``: a FastAPI route's endpoint served as a plain Starlette route, for speed.
+"""``DirectRoute`` and ``DirectDispatch``: a FastAPI route's endpoint served without FastAPI's
+request handler or Starlette's per-request exception layers, for speed.
 
 Under load the Python work of a request caps frames/s (one GIL), and FastAPI's request handler
 (its dependency solver, parameter validation and exit stacks) was a large share of ``/locate``'s.
@@ -6,26 +7,34 @@ A :class:`DirectRoute` is built from an :class:`~fastapi.routing.APIRoute` and c
 endpoint function with the same dependencies, resolved by :func:`dependency_solver`, which
 handles what our dependencies use (the request, and async sub-dependencies) and refuses
 anything else when the app is built: a dependency added to the route can never apply on one
-path only. Placed first in the app's routes it is the one path for its method; it is an ordinary
-Starlette route, so errors go through the app's exception handlers (by class hierarchy, as
-everywhere), and its match sets ``scope["route"]`` to the ``APIRoute`` as FastAPI does (the
-label of :class:`~service.observability.MetricsMiddleware`). The ``APIRoute`` stays in the app
-for the OpenAPI schema and for every other method on the path.
+path only. Its match sets ``scope["route"]`` to the ``APIRoute`` as FastAPI does (the label of
+:class:`~service.observability.MetricsMiddleware`). The ``APIRoute`` stays in the app for the
+OpenAPI schema and for every other method on the path.
+
+:class:`DirectDispatch` is the one path to the direct routes: the innermost middleware, it
+answers their requests itself, ahead of Starlette's ``ExceptionMiddleware``, FastAPI's exit-stack
+middleware and the router, whose per-request objects (a send wrapper, an exit stack, a second
+request object) cost more than the route itself at 8 antennas. An error goes to the app's
+exception handlers, picked as Starlette picks them (an ``HTTPException``'s status code first,
+then the exception's class hierarchy); one without a handler goes up to Starlette's
+``ServerErrorMiddleware``, the 500 of every other route.
 """
 
 from __future__ import annotations
 
 import inspect
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from typing import Any
 
 from fastapi.dependencies.models import Dependant
 from fastapi.dependencies.utils import get_dependant
 from fastapi.routing import APIRoute
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException
 from starlette.requests import Request
 from starlette.responses import Response
 from starlette.routing import Match, Route, get_route_path
-from starlette.types import Receive, Scope, Send
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 Solver = Callable[[Request, dict[Any, Any]], Awaitable[dict[str, Any]]]
 
@@ -167,10 +176,14 @@ class DirectRoute(Route):
         super().__init__(route.path, route.endpoint, methods=[method], include_in_schema=False)
         self.method = method
 
-    async def handle(self, scope: Scope, receive: Receive, send: Send) -> None:
-        """The endpoint with its dependencies; exceptions go up to the app's handlers."""
-        request = Request(scope, receive, send)
+    async def respond(self, request: Request) -> Response:
+        """The endpoint's response, its dependencies resolved for ``request``."""
         response: Response = await self.endpoint(**await self._solve(request, {}))
+        return response
+
+    async def handle(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """As a route in a router: exceptions go up to the app's handlers."""
+        response = await self.respond(Request(scope, receive, send))
         await response(scope, receive, send)
 
     def matches(self, scope: Scope) -> tuple[Match, Scope]:
@@ -187,3 +200,59 @@ class DirectRoute(Route):
                 "route": self.api_route,
             }
         return Match.NONE, {}
+
+
+Handler = Callable[[Request, Exception], Any]
+
+
+class DirectDispatch:
+    """Serves ``routes`` ahead of the rest of the stack (see the module); others pass through.
+
+    ``handlers`` is the app's ``exception_handlers`` mapping, read when Starlette builds the
+    middleware stack (at the first request or the lifespan), as Starlette reads it: the 500 and
+    ``Exception`` entries belong to ``ServerErrorMiddleware`` and are left to it.
+    """
+
+    def __init__(
+        self, app: ASGIApp, routes: Sequence[DirectRoute], handlers: Mapping[Any, Handler]
+    ) -> None:
+        self.app = app
+        self.routes = tuple(routes)
+        self.status_handlers = {k: v for k, v in handlers.items() if isinstance(k, int)}
+        self.class_handlers = {
+            k: v for k, v in handlers.items() if not isinstance(k, int) and k is not Exception
+        }
+        self.status_handlers.pop(500, None)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            for route in self.routes:
+                match, child = route.matches(scope)
+                if match is Match.FULL:
+                    scope.update(child)
+                    await self._serve(route, scope, receive, send)
+                    return
+        await self.app(scope, receive, send)
+
+    async def _serve(self, route: DirectRoute, scope: Scope, receive: Receive, send: Send) -> None:
+        request = Request(scope, receive, send)
+        try:
+            response = await route.respond(request)
+        except Exception as exc:
+            handler = self.handler_for(exc)
+            if handler is None:
+                raise
+            if inspect.iscoroutinefunction(handler):
+                response = await handler(request, exc)
+            else:
+                response = await run_in_threadpool(handler, request, exc)
+        await response(scope, receive, send)
+
+    def handler_for(self, exc: Exception) -> Handler | None:
+        """The handler Starlette's ``ExceptionMiddleware`` would pick for ``exc``, or None."""
+        if isinstance(exc, HTTPException) and exc.status_code in self.status_handlers:
+            return self.status_handlers[exc.status_code]
+        for cls in type(exc).__mro__:
+            if cls in self.class_handlers:
+                return self.class_handlers[cls]
+        return None

@@ -40,5 +40,10 @@ class Settings(BaseSettings):
     api_keys: list[str] = Field(
         default_factory=list, description="Accepted X-API-Key values; empty = no auth."
     )
+    direct_routes: bool = Field(
+        default=True,
+        description="Serve /locate and /locate/batch ahead of FastAPI's request handler (the same "
+        "answers, faster); false sends them through FastAPI like every other route.",
+    )
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     access_log: bool = Field(default=False, description="Log every request (structured).")

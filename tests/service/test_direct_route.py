@@ -1,8 +1,10 @@
-"""``DirectRoute``: the same answers as FastAPI's own route, and no dependency it cannot honour.
+"""``DirectRoute`` and ``DirectDispatch``: the same answers as FastAPI's own route, errors
+handled as Starlette handles them, and no dependency it cannot honour.
 
 The parity test runs one set of requests, in process (``httpx.ASGITransport``), through the app
-as built (``/locate`` and ``/locate/batch`` on their ``DirectRoute``) and through the same app
-with the direct routes removed (FastAPI's ``APIRoute``), and compares status codes and bodies.
+as built (``/locate`` and ``/locate/batch`` served by ``DirectDispatch``) and through the same
+app built with ``direct_routes=False`` (FastAPI's ``APIRoute``), and compares status codes and
+bodies.
 """
 
 from __future__ import annotations
@@ -15,12 +17,11 @@ from typing import Annotated, Any
 import msgpack
 import numpy as np
 import pytest
-from fastapi import APIRouter, Depends, FastAPI, Request, Response
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, Response
 from fastapi.routing import APIRoute
 from httpx import ASGITransport, AsyncClient
 
-from service.app import DIRECT_PATHS
-from service.direct_route import DirectRoute
+from service.direct_route import DirectDispatch, DirectRoute
 from tests.service.conftest import in_process
 from tests.service.frames import csi_json, features_bytes, frames_at, straight_route_mm
 
@@ -144,21 +145,18 @@ async def _metrics_lines(client: AsyncClient) -> list[str]:
     return sorted(line for line in text.splitlines() if line.startswith("hynn_http_requests"))
 
 
-def _without_direct_routes(app: FastAPI) -> None:
-    app.router.routes[:] = [r for r in app.router.routes if not isinstance(r, DirectRoute)]
+def _dispatches_directly(app: FastAPI) -> bool:
+    return any(m.cls is DirectDispatch for m in app.user_middleware)
 
 
 def test_direct_routes_answer_as_fastapi_routes(models_dir: Path) -> None:
     async def answers(direct: bool, api_keys: list[str]) -> list[Any]:
-        async with in_process(models_dir, api_keys=api_keys) as (app, client):
-            n_direct = sum(isinstance(r, DirectRoute) for r in app.router.routes)
-            assert n_direct == len(DIRECT_PATHS)  # the app as built serves them directly
-            if not direct:
-                _without_direct_routes(app)
-            client.headers.update(KEY if api_keys else {})
-            out: list[Any] = await _answers(client, _stateless_calls())
-            out += await _session_answers(client)
-            out.append(await _metrics_lines(client))  # the same labels, route templates too
+        async with in_process(models_dir, api_keys=api_keys, direct_routes=direct) as (app, c):
+            assert _dispatches_directly(app) is direct
+            c.headers.update(KEY if api_keys else {})
+            out: list[Any] = await _answers(c, _stateless_calls())
+            out += await _session_answers(c)
+            out.append(await _metrics_lines(c))  # the same labels, route templates too
             return out
 
     for keys in ([], ["alpha", "beta"]):
@@ -175,9 +173,7 @@ def test_direct_routes_answer_as_fastapi_routes(models_dir: Path) -> None:
 
 def test_an_unexpected_error_is_the_same_500_on_both_paths(models_dir: Path) -> None:
     async def answer(direct: bool) -> tuple[int, Any]:
-        async with in_process(models_dir) as (app, client):
-            if not direct:
-                _without_direct_routes(app)
+        async with in_process(models_dir, direct_routes=direct) as (app, client):
 
             async def broken(features: np.ndarray) -> np.ndarray:
                 raise RuntimeError("the model broke")
@@ -227,7 +223,8 @@ def _app(endpoint: Callable[..., Awaitable[Response]]) -> tuple[FastAPI, APIRout
 
 def _post(app: FastAPI) -> tuple[int, str]:
     async def go() -> tuple[int, str]:
-        async with AsyncClient(transport=ASGITransport(app=app), base_url="http://t") as c:
+        transport = ASGITransport(app=app, raise_app_exceptions=False)
+        async with AsyncClient(transport=transport, base_url="http://t") as c:
             r = await c.post("/x")
             return r.status_code, r.text
 
@@ -299,3 +296,77 @@ def test_other_methods_fall_through_to_the_api_route() -> None:
     scope["method"] = "POST"
     match, child = direct.matches(scope)
     assert match.name == "FULL" and child["route"] is route
+
+
+# --- the dispatcher on its own ---------------------------------------------------------------
+
+
+class _Base(Exception):
+    pass
+
+
+class _Derived(_Base):
+    pass
+
+
+def _dispatching_app(endpoint: Callable[..., Awaitable[Response]]) -> FastAPI:
+    """``POST /x`` through ``DirectDispatch``; handlers installed after it, as the app does."""
+    router = APIRouter()
+    router.post("/x")(endpoint)
+    route = router.routes[0]
+    assert isinstance(route, APIRoute)
+    app = FastAPI()
+    app.include_router(router)
+    app.add_middleware(DirectDispatch, routes=[DirectRoute(route)], handlers=app.exception_handlers)
+
+    async def base(_: Request, exc: Exception) -> Response:
+        return Response(f"base:{type(exc).__name__}", 400)
+
+    def teapot(_: Request, exc: Exception) -> Response:  # a sync handler, as Starlette allows
+        return Response("teapot", 418)
+
+    async def everything(_: Request, exc: Exception) -> Response:
+        return Response("server", 500)
+
+    app.add_exception_handler(_Base, base)
+    app.add_exception_handler(418, teapot)
+    app.add_exception_handler(Exception, everything)
+    return app
+
+
+def _raising(exc: Exception) -> Callable[..., Awaitable[Response]]:
+    async def endpoint() -> Response:
+        raise exc
+
+    return endpoint
+
+
+@pytest.mark.parametrize(
+    ("exc", "answer"),
+    [
+        (_Derived(), (400, "base:_Derived")),  # by class hierarchy
+        (_Base(), (400, "base:_Base")),
+        (HTTPException(418), (418, "teapot")),  # a status handler first
+        (HTTPException(404, "gone"), (404, '{"detail":"gone"}')),  # FastAPI's own handler
+        (RuntimeError("boom"), (500, "server")),  # left to ServerErrorMiddleware
+    ],
+)
+def test_dispatch_picks_the_handler_starlette_picks(
+    exc: Exception, answer: tuple[int, str]
+) -> None:
+    assert _post(_dispatching_app(_raising(exc))) == answer
+
+
+def test_dispatch_serves_the_route_itself_and_passes_the_rest_through() -> None:
+    async def where(request: Request) -> Response:  # FastAPI's exit-stack middleware sets this
+        return Response(str("fastapi_middleware_astack" in request.scope))
+
+    app = _dispatching_app(where)
+    assert _post(app) == (200, "False")  # served ahead of the ExceptionMiddleware and router
+
+    async def go() -> tuple[int, str]:
+        async with AsyncClient(transport=ASGITransport(app=app), base_url="http://t") as c:
+            r = await c.get("/x")
+            return r.status_code, r.headers.get("allow", "")
+
+    assert asyncio.run(go()) == (405, "POST")  # the APIRoute answers other methods
