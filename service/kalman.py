@@ -91,6 +91,12 @@ class FilterTuning:
     alpha_var: float = 4.0
     #: Heading variance, rad^2, when the heading is not known (uniform on the circle).
     unknown_heading_var: float = math.pi**2 / 3
+    #: Prior variance of the wheel scale (true over assumed wheel radius): 2.5 % sigma, the
+    #: order of a datasheet's radius against a real wheel's; a 5 % prior let the first fixes
+    #: of a 24 s route pull the scale about (the experiment grid, README).
+    scale_prior_var: float = 0.025**2
+    #: Random walk of the wheel scale, 1/s (it changes slowly: load, wear, floor).
+    scale_var: float = 1e-6
     #: Chi-square threshold of the kidnapping test's group comparisons (2 dof; 99.99 %).
     kidnap_chi2: float = 18.42
     #: A fix's errors are correlated from frame to frame (the model errs alike at nearby
@@ -128,6 +134,9 @@ class FilterState:
     t: float | None = None  # timestamp of the last processed frame, s
     rejections: int = 0  # consecutive fixes rejected by the gate
     model: MotionModel = "constant_velocity"
+    #: The wheel scale as last estimated (mean, variance): a property of the robot, so it
+    #: outlives a re-localisation or a reset. None: the prior.
+    wheel_scale: list[float] | None = None
     #: The newest fixes (tuned mode), ``[innovation x, innovation y, R00, R01, R11, k]``
     #: each: the innovation against the prediction, the fix's own covariance and how many
     #: times that covariance its error looked (:func:`_misfit`). The evidence of a kidnapping
@@ -191,6 +200,11 @@ class TrackFilter:
         self.R = PAPER_R if self.paper else np.asarray(self.R, dtype=float)
         if self.paper:
             self.area = None  # the paper's filter knew no area
+        st = self.state
+        if st.model == "unicycle" and st.x is not None and st.P is not None and len(st.x) == 5:
+            # a session stored before the wheel scale joined the state: the scale's prior
+            st.x = [*st.x, 1.0]
+            st.P = [[*row, 0.0] for row in st.P] + [[0.0] * 5 + [self.tuning.scale_prior_var]]
 
     @property
     def paper(self) -> bool:
@@ -204,7 +218,9 @@ class TrackFilter:
         """Re-initialise (robot_localization's set_pose): at ``pose`` ([x, y] or
         [x, y, vx, vy], with an optional ``heading`` in rad) at time ``t`` (default: the last
         frame's), or at the next fix when ``pose`` is None."""
-        self.state = FilterState(t=self.state.t if t is None else t)
+        self.state = FilterState(
+            t=self.state.t if t is None else t, wheel_scale=self.state.wheel_scale
+        )
         if pose is not None:
             self._initialise([float(v) for v in pose], exact=True, heading=heading)
 
@@ -230,12 +246,19 @@ class TrackFilter:
         self.state.recent_fixes = []
         if not self.paper and heading is not None:
             var = 1e-4  # a given heading
-            self._store(*motion.unicycle_from_cv(x, P, heading, var), "unicycle")
+            self._store(*motion.unicycle_from_cv(x, P, heading, var, self._scale()), "unicycle")
         else:
             self._store(x, P, "constant_velocity")
 
     def _store(self, x: Vec, P: Mat, model: MotionModel) -> None:
         self.state.x, self.state.P, self.state.model = x, P, model
+        if model == "unicycle":
+            self.state.wheel_scale = [x[motion.SCALE], P[motion.SCALE][motion.SCALE]]
+
+    def _scale(self) -> tuple[float, float]:
+        """The wheel scale (mean, variance) a new unicycle track starts with."""
+        known = self.state.wheel_scale
+        return (known[0], known[1]) if known else (1.0, self.tuning.scale_prior_var)
 
     # --- one frame ----------------------------------------------------------------------
 
@@ -315,12 +338,11 @@ class TrackFilter:
         if dt <= 0.0:
             return x, P
         if self.state.model == "unicycle":
+            t = self.tuning
             # sub-steps keep the linearisation of a turn accurate over long gaps
             n = max(1, math.ceil(dt / _UNICYCLE_MAX_STEP_S))
             for _ in range(n):
-                x, P = motion.unicycle_predict(
-                    x, P, dt / n, self.tuning.accel_var, self.tuning.alpha_var
-                )
+                x, P = motion.unicycle_predict(x, P, dt / n, t.accel_var, t.alpha_var, t.scale_var)
             return x, P
         return motion.cv_predict(x, P, dt, self.config.process_noise)
 
@@ -333,7 +355,7 @@ class TrackFilter:
             var = (P[2][2] + P[3][3]) / 2
             if speed2 <= _HEADING_SIGMAS**2 * var:
                 return x, P  # the fixes have to find the heading first
-            x, P = motion.unicycle_from_cv(x, P, None, var / speed2)
+            x, P = motion.unicycle_from_cv(x, P, None, var / speed2, self._scale())
             self.state.model = "unicycle"
         twist = (odom.v, odom.omega)
         x, P, _, _ = motion.update(x, P, motion.TWIST, twist, (odom.v_var, 0.0, odom.omega_var))
@@ -365,17 +387,26 @@ class TrackFilter:
                 pair = (k * (a[2] + b[2]), k * (a[3] + b[3]), k * (a[4] + b[4]))
                 if motion.quadratic_sym(b[0] - a[0], b[1] - a[1], pair) > gate:
                     return False
-        # Their errors are correlated (the model errs alike at nearby places): the mean of a
-        # group is taken as uncertain as one of its fixes, not m times less.
-        (cx, cy), cov = motion.fuse(new)
-        cov = _scaled(k * m, cov)
+        (cx, cy), cov = self._group_mean(new, k)
         track = (cov[0] + P[0][0], cov[1] + P[0][1], cov[2] + P[1][1])
         if motion.quadratic_sym(cx, cy, track) <= gate:
             return False
-        (bx, by), bcov = motion.fuse(before)
-        bcov = _scaled(k * len(before), bcov)
+        (bx, by), bcov = self._group_mean(before, k)
         jump = (cov[0] + bcov[0], cov[1] + bcov[1], cov[2] + bcov[2])
         return motion.quadratic_sym(cx - bx, cy - by, jump) > gate
+
+    def _group_mean(
+        self, fixes: list[list[float]], k: float
+    ) -> tuple[tuple[float, float], motion.Sym2]:
+        """The weighted mean innovation of some fixes, and its covariance.
+
+        A fix's error is the model's own (the session's ``R``, measured on clean validation
+        rows), which nearby fixes share (the model errs alike at nearby places), plus the
+        frame's noise, independent from frame to frame: their mean is as uncertain as the
+        model's error plus the noise averaged over the group."""
+        mean, cov = motion.fuse(fixes)
+        own = motion.sym2(self.R)
+        return mean, (k * cov[0] + own[0], k * cov[1] + own[1], k * cov[2] + own[2])
 
     def _relocalise(self, x: Vec, m: int) -> None:
         """Restart where the newest ``m`` fixes put the robot: the predicted position moved by

@@ -1,10 +1,13 @@
 """The two motion models of the tracking filter, as plain explicit linear algebra on floats.
 
 - constant velocity, state ``[x, y, vx, vy]`` (m, m/s): for robots that send CSI only;
-- unicycle, state ``[x, y, heading, v, omega]`` (m, rad, m/s, rad/s): for robots that send
-  their wheel odometry, a twist that measures ``v`` and ``omega`` directly (robot_localization's
-  EKF in two dimensions). The heading is what odometry adds: it turns a measured speed into a
-  displacement, so fixes only have to correct the drift.
+- unicycle, state ``[x, y, heading, v, omega, scale]`` (m, rad, m/s, rad/s, 1): for robots
+  that send their wheel odometry, a twist that measures ``v`` and ``omega`` directly
+  (robot_localization's EKF in two dimensions). The heading is what odometry adds: it turns a
+  measured speed into a displacement, so fixes only have to correct the drift. ``scale`` is
+  the wheels' true radius over the one the odometry assumes (a calibration error every
+  odometry has, a few per cent): the robot moves by ``scale`` times the twist, and the fixes,
+  which see the distance really covered, estimate it.
 
 States are lists of floats and covariances lists of rows, as a session stores them: at four
 and five states, Python floats are several times faster than numpy's small-matrix calls (about
@@ -26,6 +29,7 @@ import numpy as np
 #: First index of each observed pair of components.
 POSITION = 0  # x, y
 TWIST = 3  # unicycle: v, omega
+SCALE = 5  # unicycle: the wheel scale
 
 Vec = list[float]
 Mat = list[list[float]]
@@ -146,31 +150,47 @@ def wrap(angle: float) -> float:
 
 
 def unicycle_predict(
-    x: Vec, P: Mat, dt: float, accel_var: float, alpha_var: float
+    x: Vec, P: Mat, dt: float, accel_var: float, alpha_var: float, scale_var: float = 0.0
 ) -> tuple[Vec, Mat]:
-    """EKF prediction over ``dt``: the pose moves along the heading at mid-step, ``v`` and
-    ``omega`` are random walks driven by white acceleration (``accel_var``, (m/s^2)^2) and
-    angular acceleration (``alpha_var``, (rad/s^2)^2)."""
-    px, py, th, v, w = x
-    mid = th + 0.5 * w * dt
+    """EKF prediction over ``dt``: the pose moves along the heading at mid-step by the wheel
+    scale times the odometry's twist; ``v`` and ``omega`` are random walks driven by white
+    acceleration (``accel_var``, (m/s^2)^2) and angular acceleration (``alpha_var``,
+    (rad/s^2)^2), the scale one of ``scale_var`` per second."""
+    px, py, th, v, w, k = x
+    kv = k * v
+    mid = th + 0.5 * k * w * dt
     c, s = math.cos(mid), math.sin(mid)
-    x = [px + v * c * dt, py + v * s * dt, wrap(th + w * dt), v, w]
-    # F = I + E with E's entries in rows 0-2: F P F' as those rows, then those columns
-    e02, e03, e04 = -v * s * dt, c * dt, -v * s * dt * 0.5 * dt
-    e12, e13, e14 = v * c * dt, s * dt, v * c * dt * 0.5 * dt
-    P0, P1, P2, P3, P4 = P
+    x = [px + kv * c * dt, py + kv * s * dt, wrap(th + k * w * dt), v, w, k]
+    # F = I + E with E's entries in rows 0-2 (columns 2-5): F P F' as those rows, then columns
+    half = 0.5 * dt * dt
+    e02, e03, e04, e05 = (
+        -kv * s * dt,
+        k * c * dt,
+        -kv * s * half * k,
+        v * c * dt - kv * s * half * w,
+    )
+    e12, e13, e14, e15 = kv * c * dt, k * s * dt, kv * c * half * k, v * s * dt + kv * c * half * w
+    e24, e25 = k * dt, w * dt
+    P0, P1, P2, P3, P4, P5 = P
     P = [
-        [a + e02 * b + e03 * d + e04 * f for a, b, d, f in zip(P0, P2, P3, P4, strict=True)],
-        [a + e12 * b + e13 * d + e14 * f for a, b, d, f in zip(P1, P2, P3, P4, strict=True)],
-        [b + dt * f for b, f in zip(P2, P4, strict=True)],
+        [
+            a + e02 * b + e03 * d + e04 * f + e05 * g
+            for a, b, d, f, g in zip(P0, P2, P3, P4, P5, strict=True)
+        ],
+        [
+            a + e12 * b + e13 * d + e14 * f + e15 * g
+            for a, b, d, f, g in zip(P1, P2, P3, P4, P5, strict=True)
+        ],
+        [b + e24 * f + e25 * g for b, f, g in zip(P2, P4, P5, strict=True)],
         P3[:],
         P4[:],
+        P5[:],
     ]
     for row in P:
-        r2, r3, r4 = row[2], row[3], row[4]
-        row[0] += e02 * r2 + e03 * r3 + e04 * r4
-        row[1] += e12 * r2 + e13 * r3 + e14 * r4
-        row[2] = r2 + dt * r4
+        r2, r3, r4, r5 = row[2], row[3], row[4], row[5]
+        row[0] += e02 * r2 + e03 * r3 + e04 * r4 + e05 * r5
+        row[1] += e12 * r2 + e13 * r3 + e14 * r4 + e15 * r5
+        row[2] = r2 + e24 * r4 + e25 * r5
     # v and omega: the white-noise-acceleration blocks of a (position, speed) pair, whose
     # position part is spread along the heading for v and on the heading for omega.
     q0, q1, q2 = dt**4 / 4, dt**3 / 2, dt**2
@@ -189,23 +209,30 @@ def unicycle_predict(
     P[2][4] += b1
     P[4][2] += b1
     P[4][4] += b2
+    P[5][5] += scale_var * dt
     return x, P
 
 
-def unicycle_from_cv(x: Vec, P: Mat, heading: float | None, heading_var: float) -> tuple[Vec, Mat]:
+def unicycle_from_cv(
+    x: Vec, P: Mat, heading: float | None, heading_var: float, scale: tuple[float, float]
+) -> tuple[Vec, Mat]:
     """A constant-velocity state as a unicycle one: the heading from the velocity (or given),
-    the speed its norm, no turn; positions keep their covariance."""
+    the speed its norm, no turn, the wheel ``scale`` (mean, variance) as last known;
+    positions keep their covariance."""
     vx, vy = x[2], x[3]
     th = math.atan2(vy, vx) if heading is None else heading
-    out = [x[0], x[1], th, math.hypot(vx, vy), 0.0]
-    Pu = [[0.0] * 5 for _ in range(5)]
+    k, k_var = scale
+    out = [x[0], x[1], th, math.hypot(vx, vy) / k, 0.0, k]
+    Pu = [[0.0] * 6 for _ in range(6)]
     Pu[0][0], Pu[0][1], Pu[1][0], Pu[1][1] = P[0][0], P[0][1], P[1][0], P[1][1]
     Pu[2][2] = heading_var
     Pu[3][3] = (P[2][2] + P[3][3]) / 2
     Pu[4][4] = 1.0
+    Pu[5][5] = k_var
     return out, Pu
 
 
 def unicycle_velocity(x: Sequence[float]) -> tuple[float, float]:
-    """(vx, vy) of a unicycle state."""
-    return float(x[3] * math.cos(x[2])), float(x[3] * math.sin(x[2]))
+    """(vx, vy) of a unicycle state: the wheel scale times the odometry's speed."""
+    speed = x[5] * x[3]
+    return float(speed * math.cos(x[2])), float(speed * math.sin(x[2]))

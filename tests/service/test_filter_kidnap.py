@@ -30,12 +30,14 @@ def _run(
     steps: int = 480,
     config: KalmanConfig | None = None,
     outlier_at: int | None = None,
+    stated_m: float = STATED_M,
 ) -> tuple[list[bool], np.ndarray, np.ndarray]:
-    """Fixes that err ``error_m`` per axis while stating ``STATED_M`` (the one at step
-    ``outlier_at`` 1 m off); reinitialisations per fix, the filtered and the raw errors (m)."""
+    """Fixes that err ``error_m`` per axis while stating ``stated_m`` (the one at step
+    ``outlier_at`` 1 m off), from a model whose own error (the session's covariance) is
+    ``STATED_M``; reinitialisations per fix, the filtered and the raw errors (m)."""
     rng = np.random.default_rng(seed)
-    R = STATED_M**2 * np.eye(2)
-    f = TrackFilter(config or KalmanConfig(initial_speed_std=0.1), R)
+    R = stated_m**2 * np.eye(2)
+    f = TrackFilter(config or KalmanConfig(initial_speed_std=0.1), STATED_M**2 * np.eye(2))
     heading = float(np.arctan2(0.2, 1.0))
     f.set_pose(list(_truth(0, kidnapped)), t=0.0, heading=heading if odometry else None)
     reinit, err, raw = [], [], []
@@ -79,6 +81,31 @@ def test_a_kidnapping_is_followed_within_2_s(odometry: bool, error_m: float) -> 
         assert any(reinit[first : first + int(2 * per_second)]), seed
         settled = err[first + int(2 * per_second) :]
         assert np.median(settled) < 2 * error_m, (seed, np.median(settled))
+
+
+@pytest.mark.parametrize(("odometry", "at_least"), [(False, 12), (True, 8)])
+def test_noisy_fixes_that_state_their_noise_follow_a_kidnapping(
+    odometry: bool, at_least: int
+) -> None:
+    """Fixes of noisy frames err 0.25 m and say so (the noise expert's uncertainty), from a
+    model whose own error is 0.05 m: no single fix tells a 1 m kidnapping from the noise, but
+    the noise is independent from frame to frame, so the mean of two rejected fixes can.
+
+    Counted over 12 runs (back on track: the median error from 2 s after the jump on below the
+    fixes' 0.25 m), with no false re-localisation in the same runs without the jump. With
+    odometry 4 of the 12 still drag: the fixes the gate lets through after the jump raise
+    the misfit, which then lets every fix through at a weight too small to move the track
+    (a mean group covariance of one fix, as before, followed none of the 12)."""
+    first = KIDNAP_STEP // FRAME_EVERY - 1
+    settled_from = first + int(2 / (FRAME_EVERY * DT))
+    noisy = 0.25
+    followed = 0
+    for seed in range(12):
+        _, err, _ = _run(noisy, odometry, kidnapped=True, seed=seed, stated_m=noisy)
+        followed += bool(np.median(err[settled_from:]) < noisy)
+        reinit, _, _ = _run(noisy, odometry, kidnapped=False, seed=seed, stated_m=noisy)
+        assert not any(reinit), seed
+    assert followed >= at_least
 
 
 @pytest.mark.parametrize("odometry", [False, True])

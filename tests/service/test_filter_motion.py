@@ -72,35 +72,43 @@ def test_fuse_is_the_information_weighted_mean() -> None:
 
 
 def test_unicycle_jacobian_matches_finite_differences() -> None:
-    x = np.array([0.3, -0.2, 0.7, 0.06, 0.5])
+    x = np.array([0.3, -0.2, 0.7, 0.06, 0.5, 0.97])
     dt, eps = 0.086, 1e-7
-    zero = np.zeros((5, 5)).tolist()
+    zero = np.zeros((6, 6)).tolist()
     x1, P1 = motion.unicycle_predict(x.tolist(), zero, dt, 0.0, 0.0)
-    F = np.empty((5, 5))
-    for j in range(5):
-        d = np.zeros(5)
+    F = np.empty((6, 6))
+    for j in range(6):
+        d = np.zeros(6)
         d[j] = eps
         moved = motion.unicycle_predict((x + d).tolist(), zero, dt, 0.0, 0.0)[0]
         F[:, j] = (np.array(moved) - x1) / eps
-    P = np.diag([1.0, 2.0, 3.0, 4.0, 5.0])
+    A = np.random.default_rng(3).normal(size=(6, 6))
+    P = A @ A.T + np.eye(6)  # every cross term present
     _, P2 = motion.unicycle_predict(x.tolist(), P.tolist(), dt, 0.0, 0.0)
     np.testing.assert_allclose(P2, F @ P @ F.T, rtol=1e-5, atol=1e-9)
     assert not np.any(P1)  # no process noise asked, none added
+    _, P3 = motion.unicycle_predict(x.tolist(), zero, dt, 0.0, 0.0, scale_var=2e-6)
+    assert P3[5][5] == pytest.approx(2e-6 * dt) and sum(map(sum, P3)) == pytest.approx(P3[5][5])
 
 
-def test_unicycle_follows_a_circle() -> None:
-    """Constant v and omega: the mid-heading step stays on the circle (radius v / omega)."""
-    v, w, dt = 0.06, 0.77, 0.086
-    x = [0.0, 0.0, 0.0, v, w]
-    P = np.zeros((5, 5)).tolist()
-    for _ in range(int(2 * math.pi / w / dt)):
+def test_unicycle_follows_a_circle_at_the_wheel_scale() -> None:
+    """Constant v and omega: the mid-heading step stays on the circle (radius v / omega, the
+    scale multiplies both), and the robot covers the scale times the odometry's distance."""
+    v, w, dt, k = 0.06, 0.77, 0.086, 0.9
+    x = [0.0, 0.0, 0.0, v, w, k]
+    P = np.zeros((6, 6)).tolist()
+    steps = int(math.pi / (k * w) / dt)  # about half a turn
+    for _ in range(steps):
         x, P = motion.unicycle_predict(x, P, dt, 1e-3, 1e-2)
     radius = v / w
     assert math.hypot(x[0], x[1] - radius) == pytest.approx(radius, rel=2e-3)
+    assert x[2] == pytest.approx(k * w * steps * dt, rel=1e-12)  # the heading turned
+    swept = math.atan2(x[1] - radius, x[0]) + math.pi / 2  # the angle on the circle
+    assert swept == pytest.approx(k * w * steps * dt, rel=1e-5)
     assert np.all(np.linalg.eigvalsh(P) > -1e-15)
 
 
 def test_heading_wrap_and_velocity() -> None:
     assert motion.wrap(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
-    vx, vy = motion.unicycle_velocity([0.0, 0.0, math.pi / 2, 2.0, 0.0])
-    assert (vx, vy) == pytest.approx((0.0, 2.0), abs=1e-12)
+    vx, vy = motion.unicycle_velocity([0.0, 0.0, math.pi / 2, 2.0, 0.0, 0.5])
+    assert (vx, vy) == pytest.approx((0.0, 1.0), abs=1e-12)  # the scale times the twist

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from service import motion
 from service.kalman import (
+    FilterState,
     FilterTuning,
     KalmanConfig,
     NotInitialisedError,
@@ -125,6 +129,51 @@ def test_odometry_switches_to_the_unicycle_and_beats_csi_alone_on_a_circle() -> 
     assert both.state.model == "unicycle"
     assert np.mean(err_both) < 0.3 * np.mean(err_csi)
     assert abs(np.hypot(*r.x[2:]) - v) < 0.01  # the reported velocity is the odometry's
+
+
+def _scaled_wheels_run(tuning: FilterTuning, steps: int = 700) -> tuple[TrackFilter, float]:
+    """A robot whose wheels are 4 % smaller than its odometry assumes, on a slow circle, fixes
+    of SIGMA_M every third step; the filter and its mean error (m) over the second half."""
+    rng = np.random.default_rng(11)
+    v, w, dt, scale = 0.06, 0.1, 0.086, 0.96
+    f = TrackFilter(KalmanConfig(), R, tuning=tuning)
+    f.set_pose([0.0, -v / w], t=0.0, heading=0.0)
+    errors = []
+    for k in range(1, steps):
+        tk = k * dt
+        theta = scale * w * tk  # the true turn: the odometry reports w and v, not scale x them
+        truth = np.array([v / w * np.sin(theta), -v / w * np.cos(theta)])
+        z = truth + rng.normal(0.0, SIGMA_M, 2) if k % 3 == 0 else None
+        r = f.step(z, tk, Odometry(v, w, 1e-6, 1e-6))
+        errors.append(np.linalg.norm(r.x[:2] - truth))
+    return f, float(np.mean(errors[steps // 2 :]))
+
+
+def test_the_wheel_scale_is_learnt_and_outlives_a_reset() -> None:
+    f, learnt_error = _scaled_wheels_run(WHITE)
+    assert f.state.x is not None and f.state.x[5] == pytest.approx(0.96, abs=0.01)
+    assert f.state.wheel_scale is not None and f.state.wheel_scale[1] < 0.01**2
+    _, fixed_error = _scaled_wheels_run(replace(WHITE, scale_prior_var=1e-12))  # no learning
+    assert learnt_error < 0.6 * fixed_error
+    scale = f.state.wheel_scale
+    f.set_pose([0.0, 0.0], heading=1.0)  # a new pose, the same wheels
+    assert f.state.x is not None and f.state.x[5] == scale[0] and f.state.P[5][5] == scale[1]
+
+
+def test_a_unicycle_session_stored_without_the_wheel_scale_resumes() -> None:
+    stored = FilterState(
+        x=[0.0, 0.0, 0.0, 0.05, 0.0],
+        P=(1e-4 * np.eye(5)).tolist(),
+        t=0.0,
+        model="unicycle",
+        recent_fixes=[[0.0, 0.0, *motion.sym2(R), 1.0]],
+        fixes=1,
+    )
+    f = TrackFilter(KalmanConfig(), R, stored)
+    r = f.step(np.array([0.01, 0.0]), 0.2, Odometry(0.05, 0.0, 1e-6, 1e-6))
+    assert r.heading is not None and len(f.state.x or []) == 6
+    assert f.state.x is not None and f.state.x[5] == 1.0
+    assert r.x[0] == pytest.approx(0.01, abs=0.005)
 
 
 def test_odometry_only_update_needs_a_position_first() -> None:
