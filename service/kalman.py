@@ -91,10 +91,10 @@ class FilterTuning:
     alpha_var: float = 4.0
     #: Heading variance, rad^2, when the heading is not known (uniform on the circle).
     unknown_heading_var: float = math.pi**2 / 3
-    #: Prior variance of the wheel scale (true over assumed wheel radius): 2.5 % sigma, the
-    #: order of a datasheet's radius against a real wheel's; a 5 % prior let the first fixes
-    #: of a 24 s route pull the scale about (the experiment grid, README).
-    scale_prior_var: float = 0.025**2
+    #: Prior variance of the wheel scale (true over assumed wheel radius): 1.5 % sigma, the
+    #: order of a datasheet's radius against a real wheel's. On the experiment grid's 24-40 s
+    #: routes a wider prior (2.5 %, 5 %) let correlated fix errors pull the scale about.
+    scale_prior_var: float = 0.015**2
     #: Random walk of the wheel scale, 1/s (it changes slowly: load, wear, floor).
     scale_var: float = 1e-6
     #: Chi-square threshold of the kidnapping test's group comparisons (2 dof; 99.99 %).
@@ -339,8 +339,10 @@ class TrackFilter:
             return x, P
         if self.state.model == "unicycle":
             t = self.tuning
-            # sub-steps keep the linearisation of a turn accurate over long gaps
-            n = max(1, math.ceil(dt / _UNICYCLE_MAX_STEP_S))
+            # sub-steps keep the linearisation of a turn accurate over long gaps (a straight
+            # run's mean is exact in one)
+            turn = abs(x[4] * x[motion.SCALE]) * dt
+            n = max(1, math.ceil(dt / _UNICYCLE_MAX_STEP_S), math.ceil(turn / _UNICYCLE_MAX_TURN))
             for _ in range(n):
                 x, P = motion.unicycle_predict(x, P, dt / n, t.accel_var, t.alpha_var, t.scale_var)
             return x, P
@@ -495,8 +497,9 @@ def _misfit(fixes: list[list[float]]) -> float:
     return max(1.0, k[n // 2] if n % 2 else 0.5 * (k[n // 2 - 1] + k[n // 2]))
 
 
-#: Longest unicycle prediction step, s.
-_UNICYCLE_MAX_STEP_S = 0.1
+#: Longest unicycle prediction step: in time, s, and in turn, rad.
+_UNICYCLE_MAX_STEP_S = 0.5
+_UNICYCLE_MAX_TURN = 0.1
 
 
 def _simulator_steps(last: float, t: float) -> int:

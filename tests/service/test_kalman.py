@@ -176,6 +176,21 @@ def test_a_unicycle_session_stored_without_the_wheel_scale_resumes() -> None:
     assert r.x[0] == pytest.approx(0.01, abs=0.005)
 
 
+def test_a_long_gap_on_a_turn_is_predicted_in_sub_steps_and_a_straight_one_in_one() -> None:
+    """Odometry-only updates 0.5 s apart: on the paper's turn rate (0.77 rad/s, 0.385 rad per
+    gap) the track stays on the true arc; on a straight run a single step is exact."""
+    v, w, gap = 0.06, 0.77, 0.5
+    for omega in (w, 0.0):
+        f = TrackFilter(KalmanConfig(), R)
+        f.set_pose([0.0, 0.0], t=0.0, heading=0.0)
+        f.step(None, 0.0, Odometry(v, omega, 1e-8, 1e-8))
+        for k in range(1, 5):
+            r = f.step(None, k * gap, Odometry(v, omega, 1e-8, 1e-8))
+        t = 4 * gap
+        exact = [v / w * np.sin(w * t), v / w * (1 - np.cos(w * t))] if omega else [v * t, 0.0]
+        assert np.linalg.norm(r.x[:2] - exact) < 1e-4, omega
+
+
 def test_odometry_only_update_needs_a_position_first() -> None:
     f = TrackFilter(KalmanConfig(), R)
     with pytest.raises(NotInitialisedError):
