@@ -3,8 +3,9 @@
 Two modes:
 
 - ``tuned`` (ours): without odometry a constant-velocity filter, state ``[x, y, vx, vy]``; from
-  the first frame that carries odometry on, a unicycle EKF, state ``[x, y, heading, v, omega]``,
-  whose twist (``v``, ``omega``) the odometry measures (:mod:`service.motion`). Prediction over
+  the first frame that carries odometry on, a unicycle EKF, state
+  ``[x, y, heading, v, omega, scale]``, whose twist (``v``, ``omega``) the odometry measures and
+  whose wheel scale the fixes estimate (:mod:`service.motion`). Prediction over
   the real time between frames (``dt`` from the timestamps, so irregular rates are handled). A
   CSI fix corrects the position unless its squared Mahalanobis distance exceeds ``gate_chi2``;
   rejected fixes are kept, and the filter re-localises at them only when ``reinit_after`` of
@@ -127,7 +128,7 @@ class Odometry:
 class FilterState:
     """Everything needed to resume a filter: plain lists, so it serialises to JSON."""
 
-    #: The motion model's state: ``[x, y, vx, vy]`` or ``[x, y, heading, v, omega]``; None
+    #: The motion model's state: ``[x, y, vx, vy]`` or ``[x, y, heading, v, omega, scale]``; None
     #: until initialised.
     x: list[float] | None = None
     P: list[list[float]] | None = None

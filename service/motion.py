@@ -10,7 +10,7 @@
   which see the distance really covered, estimate it.
 
 States are lists of floats and covariances lists of rows, as a session stores them: at four
-and five states, Python floats are several times faster than numpy's small-matrix calls (about
+and six states, Python floats are several times faster than numpy's small-matrix calls (about
 1-2 us each). Every transition is the identity plus a few entries (``F = I + E``), so
 ``F P F'`` is written out as a few row and column updates; every update observes two adjacent
 components (``H`` a selection matrix), so ``S = P[i, i] + R`` and ``K = P[:, i] S^-1``, with
