@@ -802,6 +802,14 @@ components:
           - type: 'null'
           title: Heading
           description: rad, once the session has odometry (the unicycle model).
+        wheel_scale:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Wheel Scale
+          description: 'Once the session has odometry: the filter''s estimate of the true wheel radius
+            over the one the odometry assumes (1.02: the robot covers 2 % more than its odometry says),
+            learnt from the CSI fixes.'
       type: object
       required:
       - x

@@ -169,6 +169,8 @@ class StepResult:
     reinitialised: bool  # the filter was (re)started at this frame
     mahalanobis2: float | None  # squared Mahalanobis distance of the fix's innovation
     heading: float | None = None  # rad, unicycle model only
+    #: True over assumed wheel radius as the fixes tell it (unicycle model only)
+    wheel_scale: float | None = None
 
 
 def transition(dt: float) -> np.ndarray:
@@ -450,6 +452,7 @@ class TrackFilter:
             reinitialised=reinitialised,
             mahalanobis2=d2,
             heading=self.state.x[2] if unicycle else None,
+            wheel_scale=self.state.x[motion.SCALE] if unicycle else None,
         )
 
 

@@ -88,10 +88,13 @@ def _result(
 
 
 def filtered_dict(step: StepResult) -> dict[str, float]:
-    """The filtered state; ``heading`` only once the session has one (odometry)."""
+    """The filtered state; ``heading`` and ``wheel_scale`` only once the session has them
+    (odometry)."""
     out = dict(zip(("x", "y", "vx", "vy"), map(float, step.x), strict=True))
     if step.heading is not None:
         out["heading"] = step.heading
+    if step.wheel_scale is not None:
+        out["wheel_scale"] = step.wheel_scale
     return out
 
 

@@ -116,8 +116,10 @@ def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
 
 
 def _filtered_state(x: list[float], f: FilterState) -> FilteredState:
-    heading = f.x[2] if f.model == "unicycle" and f.x is not None else None
-    return FilteredState(x=x[0], y=x[1], vx=x[2], vy=x[3], heading=heading)
+    ux = f.x if f.model == "unicycle" else None  # [x, y, heading, v, omega, wheel scale]
+    heading = ux[2] if ux else None
+    scale = ux[5] if ux and len(ux) > 5 else None  # (a session stored without the scale)
+    return FilteredState(x=x[0], y=x[1], vx=x[2], vy=x[3], heading=heading, wheel_scale=scale)
 
 
 class _InFlight:

@@ -202,6 +202,12 @@ class FilteredState(BaseModel):
     heading: float | None = Field(
         default=None, description="rad, once the session has odometry (the unicycle model)."
     )
+    wheel_scale: float | None = Field(
+        default=None,
+        description="Once the session has odometry: the filter's estimate of the true wheel "
+        "radius over the one the odometry assumes (1.02: the robot covers 2 % more than its "
+        "odometry says), learnt from the CSI fixes.",
+    )
 
 
 class SessionInfo(BaseModel):

@@ -126,6 +126,7 @@ class Estimate:
     round_trip_ms: float
     raw_std: tuple[float, float] | None = None  # the bundle's 1-sigma per axis, m
     heading: float | None = None  # rad, once the session has odometry
+    wheel_scale: float | None = None  # the filter's true/assumed wheel radius, with odometry
 
     @classmethod
     def of(cls, data: dict[str, Any], round_trip_ms: float) -> Estimate:
@@ -146,6 +147,9 @@ class Estimate:
             round_trip_ms=round_trip_ms,
             raw_std=None if std is None else (float(std["x"]), float(std["y"])),
             heading=None if filt is None or "heading" not in filt else float(filt["heading"]),
+            wheel_scale=(
+                None if filt is None or "wheel_scale" not in filt else float(filt["wheel_scale"])
+            ),
         )
 
 

@@ -68,6 +68,7 @@ class RunRecord:
     raw_std_m: np.ndarray | None = None  # [F, 2], the bundle's 1-sigma per axis, NaN if none
     covariance_m2: np.ndarray | None = None  # [F, 2, 2], the filter's, NaN without one
     heading_rad: np.ndarray | None = None  # [F], the filter's, NaN before it has odometry
+    wheel_scale: np.ndarray | None = None  # [F], the filter's estimate, NaN without odometry
     true_yaw_rad: np.ndarray | None = None  # [F]
     twists: OdometryTrack | None = None  # the wheel odometry the robot posted, one per step
 
@@ -209,6 +210,7 @@ def run_frames(
     raw_std = np.full((n, 2), np.nan)
     cov = np.full((n, 2, 2), np.nan)
     heading = np.full(n, np.nan)
+    scale = np.full(n, np.nan)
     filt = np.full((n, 2), np.nan)
     accepted = np.full(n, -1, dtype=np.int8)
     reinit = np.zeros(n, dtype=bool)
@@ -238,6 +240,8 @@ def run_frames(
                 cov[i] = est.covariance
             if est.heading is not None:
                 heading[i] = est.heading
+            if est.wheel_scale is not None:
+                scale[i] = est.wheel_scale
             if est.accepted is not None:
                 accepted[i] = int(est.accepted)
             reinit[i] = est.reinitialised
@@ -258,6 +262,7 @@ def run_frames(
         raw_std_m=raw_std,
         covariance_m2=cov,
         heading_rad=heading,
+        wheel_scale=scale,
         twists=odometry,
     )
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from csi import paper
 from simulator_client.experiment import RunKey, RunRecord
+from simulator_client.robot import epuck2
 from simulator_client.route import simulate
 from simulator_client.world import load_case
 
@@ -437,6 +438,27 @@ _TITLES = {
 }
 
 
+def wheel_scale_line(records: Sequence[RunRecord], option: str) -> str | None:
+    """The wheel scale the filter learnt by the end of each run, against the simulator's own
+    (the world's wheel radius over the one its odometry assumes); None without such runs."""
+    final = [
+        float(r.wheel_scale[np.isfinite(r.wheel_scale)][-1])
+        for r in records
+        if r.key.kalman == option and r.wheel_scale is not None and np.isfinite(r.wheel_scale).any()
+    ]
+    if not final:
+        return None
+    robot = epuck2()
+    true = robot.wheel_radius_m / robot.odometry.wheel_radius_m
+    q = np.percentile(final, [0, 25, 50, 75, 100])
+    return (
+        f"Wheel scale learnt by {_KALMAN_LABEL[option]} at the end of each of {len(final)} runs "
+        f"(the simulator's: {true:.3f}, its {robot.wheel_radius_m * 1000:g} mm wheels over the "
+        f"odometry's {robot.odometry.wheel_radius_m * 1000:g} mm; the filter starts at 1): "
+        f"median {q[2]:.3f}, quartiles {q[1]:.3f}-{q[3]:.3f}, range {q[0]:.3f}-{q[4]:.3f}."
+    )
+
+
 def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Sequence[Path]) -> str:
     """The whole report. ``context`` says where the frames and models came from."""
     cases, noises, antennas, kalman = _axes(records)
@@ -544,6 +566,9 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
                 f"\nKidnapping: {_KALMAN_LABEL[option]} recovered within 2 s in {within} of "
                 f"{len(recov)} TC3 runs."
             )
+        learnt = wheel_scale_line(records, option)
+        if learnt:
+            out.append("\n" + learnt)
     out += [
         "",
         "## Measured /locate latency",

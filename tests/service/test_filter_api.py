@@ -81,8 +81,11 @@ def test_the_three_body_formats_carry_odometry_to_the_same_filter(client: httpx.
         step = f.step(z, 0.1 * (i + 1), twist)
         assert got["filtered"]["x"] == pytest.approx(step.x[0], abs=1e-9)
         assert got["filtered"]["heading"] == pytest.approx(step.heading, abs=1e-9)
+        assert got["filtered"]["wheel_scale"] == pytest.approx(step.wheel_scale, abs=1e-12)
     info = client.get(f"/sessions/{sids[2]}").json()
     assert info["state"]["heading"] == pytest.approx(answers[2][-1]["filtered"]["heading"])
+    assert info["state"]["wheel_scale"] == answers[2][-1]["filtered"]["wheel_scale"]
+    assert step.wheel_scale is not None and step.wheel_scale != 1.0  # the fixes moved it
 
 
 def test_odometry_only_updates_move_the_pose_between_frames(client: httpx.Client) -> None:

@@ -90,6 +90,8 @@ def test_simulate_with_odometry_adds_its_rows_on_the_same_frames(
     report = (out / "report.md").read_text()
     assert "| none | tuned + odometry |" in report
     assert "with odometry at or below 0.5 x the raw error" in report
+    # the filter's wheel scale reaches the report, beside the simulator's 20 / 20.5 mm
+    assert "at the end of each of 1 runs (the simulator's: 0.976" in report
 
 
 def test_route_then_replay(

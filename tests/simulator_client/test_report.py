@@ -23,6 +23,7 @@ from simulator_client.report import (
     recovery_time_s,
     summarise,
     tuned_vs_raw,
+    wheel_scale_line,
     write_report,
 )
 
@@ -134,3 +135,17 @@ def test_cli_bad_input_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str
     with pytest.raises(SystemExit) as exc:
         main(["simulate", "--rate", "-3"])
     assert exc.value.code == 2
+
+
+def test_the_wheel_scale_line_reads_each_runs_last_estimate() -> None:
+    runs = []
+    for last in (0.97, 0.98, 1.01):
+        rec = _record(RunKey("TC1", "none", 8, "tuned+odometry"), np.full(4, 0.02))
+        rec.wheel_scale = np.array([np.nan, 1.0, 0.99, last])  # NaN before it had odometry
+        runs.append(rec)
+    plain = _record(RunKey("TC1", "none", 8, "tuned"), np.full(4, 0.02))
+    line = wheel_scale_line([*runs, plain], "tuned+odometry")
+    assert line is not None
+    assert "each of 3 runs (the simulator's: 0.976" in line and "median 0.980" in line
+    assert "range 0.970-1.010" in line
+    assert wheel_scale_line([plain], "tuned") is None
