@@ -242,7 +242,7 @@ class DirectDispatch:
             handler = self.handler_for(exc)
             if handler is None:
                 raise
-            if inspect.iscoroutinefunction(handler):
+            if _is_async(handler):
                 response = await handler(request, exc)
             else:
                 response = await run_in_threadpool(handler, request, exc)

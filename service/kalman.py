@@ -341,13 +341,15 @@ class TrackFilter:
         if dt <= 0.0:
             return x, P
         if self.state.model == "unicycle":
-            t = self.tuning
+            tune = self.tuning
             # sub-steps keep the linearisation of a turn accurate over long gaps (a straight
             # run's mean is exact in one)
             turn = abs(x[4] * x[motion.SCALE]) * dt
             n = max(1, math.ceil(dt / _UNICYCLE_MAX_STEP_S), math.ceil(turn / _UNICYCLE_MAX_TURN))
             for _ in range(n):
-                x, P = motion.unicycle_predict(x, P, dt / n, t.accel_var, t.alpha_var, t.scale_var)
+                x, P = motion.unicycle_predict(
+                    x, P, dt / n, tune.accel_var, tune.alpha_var, tune.scale_var
+                )
             return x, P
         return motion.cv_predict(x, P, dt, self.config.process_noise)
 
