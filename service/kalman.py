@@ -9,7 +9,8 @@ Two modes:
   the real time between frames (``dt`` from the timestamps, so irregular rates are handled). A
   CSI fix corrects the position unless its squared Mahalanobis distance exceeds ``gate_chi2``;
   rejected fixes are kept, and the filter re-localises at them only when ``reinit_after`` of
-  them agree with each other (a kidnapped robot: the fixes are consistent, the track is not),
+  them (or, at a rejected fix, the ``2 reinit_after`` fixes up to it, some of which the gate let
+  through) agree with each other (a kidnapped robot: the fixes are consistent, the track is not),
   never after a run of scattered outliers, or at once at a single fix beyond ``jump_chi2``
   (farther than any fix's error from the truth ever measured). With an
   :class:`~service.area.Area` the filtered position never leaves it.
@@ -318,7 +319,7 @@ class TrackFilter:
         accepted = motion.mahalanobis2(x, P, zv, _scaled(k, Rz)) <= self.config.gate_chi2
         Ru = _scaled(max(self.tuning.fix_covariance_scale, k), Rz)
         fix = [zv[0] - x[0], zv[1] - x[1], *Rz, _fix_misfit(d2, P, Rz)]
-        window = max(_KEPT_FIXES, 2 * self.config.reinit_after)
+        window = max(_KEPT_FIXES, 4 * self.config.reinit_after)
         self.state.recent_fixes = [*kept, fix][-window:]
         self.state.fixes += 1
         self.state.rejections = 0 if accepted else self.state.rejections + 1
@@ -329,10 +330,19 @@ class TrackFilter:
             and motion.quadratic_sym(zv[0] - x[0], zv[1] - x[1], _scaled(k, Rz))
             > self.config.jump_chi2
         )
+        run = min(self.state.rejections, len(self.state.recent_fixes) - 1)
         for m in ((1,) if far else ()) + (self.config.reinit_after,):
-            if self._kidnapped(P, k, m):
+            if self.state.rejections >= m and self._kidnapped(P, k, m, run):
                 self._relocalise(x, m)
                 return self._result(accepted=True, reinitialised=True, d2=d2)
+        # Fixes that state large errors may slip through the gate one by one after a
+        # kidnapping (each within its own sigmas of the track, their mean far beyond): a wider
+        # group, rejected or not, judged with the misfit of the fixes before it (the ones it
+        # holds would raise it).
+        m = 2 * self.config.reinit_after
+        if not accepted and len(kept) >= 2 * m and self._kidnapped(P, _misfit(kept[: 1 - m]), m, m):
+            self._relocalise(x, m)
+            return self._result(accepted=True, reinitialised=True, d2=d2)
         if accepted:
             x, P, _, _ = motion.update(x, P, motion.POSITION, zv, Ru)
         return self._finish(x, P, accepted=accepted, reinitialised=False, d2=d2)
@@ -368,9 +378,9 @@ class TrackFilter:
         x, P, _, _ = motion.update(x, P, motion.TWIST, twist, (odom.v_var, 0.0, odom.omega_var))
         return x, P
 
-    def _kidnapped(self, P: Mat, k: float, m: int) -> bool:
+    def _kidnapped(self, P: Mat, k: float, m: int, run: int) -> bool:
         """The newest ``m`` fixes reject the track as a group, agree with each other, and
-        jumped away from the fixes before them.
+        jumped away from the fixes before the newest ``run`` (at least ``m``).
 
         Each fix is kept with its innovation (fix minus the predicted position, so the track
         accounts for the motion between fixes), its own covariance (the bundle's per-frame
@@ -381,11 +391,8 @@ class TrackFilter:
         agree.
         """
         fixes = self.state.recent_fixes
-        if len(fixes) <= m or self.state.rejections < m or self.state.fixes < 3 * m:
+        if len(fixes) <= m or self.state.fixes < 3 * m:
             return False  # (a track just started is too short to have jumped from)
-        # Compared with the fixes before the run of rejections (while the track held), when
-        # the kept ones reach back that far.
-        run = min(self.state.rejections, len(fixes) - 1)
         new, before = fixes[-m:], fixes[: -max(m, run)]
         gate = self.tuning.kidnap_chi2
         for i in range(m):
@@ -474,7 +481,7 @@ def _paper_predict(x: Vec, P: Mat, steps: int) -> tuple[Vec, Mat]:
 
 #: Length of a kept fix (see :attr:`FilterState.recent_fixes`).
 _FIX_FIELDS = 6
-#: Fixes kept for the kidnapping test and the misfit (at least ``2 * reinit_after``).
+#: Fixes kept for the kidnapping test and the misfit (at least ``4 * reinit_after``).
 _KEPT_FIXES = 12
 #: A constant-velocity track's heading is known once its speed is this many sigmas.
 _HEADING_SIGMAS = 2.0

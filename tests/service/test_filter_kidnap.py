@@ -83,7 +83,7 @@ def test_a_kidnapping_is_followed_within_2_s(odometry: bool, error_m: float) -> 
         assert np.median(settled) < 2 * error_m, (seed, np.median(settled))
 
 
-@pytest.mark.parametrize(("odometry", "at_least"), [(False, 12), (True, 8)])
+@pytest.mark.parametrize(("odometry", "at_least"), [(False, 12), (True, 10)])
 def test_noisy_fixes_that_state_their_noise_follow_a_kidnapping(
     odometry: bool, at_least: int
 ) -> None:
@@ -93,9 +93,10 @@ def test_noisy_fixes_that_state_their_noise_follow_a_kidnapping(
 
     Counted over 12 runs (back on track: the median error from 2 s after the jump on below the
     fixes' 0.25 m), with no false re-localisation in the same runs without the jump. With
-    odometry 4 of the 12 still drag: the fixes the gate lets through after the jump raise
-    the misfit, which then lets every fix through at a weight too small to move the track
-    (a mean group covariance of one fix, as before, followed none of the 12)."""
+    odometry, a confident dead-reckoned track lets some of these fixes through the gate one by
+    one; they would raise the misfit until no fix moves the track (4 of the 12 dragged so
+    before the wider group of four was judged too; 2 still do, where no group of four showed
+    the jump beyond chi-square 18.4 before the misfit rose)."""
     first = KIDNAP_STEP // FRAME_EVERY - 1
     settled_from = first + int(2 / (FRAME_EVERY * DT))
     noisy = 0.25
