@@ -47,14 +47,30 @@ class PolarNoise:
         return cls((float(modulus.min()), float(modulus.max())), level)
 
     def __call__(self, polar_features: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Noisy copies of the features, the draws taken from ``rng``."""
+        if noise_fraction(self.level) == 0.0:
+            return np.array(polar_features, dtype=np.float32, copy=True)
+        shape = self.draws_shape(np.shape(polar_features))
+        return self.perturb(polar_features, rng.standard_normal(shape), rng.standard_normal(shape))
+
+    @staticmethod
+    def draws_shape(features_shape: tuple[int, ...]) -> tuple[int, ...]:
+        """The shape of each of :meth:`perturb`'s two draws: one per modulus (or argument)."""
+        return (*features_shape[:-1], (features_shape[-1] + 1) // 2)
+
+    def perturb(
+        self, polar_features: np.ndarray, modulus_draws: np.ndarray, argument_draws: np.ndarray
+    ) -> np.ndarray:
+        """Noisy copies of the features from given standard-normal draws (one per modulus, one
+        per argument), so that a caller with a faster generator (training's) brings its own."""
         x = np.array(polar_features, dtype=np.float32, copy=True)
         fraction = noise_fraction(self.level)
         if fraction == 0.0:
             return x
         lo, hi = self.modulus_range
         modulus, argument = x[..., 0::2], x[..., 1::2]
-        modulus += rng.normal(0.0, fraction * (hi - lo), modulus.shape).astype(np.float32)
-        argument += rng.normal(0.0, fraction * 2 * np.pi, argument.shape).astype(np.float32)
+        modulus += (fraction * (hi - lo) * modulus_draws).astype(np.float32)
+        argument += (fraction * 2 * np.pi * argument_draws).astype(np.float32)
         np.clip(modulus, lo, hi, out=modulus)
         np.clip(argument, -np.pi, np.pi, out=argument)
         return x

@@ -57,6 +57,13 @@ def test_noise_levels_and_ranges():
     np.testing.assert_array_equal(PolarNoise.fit(f, "none")(f, np.random.default_rng(1)), f)
     a = noise(f, np.random.default_rng(7))
     np.testing.assert_array_equal(a, noise(f, np.random.default_rng(7)))  # seeded
+    # the same noise from draws a caller brings: one per modulus, then one per argument
+    rng = np.random.default_rng(7)
+    shape = noise.draws_shape(f.shape)
+    assert shape == (400, 800)
+    np.testing.assert_array_equal(
+        a, noise.perturb(f, rng.standard_normal(shape), rng.standard_normal(shape))
+    )
 
 
 def test_noise_level_names():

@@ -9,6 +9,8 @@ import pytest
 import torch
 
 from csi.bundle import UNCERTAINTY_OUTPUT_NAME
+from csi.features import convert_layout
+from csi.noise import PolarNoise
 from csi.store import CsiStore
 from model_export.augment import NoiseAugmenter, modulus_range
 from model_export.build import build_model, get_profile
@@ -77,6 +79,29 @@ def test_augmenter_adds_the_papers_noise_only_where_asked(prep: Prepared) -> Non
     assert moduli.min() >= span[0] - 1e-6 and moduli.max() <= span[1] + 1e-6
     with pytest.raises(ValueError, match="noise levels"):
         NoiseAugmenter(prep.layout, span, ("loud",))
+
+
+def test_augmenter_draws_the_papers_noise_and_repeats_it(prep: Prepared) -> None:
+    """Its draws come from torch's generator: the same spread as ``PolarNoise`` itself gives
+    at each level, and the same rows again from the same seed."""
+    rows = prep.split.train[:256]
+    span = modulus_range(prep.x, prep.layout, prep.split.train)
+    polar = convert_layout(prep.x[rows], prep.layout, "polar")
+    for level in ("low", "high"):
+        augment = NoiseAugmenter(prep.layout, span, (level,))
+        noisy = augment(prep.x[rows], np.random.default_rng(3))
+        ours = convert_layout(noisy, prep.layout, "polar")
+        paper = PolarNoise(span, level)(polar, np.random.default_rng(3))
+        for part in (0, 1):  # modulus, argument (its change taken on the circle: the layout's
+            # round trip may land a clipped +pi at -pi)
+            ours_d, paper_d = (
+                ours[:, part::2] - polar[:, part::2],
+                paper[:, part::2] - polar[:, part::2],
+            )
+            if part:
+                ours_d, paper_d = np.angle(np.exp(1j * ours_d)), np.angle(np.exp(1j * paper_d))
+            assert np.std(ours_d) == pytest.approx(np.std(paper_d), rel=0.02)
+        np.testing.assert_array_equal(noisy, augment(prep.x[rows], np.random.default_rng(3)))
 
 
 def test_grid_bundle_exports_position_and_std(tiny_store: CsiStore, tmp_path: Path) -> None:
