@@ -6,7 +6,7 @@ They are the best configuration measured on the 20 mm store (see README.md, "Abl
 
 from __future__ import annotations
 
-#: Every network profile (``model_export.networks.PROFILES`` holds their layer widths).
+#: Every network profile (``gridnet.GRID_PROFILES`` and ``hynn.PROFILES`` hold their widths).
 PROFILE_NAMES = ("grid", "angle-delay", "grid-cartesian", "paper", "compact", "tiny", "grid-tiny")
 DEFAULT_PROFILE = "grid"
 DEFAULT_EPOCHS = 30

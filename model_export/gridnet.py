@@ -33,7 +33,16 @@ class GridProfile:
     conv_channels: tuple[int, int, int] = (16, 32, 32)
     image_width: int = 128
     head: int = 128
-    dropout: float = 0.1
+    #: Dropout after each dense layer by antenna count: ``(from_antennas, rate)`` pairs, the
+    #: last one at or below the network's count applies. Measured on the 20 mm store
+    #: (README.md, "Ablation"): at 8 and 16 antennas the networks underfit in their 30 epochs
+    #: and dropout cost accuracy on both splits; at 32 and 64 (6,400 and 12,800 inputs for
+    #: 13,500 training rows) the spatial split needs it.
+    dropout: tuple[tuple[int, float], ...] = ((8, 0.0), (32, 0.1))
+
+    def dropout_at(self, n_antennas: int) -> float:
+        rates = [rate for start, rate in sorted(self.dropout) if start <= n_antennas]
+        return rates[-1] if rates else min(self.dropout)[1]
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -68,6 +77,7 @@ class GridNet(nn.Module):
         self.branches = branches
         self.n_antennas = n_antennas
         self.image_kind: ImageKind = profile.image
+        dropout = profile.dropout_at(n_antennas)
         n_features = 2 * n_antennas * N_SUBCARRIERS
         self.standardise = Standardise((n_features,))
         n_joined = 0
@@ -76,7 +86,7 @@ class GridNet(nn.Module):
         self.angle_delay: AngleDelay | None = None
         self.image_standardise: Standardise | None = None
         if branches in ("hybrid", "mlp"):
-            self.dense = _dense(n_features, profile.dense_widths, profile.dropout)
+            self.dense = _dense(n_features, profile.dense_widths, dropout)
             n_joined += profile.dense_widths[-1]
         if branches in ("hybrid", "cnn"):
             if profile.image == "angle-delay":
@@ -103,7 +113,7 @@ class GridNet(nn.Module):
                 convs,
                 nn.Linear(flat, profile.image_width),
                 nn.GELU(),
-                nn.Dropout(profile.dropout),
+                nn.Dropout(dropout),
             )
             n_joined += profile.image_width
         self.head = nn.Sequential(nn.Linear(n_joined, profile.head), nn.GELU())

@@ -17,6 +17,7 @@ from model_export.build import build_model, get_profile
 from model_export.defaults import PROFILE_NAMES
 from model_export.evaluation import model_inputs
 from model_export.export import verify_bundle
+from model_export.gridnet import GRID_PROFILES, GridNet, GridProfile
 from model_export.pipeline import reexport_bundle, train_bundle
 from model_export.prepare import Prepared, prepare
 from model_export.training import TrainConfig, fit
@@ -30,6 +31,14 @@ def prep(tiny_store: CsiStore) -> Prepared:
 def test_every_profile_name_builds() -> None:
     for name in PROFILE_NAMES:
         assert get_profile(name).name == name
+
+
+@pytest.mark.parametrize(("antennas", "rate"), [(8, 0.0), (16, 0.0), (32, 0.1), (64, 0.1)])
+def test_grid_dropout_follows_the_antenna_count(antennas: int, rate: float) -> None:
+    net = GridNet(antennas, GRID_PROFILES["grid"])
+    rates = {m.p for m in net.modules() if isinstance(m, torch.nn.Dropout)}
+    assert rates == {rate}
+    assert GridProfile("x", dropout=((16, 0.2),)).dropout_at(8) == 0.2  # below the first entry
 
 
 class Interrupt(Exception):
