@@ -35,9 +35,9 @@ class GridProfile:
     head: int = 128
     #: Dropout after each dense layer by antenna count: ``(from_antennas, rate)`` pairs, the
     #: last one at or below the network's count applies. Measured on the 20 mm store
-    #: (README.md, "Ablation"): at 8 and 16 antennas the networks underfit in their 30 epochs
-    #: and dropout cost accuracy on both splits; at 32 and 64 (6,400 and 12,800 inputs for
-    #: 13,500 training rows) the spatial split needs it.
+    #: (model_export/README.md, "Dropout by antenna count"): at 8 and 16 antennas the networks
+    #: underfit in their 30 epochs and dropout cost accuracy on both splits; at 32 and 64
+    #: (6,400 and 12,800 inputs for 13,500 training rows) the spatial split needs it.
     dropout: tuple[tuple[int, float], ...] = ((8, 0.0), (32, 0.1))
 
     def dropout_at(self, n_antennas: int) -> float:
