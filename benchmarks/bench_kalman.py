@@ -3,8 +3,10 @@
 The service rebuilds the filter from the session's plain state on every frame, so each timed
 call is ``TrackFilter(config, R, state).step(...)`` on a state that went through JSON. Cases:
 a CSI fix without odometry (the constant-velocity filter), a fix with the frame's
-odometry (the unicycle EKF), an odometry-only update, and the paper's filter. ``--tree`` times
-another checkout's ``service.kalman`` (e.g. main's) on the cases its API has, in the same run.
+odometry (the unicycle EKF), an odometry-only update, a fix with odometry while the heading
+is unknown (the bank of heading hypotheses, after a re-localisation), and the paper's filter.
+``--tree`` times another checkout's ``service.kalman`` (e.g. main's) on the cases its API has,
+in the same run.
 
     .venv/bin/python benchmarks/bench_kalman.py
     .venv/bin/python benchmarks/bench_kalman.py --tree /work/main   # and main's filter
@@ -44,33 +46,43 @@ def _time_frames(kalman: Any, case: str, frames: int, repeats: int) -> float:
     odometry = kalman.Odometry(speed, 0.0, 1e-6, 1e-4) if has_odometry else None
     mode = "paper" if case == "paper" else "tuned"
     config = kalman.KalmanConfig(mode=mode)
+    bank = case == BANK
     best = float("inf")
     for _ in range(repeats):
-        f = kalman.TrackFilter(config, R)
-        if "odometry" in case:  # a robot with odometry knows its heading: the unicycle runs
-            f.set_pose([float(z[0, 0]), float(z[0, 1])], heading=HEADING)
-        else:
-            f.set_pose([float(z[0, 0]), float(z[0, 1])])
-        f.step(z[0], float(t[0]))
-        stored = json.dumps(asdict(f.state))
-        elapsed = 0.0
-        for i in range(1, frames + 1):
-            state = kalman.FilterState(**json.loads(stored))  # what a session store hands back
-            start = time.thread_time()
-            f = kalman.TrackFilter(config, R, state)
-            if case == "odometry + fix":
-                f.step(z[i], float(t[i]), odometry)
-            elif case == "odometry only":
-                f.step(None, float(t[i]), odometry)
-            else:
-                f.step(z[i], float(t[i]))
-            elapsed += time.thread_time() - start
+        elapsed, timed, i = 0.0, 0, 0
+        while timed < frames:
+            # A robot with odometry knows its heading (the unicycle runs), except in the bank's
+            # case, whose frames are timed while its heading hypotheses are open, from a fresh
+            # start each time they close.
+            i = 0 if i + 1 >= len(t) else i
+            f = kalman.TrackFilter(config, R)
+            heading = HEADING if "odometry" in case and not bank else None
+            f.set_pose([float(z[i, 0]), float(z[i, 1])], t=float(t[i]), heading=heading)
             stored = json.dumps(asdict(f.state))
+            started = False
+            for i in range(i + 1, len(t)):  # noqa: B020 (i goes on where the start stopped)
+                state = kalman.FilterState(**json.loads(stored))  # what a store hands back
+                if bank and started and not state.hypotheses:
+                    break
+                start = time.thread_time()
+                f = kalman.TrackFilter(config, R, state)
+                if case in ("odometry + fix", BANK):
+                    f.step(z[i], float(t[i]), odometry)
+                elif case == "odometry only":
+                    f.step(None, float(t[i]), odometry)
+                else:
+                    f.step(z[i], float(t[i]))
+                elapsed += time.thread_time() - start
+                timed, started = timed + 1, True
+                stored = json.dumps(asdict(f.state))
+                if timed == frames:
+                    break
         best = min(best, elapsed / frames * 1e6)
     return best
 
 
-CASES = ("fix (CSI only)", "odometry + fix", "odometry only", "paper")
+BANK = "odometry + fix, heading unknown"
+CASES = ("fix (CSI only)", "odometry + fix", "odometry only", BANK, "paper")
 
 
 def _measure(frames: int, repeats: int) -> dict[str, float]:
@@ -78,10 +90,11 @@ def _measure(frames: int, repeats: int) -> dict[str, float]:
 
     kalman = importlib.reload(kalman)
     has_odometry = hasattr(kalman, "Odometry")
+    has_bank = "hypotheses" in kalman.FilterState.__dataclass_fields__
     return {
         case: _time_frames(kalman, case, frames, repeats)
         for case in CASES
-        if has_odometry or "odometry" not in case
+        if (has_odometry or "odometry" not in case) and (case != BANK or has_bank)
     }
 
 

@@ -106,6 +106,13 @@ class FilterTuning:
     #: weighs them with this multiple of their covariance. The gate and the kidnapping test,
     #: which judge one fix or a few, use the covariance itself.
     fix_covariance_scale: float = 8.0
+    #: Heading hypotheses, evenly spread on the circle, a unicycle track starts with when
+    #: nothing tells its heading (after a re-localisation, or a start without one): a bank of
+    #: EKFs driven by the same odometry, weighed by how well each explains the fixes.
+    heading_hypotheses: int = 12
+    #: The bank becomes one track once the heading's variance across it (and within each
+    #: hypothesis) is below this, rad^2 (10 degrees).
+    heading_resolved_var: float = math.radians(10.0) ** 2
 
 
 @dataclass(frozen=True)
@@ -145,6 +152,9 @@ class FilterState:
     #: and of the fixes' misfit.
     recent_fixes: list[list[float]] = field(default_factory=list)
     fixes: int = 0  # fixes since the filter started (at a pose or a first fix)
+    #: While the unicycle's heading is unknown: ``(weight, x, P)`` per heading hypothesis
+    #: (:attr:`FilterTuning.heading_hypotheses`), ``x`` and ``P`` above their moments.
+    hypotheses: list[tuple[float, list[float], list[list[float]]]] = field(default_factory=list)
 
     @property
     def initialised(self) -> bool:
@@ -248,6 +258,7 @@ class TrackFilter:
             P = [[a, b, 0.0, 0.0], [b, c, 0.0, 0.0], [0.0, 0.0, v, 0.0], [0.0, 0.0, 0.0, v]]
         self.state.rejections = 0
         self.state.recent_fixes = []
+        self.state.hypotheses = []
         if not self.paper and heading is not None:
             var = 1e-4  # a given heading
             self._store(*motion.unicycle_from_cv(x, P, heading, var, self._scale()), "unicycle")
@@ -333,49 +344,104 @@ class TrackFilter:
         run = min(self.state.rejections, len(self.state.recent_fixes) - 1)
         for m in ((1,) if far else ()) + (self.config.reinit_after,):
             if self.state.rejections >= m and self._kidnapped(P, k, m, run):
-                self._relocalise(x, m)
+                self._relocalise(x, m, k)
                 return self._result(accepted=True, reinitialised=True, d2=d2)
         # Fixes that state large errors may slip through the gate one by one after a
         # kidnapping (each within its own sigmas of the track, their mean far beyond): a wider
         # group, rejected or not, judged with the misfit of the fixes before it (the ones it
         # holds would raise it).
         m = 2 * self.config.reinit_after
-        if not accepted and len(kept) >= 2 * m and self._kidnapped(P, _misfit(kept[: 1 - m]), m, m):
-            self._relocalise(x, m)
-            return self._result(accepted=True, reinitialised=True, d2=d2)
+        if not accepted and len(kept) >= 2 * m:
+            before = _misfit(kept[: 1 - m])
+            if self._kidnapped(P, before, m, m):
+                self._relocalise(x, m, before)
+                return self._result(accepted=True, reinitialised=True, d2=d2)
         if accepted:
-            x, P, _, _ = motion.update(x, P, motion.POSITION, zv, Ru)
+            if self.state.hypotheses:
+                x, P = self._weigh_hypotheses(zv, Ru)
+            else:
+                x, P, _, _ = motion.update(x, P, motion.POSITION, zv, Ru)
         return self._finish(x, P, accepted=accepted, reinitialised=False, d2=d2)
 
     def _predict(self, x: Vec, P: Mat, dt: float) -> tuple[Vec, Mat]:
         if dt <= 0.0:
             return x, P
+        if self.state.hypotheses:
+            bank = [(w, *self._unicycle_predict(xi, Pi, dt)) for w, xi, Pi in self.state.hypotheses]
+            self.state.hypotheses = bank
+            return motion.mixture_moments(bank)
         if self.state.model == "unicycle":
-            tune = self.tuning
-            # sub-steps keep the linearisation of a turn accurate over long gaps (a straight
-            # run's mean is exact in one)
-            turn = abs(x[4] * x[motion.SCALE]) * dt
-            n = max(1, math.ceil(dt / _UNICYCLE_MAX_STEP_S), math.ceil(turn / _UNICYCLE_MAX_TURN))
-            for _ in range(n):
-                x, P = motion.unicycle_predict(
-                    x, P, dt / n, tune.accel_var, tune.alpha_var, tune.scale_var
-                )
-            return x, P
+            return self._unicycle_predict(x, P, dt)
         return motion.cv_predict(x, P, dt, self.config.process_noise)
 
+    def _unicycle_predict(self, x: Vec, P: Mat, dt: float) -> tuple[Vec, Mat]:
+        tune = self.tuning
+        # sub-steps keep the linearisation of a turn accurate over long gaps (a straight run's
+        # mean is exact in one)
+        turn = abs(x[4] * x[motion.SCALE]) * dt
+        n = max(1, math.ceil(dt / _UNICYCLE_MAX_STEP_S), math.ceil(turn / _UNICYCLE_MAX_TURN))
+        for _ in range(n):
+            x, P = motion.unicycle_predict(
+                x, P, dt / n, tune.accel_var, tune.alpha_var, tune.scale_var
+            )
+        return x, P
+
     def _apply_odometry(self, x: Vec, P: Mat, odom: Odometry) -> tuple[Vec, Mat]:
-        """The twist's update of the unicycle. A constant-velocity track becomes one only once
-        its velocity gives the heading (speed beyond 2 sigma): an EKF started with an unknown
-        heading spreads the position across the heading's tangent only and loses the robot."""
+        """The twist's update of the unicycle. A constant-velocity track becomes one at once
+        when its velocity gives the heading (speed beyond 2 sigma), else a bank of heading
+        hypotheses: one EKF started with an unknown heading would spread the position across
+        the heading's tangent only and lose the robot."""
         if self.state.model != "unicycle":
             speed2 = x[2] * x[2] + x[3] * x[3]
             var = (P[2][2] + P[3][3]) / 2
-            if speed2 <= _HEADING_SIGMAS**2 * var:
-                return x, P  # the fixes have to find the heading first
-            x, P = motion.unicycle_from_cv(x, P, None, var / speed2, self._scale())
+            if speed2 > _HEADING_SIGMAS**2 * var:
+                x, P = motion.unicycle_from_cv(x, P, None, var / speed2, self._scale())
+            else:
+                self.state.hypotheses = self._heading_hypotheses(x, P, odom)
             self.state.model = "unicycle"
         twist = (odom.v, odom.omega)
-        x, P, _, _ = motion.update(x, P, motion.TWIST, twist, (odom.v_var, 0.0, odom.omega_var))
+        R = (odom.v_var, 0.0, odom.omega_var)
+        if self.state.hypotheses:
+            bank = [
+                (w, *motion.update(xi, Pi, motion.TWIST, twist, R)[:2])
+                for w, xi, Pi in self.state.hypotheses
+            ]
+            self.state.hypotheses = bank
+            return motion.mixture_moments(bank)
+        x, P, _, _ = motion.update(x, P, motion.TWIST, twist, R)
+        return x, P
+
+    def _heading_hypotheses(self, x: Vec, P: Mat, odom: Odometry) -> list[tuple[float, Vec, Mat]]:
+        """Unicycle states at evenly spread headings from a constant-velocity one, each weighed
+        by how well the odometry's speed along it explains the track's velocity."""
+        n = self.tuning.heading_hypotheses
+        spacing = 2 * math.pi / n
+        scale = self._scale()
+        velocity = (P[2][2] + odom.v_var, P[2][3], P[3][3] + odom.v_var)
+        bank = []
+        for i in range(n):
+            heading = motion.wrap(i * spacing)
+            xi, Pi = motion.unicycle_from_cv(x, P, heading, (spacing / 2) ** 2, scale)
+            speed = scale[0] * odom.v
+            d0, d1 = x[2] - speed * math.cos(heading), x[3] - speed * math.sin(heading)
+            bank.append((math.exp(-0.5 * motion.quadratic_sym(d0, d1, velocity)), xi, Pi))
+        return _normalised(bank)
+
+    def _weigh_hypotheses(self, z: tuple[float, float], R: motion.Sym2) -> tuple[Vec, Mat]:
+        """Correct every heading hypothesis by the fix and weigh it by the fix's likelihood;
+        drop the ones the fixes ruled out, and keep the one track once the heading is known."""
+        bank = []
+        nu = _WEIGHT_DOF
+        for w, xi, Pi in self.state.hypotheses:
+            det = (Pi[0][0] + R[0]) * (Pi[1][1] + R[2]) - (Pi[0][1] + R[1]) ** 2
+            xi, Pi, d2, _ = motion.update(xi, Pi, motion.POSITION, z, R)
+            bank.append((w * (1.0 + d2 / nu) ** (-(nu + 2) / 2) / math.sqrt(det), xi, Pi))
+        bank = _normalised(bank)
+        top = max(w for w, _, _ in bank)
+        bank = _normalised([h for h in bank if h[0] >= _NEGLIGIBLE_WEIGHT * top])
+        x, P = motion.mixture_moments(bank)
+        resolved = P[motion.HEADING][motion.HEADING] <= self.tuning.heading_resolved_var
+        self.state.hypotheses = [] if resolved or len(bank) == 1 else bank
         return x, P
 
     def _kidnapped(self, P: Mat, k: float, m: int, run: int) -> bool:
@@ -422,16 +488,20 @@ class TrackFilter:
         own = motion.sym2(self.R)
         return mean, (k * cov[0] + own[0], k * cov[1] + own[1], k * cov[2] + own[2])
 
-    def _relocalise(self, x: Vec, m: int) -> None:
+    def _relocalise(self, x: Vec, m: int, k: float) -> None:
         """Restart where the newest ``m`` fixes put the robot: the predicted position moved by
-        their weighted mean innovation (the kidnapped robot's new place), as uncertain as one
-        fix (their errors are correlated).
+        their weighted mean innovation (the kidnapped robot's new place), weighed as one fix
+        (their errors are correlated) that errs ``k`` times its stated covariance (the fixes'
+        misfit): as the update weighs each of the fixes that follow.
 
-        The heading went with the pose: the constant-velocity track follows the fixes until
-        its velocity gives the heading back, and the odometry's twist then drives it again."""
+        The heading went with the pose: a bank of heading hypotheses (or, without odometry,
+        the constant-velocity track) finds it again from the fixes that follow."""
         recent = self.state.recent_fixes[-m:]
         (cx, cy), cov = motion.fuse(recent)
-        self._initialise([x[0] + cx, x[1] + cy], position_cov=_scaled(m, cov))
+        self._initialise(
+            [x[0] + cx, x[1] + cy],
+            position_cov=_scaled(m * max(self.tuning.fix_covariance_scale, k), cov),
+        )
         # the new track explains them, judged against their own covariance alone
         kept = []
         for f in recent:
@@ -445,6 +515,8 @@ class TrackFilter:
         x = x[:]
         if self.area is not None:
             x[0], x[1] = self.area.project(x[0], x[1])
+            for _, xi, _ in self.state.hypotheses:
+                xi[0], xi[1] = self.area.project(xi[0], xi[1])
         if self.state.model == "unicycle":
             x[2] = motion.wrap(x[2])
         self._store(x, P, self.state.model)
@@ -469,6 +541,14 @@ def _scaled(k: float, S: motion.Sym2) -> motion.Sym2:
     return k * S[0], k * S[1], k * S[2]
 
 
+def _normalised(bank: list[tuple[float, Vec, Mat]]) -> list[tuple[float, Vec, Mat]]:
+    """The hypotheses with weights summing to 1 (equal when every weight underflowed)."""
+    total = sum(w for w, _, _ in bank)
+    if not total > 0.0:
+        return [(1.0 / len(bank), x, P) for _, x, P in bank]
+    return [(w / total, x, P) for w, x, P in bank]
+
+
 def _paper_predict(x: Vec, P: Mat, steps: int) -> tuple[Vec, Mat]:
     """The paper's predictions: ``steps`` of its own ``dt`` with ``Q = 0.5 I`` mm^2."""
     dt = paper.KALMAN_DT_S
@@ -485,6 +565,11 @@ _FIX_FIELDS = 6
 _KEPT_FIXES = 12
 #: A constant-velocity track's heading is known once its speed is this many sigmas.
 _HEADING_SIGMAS = 2.0
+#: Degrees of freedom of the Student-t likelihood that weighs the heading hypotheses: fixes
+#: err with heavier tails than a Gaussian's, and one outlier must not rule a heading out.
+_WEIGHT_DOF = 4.0
+#: A heading hypothesis this many times less likely than the best one is dropped.
+_NEGLIGIBLE_WEIGHT = 1e-3
 #: Median of a chi-square with 2 degrees of freedom.
 _CHI2_MEDIAN = 2 * math.log(2)
 

@@ -28,6 +28,7 @@ import numpy as np
 
 #: First index of each observed pair of components.
 POSITION = 0  # x, y
+HEADING = 2  # unicycle: the heading
 TWIST = 3  # unicycle: v, omega
 SCALE = 5  # unicycle: the wheel scale
 
@@ -236,3 +237,30 @@ def unicycle_velocity(x: Sequence[float]) -> tuple[float, float]:
     """(vx, vy) of a unicycle state: the wheel scale times the odometry's speed."""
     speed = x[5] * x[3]
     return float(speed * math.cos(x[2])), float(speed * math.sin(x[2]))
+
+
+def mixture_moments(hypotheses: Sequence[tuple[float, Vec, Mat]]) -> tuple[Vec, Mat]:
+    """The Gaussian with the mean and covariance of a weighted mixture of unicycle states
+    (weights summing to 1): the heading averaged on the circle, its spread across the
+    hypotheses part of the covariance."""
+    s = sum(w * math.sin(x[HEADING]) for w, x, _ in hypotheses)
+    c = sum(w * math.cos(x[HEADING]) for w, x, _ in hypotheses)
+    centre = math.atan2(s, c)
+    n = len(hypotheses[0][1])
+    offsets = []
+    for _, x, _ in hypotheses:
+        d = list(x)
+        d[HEADING] = centre + wrap(x[HEADING] - centre)  # the copy nearest the centre
+        offsets.append(d)
+    mean = [
+        sum(w * d[j] for (w, _, _), d in zip(hypotheses, offsets, strict=True)) for j in range(n)
+    ]
+    P = [[0.0] * n for _ in range(n)]
+    for (w, _, Pi), d in zip(hypotheses, offsets, strict=True):
+        e = [d[j] - mean[j] for j in range(n)]
+        for r in range(n):
+            Pr, Pir, er = P[r], Pi[r], w * e[r]
+            for q in range(n):
+                Pr[q] += w * Pir[q] + er * e[q]
+    mean[HEADING] = wrap(mean[HEADING])
+    return mean, P

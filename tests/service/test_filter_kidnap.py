@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from service import motion
 from service.kalman import KalmanConfig, Odometry, TrackFilter
 
 DT = 0.086  # the simulator's step; odometry at every step
@@ -154,3 +155,49 @@ def test_scattered_outliers_with_odometry_never_relocalise() -> None:
         r = f.step(z if k % FRAME_EVERY == 0 else None, k * DT, Odometry(v, 0.0, 1e-5, 1e-4))
         assert not r.reinitialised, k
     assert np.linalg.norm(r.x[:2] - truth) < 2 * STATED_M
+
+
+def _turned_kidnap_run(
+    turn: float, seed: int, steps: int = 480
+) -> tuple[TrackFilter, list[bool], np.ndarray, float]:
+    """A robot kidnapped by ``KIDNAP`` and turned by ``turn`` (rad), as TC3's is, then on an
+    arc (0.3 rad/s, which a constant-velocity track cannot follow); fixes of ``STATED_M``.
+    The filter, its reinitialisations per fix, the filtered errors (m) and the final heading."""
+    rng = np.random.default_rng(seed)
+    R = STATED_M**2 * np.eye(2)
+    f = TrackFilter(KalmanConfig(initial_speed_std=0.1), R)
+    pose = np.array([-1.3, 3.2, float(np.arctan2(0.2, 1.0))])
+    f.set_pose(list(pose[:2]), t=0.0, heading=float(pose[2]))
+    reinit, err = [], []
+    for k in range(1, steps):
+        omega = 0.3 if k >= KIDNAP_STEP else 0.0
+        if k == KIDNAP_STEP:
+            pose = pose + np.array([*KIDNAP, turn])
+        mid = pose[2] + 0.5 * omega * DT
+        pose = pose + np.array([SPEED * DT * np.cos(mid), SPEED * DT * np.sin(mid), omega * DT])
+        twist = Odometry(SPEED * (1 + rng.normal(0, 0.02)), omega + rng.normal(0, 0.01), 1e-5, 1e-4)
+        if k % FRAME_EVERY:
+            f.step(None, k * DT, twist)
+            continue
+        r = f.step(pose[:2] + rng.normal(0.0, STATED_M, 2), k * DT, twist, R)
+        reinit.append(r.reinitialised)
+        err.append(float(np.linalg.norm(r.x[:2] - pose[:2])))
+    return f, reinit, np.array(err), float(pose[2])
+
+
+@pytest.mark.parametrize("turn", [np.pi / 2, np.pi, -2 * np.pi / 3])
+def test_a_kidnapping_that_turns_the_robot_finds_its_heading_with_odometry(turn: float) -> None:
+    """The kidnapped robot's heading is unknown: a bank of heading hypotheses, each driven by
+    the odometry, finds it from the fixes that follow, on an arc, and becomes one track that
+    dead-reckons between the fixes again: from 4 s after the jump on, within 0.4 of the fixes'
+    error (a constant-velocity track until the velocity gave the heading, as before the bank,
+    was 10-45 mm off in these runs)."""
+    first = KIDNAP_STEP // FRAME_EVERY - 1
+    settled_from = first + int(4 / (FRAME_EVERY * DT))
+    for seed in range(3):
+        f, reinit, err, heading = _turned_kidnap_run(turn, seed)
+        assert reinit.index(True) == first, seed
+        assert err[settled_from:].mean() < 0.4 * STATED_M, (seed, err[settled_from:].mean())
+        assert not f.state.hypotheses, seed  # resolved
+        assert f.state.x is not None
+        assert abs(motion.wrap(f.state.x[2] - heading)) < np.radians(10), seed

@@ -112,3 +112,29 @@ def test_heading_wrap_and_velocity() -> None:
     assert motion.wrap(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
     vx, vy = motion.unicycle_velocity([0.0, 0.0, math.pi / 2, 2.0, 0.0, 0.5])
     assert (vx, vy) == pytest.approx((0.0, 1.0), abs=1e-12)  # the scale times the twist
+
+
+def test_mixture_moments_are_the_law_of_total_covariance() -> None:
+    rng = np.random.default_rng(4)
+    weights = np.array([0.5, 0.3, 0.2])
+    states = rng.normal(0.0, 0.3, (3, 6))  # headings near 0: no wrap
+    covs = [_random_cov(rng, 6) * 1e-3 for _ in range(3)]
+    bank = [
+        (float(w), x.tolist(), P.tolist()) for w, x, P in zip(weights, states, covs, strict=True)
+    ]
+    x, P = motion.mixture_moments(bank)
+    mean = weights @ states
+    spread = sum(w * np.outer(s - mean, s - mean) for w, s in zip(weights, states, strict=True))
+    assert np.allclose(x, mean, atol=1e-12)
+    assert np.allclose(P, sum(w * C for w, C in zip(weights, covs, strict=True)) + spread)
+
+
+def test_mixture_moments_average_the_heading_on_the_circle() -> None:
+    """Two hypotheses either side of +-pi average to pi, not to 0, and spread by their half
+    difference (0.1 rad), not by pi."""
+    P = (1e-4 * np.eye(6)).tolist()
+    a = [0.0, 0.0, math.pi - 0.1, 0.05, 0.0, 1.0]
+    b = [0.0, 0.0, -math.pi + 0.1, 0.05, 0.0, 1.0]
+    x, Pm = motion.mixture_moments([(0.5, a, P), (0.5, b, P)])
+    assert abs(motion.wrap(x[2] - math.pi)) < 1e-12
+    assert Pm[2][2] == pytest.approx(1e-4 + 0.1**2)

@@ -269,3 +269,33 @@ def test_api_options_mirror_the_filter_config() -> None:
     from service.schemas import KalmanOptions
 
     assert set(KalmanOptions.model_fields) - {"enabled"} == {f.name for f in fields(KalmanConfig)}
+
+
+def test_a_track_started_without_a_heading_finds_it_and_resumes_from_its_stored_state() -> None:
+    """A pose without a heading and odometry: a bank of heading hypotheses until the fixes
+    tell the heading; a session stored while the bank is open (the JSON a store keeps)
+    resumes exactly."""
+    from service.sessions import SessionRecord
+
+    rng = np.random.default_rng(2)
+    sigma, dt, v, heading = 0.05, 0.086, 0.06, 2.0
+    R5 = sigma**2 * np.eye(2)
+    f = TrackFilter(KalmanConfig(initial_speed_std=0.1), R5)
+    f.set_pose([0.0, 0.0], t=0.0)
+    resumed = None
+    for k in range(1, 300):
+        truth = v * k * dt * np.array([np.cos(heading), np.sin(heading)])
+        z = truth + rng.normal(0.0, sigma, 2) if k % 2 == 0 else None
+        twist = Odometry(v, 0.0, 1e-5, 1e-4)
+        r = f.step(z, k * dt, twist, R5 if z is not None else None)
+        if resumed is not None:
+            again = resumed.step(z, k * dt, twist, R5 if z is not None else None)
+            assert np.array_equal(again.x, r.x) and np.array_equal(again.P, r.P), k
+        if k == 10:
+            assert len(f.state.hypotheses) == FilterTuning().heading_hypotheses
+            stored = SessionRecord(model_id="m", filter=f.state).model_dump_json()
+            state = SessionRecord.model_validate_json(stored).filter
+            resumed = TrackFilter(KalmanConfig(initial_speed_std=0.1), R5, state)
+    assert not f.state.hypotheses  # resolved
+    assert r.heading is not None and abs(motion.wrap(r.heading - heading)) < np.radians(5)
+    assert np.linalg.norm(r.x[:2] - truth) < sigma
