@@ -56,8 +56,11 @@ def _time_frames(kalman: Any, case: str, frames: int, repeats: int) -> float:
             # start each time they close.
             i = 0 if i + 1 >= len(t) else i
             f = kalman.TrackFilter(config, R)
-            heading = HEADING if "odometry" in case and not bank else None
-            f.set_pose([float(z[i, 0]), float(z[i, 1])], t=float(t[i]), heading=heading)
+            if "odometry" in case and not bank:
+                f.set_pose([float(z[i, 0]), float(z[i, 1])], heading=HEADING)
+            else:
+                f.set_pose([float(z[i, 0]), float(z[i, 1])])
+            f.step(z[i], float(t[i]))
             stored = json.dumps(asdict(f.state))
             started = False
             for i in range(i + 1, len(t)):  # noqa: B020 (i goes on where the start stopped)

@@ -5,7 +5,9 @@ Two modes:
 - ``tuned`` (ours): without odometry a constant-velocity filter, state ``[x, y, vx, vy]``; from
   the first frame that carries odometry on, a unicycle EKF, state
   ``[x, y, heading, v, omega, scale]``, whose twist (``v``, ``omega``) the odometry measures and
-  whose wheel scale the fixes estimate (:mod:`service.motion`). Prediction over
+  whose wheel scale the fixes estimate (:mod:`service.motion`); while its heading is unknown
+  (after a re-localisation, or a start without one) a bank of them at spread headings, weighed
+  by the fixes, until the fixes tell the heading. Prediction over
   the real time between frames (``dt`` from the timestamps, so irregular rates are handled). A
   CSI fix corrects the position unless its squared Mahalanobis distance exceeds ``gate_chi2``;
   rejected fixes are kept, and the filter re-localises at them only when ``reinit_after`` of
