@@ -115,6 +115,11 @@ class FilterTuning:
     #: The bank becomes one track once the heading's variance across it (and within each
     #: hypothesis) is below this, rad^2 (10 degrees).
     heading_resolved_var: float = math.radians(10.0) ** 2
+    #: The share of an independent fix's evidence one fix brings when it weighs the heading
+    #: hypotheses (its likelihood raised to this power): the fixes err alike for several
+    #: frames, and a bank that counts each as independent settles on a run of them. Measured
+    #: on the experiment grid with odometry (service/README.md): 1, 0.25 and 0.125.
+    heading_evidence: float = 0.25
 
 
 @dataclass(frozen=True)
@@ -430,14 +435,16 @@ class TrackFilter:
         return _normalised(bank)
 
     def _weigh_hypotheses(self, z: tuple[float, float], R: motion.Sym2) -> tuple[Vec, Mat]:
-        """Correct every heading hypothesis by the fix and weigh it by the fix's likelihood;
+        """Correct every heading hypothesis by the fix and weigh it by the fix's likelihood
+        (a Student-t's, to the power :attr:`FilterTuning.heading_evidence`);
         drop the ones the fixes ruled out, and keep the one track once the heading is known."""
         bank = []
-        nu = _WEIGHT_DOF
+        nu, power = _WEIGHT_DOF, self.tuning.heading_evidence
         for w, xi, Pi in self.state.hypotheses:
             det = (Pi[0][0] + R[0]) * (Pi[1][1] + R[2]) - (Pi[0][1] + R[1]) ** 2
             xi, Pi, d2, _ = motion.update(xi, Pi, motion.POSITION, z, R)
-            bank.append((w * (1.0 + d2 / nu) ** (-(nu + 2) / 2) / math.sqrt(det), xi, Pi))
+            likelihood = (1.0 + d2 / nu) ** (-(nu + 2) / 2) / math.sqrt(det)
+            bank.append((w * likelihood**power, xi, Pi))
         bank = _normalised(bank)
         top = max(w for w, _, _ in bank)
         bank = _normalised([h for h in bank if h[0] >= _NEGLIGIBLE_WEIGHT * top])
