@@ -425,11 +425,11 @@ class TrackFilter:
         spacing = 2 * math.pi / n
         scale = self._scale()
         velocity = (P[2][2] + odom.v_var, P[2][3], P[3][3] + odom.v_var)
+        speed = scale[0] * odom.v
         bank = []
         for i in range(n):
             heading = motion.wrap(i * spacing)
             xi, Pi = motion.unicycle_from_cv(x, P, heading, (spacing / 2) ** 2, scale)
-            speed = scale[0] * odom.v
             d0, d1 = x[2] - speed * math.cos(heading), x[3] - speed * math.sin(heading)
             bank.append((math.exp(-0.5 * motion.quadratic_sym(d0, d1, velocity)), xi, Pi))
         return _normalised(bank)
