@@ -190,8 +190,8 @@ def test_a_kidnapping_that_turns_the_robot_finds_its_heading_with_odometry(turn:
     """The kidnapped robot's heading is unknown: a bank of heading hypotheses, each driven by
     the odometry, finds it from the fixes that follow, on an arc, and becomes one track that
     dead-reckons between the fixes again: from 4 s after the jump on, within 0.4 of the fixes'
-    error (a constant-velocity track until the velocity gave the heading, as before the bank,
-    was 10-45 mm off in these runs)."""
+    error (a constant-velocity track until its velocity gives the heading, the alternative, was
+    10-45 mm off in these runs)."""
     first = KIDNAP_STEP // FRAME_EVERY - 1
     settled_from = first + int(4 / (FRAME_EVERY * DT))
     for seed in range(3):
