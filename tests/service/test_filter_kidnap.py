@@ -191,7 +191,7 @@ def test_a_kidnapping_that_turns_the_robot_finds_its_heading_with_odometry(turn:
     the odometry, finds it from the fixes that follow, on an arc, and becomes one track that
     dead-reckons between the fixes again: from 4 s after the jump on, within 0.4 of the fixes'
     error (a constant-velocity track until its velocity gives the heading, the alternative, was
-    10-45 mm off in these runs)."""
+    12-40 mm off in these runs)."""
     first = KIDNAP_STEP // FRAME_EVERY - 1
     settled_from = first + int(4 / (FRAME_EVERY * DT))
     for seed in range(3):
