@@ -2,9 +2,10 @@
 
 Two families share the :class:`LocaliserNet` frame: the paper's HyNN (min-max scaled features,
 TINTO image; profiles ``paper``, ``compact``, ``tiny``) and the grid network (frame-normalised
-CSI, antenna x subcarrier or angle-delay image; ``grid``, ``angle-delay``, ``grid-cartesian``,
-``grid-tiny``). :func:`new_model` builds the skeleton (also what a checkpoint is loaded into),
-:func:`build_model` fits its scalers on a prepared split's training rows.
+CSI, antenna x subcarrier, delay-tap or angle-delay image; ``grid``, ``angle-delay``,
+``grid-cartesian``, ``grid-delay``, ``grid-tiny``). :func:`new_model` builds the skeleton (also
+what a checkpoint is loaded into), :func:`build_model` fits its scalers on a prepared split's
+training rows.
 """
 
 from __future__ import annotations
@@ -93,7 +94,11 @@ def build_model(
         rng = np.random.default_rng(seed)
         rows = np.sort(rng.choice(train, min(STANDARDISE_ROWS, len(train)), False))
         normalise = model.inputs
-        model.net.standardise.fit(normalise(b) for b in _chunks(prep, rows))
+        net = model.net
+        net.standardise.fit(
+            (net.columns(normalise(b)) for b in _chunks(prep, rows)),
+            shared_scale=net.delay_taps is not None,
+        )
         ad, image_std = model.net.angle_delay, model.net.image_standardise
         if ad is not None and image_std is not None:
             image_std.fit(torch.log(ad(normalise(b))) for b in _chunks(prep, rows))

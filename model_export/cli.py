@@ -60,7 +60,8 @@ def _model_options(p: argparse.ArgumentParser) -> None:
         default=DEFAULT_PROFILE,
         help="network: 'grid' = frame-normalised CSI, dense branch + CNN on the antenna x "
         "subcarrier grid; 'angle-delay' = CNN on the angle-delay map; 'grid-cartesian' = "
-        "without the normalisation; 'paper' = the published HyNN (polar, TINTO), 'compact' = "
+        "without the normalisation; 'grid-delay' = both branches on the frame's delay taps -8..8; "
+        "'paper' = the published HyNN (polar, TINTO), 'compact' = "
         "a narrower HyNN; 'tiny', 'grid-tiny' = smoke tests only",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the split, weights and batches")

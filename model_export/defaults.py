@@ -7,9 +7,18 @@ They are the best configuration measured on the 20 mm store (see README.md, "Abl
 from __future__ import annotations
 
 #: Every network profile (``gridnet.GRID_PROFILES`` and ``hynn.PROFILES`` hold their widths).
-PROFILE_NAMES = ("grid", "angle-delay", "grid-cartesian", "paper", "compact", "tiny", "grid-tiny")
-DEFAULT_PROFILE = "grid"
-DEFAULT_EPOCHS = 30
+PROFILE_NAMES = (
+    "grid",
+    "angle-delay",
+    "grid-cartesian",
+    "grid-delay",
+    "paper",
+    "compact",
+    "tiny",
+    "grid-tiny",
+)
+DEFAULT_PROFILE = "grid-delay"
+DEFAULT_EPOCHS = 60
 DEFAULT_BATCH_SIZE = 128
 #: Peak learning rate of the one-cycle schedule (the constant rate with ``--schedule constant``).
 DEFAULT_LEARNING_RATE = 2e-3

@@ -17,7 +17,7 @@ from torch import nn
 
 from csi.geometry import N_SUBCARRIERS
 from model_export.hynn import BRANCHES, Branches
-from model_export.inputs import DELAY_TAPS, AngleDelay, InputKind, Standardise
+from model_export.inputs import DELAY_TAPS, AngleDelay, DelayTaps, InputKind, Standardise
 
 ImageKind = Literal["grid", "angle-delay"]
 
@@ -39,6 +39,9 @@ class GridProfile:
     #: underfit in their 30 epochs and dropout cost accuracy on both splits; at 32 and 64
     #: (6,400 and 12,800 inputs for 13,500 training rows) the spatial split needs it.
     dropout: tuple[tuple[int, float], ...] = ((8, 0.0), (32, 0.1))
+    #: Read the frame's delay taps -T..T (:class:`~model_export.inputs.DelayTaps`) instead of
+    #: its 100 subcarriers; ``None`` = the subcarriers.
+    delay_half_width: int | None = None
 
     def dropout_at(self, n_antennas: int) -> float:
         rates = [rate for start, rate in sorted(self.dropout) if start <= n_antennas]
@@ -52,9 +55,15 @@ GRID_PROFILES: dict[str, GridProfile] = {
     "grid": GridProfile("grid"),
     "angle-delay": GridProfile("angle-delay", image="angle-delay"),
     "grid-cartesian": GridProfile("grid-cartesian", inputs="cartesian"),
-    # For tests and smoke runs only.
+    "grid-delay": GridProfile("grid-delay", delay_half_width=8),
+    # For tests and smoke runs only (on delay taps, like the default).
     "grid-tiny": GridProfile(
-        "grid-tiny", dense_widths=(16,), conv_channels=(4, 4, 4), image_width=8, head=8
+        "grid-tiny",
+        dense_widths=(16,),
+        conv_channels=(4, 4, 4),
+        image_width=8,
+        head=8,
+        delay_half_width=2,
     ),
 }
 
@@ -78,7 +87,13 @@ class GridNet(nn.Module):
         self.n_antennas = n_antennas
         self.image_kind: ImageKind = profile.image
         dropout = profile.dropout_at(n_antennas)
-        n_features = 2 * n_antennas * N_SUBCARRIERS
+        self.delay_taps: DelayTaps | None = None
+        n_columns = N_SUBCARRIERS
+        if profile.delay_half_width is not None:
+            self.delay_taps = DelayTaps(n_antennas, profile.delay_half_width)
+            n_columns = self.delay_taps.n_taps
+        self.n_columns = n_columns
+        n_features = 2 * n_antennas * n_columns
         self.standardise = Standardise((n_features,))
         n_joined = 0
         self.dense: nn.Sequential | None = None
@@ -94,7 +109,7 @@ class GridNet(nn.Module):
                 self.image_standardise = Standardise((1, n_antennas, DELAY_TAPS))
                 shape = (1, n_antennas, DELAY_TAPS)
             else:
-                shape = (2, n_antennas, N_SUBCARRIERS)
+                shape = (2, n_antennas, n_columns)
             c1, c2, c3 = profile.conv_channels
             # Stride 2 from the first layer and ReLU: a full-resolution first layer and GELU
             # took 65 % of a 64-antenna training step (profile in README.md).
@@ -120,23 +135,33 @@ class GridNet(nn.Module):
         self.n_embed = profile.head
         self.out = nn.Linear(profile.head, 2)
 
+    def columns(self, pairs: torch.Tensor) -> torch.Tensor:
+        """The frame as the network reads it: its subcarriers, or its delay taps."""
+        return pairs if self.delay_taps is None else self.delay_taps(pairs)
+
     def image(self, pairs: torch.Tensor) -> torch.Tensor:
-        """The image branch's input: the standardised grid [B, 2, A, 100] or angle-delay map."""
+        """The image branch's input: the standardised grid [B, 2, A, columns] or angle-delay map."""
         if self.angle_delay is not None and self.image_standardise is not None:
             return self.image_standardise(torch.log(self.angle_delay(pairs)))
-        grid = self.standardise(pairs).reshape(-1, self.n_antennas, N_SUBCARRIERS, 2)
-        return grid.permute(0, 3, 1, 2)
+        return self._grid(self.standardise(self.columns(pairs)))
+
+    def _grid(self, features: torch.Tensor) -> torch.Tensor:
+        return features.reshape(-1, self.n_antennas, self.n_columns, 2).permute(0, 3, 1, 2)
 
     def dense_inputs(self, pairs: torch.Tensor) -> torch.Tensor:
         """What the dense branch reads (and k-NN is given): the standardised frame."""
-        return self.standardise(pairs)
+        return self.standardise(self.columns(pairs))
 
     def embed(self, pairs: torch.Tensor) -> torch.Tensor:
         parts = []
+        features = self.standardise(self.columns(pairs))
         if self.dense is not None:
-            parts.append(self.dense(self.standardise(pairs)))
+            parts.append(self.dense(features))
         if self.cnn is not None:
-            parts.append(self.cnn(self.image(pairs)))
+            if self.angle_delay is not None:
+                parts.append(self.cnn(self.image(pairs)))
+            else:
+                parts.append(self.cnn(self._grid(features)))
         return self.head(parts[0] if len(parts) == 1 else torch.cat(parts, dim=1))
 
     def forward(self, pairs: torch.Tensor) -> torch.Tensor:

@@ -73,6 +73,24 @@ def _dft(n: int, sign: float) -> tuple[np.ndarray, np.ndarray]:
     return w.real.astype(np.float32), w.imag.astype(np.float32)
 
 
+def delay_columns(taps: Iterable[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Columns of the unitary inverse DFT over the subcarriers for ``taps`` (negative ones wrap):
+    ``h @ (re + j im)`` are those delay taps of a frame ``h`` [..., 100]."""
+    fs_re, fs_im = _dft(N_SUBCARRIERS, 1.0)
+    cols = [t % N_SUBCARRIERS for t in taps]
+    return np.ascontiguousarray(fs_re[:, cols]), np.ascontiguousarray(fs_im[:, cols])
+
+
+def complex_matmul(
+    re: torch.Tensor, im: torch.Tensor, m_re: torch.Tensor, m_im: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(re + j im) @ (m_re + j m_im)`` as four real products."""
+    return (
+        torch.matmul(re, m_re) - torch.matmul(im, m_im),
+        torch.matmul(re, m_im) + torch.matmul(im, m_re),
+    )
+
+
 class AngleDelay(nn.Module):
     """Frame pairs [B, A*100*2] -> angle-delay magnitudes [B, 1, A, DELAY_TAPS].
 
@@ -89,20 +107,18 @@ class AngleDelay(nn.Module):
         super().__init__()
         self.n_antennas = n_antennas
         fa_re, fa_im = _dft(n_antennas, -1.0)
-        fs_re, fs_im = _dft(N_SUBCARRIERS, 1.0)
+        fs_re, fs_im = delay_columns(range(taps))
         self.register_buffer("fa_re", torch.from_numpy(fa_re))
         self.register_buffer("fa_im", torch.from_numpy(fa_im))
-        self.register_buffer("fs_re", torch.from_numpy(np.ascontiguousarray(fs_re[:, :taps])))
-        self.register_buffer("fs_im", torch.from_numpy(np.ascontiguousarray(fs_im[:, :taps])))
+        self.register_buffer("fs_re", torch.from_numpy(fs_re))
+        self.register_buffer("fs_im", torch.from_numpy(fs_im))
 
     def forward(self, pairs: torch.Tensor) -> torch.Tensor:
         h = pairs.reshape(-1, self.n_antennas, N_SUBCARRIERS, 2)
         re, im = h[..., 0], h[..., 1]
         # angle: F_A @ H, then delay: (F_A H) @ F_S (complex products as four real ones)
-        ar = torch.matmul(self.fa_re, re) - torch.matmul(self.fa_im, im)
-        ai = torch.matmul(self.fa_re, im) + torch.matmul(self.fa_im, re)
-        dr = torch.matmul(ar, self.fs_re) - torch.matmul(ai, self.fs_im)
-        di = torch.matmul(ar, self.fs_im) + torch.matmul(ai, self.fs_re)
+        ar, ai = complex_matmul(self.fa_re, self.fa_im, re, im)
+        dr, di = complex_matmul(ar, ai, self.fs_re, self.fs_im)
         return torch.sqrt(dr * dr + di * di + _EPS).unsqueeze(1)
 
 
@@ -115,6 +131,35 @@ LINE_OF_SIGHT_TAPS = (-2, -1, 0, 1, 2)
 #: delay spread than central ones): the noise is independent per element, so 800 elements
 #: estimate the share as well as 6,400 do, at an eighth of the cost.
 SPREAD_ANTENNAS = 8
+
+
+class DelayTaps(nn.Module):
+    """Frame pairs [B, A*100*2] -> the frame's delay taps -T..T as pairs [B, A*(2T+1)*2].
+
+    The 100 subcarriers span 20 MHz, so one delay tap is 50 ns (15 m of path): the line of sight
+    and a room's reflections fall into the first taps, with the leakage of delays between taps
+    decaying around them. Keeping 2T+1 taps keeps that and drops the rest of the band's white
+    measurement noise, and shrinks what the first dense layer reads by 100 / (2T+1).
+    """
+
+    fs_re: torch.Tensor
+    fs_im: torch.Tensor
+
+    def __init__(self, n_antennas: int, half_width: int) -> None:
+        super().__init__()
+        if not 0 <= half_width < N_SUBCARRIERS // 2:
+            limit = N_SUBCARRIERS // 2
+            raise ValueError(f"delay half-width must be in [0, {limit}), got {half_width}")
+        self.n_antennas = n_antennas
+        self.n_taps = 2 * half_width + 1
+        fs_re, fs_im = delay_columns(range(-half_width, half_width + 1))
+        self.register_buffer("fs_re", torch.from_numpy(fs_re))
+        self.register_buffer("fs_im", torch.from_numpy(fs_im))
+
+    def forward(self, pairs: torch.Tensor) -> torch.Tensor:
+        h = pairs.reshape(-1, self.n_antennas, N_SUBCARRIERS, 2)
+        dr, di = complex_matmul(h[..., 0], h[..., 1], self.fs_re, self.fs_im)
+        return torch.stack([dr, di], dim=-1).reshape(-1, self.n_antennas * self.n_taps * 2)
 
 
 class DelaySpread(nn.Module):
@@ -135,17 +180,15 @@ class DelaySpread(nn.Module):
         self.n_antennas = n_antennas
         self.stride = max(1, n_antennas // SPREAD_ANTENNAS)
         self.n_read = len(range(0, n_antennas, self.stride))
-        fs_re, fs_im = _dft(N_SUBCARRIERS, 1.0)
-        taps = [t % N_SUBCARRIERS for t in LINE_OF_SIGHT_TAPS]
-        self.register_buffer("fs_re", torch.from_numpy(np.ascontiguousarray(fs_re[:, taps])))
-        self.register_buffer("fs_im", torch.from_numpy(np.ascontiguousarray(fs_im[:, taps])))
+        fs_re, fs_im = delay_columns(LINE_OF_SIGHT_TAPS)
+        self.register_buffer("fs_re", torch.from_numpy(fs_re))
+        self.register_buffer("fs_im", torch.from_numpy(fs_im))
 
     def forward(self, raw: torch.Tensor) -> torch.Tensor:
         per_antenna = raw.reshape(-1, self.n_antennas, 2 * N_SUBCARRIERS)  # antenna-major
         h = to_complex(per_antenna[:, :: self.stride], self.layout, self.n_read)
         re, im = h[..., 0], h[..., 1]
-        dr = torch.matmul(re, self.fs_re) - torch.matmul(im, self.fs_im)
-        di = torch.matmul(re, self.fs_im) + torch.matmul(im, self.fs_re)
+        dr, di = complex_matmul(re, im, self.fs_re, self.fs_im)
         near = (dr * dr + di * di).sum(dim=(1, 2))
         total = (re * re + im * im).sum(dim=(1, 2))
         return 1.0 - near / (total + _EPS)
@@ -166,8 +209,13 @@ class Standardise(nn.Module):
         return (x - self.mean) / self.std
 
     @torch.no_grad()
-    def fit(self, batches: Iterable[torch.Tensor]) -> Standardise:
-        """Per-element mean and standard deviation over all rows of ``batches`` (one pass)."""
+    def fit(self, batches: Iterable[torch.Tensor], shared_scale: bool = False) -> Standardise:
+        """Per-element mean and standard deviation over all rows of ``batches`` (one pass).
+
+        ``shared_scale``: one standard deviation for every element (their RMS), so elements
+        keep their relative energy -- delay taps far from the line of sight hold little of it,
+        and scaling each to unit variance would make them weigh as much as those that do.
+        """
         total, s1, s2 = 0, torch.zeros(()), torch.zeros(())
         for b in batches:
             b64 = b.double()
@@ -176,6 +224,8 @@ class Standardise(nn.Module):
             s2 = s2 + (b64 * b64).sum(dim=0)
         mean = s1 / total
         var = (s2 / total - mean * mean).clamp_min(0.0)
+        if shared_scale:
+            var = var.mean().expand_as(var)
         self.mean.copy_(mean.float())
         self.std.copy_(torch.sqrt(var).clamp_min(1e-6).float())
         return self

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from csi.features import to_features
-from model_export.inputs import DELAY_TAPS, AngleDelay, FrameNormaliser, Standardise
+from model_export.inputs import DELAY_TAPS, AngleDelay, DelayTaps, FrameNormaliser, Standardise
 
 
 def _frames(n: int = 6, antennas: int = 8, seed: int = 0) -> np.ndarray:
@@ -55,11 +55,50 @@ def test_angle_delay_matches_numpy_fft() -> None:
     np.testing.assert_allclose(got, expected[:, :, :DELAY_TAPS], atol=1e-4)
 
 
+def test_delay_taps_match_numpy_inverse_fft() -> None:
+    h = _frames(antennas=4)
+    pairs = torch.from_numpy(to_features(h, "cartesian"))
+    with torch.no_grad():
+        got = DelayTaps(4, 3)(pairs).numpy().reshape(6, 4, 7, 2)
+    taps = np.fft.ifft(h, axis=2, norm="ortho")[:, :, [-3, -2, -1, 0, 1, 2, 3]]
+    np.testing.assert_allclose(got[..., 0] + 1j * got[..., 1], taps, atol=1e-5)
+
+
+def test_delay_taps_keep_a_band_limited_frame_and_drop_white_noise() -> None:
+    rng = np.random.default_rng(2)
+    taps = np.zeros((200, 8, 100), np.complex128)
+    taps[:, :, [-2, -1, 0, 1, 2]] = rng.normal(size=(200, 8, 5)) + 1j * rng.normal(size=(200, 8, 5))
+    frame = np.fft.fft(taps, axis=2, norm="ortho")
+    noise = rng.normal(size=frame.shape) + 1j * rng.normal(size=frame.shape)
+    layer = DelayTaps(8, 4)
+    with torch.no_grad():
+        kept = layer(torch.from_numpy(to_features(frame.astype(np.complex64), "cartesian")))
+        kept_noise = layer(torch.from_numpy(to_features(noise.astype(np.complex64), "cartesian")))
+    energy = (np.abs(frame) ** 2).sum()
+    assert abs(float((kept.double() ** 2).sum()) / energy - 1.0) < 1e-4  # all of the signal
+    share = float((kept_noise.double() ** 2).sum()) / (np.abs(noise) ** 2).sum()
+    assert abs(share - 9 / 100) < 0.01  # 9 of 100 taps of the noise
+
+
+def test_delay_taps_refuse_a_width_beyond_the_band() -> None:
+    with pytest.raises(ValueError, match="half-width"):
+        DelayTaps(8, 50)
+
+
 def test_standardise_fits_in_one_pass() -> None:
     x = torch.from_numpy(np.random.default_rng(1).normal(3.0, 2.0, (5000, 4)).astype(np.float32))
     layer = Standardise((4,)).fit(iter(torch.split(x, 700)))
     z = layer(x)
     assert z.mean(dim=0).abs().max() < 1e-3 and (z.std(dim=0) - 1).abs().max() < 1e-3
+
+
+def test_standardise_with_a_shared_scale_keeps_relative_energy() -> None:
+    rng = np.random.default_rng(4)
+    x = torch.from_numpy((rng.normal(size=(4000, 3)) * [1.0, 0.1, 0.01] + 5).astype(np.float32))
+    z = Standardise((3,)).fit([x], shared_scale=True)(x)
+    assert z.mean(dim=0).abs().max() < 1e-3  # centred per element
+    np.testing.assert_allclose(z.std(dim=0).numpy(), np.array([1.0, 0.1, 0.01]) * 1.7234, rtol=0.05)
+    assert abs(float((z**2).mean()) - 1.0) < 1e-3  # unit energy over all elements
 
 
 def test_normaliser_exports_to_onnx(tmp_path: Path) -> None:

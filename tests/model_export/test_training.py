@@ -16,7 +16,7 @@ from model_export.augment import NoiseAugmenter, modulus_range
 from model_export.build import build_model, get_profile
 from model_export.defaults import PROFILE_NAMES
 from model_export.evaluation import model_inputs
-from model_export.export import verify_bundle
+from model_export.export import export_onnx, ort_predict, ort_session, verify_bundle
 from model_export.gridnet import GRID_PROFILES, GridNet, GridProfile
 from model_export.pipeline import reexport_bundle, train_bundle
 from model_export.prepare import Prepared, prepare
@@ -129,8 +129,23 @@ def test_grid_bundle_exports_position_and_std(tiny_store: CsiStore, tmp_path: Pa
 
 
 def test_knn_gets_the_grid_models_inputs(prep: Prepared) -> None:
-    """The baseline reads the standardised, frame-normalised CSI the dense branch reads."""
+    """The baseline reads the frame-normalised delay taps the dense branch reads, centred per
+    element and scaled as one (taps far from the line of sight keep their low energy)."""
     model = build_model(prep, "grid-tiny", "mlp")
     z = model_inputs(model, prep.x[prep.split.train[:2000]])
-    assert z.shape == (2000, 1600)
-    assert abs(float(z.mean())) < 0.05 and abs(float(z.std()) - 1.0) < 0.05
+    assert z.shape == (2000, 8 * 5 * 2)  # 8 antennas, taps -2..2, real and imaginary
+    assert abs(float(z.mean())) < 0.05 and abs(float(np.sqrt((z**2).mean())) - 1.0) < 0.05
+    per_tap = np.sqrt((z.reshape(2000, 8, 5, 2) ** 2).mean(axis=(0, 1, 3)))
+    assert per_tap[2] > 1.5 * per_tap[[0, 4]].max()  # tap 0, the line of sight, holds the most
+
+
+@pytest.mark.parametrize("profile", ["grid", "grid-delay"])
+def test_grid_networks_export_to_onnx_with_parity(
+    prep: Prepared, profile: str, tmp_path: Path
+) -> None:
+    model = build_model(prep, profile)
+    path = export_onnx(model, prep.x.shape[1], tmp_path / "m.onnx")
+    rows = prep.x[prep.split.test[:64]]
+    with torch.no_grad():
+        expected = model(torch.from_numpy(np.ascontiguousarray(rows)))[0].numpy()
+    np.testing.assert_allclose(ort_predict(ort_session(path), rows), expected, atol=1e-2)
