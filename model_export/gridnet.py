@@ -1,9 +1,10 @@
 """The default network: a hybrid of a dense branch on the frame and a CNN on its image.
 
 Both branches read the frame after :class:`~model_export.inputs.FrameNormaliser` (common phase
-and gain removed). The dense branch sees it standardised per element; the image branch sees the
-same values as an antenna x subcarrier grid (two channels: real, imaginary) or the frame's
-angle-delay magnitudes. One head joins them into (x, y), as the HyNN does.
+and gain removed), as its 100 subcarriers or its first delay taps (``grid-delay``, the default).
+The dense branch sees it standardised; the image branch sees the same values as an antenna x
+subcarrier (or tap) grid (two channels: real, imaginary) or the frame's angle-delay magnitudes.
+One head joins them into (x, y), as the HyNN does.
 """
 
 from __future__ import annotations
