@@ -140,29 +140,28 @@ class GridNet(nn.Module):
         """The frame as the network reads it: its subcarriers, or its delay taps."""
         return pairs if self.delay_taps is None else self.delay_taps(pairs)
 
-    def image(self, pairs: torch.Tensor) -> torch.Tensor:
-        """The image branch's input: the standardised grid [B, 2, A, columns] or angle-delay map."""
-        if self.angle_delay is not None and self.image_standardise is not None:
-            return self.image_standardise(torch.log(self.angle_delay(pairs)))
-        return self._grid(self.standardise(self.columns(pairs)))
-
-    def _grid(self, features: torch.Tensor) -> torch.Tensor:
-        return features.reshape(-1, self.n_antennas, self.n_columns, 2).permute(0, 3, 1, 2)
-
     def dense_inputs(self, pairs: torch.Tensor) -> torch.Tensor:
         """What the dense branch reads (and k-NN is given): the standardised frame."""
         return self.standardise(self.columns(pairs))
 
+    def image(self, pairs: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
+        """The image branch's input: the standardised grid [B, 2, A, columns] or angle-delay map.
+
+        ``features``: the frame's :meth:`dense_inputs` when the caller has them already.
+        """
+        if self.angle_delay is not None and self.image_standardise is not None:
+            return self.image_standardise(torch.log(self.angle_delay(pairs)))
+        if features is None:
+            features = self.dense_inputs(pairs)
+        return features.reshape(-1, self.n_antennas, self.n_columns, 2).permute(0, 3, 1, 2)
+
     def embed(self, pairs: torch.Tensor) -> torch.Tensor:
         parts = []
-        features = self.standardise(self.columns(pairs))
+        features = self.dense_inputs(pairs)
         if self.dense is not None:
             parts.append(self.dense(features))
         if self.cnn is not None:
-            if self.angle_delay is not None:
-                parts.append(self.cnn(self.image(pairs)))
-            else:
-                parts.append(self.cnn(self._grid(features)))
+            parts.append(self.cnn(self.image(pairs, features)))
         return self.head(parts[0] if len(parts) == 1 else torch.cat(parts, dim=1))
 
     def forward(self, pairs: torch.Tensor) -> torch.Tensor:
