@@ -61,6 +61,7 @@ def _model_options(p: argparse.ArgumentParser) -> None:
         help="network: 'grid' = frame-normalised CSI, dense branch + CNN on the antenna x "
         "subcarrier grid; 'angle-delay' = CNN on the angle-delay map; 'grid-cartesian' = "
         "without the normalisation; 'grid-delay' = both branches on the frame's delay taps -8..8; "
+        "'angle-taps' = the same with the CNN on the taps' DFT over the antennas; "
         "'paper' = the published HyNN (polar, TINTO), 'compact' = "
         "a narrower HyNN; 'tiny', 'grid-tiny' = smoke tests only",
     )

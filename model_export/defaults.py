@@ -12,6 +12,7 @@ PROFILE_NAMES = (
     "angle-delay",
     "grid-cartesian",
     "grid-delay",
+    "angle-taps",
     "paper",
     "compact",
     "tiny",

@@ -3,7 +3,8 @@
 Both branches read the frame after :class:`~model_export.inputs.FrameNormaliser` (common phase
 and gain removed), as its 100 subcarriers or its first delay taps (``grid-delay``, the default).
 The dense branch sees it standardised; the image branch sees the same values as an antenna x
-subcarrier (or tap) grid (two channels: real, imaginary) or the frame's angle-delay magnitudes.
+subcarrier (or tap) grid (two channels: real, imaginary), the taps' DFT over the antennas
+(``angle-taps``: an angle x delay image) or the frame's angle-delay magnitudes.
 One head joins them into (x, y), as the HyNN does.
 """
 
@@ -18,9 +19,16 @@ from torch import nn
 
 from csi.geometry import N_SUBCARRIERS
 from model_export.hynn import BRANCHES, Branches
-from model_export.inputs import DELAY_TAPS, AngleDelay, DelayTaps, InputKind, Standardise
+from model_export.inputs import (
+    DELAY_TAPS,
+    AngleDelay,
+    AngleTaps,
+    DelayTaps,
+    InputKind,
+    Standardise,
+)
 
-ImageKind = Literal["grid", "angle-delay"]
+ImageKind = Literal["grid", "angle-delay", "angle-taps"]
 
 
 @dataclass(frozen=True)
@@ -57,6 +65,7 @@ GRID_PROFILES: dict[str, GridProfile] = {
     "angle-delay": GridProfile("angle-delay", image="angle-delay"),
     "grid-cartesian": GridProfile("grid-cartesian", inputs="cartesian"),
     "grid-delay": GridProfile("grid-delay", delay_half_width=8),
+    "angle-taps": GridProfile("angle-taps", image="angle-taps", delay_half_width=8),
     # For tests and smoke runs only (on delay taps, like the default).
     "grid-tiny": GridProfile(
         "grid-tiny",
@@ -93,6 +102,8 @@ class GridNet(nn.Module):
         if profile.delay_half_width is not None:
             self.delay_taps = DelayTaps(n_antennas, profile.delay_half_width)
             n_columns = self.delay_taps.n_taps
+        elif profile.image == "angle-taps":
+            raise ValueError(f"profile {profile.name!r}: the angle-taps image needs delay taps")
         self.n_columns = n_columns
         n_features = 2 * n_antennas * n_columns
         self.standardise = Standardise((n_features,))
@@ -100,6 +111,7 @@ class GridNet(nn.Module):
         self.dense: nn.Sequential | None = None
         self.cnn: nn.Sequential | None = None
         self.angle_delay: AngleDelay | None = None
+        self.angle_taps: AngleTaps | None = None
         self.image_standardise: Standardise | None = None
         if branches in ("hybrid", "mlp"):
             self.dense = _dense(n_features, profile.dense_widths, dropout)
@@ -110,6 +122,8 @@ class GridNet(nn.Module):
                 self.image_standardise = Standardise((1, n_antennas, DELAY_TAPS))
                 shape = (1, n_antennas, DELAY_TAPS)
             else:
+                if profile.image == "angle-taps":
+                    self.angle_taps = AngleTaps(n_antennas, n_columns)
                 shape = (2, n_antennas, n_columns)
             c1, c2, c3 = profile.conv_channels
             # Stride 2 from the first layer and ReLU: a full-resolution first layer and GELU
@@ -145,7 +159,8 @@ class GridNet(nn.Module):
         return self.standardise(self.columns(pairs))
 
     def image(self, pairs: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
-        """The image branch's input: the standardised grid [B, 2, A, columns] or angle-delay map.
+        """The image branch's input [B, C, A, columns]: the standardised grid, its DFT over the
+        antennas (``angle-taps``) or the angle-delay map.
 
         ``features``: the frame's :meth:`dense_inputs` when the caller has them already.
         """
@@ -153,6 +168,8 @@ class GridNet(nn.Module):
             return self.image_standardise(torch.log(self.angle_delay(pairs)))
         if features is None:
             features = self.dense_inputs(pairs)
+        if self.angle_taps is not None:
+            return self.angle_taps(features)
         return features.reshape(-1, self.n_antennas, self.n_columns, 2).permute(0, 3, 1, 2)
 
     def embed(self, pairs: torch.Tensor) -> torch.Tensor:

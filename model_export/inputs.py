@@ -4,10 +4,11 @@ Clients send the flat vector of :mod:`csi.features` (modulus/argument or real/im
 antenna and subcarrier). The array is not phase-calibrated and every frame has its own common
 phase and gain, and the polar argument wraps at +-pi, so the raw vector is a poor fingerprint.
 :class:`FrameNormaliser` rebuilds the complex frame and removes the common phase and gain;
-:class:`AngleDelay` turns a frame into its angle-delay magnitudes, and :class:`DelaySpread`
-measures how much of a frame's energy lies away from the line of sight (how noisy it is). All
-are plain tensor algebra (cos, sin, sums, constant matrix products), so they export to ONNX
-with the network.
+:class:`DelayTaps` keeps its first delay taps and :class:`AngleTaps` turns those into an
+angle x delay image; :class:`AngleDelay` gives a frame's angle-delay magnitudes, and
+:class:`DelaySpread` measures how much of a frame's energy lies away from the line of sight
+(how noisy it is). All are plain tensor algebra (cos, sin, sums, constant matrix products),
+so they export to ONNX with the network.
 """
 
 from __future__ import annotations
@@ -160,6 +161,31 @@ class DelayTaps(nn.Module):
         h = pairs.reshape(-1, self.n_antennas, N_SUBCARRIERS, 2)
         dr, di = complex_matmul(h[..., 0], h[..., 1], self.fs_re, self.fs_im)
         return torch.stack([dr, di], dim=-1).reshape(-1, self.n_antennas * self.n_taps * 2)
+
+
+class AngleTaps(nn.Module):
+    """Standardised delay-tap pairs [B, A*T*2] -> their DFT over the antennas [B, 2, A, T].
+
+    A uniform linear array's DFT over its elements maps each path's angle of arrival to a
+    peak (the line of sight, a column of the image), where the antenna x tap grid spreads it
+    over every element as a phase ramp. The DFT is unitary, so with one shared input scale the
+    image keeps the dense inputs' scale; the two channels are its real and imaginary parts.
+    """
+
+    fa_re: torch.Tensor
+    fa_im: torch.Tensor
+
+    def __init__(self, n_antennas: int, n_taps: int) -> None:
+        super().__init__()
+        self.n_antennas, self.n_taps = n_antennas, n_taps
+        fa_re, fa_im = _dft(n_antennas, -1.0)
+        self.register_buffer("fa_re", torch.from_numpy(fa_re))
+        self.register_buffer("fa_im", torch.from_numpy(fa_im))
+
+    def forward(self, taps: torch.Tensor) -> torch.Tensor:
+        h = taps.reshape(-1, self.n_antennas, self.n_taps, 2)
+        ar, ai = complex_matmul(self.fa_re, self.fa_im, h[..., 0], h[..., 1])
+        return torch.stack([ar, ai], dim=1)
 
 
 class DelaySpread(nn.Module):

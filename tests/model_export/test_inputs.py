@@ -9,7 +9,14 @@ import pytest
 import torch
 
 from csi.features import to_features
-from model_export.inputs import DELAY_TAPS, AngleDelay, DelayTaps, FrameNormaliser, Standardise
+from model_export.inputs import (
+    DELAY_TAPS,
+    AngleDelay,
+    AngleTaps,
+    DelayTaps,
+    FrameNormaliser,
+    Standardise,
+)
 
 
 def _frames(n: int = 6, antennas: int = 8, seed: int = 0) -> np.ndarray:
@@ -62,6 +69,30 @@ def test_delay_taps_match_numpy_inverse_fft() -> None:
         got = DelayTaps(4, 3)(pairs).numpy().reshape(6, 4, 7, 2)
     taps = np.fft.ifft(h, axis=2, norm="ortho")[:, :, [-3, -2, -1, 0, 1, 2, 3]]
     np.testing.assert_allclose(got[..., 0] + 1j * got[..., 1], taps, atol=1e-5)
+
+
+def test_angle_taps_match_numpy_fft_over_the_antennas() -> None:
+    h = _frames(antennas=16)
+    taps = DelayTaps(16, 3)(torch.from_numpy(to_features(h, "cartesian")))
+    with torch.no_grad():
+        got = AngleTaps(16, 7)(taps).numpy()
+    expected = np.fft.fft(
+        np.fft.ifft(h, axis=2, norm="ortho")[:, :, [-3, -2, -1, 0, 1, 2, 3]], axis=1, norm="ortho"
+    )
+    assert got.shape == (6, 2, 16, 7)
+    np.testing.assert_allclose(got[:, 0] + 1j * got[:, 1], expected, atol=1e-5)
+
+
+def test_angle_taps_focus_a_plane_wave_on_one_angle() -> None:
+    # A path arriving on DFT bin 5 of a 16-element array: a phase ramp over the elements.
+    ramp = np.exp(2j * np.pi * 5 * np.arange(16) / 16)
+    taps = np.zeros((1, 16, 7, 2), np.float32)
+    taps[0, :, 3, 0], taps[0, :, 3, 1] = ramp.real, ramp.imag
+    with torch.no_grad():
+        image = AngleTaps(16, 7)(torch.from_numpy(taps.reshape(1, -1))).numpy()[0]
+    energy = (image**2).sum(axis=0)
+    assert energy[5, 3] == pytest.approx(energy.sum(), rel=1e-5)
+    assert energy.sum() == pytest.approx((taps**2).sum(), rel=1e-5)  # unitary
 
 
 def test_delay_taps_keep_a_band_limited_frame_and_drop_white_noise() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,12 @@ def prep(tiny_store: CsiStore) -> Prepared:
 def test_every_profile_name_builds() -> None:
     for name in PROFILE_NAMES:
         assert get_profile(name).name == name
+
+
+def test_the_angle_taps_image_needs_delay_taps() -> None:
+    profile = replace(GRID_PROFILES["angle-taps"], delay_half_width=None)
+    with pytest.raises(ValueError, match="needs delay taps"):
+        GridNet(8, profile)
 
 
 @pytest.mark.parametrize(("antennas", "rate"), [(8, 0.0), (16, 0.0), (32, 0.1), (64, 0.1)])
@@ -139,7 +146,7 @@ def test_knn_gets_the_grid_models_inputs(prep: Prepared) -> None:
     assert per_tap[2] > 1.5 * per_tap[[0, 4]].max()  # tap 0, the line of sight, holds the most
 
 
-@pytest.mark.parametrize("profile", ["grid", "grid-delay"])
+@pytest.mark.parametrize("profile", ["grid", "grid-delay", "angle-taps"])
 def test_grid_networks_export_to_onnx_with_parity(
     prep: Prepared, profile: str, tmp_path: Path
 ) -> None:
