@@ -16,11 +16,13 @@ from model_export.defaults import (
     DEFAULT_BATCH_SIZE,
     DEFAULT_EPOCHS,
     DEFAULT_LEARNING_RATE,
+    DEFAULT_LOSS,
     DEFAULT_NOISE_EXPERT,
     DEFAULT_PROFILE,
     DEFAULT_SCHEDULE,
     DEFAULT_THREADS,
     DEFAULT_WEIGHT_DECAY,
+    LOSSES,
     PROFILE_NAMES,
     SCHEDULES,
 )
@@ -97,6 +99,13 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
         choices=SCHEDULES,
         default=DEFAULT_SCHEDULE,
         help="learning-rate schedule: warm-up + cosine decay (one-cycle) or constant",
+    )
+    p.add_argument(
+        "--loss",
+        choices=LOSSES,
+        default=DEFAULT_LOSS,
+        help="training loss: the mean Euclidean distance (the error reported) or the mean "
+        "squared error of the scaled coordinates",
     )
     p.add_argument(
         "--noise-expert",
@@ -212,6 +221,7 @@ def _config(args: argparse.Namespace) -> Any:
         learning_rate=args.lr,
         weight_decay=args.weight_decay,
         schedule=args.schedule,
+        loss=args.loss,
         seed=args.seed,
         device=args.device,
         progress=not args.no_progress,

@@ -26,6 +26,10 @@ DEFAULT_LEARNING_RATE = 2e-3
 DEFAULT_WEIGHT_DECAY = 1e-2
 SCHEDULES = ("onecycle", "constant")
 DEFAULT_SCHEDULE = "onecycle"
+#: Training loss: ``euclidean`` = the mean distance (mm-proportional) between estimate and truth,
+#: the very error reported; ``mse`` = the mean squared error of the scaled coordinates.
+LOSSES = ("euclidean", "mse")
+DEFAULT_LOSS = "euclidean"
 #: Early stopping: epochs without a better validation mean error before training stops.
 DEFAULT_PATIENCE = 10
 #: CPU threads for torch; 0 = torch's default (every core).

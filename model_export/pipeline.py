@@ -200,6 +200,7 @@ def train_bundle(
         "learning_rate": config.learning_rate,
         "weight_decay": config.weight_decay,
         "schedule": config.schedule,
+        "loss": config.loss,
         "augment": list(config.augment),
         "device": result.device,
         "threads": config.threads or torch.get_num_threads(),

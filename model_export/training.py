@@ -28,10 +28,12 @@ from model_export.defaults import (
     DEFAULT_BATCH_SIZE,
     DEFAULT_EPOCHS,
     DEFAULT_LEARNING_RATE,
+    DEFAULT_LOSS,
     DEFAULT_PATIENCE,
     DEFAULT_SCHEDULE,
     DEFAULT_THREADS,
     DEFAULT_WEIGHT_DECAY,
+    LOSSES,
     SCHEDULES,
 )
 from model_export.hynn import Branches, LocaliserNet, positions
@@ -48,6 +50,7 @@ class TrainConfig:
     learning_rate: float = DEFAULT_LEARNING_RATE
     weight_decay: float = DEFAULT_WEIGHT_DECAY
     schedule: str = DEFAULT_SCHEDULE
+    loss: str = DEFAULT_LOSS
     patience: int = DEFAULT_PATIENCE
     seed: int = 0
     device: str = "auto"
@@ -60,6 +63,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.schedule not in SCHEDULES:
             raise ValueError(f"unknown schedule {self.schedule!r}; expected one of {SCHEDULES}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"unknown loss {self.loss!r}; expected one of {LOSSES}")
         if self.epochs < 1 or self.batch_size < 2 or self.learning_rate <= 0:
             raise ValueError("--epochs must be >= 1, --batch-size >= 2 and --lr > 0")
         if self.weight_decay < 0 or self.threads < 0:
@@ -198,6 +203,26 @@ def fit(
         torch.set_num_threads(previous_threads)  # the caller's process keeps its setting
 
 
+class EuclideanLoss(nn.Module):
+    """Mean distance between scaled estimates and targets, each axis weighed by its span in mm.
+
+    The error reported (and early-stopped on) is the mean Euclidean distance; the squared
+    error instead weighs a row 100 mm off a hundred times one 10 mm off, so a few hard rows
+    (far from their neighbours, or with a weak line of sight) pull the fit away from the many.
+    """
+
+    weights: torch.Tensor
+
+    def __init__(self, target_range_mm: np.ndarray) -> None:
+        super().__init__()
+        span = np.asarray(target_range_mm, dtype=np.float64)
+        self.register_buffer("weights", torch.from_numpy(span / span.mean()).float())
+
+    def forward(self, scaled: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        d = (scaled - target) * self.weights
+        return torch.sqrt((d * d).sum(dim=1) + 1e-12).mean()
+
+
 class _Loop:
     def __init__(
         self,
@@ -230,7 +255,9 @@ class _Loop:
             self.scheduler = torch.optim.lr_scheduler.OneCycleLR(
                 self.optimiser, max_lr=config.learning_rate, total_steps=config.epochs * self.steps
             )
-        self.loss_fn = nn.MSELoss()
+        self.loss_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = nn.MSELoss()
+        if config.loss == "euclidean":
+            self.loss_fn = EuclideanLoss(self.span)
 
     def val_error_mm(self) -> float:
         pred = predict_scaled(self.model, self.xv, self.device)

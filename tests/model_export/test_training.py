@@ -21,7 +21,7 @@ from model_export.export import export_onnx, ort_predict, ort_session, verify_bu
 from model_export.gridnet import GRID_PROFILES, GridNet, GridProfile
 from model_export.pipeline import reexport_bundle, train_bundle
 from model_export.prepare import Prepared, prepare
-from model_export.training import TrainConfig, fit
+from model_export.training import EuclideanLoss, TrainConfig, fit
 
 
 @pytest.fixture(scope="module")
@@ -81,6 +81,18 @@ def test_an_interrupted_run_resumes_to_the_same_weights(prep: Prepared, tmp_path
     resumed = _train(prep, state, None)
     for key, value in whole.items():
         torch.testing.assert_close(resumed[key], value)
+
+
+def test_the_euclidean_loss_is_the_mean_error_in_mm_over_the_mean_span() -> None:
+    span = np.array([1200.0, 2400.0])
+    rng = np.random.default_rng(0)
+    target = rng.uniform(size=(50, 2))
+    scaled = target + rng.normal(scale=0.02, size=(50, 2))
+    mm = np.linalg.norm((scaled - target) * span, axis=1).mean()
+    loss = EuclideanLoss(span)(torch.from_numpy(scaled).float(), torch.from_numpy(target).float())
+    assert float(loss) * span.mean() == pytest.approx(mm, rel=1e-5)
+    with pytest.raises(ValueError, match="unknown loss"):
+        TrainConfig(loss="huber")
 
 
 def test_augmenter_adds_the_papers_noise_only_where_asked(prep: Prepared) -> None:
