@@ -80,8 +80,11 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--epochs",
         type=int,
-        default=DEFAULT_EPOCHS,
-        help="epochs of the schedule (early stopping, patience 10, may stop sooner)",
+        default=None,
+        help="epochs of the schedule (default: by antenna count, "
+        + ", ".join(f"{e} from {a}" for a, e in DEFAULT_EPOCHS)
+        + "); early stopping after a quarter of them (at least 10) without a better "
+        "validation error",
     )
     p.add_argument("--device", default="auto", help="'auto' (GPU when present), 'cpu', 'cuda:0'")
     p.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE, help="batch size")

@@ -19,7 +19,10 @@ PROFILE_NAMES = (
     "grid-tiny",
 )
 DEFAULT_PROFILE = "grid-delay"
-DEFAULT_EPOCHS = 60
+#: Epochs of the schedule by antenna count: ``(from_antennas, epochs)`` pairs, the last one at
+#: or below the count applies (``--epochs N`` sets one for all). An 8-antenna epoch costs a
+#: sixth of a 64-antenna one and its network still improves at epoch 60 (README.md, "Ablation").
+DEFAULT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 150), (16, 60))
 DEFAULT_BATCH_SIZE = 128
 #: Peak learning rate of the one-cycle schedule (the constant rate with ``--schedule constant``).
 DEFAULT_LEARNING_RATE = 2e-3
@@ -30,8 +33,23 @@ DEFAULT_SCHEDULE = "onecycle"
 #: the very error reported; ``mse`` = the mean squared error of the scaled coordinates.
 LOSSES = ("euclidean", "mse")
 DEFAULT_LOSS = "euclidean"
-#: Early stopping: epochs without a better validation mean error before training stops.
+#: Early stopping: epochs without a better validation mean error before training stops, at
+#: least this many and a quarter of the schedule (the high-rate middle of a long one-cycle
+#: schedule has stretches of ten epochs without a better validation error).
 DEFAULT_PATIENCE = 10
+
+
+def default_epochs(n_antennas: int) -> int:
+    """The schedule's epochs for a network of ``n_antennas`` (:data:`DEFAULT_EPOCHS`)."""
+    epochs = [count for start, count in sorted(DEFAULT_EPOCHS) if start <= n_antennas]
+    return epochs[-1] if epochs else min(DEFAULT_EPOCHS)[1]
+
+
+def default_patience(epochs: int) -> int:
+    """Early stopping's patience for a schedule of ``epochs``."""
+    return max(DEFAULT_PATIENCE, epochs // 4)
+
+
 #: CPU threads for torch; 0 = torch's default (every core).
 DEFAULT_THREADS = 0
 #: Noise levels (csi.noise.NOISE_LEVELS) drawn per training row as augmentation; () = none.

@@ -174,7 +174,7 @@ def train_bundle(
     of the same configuration. Test metrics are those of the exported fp32 graph (what the
     service runs); the covariance and the std calibration come from validation rows.
     """
-    config = replace(config or TrainConfig(), **overrides)
+    config = replace(config or TrainConfig(), **overrides).for_antennas(n_antennas)
     t0 = time.perf_counter()
     prep = prepare(
         store, n_antennas, split=split, seed=config.seed, layout=layout, progress=config.progress

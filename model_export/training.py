@@ -11,7 +11,7 @@ import copy
 import random
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,15 +26,15 @@ from model_export.checkpoint import load_state, save_state
 from model_export.defaults import (
     DEFAULT_AUGMENT,
     DEFAULT_BATCH_SIZE,
-    DEFAULT_EPOCHS,
     DEFAULT_LEARNING_RATE,
     DEFAULT_LOSS,
-    DEFAULT_PATIENCE,
     DEFAULT_SCHEDULE,
     DEFAULT_THREADS,
     DEFAULT_WEIGHT_DECAY,
     LOSSES,
     SCHEDULES,
+    default_epochs,
+    default_patience,
 )
 from model_export.hynn import Branches, LocaliserNet, positions
 from model_export.prepare import Prepared
@@ -44,14 +44,16 @@ Augment = Callable[[np.ndarray, np.random.Generator], np.ndarray]
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = DEFAULT_EPOCHS
+    #: ``None``: by antenna count (``defaults.DEFAULT_EPOCHS``), fixed by :meth:`for_antennas`.
+    epochs: int | None = None
     batch_size: int = DEFAULT_BATCH_SIZE
     #: Peak rate of the one-cycle schedule, or the constant rate.
     learning_rate: float = DEFAULT_LEARNING_RATE
     weight_decay: float = DEFAULT_WEIGHT_DECAY
     schedule: str = DEFAULT_SCHEDULE
     loss: str = DEFAULT_LOSS
-    patience: int = DEFAULT_PATIENCE
+    #: ``None``: ``defaults.default_patience(epochs)``.
+    patience: int | None = None
     seed: int = 0
     device: str = "auto"
     progress: bool = True
@@ -65,10 +67,31 @@ class TrainConfig:
             raise ValueError(f"unknown schedule {self.schedule!r}; expected one of {SCHEDULES}")
         if self.loss not in LOSSES:
             raise ValueError(f"unknown loss {self.loss!r}; expected one of {LOSSES}")
-        if self.epochs < 1 or self.batch_size < 2 or self.learning_rate <= 0:
+        if (self.epochs is not None and self.epochs < 1) or (
+            self.batch_size < 2 or self.learning_rate <= 0
+        ):
             raise ValueError("--epochs must be >= 1, --batch-size >= 2 and --lr > 0")
+        if self.patience is not None and self.patience < 1:
+            raise ValueError("patience must be >= 1")
         if self.weight_decay < 0 or self.threads < 0:
             raise ValueError("--weight-decay and --threads must be >= 0")
+
+    def for_antennas(self, n_antennas: int) -> TrainConfig:
+        """This configuration with its epochs fixed for a network of ``n_antennas``."""
+        if self.epochs is not None:
+            return self
+        return replace(self, epochs=default_epochs(n_antennas))
+
+    @property
+    def schedule_epochs(self) -> int:
+        if self.epochs is None:
+            raise ValueError("the epochs depend on the antenna count: use for_antennas() first")
+        return self.epochs
+
+    @property
+    def stop_patience(self) -> int:
+        """Epochs without a better validation error before training stops."""
+        return default_patience(self.schedule_epochs) if self.patience is None else self.patience
 
     def fingerprint(self) -> dict[str, Any]:
         """What must match for a saved training state to be resumed."""
@@ -132,6 +155,7 @@ def train_model(
     ``config.augment`` adds the paper's noise to training rows; ``x_val`` replaces the
     validation rows' features (see :func:`fit`).
     """
+    config = config.for_antennas(prep.n_antennas)
     torch.manual_seed(config.seed)  # initial weights depend on the seed only
     model = build_model(prep, profile, branches, config.seed)
     augment = None
@@ -253,7 +277,9 @@ class _Loop:
         self.scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
         if config.schedule == "onecycle":
             self.scheduler = torch.optim.lr_scheduler.OneCycleLR(
-                self.optimiser, max_lr=config.learning_rate, total_steps=config.epochs * self.steps
+                self.optimiser,
+                max_lr=config.learning_rate,
+                total_steps=config.schedule_epochs * self.steps,
             )
         self.loss_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = nn.MSELoss()
         if config.loss == "euclidean":
@@ -308,10 +334,10 @@ class _Loop:
             first = saved["epoch"] + 1
         resumed = first - 1
         start = time.perf_counter() - (saved["seconds"] if saved is not None else 0.0)
-        epochs = range(first, config.epochs + 1)
+        epochs = range(first, config.schedule_epochs + 1)
         bar = tqdm(epochs, desc=desc, disable=not config.progress, unit="epoch")
         epoch = resumed
-        stopped = wait >= config.patience
+        stopped = wait >= config.stop_patience
         for epoch in bar:
             if stopped:
                 break
@@ -334,7 +360,7 @@ class _Loop:
             bar.set_postfix(
                 loss=f"{train_loss:.5f}", val_mm=f"{val_err:.1f}", best=f"{best_err:.1f}"
             )
-            stopped = wait >= config.patience
+            stopped = wait >= config.stop_patience
             if state_path is not None:
                 save_state(
                     {
