@@ -63,14 +63,31 @@ class PolarNoise:
     ) -> np.ndarray:
         """Noisy copies of the features from given standard-normal draws (one per modulus, one
         per argument), so that a caller with a faster generator (training's) brings its own."""
-        x = np.array(polar_features, dtype=np.float32, copy=True)
         fraction = noise_fraction(self.level)
-        if fraction == 0.0:
-            return x
-        lo, hi = self.modulus_range
-        modulus, argument = x[..., 0::2], x[..., 1::2]
-        modulus += (fraction * (hi - lo) * modulus_draws).astype(np.float32)
-        argument += (fraction * 2 * np.pi * argument_draws).astype(np.float32)
-        np.clip(modulus, lo, hi, out=modulus)
-        np.clip(argument, -np.pi, np.pi, out=argument)
+        return perturb_polar(
+            polar_features, self.modulus_range, fraction, modulus_draws, argument_draws
+        )
+
+
+def perturb_polar(
+    polar_features: np.ndarray,
+    modulus_range: tuple[float, float],
+    fraction: float | np.ndarray,
+    modulus_draws: np.ndarray,
+    argument_draws: np.ndarray,
+) -> np.ndarray:
+    """The paper's noise at ``fraction`` of each range from given draws (a new float32 array).
+
+    ``fraction`` may be one per row (shape [N, 1]) so a batch of mixed levels costs one pass.
+    """
+    x = np.array(polar_features, dtype=np.float32, copy=True)
+    if np.all(np.asarray(fraction) == 0.0):
         return x
+    lo, hi = modulus_range
+    f = np.asarray(fraction, dtype=np.float32)
+    modulus, argument = x[..., 0::2], x[..., 1::2]
+    modulus += (f * np.float32(hi - lo)) * modulus_draws.astype(np.float32, copy=False)
+    argument += (f * np.float32(2 * np.pi)) * argument_draws.astype(np.float32, copy=False)
+    np.clip(modulus, lo, hi, out=modulus)
+    np.clip(argument, -np.pi, np.pi, out=argument)
+    return x

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from csi.features import FeatureLayout, convert_layout
-from csi.noise import NOISE_LEVELS, PolarNoise
+from csi.noise import NOISE_LEVELS, PolarNoise, noise_fraction, perturb_polar
 from model_export.prepare import Prepared
 
 #: Training rows the modulus range is taken from (the extremes settle within a few per mille).
@@ -56,15 +56,19 @@ class NoiseAugmenter:
 
     def __call__(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         out = np.array(x, dtype=np.float32)
-        which = rng.integers(0, len(self.levels), len(out))
-        for i, level in enumerate(self.levels):
-            rows = np.flatnonzero(which == i)
-            if len(rows) and level != "none":
-                noise = PolarNoise(self.modulus_range, level)
-                polar = convert_layout(out[rows], self.layout, "polar")
-                modulus, argument = standard_normal((2, *noise.draws_shape(polar.shape)), rng)
-                noisy = noise.perturb(polar, modulus, argument)
-                out[rows] = convert_layout(noisy, "polar", self.layout)
+        fractions = np.array([noise_fraction(level) for level in self.levels], np.float32)
+        row_fraction = fractions[rng.integers(0, len(self.levels), len(out))]
+        noisy = np.flatnonzero(row_fraction > 0)
+        if not len(noisy):
+            return out
+        # One pass over every noisy row, whatever its level (the rows of 'none' untouched).
+        rows = slice(None) if len(noisy) == len(out) else noisy
+        polar = convert_layout(out[rows], self.layout, "polar")
+        draws = standard_normal((2, *PolarNoise.draws_shape(polar.shape)), rng)
+        perturbed = perturb_polar(
+            polar, self.modulus_range, row_fraction[rows, None], draws[0], draws[1]
+        )
+        out[rows] = convert_layout(perturbed, "polar", self.layout)
         return out
 
 
