@@ -107,8 +107,8 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
         "--loss",
         choices=LOSSES,
         default=DEFAULT_LOSS,
-        help="training loss: the mean Euclidean distance (the error reported) or the mean "
-        "squared error of the scaled coordinates",
+        help="training loss: the mean squared error of the scaled coordinates, or the mean "
+        "Euclidean distance (the error reported)",
     )
     p.add_argument(
         "--noise-expert",

@@ -18,7 +18,7 @@ PROFILE_NAMES = (
     "tiny",
     "grid-tiny",
 )
-DEFAULT_PROFILE = "grid-delay"
+DEFAULT_PROFILE = "angle-taps"
 #: Epochs of the schedule by antenna count: ``(from_antennas, epochs)`` pairs, the last one at
 #: or below the count applies (``--epochs N`` sets one for all). An 8-antenna epoch costs a
 #: sixth of a 64-antenna one and its network still improves at epoch 60 (README.md, "Ablation").
@@ -29,10 +29,11 @@ DEFAULT_LEARNING_RATE = 2e-3
 DEFAULT_WEIGHT_DECAY = 1e-2
 SCHEDULES = ("onecycle", "constant")
 DEFAULT_SCHEDULE = "onecycle"
-#: Training loss: ``euclidean`` = the mean distance (mm-proportional) between estimate and truth,
-#: the very error reported; ``mse`` = the mean squared error of the scaled coordinates.
-LOSSES = ("euclidean", "mse")
-DEFAULT_LOSS = "euclidean"
+#: Training loss: ``mse`` = the mean squared error of the scaled coordinates; ``euclidean`` = the
+#: mean distance between estimate and truth, the error reported. The distance is better on the
+#: random split and worse on the spatial one at 8 antennas (README.md, "Ablation").
+LOSSES = ("mse", "euclidean")
+DEFAULT_LOSS = "mse"
 #: Early stopping: epochs without a better validation mean error before training stops, at
 #: least this many and a quarter of the schedule (the high-rate middle of a long one-cycle
 #: schedule has stretches of ten epochs without a better validation error).
