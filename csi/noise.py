@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from csi.features import canonical_polar
 from csi.paper import NOISE_LEVELS
 
 
@@ -76,7 +77,8 @@ def perturb_polar(
     modulus_draws: np.ndarray,
     argument_draws: np.ndarray,
 ) -> np.ndarray:
-    """The paper's noise at ``fraction`` of each range from given draws (a new float32 array).
+    """The paper's noise at ``fraction`` of each range from given draws (a new float32 array,
+    arguments in (-pi, pi] as :func:`csi.features.canonical_polar` gives them).
 
     ``fraction`` may be one per row (shape [N, 1]) so a batch of mixed levels costs one pass.
     """
@@ -90,4 +92,4 @@ def perturb_polar(
     argument += (f * np.float32(2 * np.pi)) * argument_draws.astype(np.float32, copy=False)
     np.clip(modulus, lo, hi, out=modulus)
     np.clip(argument, -np.pi, np.pi, out=argument)
-    return x
+    return canonical_polar(x)

@@ -55,21 +55,21 @@ class NoiseAugmenter:
             raise ValueError(f"noise levels must be some of {', '.join(NOISE_LEVELS)}: {unknown}")
 
     def __call__(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        out = np.array(x, dtype=np.float32)
         fractions = np.array([noise_fraction(level) for level in self.levels], np.float32)
-        row_fraction = fractions[rng.integers(0, len(self.levels), len(out))]
+        row_fraction = fractions[rng.integers(0, len(self.levels), len(x))]
         noisy = np.flatnonzero(row_fraction > 0)
-        if not len(noisy):
-            return out
-        # One pass over every noisy row, whatever its level (the rows of 'none' untouched).
-        rows = slice(None) if len(noisy) == len(out) else noisy
-        polar = convert_layout(out[rows], self.layout, "polar")
-        draws = standard_normal((2, *PolarNoise.draws_shape(polar.shape)), rng)
-        perturbed = perturb_polar(
-            polar, self.modulus_range, row_fraction[rows, None], draws[0], draws[1]
-        )
-        out[rows] = convert_layout(perturbed, "polar", self.layout)
+        if len(noisy) == len(x):  # one pass over the batch, whatever each row's level
+            return self._perturb(x, row_fraction[:, None], rng)
+        out = np.array(x, dtype=np.float32)
+        if len(noisy):  # the rows of 'none' stay as they are
+            out[noisy] = self._perturb(x[noisy], row_fraction[noisy, None], rng)
         return out
+
+    def _perturb(self, x: np.ndarray, fraction: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        polar = x if self.layout == "polar" else convert_layout(x, self.layout, "polar")
+        draws = standard_normal((2, *PolarNoise.draws_shape(polar.shape)), rng)
+        noisy = perturb_polar(polar, self.modulus_range, fraction, draws[0], draws[1])
+        return noisy if self.layout == "polar" else convert_layout(noisy, "polar", self.layout)
 
 
 def standard_normal(shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
