@@ -23,6 +23,7 @@ from model_export.defaults import (
     DEFAULT_THREADS,
     DEFAULT_WEIGHT_DECAY,
     LOSSES,
+    NOISE_EXPERT_EPOCHS,
     PROFILE_NAMES,
     SCHEDULES,
 )
@@ -83,8 +84,8 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="epochs of the schedule (default: by antenna count, "
         + ", ".join(f"{e} from {a}" for a, e in DEFAULT_EPOCHS)
-        + "); early stopping after a quarter of them (at least 10) without a better "
-        "validation error",
+        + f"; the noise expert {NOISE_EXPERT_EPOCHS}); early stopping after a quarter of them "
+        "(at least 10) without a better validation error",
     )
     p.add_argument("--device", default="auto", help="'auto' (GPU when present), 'cpu', 'cuda:0'")
     p.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE, help="batch size")

@@ -58,3 +58,7 @@ DEFAULT_AUGMENT: tuple[str, ...] = ()
 #: Noise levels the noise expert of a bundle is trained on (its gate picks it per frame);
 #: () = one network only.
 DEFAULT_NOISE_EXPERT: tuple[str, ...] = ("low", "medium", "high")
+#: The noise expert's epochs at every antenna count unless ``--epochs`` is given: its error is
+#: the noise's (hundreds of mm at 8 antennas), and a longer schedule there would cost 100 s of
+#: the four bundles' 20 minutes.
+NOISE_EXPERT_EPOCHS = 60

@@ -187,7 +187,7 @@ class AngleTaps(nn.Module):
         # is symmetric); on strided views the products are 40 x slower
         h = taps.reshape(-1, self.n_antennas, self.n_taps, 2).permute(3, 0, 2, 1).contiguous()
         ar, ai = complex_matmul(h[0], h[1], self.fa_re, self.fa_im)
-        return torch.stack([ar, ai], dim=1).transpose(2, 3)
+        return torch.stack([ar, ai], dim=1).transpose(2, 3).contiguous()  # 5-10 % off the CNN
 
 
 class DelaySpread(nn.Module):

@@ -174,7 +174,8 @@ def train_bundle(
     of the same configuration. Test metrics are those of the exported fp32 graph (what the
     service runs); the covariance and the std calibration come from validation rows.
     """
-    config = replace(config or TrainConfig(), **overrides).for_antennas(n_antennas)
+    given = replace(config or TrainConfig(), **overrides)
+    config = given.for_antennas(n_antennas)
     t0 = time.perf_counter()
     prep = prepare(
         store, n_antennas, split=split, seed=config.seed, layout=layout, progress=config.progress
@@ -214,7 +215,7 @@ def train_bundle(
     served: Localiser = model
     if noise_expert:
         served, training["noise_expert"] = train_noise_expert(
-            prep, model, profile, config, noise_expert, state_paths[1]
+            prep, model, profile, given, noise_expert, state_paths[1]
         )
         training["parameters"] = count_parameters(served)
         training["timings_s"]["train"] += training["noise_expert"]["train_seconds"]
