@@ -66,9 +66,10 @@ GRID_PROFILES: dict[str, GridProfile] = {
     "grid-cartesian": GridProfile("grid-cartesian", inputs="cartesian"),
     "grid-delay": GridProfile("grid-delay", delay_half_width=8),
     "angle-taps": GridProfile("angle-taps", image="angle-taps", delay_half_width=8),
-    # For tests and smoke runs only (on delay taps, like the default).
+    # For tests and smoke runs only (the default's inputs and image, narrow).
     "grid-tiny": GridProfile(
         "grid-tiny",
+        image="angle-taps",
         dense_widths=(16,),
         conv_channels=(4, 4, 4),
         image_width=8,
