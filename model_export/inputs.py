@@ -166,8 +166,8 @@ class DelayTaps(nn.Module):
 class AngleTaps(nn.Module):
     """Standardised delay-tap pairs [B, A*T*2] -> their DFT over the antennas [B, 2, A, T].
 
-    A uniform linear array's DFT over its elements maps each path's angle of arrival to a
-    peak (the line of sight, a column of the image), where the antenna x tap grid spreads it
+    A uniform linear array's DFT over its elements turns each path into a peak, its angle of
+    arrival the row and its delay the column, where the antenna x tap grid spreads the path
     over every element as a phase ramp. The DFT is unitary, so with one shared input scale the
     image keeps the dense inputs' scale; the two channels are its real and imaginary parts.
     """
