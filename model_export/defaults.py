@@ -6,6 +6,11 @@ They are the best configuration measured on the 20 mm store (see README.md, "Abl
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TypeVar
+
+T = TypeVar("T")
+
 #: Every network profile (``gridnet.GRID_PROFILES`` and ``hynn.PROFILES`` hold their widths).
 PROFILE_NAMES = (
     "grid",
@@ -29,21 +34,35 @@ DEFAULT_LEARNING_RATE = 2e-3
 DEFAULT_WEIGHT_DECAY = 1e-2
 SCHEDULES = ("onecycle", "constant")
 DEFAULT_SCHEDULE = "onecycle"
-#: Training loss: ``mse`` = the mean squared error of the scaled coordinates; ``euclidean`` = the
-#: mean distance between estimate and truth, the error reported. The distance is better on the
-#: random split and worse on the spatial one at 8 antennas (README.md, "Ablation").
 LOSSES = ("mse", "euclidean")
-DEFAULT_LOSS = "mse"
+#: Training loss by antenna count, as :data:`DEFAULT_EPOCHS`: ``mse`` = the mean squared error of
+#: the scaled coordinates; ``euclidean`` = the mean distance between estimate and truth, the
+#: error reported. The distance is 1-4 mm better on the random split at every count and on the
+#: spatial split at 16 and 64 antennas, 7-11 mm worse there at 8 (two seeds) and 32 (README.md,
+#: "Ablation"); ``--loss`` sets one for all.
+DEFAULT_LOSSES: tuple[tuple[int, str], ...] = ((8, "mse"), (16, "euclidean"))
 #: Early stopping: epochs without a better validation mean error before training stops, at
 #: least this many and a quarter of the schedule (the high-rate middle of a long one-cycle
 #: schedule has stretches of ten epochs without a better validation error).
 DEFAULT_PATIENCE = 10
 
 
+def by_antenna_count(table: Sequence[tuple[int, T]], n_antennas: int) -> T:
+    """The value of the last ``(from_antennas, value)`` pair at or below ``n_antennas`` (the
+    first pair's for a count below them all)."""
+    ordered = sorted(table, key=lambda pair: pair[0])
+    values = [value for start, value in ordered if start <= n_antennas]
+    return values[-1] if values else ordered[0][1]
+
+
 def default_epochs(n_antennas: int) -> int:
     """The schedule's epochs for a network of ``n_antennas`` (:data:`DEFAULT_EPOCHS`)."""
-    epochs = [count for start, count in sorted(DEFAULT_EPOCHS) if start <= n_antennas]
-    return epochs[-1] if epochs else min(DEFAULT_EPOCHS)[1]
+    return by_antenna_count(DEFAULT_EPOCHS, n_antennas)
+
+
+def default_loss(n_antennas: int) -> str:
+    """The training loss of a network of ``n_antennas`` (:data:`DEFAULT_LOSSES`)."""
+    return by_antenna_count(DEFAULT_LOSSES, n_antennas)
 
 
 def default_patience(epochs: int) -> int:
@@ -62,3 +81,6 @@ DEFAULT_NOISE_EXPERT: tuple[str, ...] = ("low", "medium", "high")
 #: the noise's (hundreds of mm at 8 antennas), and a longer schedule there would cost 100 s of
 #: the four bundles' 20 minutes.
 NOISE_EXPERT_EPOCHS = 60
+#: The noise expert's loss at every antenna count unless ``--loss`` is given (the squared error,
+#: the one its measurements were made with).
+NOISE_EXPERT_LOSS = "mse"

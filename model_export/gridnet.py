@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from csi.geometry import N_SUBCARRIERS
+from model_export.defaults import by_antenna_count
 from model_export.hynn import BRANCHES, Branches
 from model_export.inputs import (
     DELAY_TAPS,
@@ -53,8 +54,7 @@ class GridProfile:
     delay_half_width: int | None = None
 
     def dropout_at(self, n_antennas: int) -> float:
-        rates = [rate for start, rate in sorted(self.dropout) if start <= n_antennas]
-        return rates[-1] if rates else min(self.dropout)[1]
+        return by_antenna_count(self.dropout, n_antennas)
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
