@@ -16,7 +16,7 @@ from model_export.defaults import (
     DEFAULT_BATCH_SIZE,
     DEFAULT_EPOCHS,
     DEFAULT_LEARNING_RATE,
-    DEFAULT_LOSSES,
+    DEFAULT_LOSS,
     DEFAULT_NOISE_EXPERT,
     DEFAULT_PROFILE,
     DEFAULT_SCHEDULE,
@@ -24,7 +24,6 @@ from model_export.defaults import (
     DEFAULT_WEIGHT_DECAY,
     LOSSES,
     NOISE_EXPERT_EPOCHS,
-    NOISE_EXPERT_LOSS,
     PROFILE_NAMES,
     SCHEDULES,
 )
@@ -108,11 +107,9 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--loss",
         choices=LOSSES,
-        default=None,
+        default=DEFAULT_LOSS,
         help="training loss: the mean squared error of the scaled coordinates, or the mean "
-        "Euclidean distance (the error reported) (default: by antenna count, "
-        + ", ".join(f"{loss} from {a}" for a, loss in DEFAULT_LOSSES)
-        + f"; the noise expert {NOISE_EXPERT_LOSS})",
+        "Euclidean distance (the error reported)",
     )
     p.add_argument(
         "--noise-expert",

@@ -34,13 +34,12 @@ DEFAULT_LEARNING_RATE = 2e-3
 DEFAULT_WEIGHT_DECAY = 1e-2
 SCHEDULES = ("onecycle", "constant")
 DEFAULT_SCHEDULE = "onecycle"
+#: Training loss: ``mse`` = the mean squared error of the scaled coordinates; ``euclidean`` = the
+#: mean distance between estimate and truth, the error reported. The distance is 1-4 mm better
+#: on the random split at every antenna count but worse on the 8-antenna spatial split, for the
+#: int8 graphs at 16 and 32 antennas, and for the odometry filter at 64 (README.md, "Ablation").
 LOSSES = ("mse", "euclidean")
-#: Training loss by antenna count, as :data:`DEFAULT_EPOCHS`: ``mse`` = the mean squared error of
-#: the scaled coordinates; ``euclidean`` = the mean distance between estimate and truth, the
-#: error reported. The distance is 1-4 mm better on the random split at every count and on the
-#: spatial split at 16 and 64 antennas, 7-11 mm worse there at 8 (two seeds) and 32 (README.md,
-#: "Ablation"); ``--loss`` sets one for all.
-DEFAULT_LOSSES: tuple[tuple[int, str], ...] = ((8, "mse"), (16, "euclidean"))
+DEFAULT_LOSS = "mse"
 #: Early stopping: epochs without a better validation mean error before training stops, at
 #: least this many and a quarter of the schedule (the high-rate middle of a long one-cycle
 #: schedule has stretches of ten epochs without a better validation error).
@@ -60,11 +59,6 @@ def default_epochs(n_antennas: int) -> int:
     return by_antenna_count(DEFAULT_EPOCHS, n_antennas)
 
 
-def default_loss(n_antennas: int) -> str:
-    """The training loss of a network of ``n_antennas`` (:data:`DEFAULT_LOSSES`)."""
-    return by_antenna_count(DEFAULT_LOSSES, n_antennas)
-
-
 def default_patience(epochs: int) -> int:
     """Early stopping's patience for a schedule of ``epochs``."""
     return max(DEFAULT_PATIENCE, epochs // 4)
@@ -81,6 +75,3 @@ DEFAULT_NOISE_EXPERT: tuple[str, ...] = ("low", "medium", "high")
 #: the noise's (hundreds of mm at 8 antennas), and a longer schedule there would cost 100 s of
 #: the four bundles' 20 minutes.
 NOISE_EXPERT_EPOCHS = 60
-#: The noise expert's loss at every antenna count unless ``--loss`` is given (the squared error,
-#: the one its measurements were made with).
-NOISE_EXPERT_LOSS = "mse"

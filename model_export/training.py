@@ -27,13 +27,13 @@ from model_export.defaults import (
     DEFAULT_AUGMENT,
     DEFAULT_BATCH_SIZE,
     DEFAULT_LEARNING_RATE,
+    DEFAULT_LOSS,
     DEFAULT_SCHEDULE,
     DEFAULT_THREADS,
     DEFAULT_WEIGHT_DECAY,
     LOSSES,
     SCHEDULES,
     default_epochs,
-    default_loss,
     default_patience,
 )
 from model_export.hynn import Branches, LocaliserNet, positions
@@ -51,8 +51,7 @@ class TrainConfig:
     learning_rate: float = DEFAULT_LEARNING_RATE
     weight_decay: float = DEFAULT_WEIGHT_DECAY
     schedule: str = DEFAULT_SCHEDULE
-    #: ``None``: by antenna count (``defaults.DEFAULT_LOSSES``), fixed by :meth:`for_antennas`.
-    loss: str | None = None
+    loss: str = DEFAULT_LOSS
     #: ``None``: ``defaults.default_patience(epochs)``.
     patience: int | None = None
     seed: int = 0
@@ -66,7 +65,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.schedule not in SCHEDULES:
             raise ValueError(f"unknown schedule {self.schedule!r}; expected one of {SCHEDULES}")
-        if self.loss is not None and self.loss not in LOSSES:
+        if self.loss not in LOSSES:
             raise ValueError(f"unknown loss {self.loss!r}; expected one of {LOSSES}")
         if (self.epochs is not None and self.epochs < 1) or (
             self.batch_size < 2 or self.learning_rate <= 0
@@ -78,12 +77,10 @@ class TrainConfig:
             raise ValueError("--weight-decay and --threads must be >= 0")
 
     def for_antennas(self, n_antennas: int) -> TrainConfig:
-        """This configuration with its epochs and loss fixed for a network of ``n_antennas``."""
-        return replace(
-            self,
-            epochs=default_epochs(n_antennas) if self.epochs is None else self.epochs,
-            loss=default_loss(n_antennas) if self.loss is None else self.loss,
-        )
+        """This configuration with its epochs fixed for a network of ``n_antennas``."""
+        if self.epochs is not None:
+            return self
+        return replace(self, epochs=default_epochs(n_antennas))
 
     @property
     def schedule_epochs(self) -> int:
@@ -285,8 +282,6 @@ class _Loop:
                 total_steps=config.schedule_epochs * self.steps,
             )
         self.loss_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = nn.MSELoss()
-        if config.loss is None:
-            raise ValueError("the loss depends on the antenna count: use for_antennas() first")
         if config.loss == "euclidean":
             self.loss_fn = EuclideanLoss(self.span)
 

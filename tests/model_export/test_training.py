@@ -63,7 +63,7 @@ def _train(prep: Prepared, state: Path | None, stop_after: int | None) -> dict[s
 
     torch.manual_seed(0)
     model = build_model(prep, "grid-tiny")
-    config = TrainConfig(epochs=3, batch_size=256, progress=False, threads=1).for_antennas(8)
+    config = TrainConfig(epochs=3, batch_size=256, progress=False, threads=1)
     span = prep.target_span_mm
     split = prep.split
     fit(model, prep.x, prep.y, split.train, split.val, span, config, augment=identity,
@@ -83,16 +83,9 @@ def test_an_interrupted_run_resumes_to_the_same_weights(prep: Prepared, tmp_path
         torch.testing.assert_close(resumed[key], value)
 
 
-def test_epochs_loss_and_patience_follow_the_antenna_count_unless_given() -> None:
+def test_epochs_and_patience_follow_the_antenna_count_unless_given() -> None:
     by_count = {n: TrainConfig().for_antennas(n) for n in (8, 16, 32, 64)}
     assert {n: c.epochs for n, c in by_count.items()} == {8: 150, 16: 60, 32: 60, 64: 60}
-    assert {n: c.loss for n, c in by_count.items()} == {
-        8: "mse",
-        16: "euclidean",
-        32: "euclidean",
-        64: "euclidean",
-    }
-    assert TrainConfig(loss="mse").for_antennas(64).loss == "mse"
     assert by_count[8].stop_patience == 37 and by_count[64].stop_patience == 15
     assert TrainConfig(epochs=20).for_antennas(8).stop_patience == 10
     assert TrainConfig(epochs=20, patience=3).for_antennas(64).epochs == 20
