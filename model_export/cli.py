@@ -31,7 +31,9 @@ from model_export.defaults import (
 _FMT = argparse.ArgumentDefaultsHelpFormatter
 #: Kept in sync with model_export.data.SPLITS / evaluation.METHODS (not imported: torch).
 _SPLITS = ("random", "spatial")
-_METHODS = ("hynn", "knn", "mlp", "cnn")
+_METHODS = ("hynn", "knn", "mlp", "cnn", "likelihood")
+#: The likelihood baseline runs when named: it measures the noise, not a localiser to serve.
+_DEFAULT_METHODS = ("hynn", "knn", "mlp", "cnn")
 
 
 def _training_options(p: argparse.ArgumentParser) -> None:
@@ -184,7 +186,12 @@ def register(subparsers: Any) -> None:
         "--splits", nargs="+", choices=_SPLITS, default=list(_SPLITS), help="split kinds"
     )
     p.add_argument(
-        "--methods", nargs="+", choices=_METHODS, default=list(_METHODS), help="methods to run"
+        "--methods",
+        nargs="+",
+        choices=_METHODS,
+        default=list(_DEFAULT_METHODS),
+        help="methods to run ('likelihood': the Bayes estimate under the paper's noise model, "
+        "told each test set's level; only when named)",
     )
     p.add_argument(
         "--noise",

@@ -1,8 +1,10 @@
 """``hynn evaluate``: every method on the same splits, one table, plots and a JSON of it all.
 
 Methods: the HyNN (from a bundle of ``hynn train`` when one matches the split, else trained
-here), k-NN fingerprinting, and each branch of the HyNN alone. The paper's HyNN figures sit
-beside ours, marked as what they are: measured on the real dataset, random split.
+here), k-NN fingerprinting, each branch of the HyNN alone, and the Bayes estimate under the
+paper's noise model (told each test set's level: what a noisy frame still carries). The
+paper's HyNN figures sit beside ours, marked as what they are: measured on the real dataset,
+random split.
 """
 
 from __future__ import annotations
@@ -19,11 +21,12 @@ import torch
 from tqdm.auto import tqdm
 
 from csi.bundle import BundleManifest
-from csi.features import FeatureLayout
+from csi.features import FeatureLayout, convert_layout
+from csi.noise import noise_fraction
 from csi.paper import TEST_MEAN_ERROR_MM
 from csi.store import MANIFEST_FILE, CsiStore
-from model_export.augment import noisy_rows
-from model_export.baselines import KnnRegressor
+from model_export.augment import modulus_range, noisy_rows
+from model_export.baselines import KnnRegressor, NoiseLikelihoodFingerprint
 from model_export.build import build_model
 from model_export.data import SplitName
 from model_export.defaults import DEFAULT_PROFILE
@@ -35,8 +38,14 @@ from model_export.pipeline import FP32_FILE, bundle_name
 from model_export.prepare import Prepared, prepare
 from model_export.training import TrainConfig, predict_mm, train_model
 
-METHODS = ("hynn", "knn", "mlp", "cnn")
-METHOD_TITLES = {"hynn": "HyNN", "knn": "k-NN", "mlp": "MLP only", "cnn": "CNN only"}
+METHODS = ("hynn", "knn", "mlp", "cnn", "likelihood")
+METHOD_TITLES = {
+    "hynn": "HyNN",
+    "knn": "k-NN",
+    "mlp": "MLP only",
+    "cnn": "CNN only",
+    "likelihood": "noise-model likelihood",
+}
 
 
 @dataclass
@@ -107,7 +116,7 @@ def run_method(
     truth = prep.xy_mm[prep.split.test]
     start = time.perf_counter()
     detail: dict[str, Any] = {}
-    predict: Callable[[np.ndarray], np.ndarray]
+    predict: Callable[[np.ndarray, str], np.ndarray]
     if method == "knn":
         inputs = build_model(prep, profile, "mlp", config.seed)
         train, val = prep.split.train, prep.split.val
@@ -117,8 +126,23 @@ def run_method(
         )
         detail.update(k=knn.k, weighted=knn.weighted, inputs=f"{profile} dense inputs")
 
-        def predict(raw: np.ndarray) -> np.ndarray:
+        def predict(raw: np.ndarray, level: str) -> np.ndarray:
             return knn.predict(model_inputs(inputs, raw))
+
+    elif method == "likelihood":
+        train, val = prep.split.train, prep.split.val
+        span = modulus_range(prep.x, prep.layout, train)
+        fingerprint = NoiseLikelihoodFingerprint().fit(
+            _polar(prep, prep.x[train]), prep.xy_mm[train], span
+        )
+        detail["validation_mean_error_mm"] = {}
+
+        def predict(raw: np.ndarray, level: str) -> np.ndarray:
+            fraction = noise_fraction(level)
+            val_rows = _polar(prep, noisy_rows(prep, val, level, seed=1))
+            scores = fingerprint.select(val_rows, prep.xy_mm[val], fraction)
+            detail["validation_mean_error_mm"][level] = scores
+            return fingerprint.predict(_polar(prep, raw), fraction)
 
     elif method in ("hynn", "mlp", "cnn"):
         bundle = (
@@ -132,7 +156,7 @@ def run_method(
             train_s = BundleManifest.load(bundle).training.get("timings_s", {}).get("train")
             detail["train_seconds"] = train_s
 
-            def predict(raw: np.ndarray) -> np.ndarray:
+            def predict(raw: np.ndarray, level: str) -> np.ndarray:
                 return ort_predict(session, raw)
 
         else:
@@ -156,7 +180,7 @@ def run_method(
                     "learning_curve": [round(h["val_mean_error_mm"], 1) for h in expert["history"]],
                 }
 
-            def predict(raw: np.ndarray) -> np.ndarray:
+            def predict(raw: np.ndarray, level: str) -> np.ndarray:
                 return predict_mm(served, raw)
 
     else:
@@ -165,7 +189,7 @@ def run_method(
     results = []
     for level, raw in test_features.items():
         t0 = time.perf_counter()
-        pred = predict(raw)
+        pred = predict(raw, level)
         results.append(
             MethodResult(
                 method=method,
@@ -179,6 +203,10 @@ def run_method(
             )
         )
     return results
+
+
+def _polar(prep: Prepared, raw: np.ndarray) -> np.ndarray:
+    return convert_layout(raw, prep.layout, "polar")
 
 
 def markdown_table(results: Sequence[MethodResult], store: CsiStore) -> str:
@@ -217,7 +245,7 @@ def evaluate(
     out_dir: Path,
     *,
     splits: Sequence[SplitName] = ("random", "spatial"),
-    methods: Sequence[str] = METHODS,
+    methods: Sequence[str] = ("hynn", "knn", "mlp", "cnn"),
     profile: str = DEFAULT_PROFILE,
     models_dir: Path | None = None,
     config: TrainConfig | None = None,

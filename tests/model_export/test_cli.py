@@ -43,6 +43,21 @@ def test_evaluate_reuses_the_bundle_and_writes_the_table(
     assert (out / "error-map-random-8-hynn.png").stat().st_size > 0
 
 
+def test_evaluate_runs_the_likelihood_baseline_at_each_noise_level(
+    tiny_store: CsiStore, tmp_path: Path
+) -> None:
+    out = tmp_path / "results"
+    argv = ["evaluate", "--data", str(tiny_store.path), "--antennas", "8", "--splits", "random"]
+    argv += ["--methods", "likelihood", "--noise", "none", "high", "--out", str(out)]
+    assert main([*argv, "--no-progress", "--no-plots"]) == 0
+    results = json.loads((out / "evaluation.json").read_text())["results"]
+    assert [r["noise"] for r in results] == ["none", "high"]
+    chosen = results[-1]["detail"]["validation_mean_error_mm"]
+    assert set(chosen) == {"none", "high"} and all(len(v) == 7 for v in chosen.values())
+    assert all(r["metrics"]["mean_error_mm"] > 0 for r in results)
+    assert "noise-model likelihood" in (out / "evaluation.md").read_text()
+
+
 def test_export_rebuilds_and_verifies(tiny_bundle: Path, tmp_path: Path) -> None:
     out = tmp_path / "re"
     assert main(["export", str(tiny_bundle), "--out", str(out)]) == 0

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from csi.geometry import grid_positions_mm
-from model_export.baselines import KnnRegressor
+from csi.noise import PolarNoise
+from model_export.baselines import KnnRegressor, NoiseLikelihoodFingerprint
 from model_export.data import BLOCK_MM, MinMaxFit, _block_ids, make_split
 from model_export.metrics import error_covariance_mm2, localisation_metrics
 
@@ -79,3 +80,60 @@ def test_knn_picks_k_on_validation() -> None:
     )
     err = np.linalg.norm(knn.predict(x[350:]) - y[350:], axis=1).mean()
     assert err < 100.0
+
+
+def _polar_rows(rng: np.random.Generator, n: int, elements: int) -> np.ndarray:
+    rows = np.empty((n, 2 * elements), dtype=np.float32)
+    rows[:, 0::2] = rng.uniform(0.0, 1.0, (n, elements))
+    rows[:, 1::2] = rng.uniform(-np.pi, np.pi, (n, elements))
+    return rows
+
+
+def test_noise_likelihood_is_the_clipped_gaussian_density() -> None:
+    """Against the density of csi.noise's model written element by element (scipy.stats)."""
+    from scipy.stats import norm
+
+    rng = np.random.default_rng(0)
+    clean = _polar_rows(rng, 6, 40)
+    lo, hi = float(clean[:, 0::2].min()), float(clean[:, 0::2].max())
+    fraction = 0.3
+    frames = PolarNoise((lo, hi), fraction)(clean[:3], rng)
+    fp = NoiseLikelihoodFingerprint().fit(clean, np.zeros((6, 2)), (lo, hi))
+    got = fp.log_likelihood(frames, fraction)
+    s_mod, s_arg = fraction * (hi - lo), fraction * 2 * np.pi
+    want = np.zeros_like(got)
+    for i, frame in enumerate(frames.astype(np.float64)):
+        for j, row in enumerate(clean.astype(np.float64)):
+            for o, c in zip(frame[0::2], row[0::2], strict=True):
+                if o <= lo:
+                    want[i, j] += norm.logcdf((lo - c) / s_mod)
+                elif o >= hi:
+                    want[i, j] += norm.logsf((hi - c) / s_mod)
+                else:
+                    want[i, j] += norm.logpdf(o, c, s_mod)
+            for o, c in zip(frame[1::2], row[1::2], strict=True):
+                if o >= np.float32(np.pi):  # clipped at either end, read back as +pi
+                    want[i, j] += np.logaddexp(
+                        norm.logsf((np.pi - c) / s_arg), norm.logcdf((-np.pi - c) / s_arg)
+                    )
+                else:
+                    want[i, j] += norm.logpdf(o, c, s_arg)
+    clipped = (frames[:, 0::2] <= lo).any() and (frames[:, 1::2] >= np.float32(np.pi)).any()
+    assert clipped  # both kinds of tail term are exercised
+    # equal up to one constant per frame (the densities' normalisers)
+    assert np.allclose(got - got[:, :1], want - want[:, :1], atol=1e-6)
+
+
+def test_noise_likelihood_finds_the_surveyed_row_under_heavy_noise() -> None:
+    rng = np.random.default_rng(1)
+    clean = _polar_rows(rng, 200, 400)
+    y = rng.uniform(0, 1000, size=(200, 2))
+    lo, hi = float(clean[:, 0::2].min()), float(clean[:, 0::2].max())
+    noise = PolarNoise((lo, hi), "high")
+    fp = NoiseLikelihoodFingerprint().fit(clean, y, (lo, hi))
+    with pytest.raises(RuntimeError, match="select"):
+        fp.predict(clean[:1], 0.3)
+    scores = fp.select(noise(clean[:50], rng), y[:50], 0.3)
+    assert min(scores.values()) == scores[f"temperature={fp.temperature[0.3]}"]
+    err = np.linalg.norm(fp.predict(noise(clean[50:], rng), 0.3) - y[50:], axis=1)
+    assert np.median(err) < 1.0  # the row itself (uniform guessing: ~500 mm)
