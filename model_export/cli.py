@@ -86,9 +86,7 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="epochs of the schedule (default: by antenna count, "
         + ", ".join(f"{e} from {a}" for a, e in DEFAULT_EPOCHS)
-        + "; the noise expert "
-        + ", ".join(f"{e} from {a}" for a, e in NOISE_EXPERT_EPOCHS)
-        + "); early stopping after a quarter of them "
+        + f"; the noise expert {NOISE_EXPERT_EPOCHS}); early stopping after a quarter of them "
         "(at least 10) without a better validation error",
     )
     p.add_argument("--device", default="auto", help="'auto' (GPU when present), 'cpu', 'cuda:0'")

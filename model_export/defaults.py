@@ -27,7 +27,7 @@ DEFAULT_PROFILE = "angle-taps"
 #: Epochs of the schedule by antenna count: ``(from_antennas, epochs)`` pairs, the last one at
 #: or below the count applies (``--epochs N`` sets one for all). An 8-antenna epoch costs a
 #: sixth of a 64-antenna one and its network still improves at epoch 60 (README.md, "Ablation").
-DEFAULT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 150), (16, 60), (64, 130))
+DEFAULT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 150), (16, 60))
 DEFAULT_BATCH_SIZE = 128
 #: Peak learning rate of the one-cycle schedule (the constant rate with ``--schedule constant``).
 DEFAULT_LEARNING_RATE = 2e-3
@@ -71,13 +71,7 @@ DEFAULT_AUGMENT: tuple[str, ...] = ()
 #: Noise levels the noise expert of a bundle is trained on (its gate picks it per frame);
 #: () = one network only.
 DEFAULT_NOISE_EXPERT: tuple[str, ...] = ("low", "medium", "high")
-#: The noise expert's epochs by antenna count unless ``--epochs`` is given, as
-#: :data:`DEFAULT_EPOCHS`: its error is the noise's (hundreds of mm at 8 antennas), and at 32
-#: and 64 antennas 30 epochs leave the four bundles' 20 minutes room for the clean 64-antenna
-#: network's 130 (README.md, "Ablation").
-NOISE_EXPERT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 60), (32, 30))
-
-
-def noise_expert_epochs(n_antennas: int) -> int:
-    """The noise expert's epochs for ``n_antennas`` (:data:`NOISE_EXPERT_EPOCHS`)."""
-    return by_antenna_count(NOISE_EXPERT_EPOCHS, n_antennas)
+#: The noise expert's epochs at every antenna count unless ``--epochs`` is given: its error is
+#: the noise's (hundreds of mm at 8 antennas), and a longer schedule there would cost 100 s of
+#: the four bundles' 20 minutes.
+NOISE_EXPERT_EPOCHS = 60

@@ -20,7 +20,7 @@ import torch
 
 from csi.noise import NOISE_LEVELS
 from model_export.augment import NoiseAugmenter, modulus_range, noisy_rows
-from model_export.defaults import noise_expert_epochs
+from model_export.defaults import NOISE_EXPERT_EPOCHS
 from model_export.hynn import LocaliserNet, NoiseGatedLocaliser
 from model_export.inputs import DelaySpread
 from model_export.prepare import Prepared
@@ -100,9 +100,7 @@ def train_noise_expert(
     x_val = NoiseAugmenter(prep.layout, span, levels)(
         prep.x[val], np.random.default_rng(config.seed + 1)
     )
-    expert_config = replace(
-        config, augment=levels, epochs=config.epochs or noise_expert_epochs(prep.n_antennas)
-    )
+    expert_config = replace(config, augment=levels, epochs=config.epochs or NOISE_EXPERT_EPOCHS)
     branches = clean.net.branches
     expert, result = train_model(prep, profile, expert_config, branches, state_path, x_val)
     uncertainty = fit_std_head(expert, x_val, prep.y[val], prep.target_span_mm, config.seed)
