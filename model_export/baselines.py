@@ -167,13 +167,14 @@ class NoiseLikelihoodFingerprint:
         self, polar_val: np.ndarray, y_val_mm: np.ndarray, fraction: float
     ) -> dict[str, float]:
         """Pick the temperature for frames of this noise ``fraction`` on validation rows."""
-        ll = self.log_likelihood(polar_val, fraction)
-        scores = {
-            f"temperature={t}": float(
-                np.linalg.norm(self._posterior_mean(ll, t) - y_val_mm, axis=1).mean()
-            )
-            for t in self.temperatures
-        }
+        polar_val, y_val_mm = np.asarray(polar_val), np.asarray(y_val_mm)
+        total = dict.fromkeys(self.temperatures, 0.0)
+        for i in range(0, len(polar_val), self.chunk):  # one chunk's likelihoods in memory
+            ll = self.log_likelihood(polar_val[i : i + self.chunk], fraction)
+            truth = y_val_mm[i : i + self.chunk]
+            for t in self.temperatures:
+                total[t] += float(np.linalg.norm(self._posterior_mean(ll, t) - truth, axis=1).sum())
+        scores = {f"temperature={t}": e / len(polar_val) for t, e in total.items()}
         best = min(self.temperatures, key=lambda t: scores[f"temperature={t}"])
         self.temperature[float(fraction)] = best
         return scores

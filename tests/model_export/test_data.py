@@ -133,7 +133,10 @@ def test_noise_likelihood_finds_the_surveyed_row_under_heavy_noise() -> None:
     fp = NoiseLikelihoodFingerprint().fit(clean, y, (lo, hi))
     with pytest.raises(RuntimeError, match="select"):
         fp.predict(clean[:1], 0.3)
-    scores = fp.select(noise(clean[:50], rng), y[:50], 0.3)
+    val = noise(clean[:50], rng)
+    scores = fp.select(val, y[:50], 0.3)
     assert min(scores.values()) == scores[f"temperature={fp.temperature[0.3]}"]
+    chunked = NoiseLikelihoodFingerprint(chunk=16).fit(clean, y, (lo, hi))  # 4 chunks of rows
+    assert chunked.select(val, y[:50], 0.3) == pytest.approx(scores)
     err = np.linalg.norm(fp.predict(noise(clean[50:], rng), 0.3) - y[50:], axis=1)
     assert np.median(err) < 1.0  # the row itself (uniform guessing: ~500 mm)
