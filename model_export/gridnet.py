@@ -152,35 +152,41 @@ class GridNet(nn.Module):
         self.out = nn.Linear(profile.head, 2)
 
     def columns(self, pairs: torch.Tensor) -> torch.Tensor:
-        """The frame as the network reads it: its subcarriers, or its delay taps."""
+        """The frame as the network reads it: its subcarriers, or its delay taps (no weights:
+        training computes it once per row, :meth:`embed_columns` does the rest)."""
         return pairs if self.delay_taps is None else self.delay_taps(pairs)
 
     def dense_inputs(self, pairs: torch.Tensor) -> torch.Tensor:
         """What the dense branch reads (and k-NN is given): the standardised frame."""
         return self.standardise(self.columns(pairs))
 
-    def image(self, pairs: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
-        """The image branch's input [B, C, A, columns]: the standardised grid, its DFT over the
-        antennas (``angle-taps``) or the angle-delay map.
+    def image(self, columns: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
+        """The image branch's input [B, C, A, columns] from the frame's :meth:`columns`: the
+        standardised grid, its DFT over the antennas (``angle-taps``) or the angle-delay map
+        (a profile without delay taps, whose columns are the frame's subcarriers).
 
-        ``features``: the frame's :meth:`dense_inputs` when the caller has them already.
+        ``features``: the standardised columns when the caller has them already.
         """
         if self.angle_delay is not None and self.image_standardise is not None:
-            return self.image_standardise(torch.log(self.angle_delay(pairs)))
+            return self.image_standardise(torch.log(self.angle_delay(columns)))
         if features is None:
-            features = self.dense_inputs(pairs)
+            features = self.standardise(columns)
         if self.angle_taps is not None:
             return self.angle_taps(features)
         return features.reshape(-1, self.n_antennas, self.n_columns, 2).permute(0, 3, 1, 2)
 
-    def embed(self, pairs: torch.Tensor) -> torch.Tensor:
+    def embed_columns(self, columns: torch.Tensor) -> torch.Tensor:
+        """The head's last hidden layer from the frame's :meth:`columns`."""
         parts = []
-        features = self.dense_inputs(pairs)
+        features = self.standardise(columns)
         if self.dense is not None:
             parts.append(self.dense(features))
         if self.cnn is not None:
-            parts.append(self.cnn(self.image(pairs, features)))
+            parts.append(self.cnn(self.image(columns, features)))
         return self.head(parts[0] if len(parts) == 1 else torch.cat(parts, dim=1))
+
+    def embed(self, pairs: torch.Tensor) -> torch.Tensor:
+        return self.embed_columns(self.columns(pairs))
 
     def forward(self, pairs: torch.Tensor) -> torch.Tensor:
         return self.out(self.embed(pairs))

@@ -182,6 +182,13 @@ class HyNN(nn.Module):
         """What the MLP branch reads (and k-NN is given): the min-max scaled features."""
         return v
 
+    def columns(self, v: torch.Tensor) -> torch.Tensor:
+        """What :meth:`embed_columns` reads: the scaled features as they are."""
+        return v
+
+    def embed_columns(self, v: torch.Tensor) -> torch.Tensor:
+        return self.embed(v)
+
     def embed(self, v: torch.Tensor) -> torch.Tensor:
         """The head's last hidden layer (the uncertainty head reads it too)."""
         parts = []
@@ -260,15 +267,28 @@ class LocaliserNet(nn.Module):
         self.target_unscaler = target_unscaler
         self.std_head = std_head
 
+    def fixed(self, features: torch.Tensor) -> torch.Tensor:
+        """Raw features through every transform without weights (the scaler, the frame
+        normaliser, the delay taps): what training without augmentation computes once a row."""
+        return self.net.columns(self.inputs(features))
+
+    def scaled_fixed(self, fixed: torch.Tensor) -> torch.Tensor:
+        """Scaled (x, y) from :meth:`fixed` rows."""
+        return self.net.out(self.net.embed_columns(fixed))
+
     def scaled(self, features: torch.Tensor) -> torch.Tensor:
         """Scaled (x, y): what training fits."""
-        return self.net(self.inputs(features))
+        return self.scaled_fixed(self.fixed(features))
 
     def dense_inputs(self, features: torch.Tensor) -> torch.Tensor:
         return self.net.dense_inputs(self.inputs(features))
 
+    def embed(self, features: torch.Tensor) -> torch.Tensor:
+        """The head's last hidden layer (the std head reads it)."""
+        return self.net.embed_columns(self.fixed(features))
+
     def forward(self, features: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-        embedding = self.net.embed(self.inputs(features))
+        embedding = self.embed(features)
         position = self.target_unscaler(self.net.out(embedding))
         if self.std_head is None:
             return position

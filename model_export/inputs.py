@@ -145,6 +145,7 @@ class DelayTaps(nn.Module):
 
     fs_re: torch.Tensor
     fs_im: torch.Tensor
+    pair_matrix: torch.Tensor
 
     def __init__(self, n_antennas: int, half_width: int) -> None:
         super().__init__()
@@ -156,11 +157,17 @@ class DelayTaps(nn.Module):
         fs_re, fs_im = delay_columns(range(-half_width, half_width + 1))
         self.register_buffer("fs_re", torch.from_numpy(fs_re))
         self.register_buffer("fs_im", torch.from_numpy(fs_im))
+        # The complex product as one real one on the pairs as they lie (re, im per subcarrier
+        # in, re, im per tap out): 2.1 against 7.2 ms for four products on strided halves (64
+        # antennas, 128 frames, both cores). fs_re, fs_im stay: bundles' checkpoints hold them.
+        pair = np.zeros((2 * N_SUBCARRIERS, 2 * self.n_taps), np.float32)
+        pair[0::2, 0::2], pair[1::2, 0::2] = fs_re, -fs_im
+        pair[0::2, 1::2], pair[1::2, 1::2] = fs_im, fs_re
+        self.register_buffer("pair_matrix", torch.from_numpy(pair), persistent=False)
 
     def forward(self, pairs: torch.Tensor) -> torch.Tensor:
-        h = pairs.reshape(-1, self.n_antennas, N_SUBCARRIERS, 2)
-        dr, di = complex_matmul(h[..., 0], h[..., 1], self.fs_re, self.fs_im)
-        return torch.stack([dr, di], dim=-1).reshape(-1, self.n_antennas * self.n_taps * 2)
+        taps = torch.matmul(pairs.reshape(-1, 2 * N_SUBCARRIERS), self.pair_matrix)
+        return taps.reshape(-1, self.n_antennas * self.n_taps * 2)
 
 
 class AngleTaps(nn.Module):

@@ -40,6 +40,9 @@ from model_export.hynn import Branches, LocaliserNet, positions
 from model_export.prepare import Prepared
 
 Augment = Callable[[np.ndarray, np.random.Generator], np.ndarray]
+#: Largest cache of the training rows' weight-free transforms (the 5 mm store's 214,204 rows
+#: of 64-antenna delay taps take 1.9 GB).
+FIXED_CACHE_BYTES = 4 * 2**30
 
 
 @dataclass(frozen=True)
@@ -127,19 +130,6 @@ def seed_everything(seed: int) -> None:
     """Python and torch RNGs (numpy code here takes explicit Generators)."""
     random.seed(seed)
     torch.manual_seed(seed)
-
-
-@torch.no_grad()
-def predict_scaled(
-    model: LocaliserNet, x: np.ndarray, device: torch.device, batch: int = 1024
-) -> np.ndarray:
-    """Eval-mode scaled predictions of raw rows, in chunks (float64 [N, 2])."""
-    model.eval()
-    outs = [
-        model.scaled(torch.from_numpy(np.ascontiguousarray(x[i : i + batch])).to(device)).cpu()
-        for i in range(0, len(x), batch)
-    ]
-    return torch.cat(outs).numpy().astype(np.float64)
 
 
 def train_model(
@@ -284,23 +274,64 @@ class _Loop:
         self.loss_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = nn.MSELoss()
         if config.loss == "euclidean":
             self.loss_fn = EuclideanLoss(self.span)
+        # The validation rows never change: their weight-free transforms are computed once.
+        self.val_fixed = self._fixed(self.xv, np.arange(len(self.xv)))
+        self.train_fixed: torch.Tensor | None = None
+        self.cached_rows = np.zeros(0, np.int64)
 
+    @torch.no_grad()
+    def _fixed(self, x: np.ndarray, rows: np.ndarray, batch: int = 1024) -> torch.Tensor:
+        """:meth:`LocaliserNet.fixed` of ``x[rows]``, read ``batch`` rows at a time."""
+        parts = [
+            self.model.fixed(
+                torch.from_numpy(np.ascontiguousarray(x[rows[i : i + batch]])).to(self.device)
+            )
+            for i in range(0, len(rows), batch)
+        ]
+        return torch.cat(parts)
+
+    def cache_train_rows(self) -> None:
+        """Compute the training rows' :meth:`LocaliserNet.fixed` once, when they fit in
+        :data:`FIXED_CACHE_BYTES` (a third of a 64-antenna step otherwise, every step)."""
+        width = int(self.val_fixed.shape[1])
+        if len(self.train_rows) * width * 4 <= FIXED_CACHE_BYTES:
+            self.cached_rows = np.unique(self.train_rows)
+            self.train_fixed = self._fixed(self.x, self.cached_rows)
+
+    @torch.no_grad()
     def val_error_mm(self) -> float:
-        pred = predict_scaled(self.model, self.xv, self.device)
-        return float(np.linalg.norm((pred - self.yv) * self.span, axis=1).mean())
+        self.model.eval()
+        pred = torch.cat(
+            [
+                self.model.scaled_fixed(self.val_fixed[i : i + 1024])
+                for i in range(0, len(self.val_fixed), 1024)
+            ]
+        )
+        pred_np = pred.cpu().numpy().astype(np.float64)
+        return float(np.linalg.norm((pred_np - self.yv) * self.span, axis=1).mean())
+
+    def batch_fixed(
+        self, idx: np.ndarray, rng: np.random.Generator, augment: Augment | None
+    ) -> torch.Tensor:
+        """The weight-free transforms of training rows ``idx``, augmented if asked."""
+        if augment is None and self.train_fixed is not None:
+            return self.train_fixed[torch.from_numpy(np.searchsorted(self.cached_rows, idx))]
+        xb_np = self.x[idx]
+        if augment is not None:
+            xb_np = augment(xb_np, rng)
+        xb = torch.from_numpy(np.ascontiguousarray(xb_np)).to(self.device)
+        with torch.no_grad():
+            return self.model.fixed(xb)
 
     def epoch(self, order: np.ndarray, rng: np.random.Generator, augment: Augment | None) -> float:
         self.model.train()
         total, seen = 0.0, 0
         for s in range(self.steps):  # full batches only: BatchNorm needs two rows, OneCycle a count
             idx = np.sort(order[s * self.batch : (s + 1) * self.batch])
-            xb_np = self.x[idx]
-            if augment is not None:
-                xb_np = augment(xb_np, rng)
-            xb = torch.from_numpy(np.ascontiguousarray(xb_np)).to(self.device)
+            fixed = self.batch_fixed(idx, rng, augment)
             yb = self.yt[idx].to(self.device)
             self.optimiser.zero_grad(set_to_none=True)
-            loss = self.loss_fn(self.model.scaled(xb), yb)
+            loss = self.loss_fn(self.model.scaled_fixed(fixed), yb)
             loss.backward()
             self.optimiser.step()
             if self.scheduler is not None:
@@ -317,6 +348,8 @@ class _Loop:
         fingerprint: dict[str, Any],
     ) -> TrainResult:
         config = self.config
+        if augment is None:
+            self.cache_train_rows()
         rng = np.random.default_rng(config.seed)
         best_state: dict[str, Any] | None = None
         best_err, best_epoch, wait, first = float("inf"), 0, 0, 1

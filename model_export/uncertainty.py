@@ -66,9 +66,7 @@ def fit_std_head(
     model.eval()
     with torch.no_grad():
         x = torch.from_numpy(np.ascontiguousarray(x_val))
-        emb = torch.cat(
-            [model.net.embed(model.inputs(x[i : i + 1024])) for i in range(0, len(x), 1024)]
-        )
+        emb = torch.cat([model.embed(x[i : i + 1024]) for i in range(0, len(x), 1024)])
         pred = model.net.out(emb)
     residual = pred - torch.from_numpy(np.asarray(y_val_scaled, dtype=np.float32))
     # Start from the validation RMS, so the first steps are already sensible.

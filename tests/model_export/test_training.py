@@ -52,7 +52,9 @@ class Interrupt(Exception):
     pass
 
 
-def _train(prep: Prepared, state: Path | None, stop_after: int | None) -> dict[str, torch.Tensor]:
+def _train(
+    prep: Prepared, state: Path | None, stop_after: int | None, augment: bool = True
+) -> dict[str, torch.Tensor]:
     calls = {"n": 0}
 
     def identity(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -66,9 +68,17 @@ def _train(prep: Prepared, state: Path | None, stop_after: int | None) -> dict[s
     config = TrainConfig(epochs=3, batch_size=256, progress=False, threads=1)
     span = prep.target_span_mm
     split = prep.split
-    fit(model, prep.x, prep.y, split.train, split.val, span, config, augment=identity,
-        state_path=state)  # fmt: skip
+    fit(model, prep.x, prep.y, split.train, split.val, span, config,
+        augment=identity if augment else None, state_path=state)  # fmt: skip
     return model.state_dict()
+
+
+def test_rows_transformed_once_train_as_rows_transformed_every_step(prep: Prepared) -> None:
+    # without augmentation the training rows' frame normalisation and delay taps are cached;
+    # an augmenter (here one that changes nothing) makes every step compute them again
+    cached, per_step = _train(prep, None, None, augment=False), _train(prep, None, None)
+    for key, value in per_step.items():
+        torch.testing.assert_close(cached[key], value)
 
 
 def test_an_interrupted_run_resumes_to_the_same_weights(prep: Prepared, tmp_path: Path) -> None:
