@@ -159,7 +159,7 @@ class DelayTaps(nn.Module):
         self.register_buffer("fs_im", torch.from_numpy(fs_im))
         # The complex product as one real one on the pairs as they lie (re, im per subcarrier
         # in, re, im per tap out): 2.1 against 7.2 ms for four products on strided halves (64
-        # antennas, 128 frames, both cores). fs_re, fs_im stay: bundles' checkpoints hold them.
+        # antennas, 128 frames, one core). fs_re, fs_im stay: bundles' checkpoints hold them.
         pair = np.zeros((2 * N_SUBCARRIERS, 2 * self.n_taps), np.float32)
         pair[0::2, 0::2], pair[1::2, 0::2] = fs_re, -fs_im
         pair[0::2, 1::2], pair[1::2, 1::2] = fs_im, fs_re
