@@ -5,8 +5,9 @@
     .venv/bin/python benchmarks/bench_model.py --train-step --skip-tinto --skip-onnx
 
 ``--train-step`` times one training step (forward, backward, AdamW) per row for each profile
-and antenna count at 1 thread and at every core, and prints where the time goes (the top
-operators of torch's profiler).
+and antenna count at 1 thread and at every core, from raw rows and from the rows' cached
+weight-free transforms (as training without augmentation runs), and prints where the time goes
+(the top operators of torch's profiler).
 
 Everything compared is measured in the same run and printed with its ratio; times are the best
 of several runs (the machine is shared), so read the ratios rather than the absolute numbers.
@@ -136,29 +137,48 @@ def bench_onnx(bundle: Path, n_antennas: int, threads: int, batches: list[int]) 
         print(line)
 
 
+def training_step(
+    optimiser: torch.optim.Optimizer,
+    forward: Callable[[torch.Tensor], torch.Tensor],
+    inputs: torch.Tensor,
+    y: torch.Tensor,
+) -> Callable[[], None]:
+    def step() -> None:
+        optimiser.zero_grad()
+        torch.nn.functional.mse_loss(forward(inputs), y).backward()
+        optimiser.step()
+
+    return step
+
+
 def bench_train_step(profiles: list[str], antennas: list[int], batch: int = 128) -> None:
-    """ms per row of a training step, 1 thread vs every core, and the profile of one run."""
+    """ms per row of a training step, 1 thread vs every core, from raw rows (what training
+    with noise augmentation does) and from their cached weight-free transforms (training
+    without), and the profile of one run from raw rows."""
     from torch.profiler import ProfilerActivity, profile
 
     cores = torch.get_num_threads()
-    print(f"\nTraining step (batch {batch}, AdamW, MSE), ms per row; 1 vs {cores} threads")
+    print(
+        f"\nTraining step (batch {batch}, AdamW, MSE), ms per row; 1 vs {cores} threads; "
+        "from raw rows | from cached transforms"
+    )
     for name in profiles:
         for a in antennas:
             model = untrained_model(a, name).train()
             x = torch.from_numpy(sample_features(a, batch))
+            with torch.no_grad():
+                fixed = model.fixed(x)
             y = torch.rand(batch, 2)
             optimiser = torch.optim.AdamW(model.parameters())
 
-            def step(model: LocaliserNet = model, optimiser: torch.optim.Optimizer = optimiser,
-                     x: torch.Tensor = x, y: torch.Tensor = y) -> None:  # fmt: skip
-                optimiser.zero_grad()
-                torch.nn.functional.mse_loss(model.scaled(x), y).backward()
-                optimiser.step()
+            step = training_step(optimiser, model.scaled, x, y)
+            cached_step = training_step(optimiser, model.scaled_fixed, fixed, y)
 
-            per = {}
+            per, cached = {}, {}
             for threads in (1, cores):
                 torch.set_num_threads(threads)
                 per[threads] = best_seconds(step, repeat=5) / batch
+                cached[threads] = best_seconds(cached_step, repeat=5) / batch
             torch.set_num_threads(1)
             with profile(activities=[ProfilerActivity.CPU]) as prof:
                 for _ in range(3):
@@ -172,7 +192,8 @@ def bench_train_step(profiles: list[str], antennas: list[int], batch: int = 128)
             torch.set_num_threads(cores)
             print(
                 f"  {name:<12} {a:2d} ant: {per[1] * 1e3:7.3f} (1 thread)  "
-                f"{per[cores] * 1e3:7.3f} ({cores})   1 thread: {top}"
+                f"{per[cores] * 1e3:7.3f} ({cores}) | {cached[1] * 1e3:7.3f} (1)  "
+                f"{cached[cores] * 1e3:7.3f} ({cores})   1 thread, raw rows: {top}"
             )
 
 
