@@ -49,12 +49,14 @@ def export_onnx(model: Localiser, n_features: int, path: Path) -> Path:
 
 
 #: Module paths whose MatMuls multiply by constant transforms, not learned weights.
-_EXACT_MODULES = ("/tinto/", "/spread/")
+_EXACT_MODULES = ("/tinto/", "/spread/", "/delay_taps/", "/angle_taps/", "/angle_delay/")
 
 
 def _exact_matmuls(model_path: Path) -> list[str]:
-    """MatMul nodes of constant transforms (the TINTO painting, the noise gate's delay taps):
-    keep them exact, in fp32. The exporter names nodes after the module path.
+    """MatMul nodes of constant transforms (the TINTO painting, the noise gate's and the
+    network's DFTs): keep them exact, in fp32; int8 is for learned weights. The delay taps
+    quantised with the rest took the 8-antenna int8 graph to 175 mm against 47 in fp32.
+    The exporter names nodes after the module path.
     """
     import onnx
 

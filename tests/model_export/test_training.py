@@ -188,3 +188,20 @@ def test_grid_networks_export_to_onnx_with_parity(
     with torch.no_grad():
         expected = model(torch.from_numpy(np.ascontiguousarray(rows)))[0].numpy()
     np.testing.assert_allclose(ort_predict(ort_session(path), rows), expected, atol=1e-2)
+
+
+def test_int8_quantises_learned_weights_and_keeps_the_dfts_exact(
+    prep: Prepared, tmp_path: Path
+) -> None:
+    import onnx
+
+    from model_export.export import quantise_int8
+
+    model = build_model(prep, "angle-taps")
+    fp32 = export_onnx(model, prep.x.shape[1], tmp_path / "m.onnx")
+    int8 = onnx.load(str(quantise_int8(fp32, tmp_path / "m.int8.onnx"))).graph
+    dfts = {"delay_taps", "angle_taps"}
+    kept = {n.name.split("/")[-2] for n in int8.node if n.op_type == "MatMul"}
+    quantised = {n.name for n in int8.node if n.op_type == "MatMulInteger"}
+    assert dfts <= kept
+    assert quantised and not any(d in name for name in quantised for d in dfts)
