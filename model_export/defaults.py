@@ -26,8 +26,10 @@ PROFILE_NAMES = (
 DEFAULT_PROFILE = "angle-taps"
 #: Epochs of the schedule by antenna count: ``(from_antennas, epochs)`` pairs, the last one at
 #: or below the count applies (``--epochs N`` sets one for all). An 8-antenna epoch costs a
-#: sixth of a 64-antenna one and its network still improves at epoch 60 (README.md, "Ablation").
-DEFAULT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 150), (16, 60))
+#: sixth of a 64-antenna one and its network still improves at epoch 60; the 64-antenna one
+#: gains 2 mm from 60 to 90 epochs, which the cached input transforms pay for (README.md,
+#: "Ablation").
+DEFAULT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 150), (16, 60), (64, 90))
 DEFAULT_BATCH_SIZE = 128
 #: Peak learning rate of the one-cycle schedule (the constant rate with ``--schedule constant``).
 DEFAULT_LEARNING_RATE = 2e-3

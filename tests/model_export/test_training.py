@@ -95,8 +95,8 @@ def test_an_interrupted_run_resumes_to_the_same_weights(prep: Prepared, tmp_path
 
 def test_epochs_and_patience_follow_the_antenna_count_unless_given() -> None:
     by_count = {n: TrainConfig().for_antennas(n) for n in (8, 16, 32, 64)}
-    assert {n: c.epochs for n, c in by_count.items()} == {8: 150, 16: 60, 32: 60, 64: 60}
-    assert by_count[8].stop_patience == 37 and by_count[64].stop_patience == 15
+    assert {n: c.epochs for n, c in by_count.items()} == {8: 150, 16: 60, 32: 60, 64: 90}
+    assert by_count[8].stop_patience == 37 and by_count[64].stop_patience == 22
     assert TrainConfig(epochs=20).for_antennas(8).stop_patience == 10
     assert TrainConfig(epochs=20, patience=3).for_antennas(64).epochs == 20
     with pytest.raises(ValueError, match="antenna count"):
