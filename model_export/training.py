@@ -1,8 +1,10 @@
 """Training: AdamW, a one-cycle schedule, early stopping on validation error in mm.
 
 The model reads raw feature rows, exactly as served (its input transforms are part of it),
-so noise augmentation acts on what a client would send. After every epoch the whole state is
-saved when a ``state_path`` is given, and a new call with the same configuration resumes.
+so noise augmentation acts on what a client would send; without augmentation the transforms
+that have no weights (:meth:`LocaliserNet.fixed`) are computed once per row, not every step.
+After every epoch the whole state is saved when a ``state_path`` is given, and a new call with
+the same configuration resumes.
 """
 
 from __future__ import annotations
