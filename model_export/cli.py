@@ -98,7 +98,12 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
         help="AdamW learning rate (the one-cycle schedule's peak)",
     )
     p.add_argument(
-        "--weight-decay", type=float, default=DEFAULT_WEIGHT_DECAY, help="AdamW weight decay"
+        "--weight-decay",
+        type=float,
+        default=None,
+        help="AdamW weight decay (default: by antenna count, "
+        + ", ".join(f"{d:g} from {a}" for a, d in DEFAULT_WEIGHT_DECAY)
+        + ")",
     )
     p.add_argument(
         "--schedule",

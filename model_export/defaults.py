@@ -33,7 +33,12 @@ DEFAULT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 150), (16, 60), (64, 90))
 DEFAULT_BATCH_SIZE = 128
 #: Peak learning rate of the one-cycle schedule (the constant rate with ``--schedule constant``).
 DEFAULT_LEARNING_RATE = 2e-3
-DEFAULT_WEIGHT_DECAY = 1e-2
+#: AdamW's weight decay by antenna count, ``(from_antennas, decay)`` pairs as for the epochs
+#: (``--weight-decay D`` sets one for all). The 64-antenna network reads 12,800 inputs for
+#: 13,500 training rows and fits its training rows several times better than its validation
+#: rows; 1e-1 there measured 1-2 mm better on the random split with two seeds, while 5e-2 at 8,
+#: 16 and 32 antennas was no better (model_export/README.md, "Weight decay by antenna count").
+DEFAULT_WEIGHT_DECAY: tuple[tuple[int, float], ...] = ((8, 1e-2), (64, 1e-1))
 SCHEDULES = ("onecycle", "constant")
 DEFAULT_SCHEDULE = "onecycle"
 #: Training loss: ``mse`` = the mean squared error of the scaled coordinates; ``euclidean`` = the
@@ -59,6 +64,11 @@ def by_antenna_count(table: Sequence[tuple[int, T]], n_antennas: int) -> T:
 def default_epochs(n_antennas: int) -> int:
     """The schedule's epochs for a network of ``n_antennas`` (:data:`DEFAULT_EPOCHS`)."""
     return by_antenna_count(DEFAULT_EPOCHS, n_antennas)
+
+
+def default_weight_decay(n_antennas: int) -> float:
+    """AdamW's weight decay for a network of ``n_antennas`` (:data:`DEFAULT_WEIGHT_DECAY`)."""
+    return by_antenna_count(DEFAULT_WEIGHT_DECAY, n_antennas)
 
 
 def default_patience(epochs: int) -> int:

@@ -32,11 +32,11 @@ from model_export.defaults import (
     DEFAULT_LOSS,
     DEFAULT_SCHEDULE,
     DEFAULT_THREADS,
-    DEFAULT_WEIGHT_DECAY,
     LOSSES,
     SCHEDULES,
     default_epochs,
     default_patience,
+    default_weight_decay,
 )
 from model_export.hynn import Branches, LocaliserNet, positions
 from model_export.prepare import Prepared
@@ -54,7 +54,9 @@ class TrainConfig:
     batch_size: int = DEFAULT_BATCH_SIZE
     #: Peak rate of the one-cycle schedule, or the constant rate.
     learning_rate: float = DEFAULT_LEARNING_RATE
-    weight_decay: float = DEFAULT_WEIGHT_DECAY
+    #: ``None``: by antenna count (``defaults.DEFAULT_WEIGHT_DECAY``), fixed by
+    #: :meth:`for_antennas`.
+    weight_decay: float | None = None
     schedule: str = DEFAULT_SCHEDULE
     loss: str = DEFAULT_LOSS
     #: ``None``: ``defaults.default_patience(epochs)``.
@@ -78,20 +80,34 @@ class TrainConfig:
             raise ValueError("--epochs must be >= 1, --batch-size >= 2 and --lr > 0")
         if self.patience is not None and self.patience < 1:
             raise ValueError("patience must be >= 1")
-        if self.weight_decay < 0 or self.threads < 0:
+        if (self.weight_decay is not None and self.weight_decay < 0) or self.threads < 0:
             raise ValueError("--weight-decay and --threads must be >= 0")
 
     def for_antennas(self, n_antennas: int) -> TrainConfig:
-        """This configuration with its epochs fixed for a network of ``n_antennas``."""
-        if self.epochs is not None:
-            return self
-        return replace(self, epochs=default_epochs(n_antennas))
+        """This configuration with its epochs and weight decay fixed for a network of
+        ``n_antennas``."""
+        return replace(
+            self,
+            epochs=default_epochs(n_antennas) if self.epochs is None else self.epochs,
+            weight_decay=default_weight_decay(n_antennas)
+            if self.weight_decay is None
+            else self.weight_decay,
+        )
 
     @property
     def schedule_epochs(self) -> int:
         if self.epochs is None:
             raise ValueError("the epochs depend on the antenna count: use for_antennas() first")
         return self.epochs
+
+    @property
+    def decay(self) -> float:
+        """AdamW's weight decay (fixed by :meth:`for_antennas` unless given)."""
+        if self.weight_decay is None:
+            raise ValueError(
+                "the weight decay depends on the antenna count: use for_antennas() first"
+            )
+        return self.weight_decay
 
     @property
     def stop_patience(self) -> int:
@@ -264,7 +280,7 @@ class _Loop:
         # The std head is fitted after training, on held-out rows (uncertainty.py).
         params = [p for n, p in model.named_parameters() if not n.startswith("std_head.")]
         self.optimiser = torch.optim.AdamW(
-            params, lr=config.learning_rate, weight_decay=config.weight_decay
+            params, lr=config.learning_rate, weight_decay=config.decay
         )
         self.scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
         if config.schedule == "onecycle":

@@ -65,7 +65,9 @@ def _train(
 
     torch.manual_seed(0)
     model = build_model(prep, "grid-tiny")
-    config = TrainConfig(epochs=3, batch_size=256, progress=False, threads=1)
+    config = TrainConfig(epochs=3, batch_size=256, progress=False, threads=1).for_antennas(
+        prep.n_antennas
+    )
     span = prep.target_span_mm
     split = prep.split
     fit(model, prep.x, prep.y, split.train, split.val, span, config,
@@ -93,14 +95,18 @@ def test_an_interrupted_run_resumes_to_the_same_weights(prep: Prepared, tmp_path
         torch.testing.assert_close(resumed[key], value)
 
 
-def test_epochs_and_patience_follow_the_antenna_count_unless_given() -> None:
+def test_epochs_patience_and_weight_decay_follow_the_antenna_count_unless_given() -> None:
     by_count = {n: TrainConfig().for_antennas(n) for n in (8, 16, 32, 64)}
     assert {n: c.epochs for n, c in by_count.items()} == {8: 150, 16: 60, 32: 60, 64: 90}
+    assert {n: c.decay for n, c in by_count.items()} == {8: 1e-2, 16: 1e-2, 32: 1e-2, 64: 1e-1}
+    assert TrainConfig(weight_decay=0.0).for_antennas(64).decay == 0.0
     assert by_count[8].stop_patience == 37 and by_count[64].stop_patience == 22
     assert TrainConfig(epochs=20).for_antennas(8).stop_patience == 10
     assert TrainConfig(epochs=20, patience=3).for_antennas(64).epochs == 20
     with pytest.raises(ValueError, match="antenna count"):
         _ = TrainConfig().stop_patience
+    with pytest.raises(ValueError, match="antenna count"):
+        _ = TrainConfig().decay
 
 
 def test_the_euclidean_loss_is_the_mean_error_in_mm_over_the_mean_span() -> None:
