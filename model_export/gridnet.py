@@ -49,12 +49,20 @@ class GridProfile:
     #: underfit in their 30 epochs and dropout cost accuracy on both splits; at 32 and 64
     #: (6,400 and 12,800 inputs for 13,500 training rows) the spatial split needs it.
     dropout: tuple[tuple[int, float], ...] = ((8, 0.0), (32, 0.1))
+    #: Share of training rows whose image-branch features the hybrid drops (:class:`RowDropout`),
+    #: by antenna count as ``dropout``. Measured on the 20 mm store (model_export/README.md,
+    #: "Image rows dropped in training"): at 8 and 16 antennas, whose dense layers have no
+    #: dropout, 0.3 is 3-4 mm better on the random split; at 32 and 64 it is 10-12 mm worse.
+    branch_dropout: tuple[tuple[int, float], ...] = ((8, 0.3), (32, 0.0))
     #: Read the frame's delay taps -T..T (:class:`~model_export.inputs.DelayTaps`) instead of
     #: its 100 subcarriers; ``None`` = the subcarriers.
     delay_half_width: int | None = None
 
     def dropout_at(self, n_antennas: int) -> float:
         return by_antenna_count(self.dropout, n_antennas)
+
+    def branch_dropout_at(self, n_antennas: int) -> float:
+        return by_antenna_count(self.branch_dropout, n_antennas)
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -77,6 +85,30 @@ GRID_PROFILES: dict[str, GridProfile] = {
         delay_half_width=2,
     ),
 }
+
+
+class RowDropout(nn.Module):
+    """In training, zeroes a whole row of features with probability ``p`` (and scales the
+    others by ``1 / (1 - p)``); the identity in evaluation, so exported graphs never see it.
+
+    On the hybrid's image branch it makes the head place some frames from the dense branch
+    alone, so it cannot come to lean on the image where the dense inputs say more.
+    """
+
+    def __init__(self, p: float) -> None:
+        super().__init__()
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"row dropout must be in [0, 1), got {p}")
+        self.p = p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        keep = torch.rand(x.shape[0], 1, dtype=x.dtype, device=x.device) >= self.p
+        return x * keep.to(x.dtype) / (1.0 - self.p)
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
 
 
 def _dense(n_in: int, widths: Sequence[int], dropout: float) -> nn.Sequential:
@@ -146,6 +178,8 @@ class GridNet(nn.Module):
                 nn.GELU(),
                 nn.Dropout(dropout),
             )
+            if branches == "hybrid":
+                self.cnn.append(RowDropout(profile.branch_dropout_at(n_antennas)))
             n_joined += profile.image_width
         self.head = nn.Sequential(nn.Linear(n_joined, profile.head), nn.GELU())
         self.n_embed = profile.head

@@ -18,7 +18,7 @@ from model_export.build import build_model, get_profile
 from model_export.defaults import PROFILE_NAMES
 from model_export.evaluation import model_inputs
 from model_export.export import export_onnx, ort_predict, ort_session, verify_bundle
-from model_export.gridnet import GRID_PROFILES, GridNet, GridProfile
+from model_export.gridnet import GRID_PROFILES, GridNet, GridProfile, RowDropout
 from model_export.pipeline import reexport_bundle, train_bundle
 from model_export.prepare import Prepared, prepare
 from model_export.training import EuclideanLoss, TrainConfig, fit
@@ -46,6 +46,31 @@ def test_grid_dropout_follows_the_antenna_count(antennas: int, rate: float) -> N
     rates = {m.p for m in net.modules() if isinstance(m, torch.nn.Dropout)}
     assert rates == {rate}
     assert GridProfile("x", dropout=((16, 0.2),)).dropout_at(8) == 0.2  # below the first entry
+
+
+def test_row_dropout_drops_whole_rows_in_training_only() -> None:
+    layer = RowDropout(0.25)
+    x = torch.rand(4000, 16) + 1.0
+    torch.manual_seed(0)
+    y = layer.train()(x)
+    dropped = (y == 0).all(dim=1)
+    kept = ~dropped
+    assert ((y == 0) == dropped[:, None]).all()  # a row goes whole or not at all
+    assert abs(float(dropped.float().mean()) - 0.25) < 0.03
+    torch.testing.assert_close(y[kept], x[kept] / 0.75)  # kept rows keep the expectation
+    assert torch.equal(layer.eval()(x), x)
+    with pytest.raises(ValueError, match="row dropout"):
+        RowDropout(1.0)
+
+
+def test_only_the_hybrid_drops_image_rows_by_the_antenna_count() -> None:
+    profile = replace(GRID_PROFILES["angle-taps"], branch_dropout=((8, 0.3), (32, 0.1)))
+    for antennas, rate in ((8, 0.3), (16, 0.3), (32, 0.1), (64, 0.1)):
+        net = GridNet(antennas, profile)
+        assert [m.p for m in net.modules() if isinstance(m, RowDropout)] == [rate]
+    for branches in ("mlp", "cnn"):
+        net = GridNet(8, profile, branches)
+        assert not any(isinstance(m, RowDropout) for m in net.modules())
 
 
 class Interrupt(Exception):
