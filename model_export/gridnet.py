@@ -52,7 +52,8 @@ class GridProfile:
     #: Share of training rows whose image-branch features the hybrid drops (:class:`RowDropout`),
     #: by antenna count as ``dropout``. Measured on the 20 mm store (model_export/README.md,
     #: "Image rows dropped in training"): at 8 and 16 antennas, whose dense layers have no
-    #: dropout, 0.3 is 3-4 mm better on the random split; at 32 and 64 it is 10-12 mm worse.
+    #: dropout, 0.3 is 2-6 mm better on the random split and 2-7 mm worse on the spatial split
+    #: (two seeds each); at 32 and 64 it is 10-12 mm worse on the random split.
     branch_dropout: tuple[tuple[int, float], ...] = ((8, 0.3), (32, 0.0))
     #: Read the frame's delay taps -T..T (:class:`~model_export.inputs.DelayTaps`) instead of
     #: its 100 subcarriers; ``None`` = the subcarriers.
