@@ -4,12 +4,15 @@ The simulator adds :class:`csi.noise.PolarNoise` to polar features before a clie
 them to the bundle's layout, so rows here get the same: to polar, noise, back to the layout.
 Training draws the noise with torch's generator (seeded from the numpy one, so a resumed run
 repeats): a 64-antenna batch of 128 rows needs 1.6 M standard-normal draws, 34 ms with
-numpy's and 6 ms with torch's on this project's machine, against about 65 ms of training step.
+numpy's and 6 ms with torch's on this project's machine. That is still most of a batch's
+augmentation (7 of 11 ms, against 23 ms of training step), so an epoch draws one pool
+(:class:`DrawPool`) and every batch reads it at a random offset.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -20,6 +23,8 @@ from model_export.prepare import Prepared
 
 #: Training rows the modulus range is taken from (the extremes settle within a few per mille).
 RANGE_ROWS = 4096
+#: An epoch's pool holds the draws of this many batches (each batch reads one stretch of it).
+POOL_BATCHES = 4
 
 
 def modulus_range(x: np.ndarray, layout: FeatureLayout, rows: np.ndarray) -> tuple[float, float]:
@@ -42,17 +47,53 @@ def add_noise(
 
 
 @dataclass(frozen=True)
+class DrawPool:
+    """Standard-normal draws that a whole epoch's batches read, each at a random offset.
+
+    Each row's noise is still independent standard-normal draws, one per feature; rows share
+    draws only shifted against each other (an offset is any element, not a multiple of a row)
+    unless two offsets differ by a multiple of a row's length. A network sees no pattern in
+    that, and an epoch draws a few batches' worth instead of all of them.
+    """
+
+    values: np.ndarray
+
+    @classmethod
+    def draw(cls, size: int, rng: np.random.Generator) -> DrawPool:
+        return cls(standard_normal((size,), rng))
+
+    def take(self, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+        """Draws of ``shape`` from a random offset (fresh ones if the pool is too small)."""
+        n = math.prod(shape)
+        if n > len(self.values):
+            return standard_normal(shape, rng)
+        start = int(rng.integers(0, len(self.values) - n + 1))
+        return self.values[start : start + n].reshape(shape)
+
+
+@dataclass(frozen=True)
 class NoiseAugmenter:
-    """Each training row gets one of ``levels`` (drawn uniformly) of the paper's noise."""
+    """Each training row gets one of ``levels`` (drawn uniformly) of the paper's noise.
+
+    Called as it is, it draws fresh noise; :meth:`for_epoch` gives one that reads a pool.
+    """
 
     layout: FeatureLayout
     modulus_range: tuple[float, float]
     levels: tuple[str, ...]
+    pool: DrawPool | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         unknown = [level for level in self.levels if level not in NOISE_LEVELS]
         if unknown or not self.levels:
             raise ValueError(f"noise levels must be some of {', '.join(NOISE_LEVELS)}: {unknown}")
+
+    def for_epoch(self, rng: np.random.Generator, batch_shape: tuple[int, int]) -> NoiseAugmenter:
+        """This augmenter reading one new pool, sized for batches of ``batch_shape`` (rows,
+        features)."""
+        rows, features = batch_shape
+        size = POOL_BATCHES * 2 * math.prod(PolarNoise.draws_shape((rows, features)))
+        return replace(self, pool=DrawPool.draw(size, rng))
 
     def __call__(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         fractions = np.array([noise_fraction(level) for level in self.levels], np.float32)
@@ -67,7 +108,8 @@ class NoiseAugmenter:
 
     def _perturb(self, x: np.ndarray, fraction: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         polar = x if self.layout == "polar" else convert_layout(x, self.layout, "polar")
-        draws = standard_normal((2, *PolarNoise.draws_shape(polar.shape)), rng)
+        shape = (2, *PolarNoise.draws_shape(polar.shape))
+        draws = standard_normal(shape, rng) if self.pool is None else self.pool.take(shape, rng)
         noisy = perturb_polar(polar, self.modulus_range, fraction, draws[0], draws[1])
         return noisy if self.layout == "polar" else convert_layout(noisy, "polar", self.layout)
 

@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -41,7 +41,16 @@ from model_export.defaults import (
 from model_export.hynn import Branches, LocaliserNet, positions
 from model_export.prepare import Prepared
 
-Augment = Callable[[np.ndarray, np.random.Generator], np.ndarray]
+
+class Augment(Protocol):
+    """A change to training rows (:class:`~model_export.augment.NoiseAugmenter`): each epoch
+    asks for its own with :meth:`for_epoch`, which then changes every batch of the epoch."""
+
+    def __call__(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray: ...
+
+    def for_epoch(self, rng: np.random.Generator, batch_shape: tuple[int, int]) -> Augment: ...
+
+
 #: Largest cache of the training rows' weight-free transforms (the 5 mm store's 214,204 rows
 #: of 64-antenna delay taps take 1.9 GB).
 FIXED_CACHE_BYTES = 4 * 2**30
@@ -279,8 +288,13 @@ class _Loop:
         self.steps = max(1, len(self.train_rows) // self.batch)
         # The std head is fitted after training, on held-out rows (uncertainty.py).
         params = [p for n, p in model.named_parameters() if not n.startswith("std_head.")]
+        # fused: one kernel for all parameters; a step of 128 rows took 19.1 against 21.1 ms
+        # at 64 antennas and 5.9 against 7.4 ms at 8 (the faster of 12 runs each, 2 cores)
         self.optimiser = torch.optim.AdamW(
-            params, lr=config.learning_rate, weight_decay=config.decay
+            params,
+            lr=config.learning_rate,
+            weight_decay=config.decay,
+            fused=device.type in ("cpu", "cuda"),
         )
         self.scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
         if config.schedule == "onecycle":
@@ -343,6 +357,8 @@ class _Loop:
 
     def epoch(self, order: np.ndarray, rng: np.random.Generator, augment: Augment | None) -> float:
         self.model.train()
+        if augment is not None:
+            augment = augment.for_epoch(rng, (self.batch, int(self.x.shape[1])))
         total, seen = 0.0, 0
         for s in range(self.steps):  # full batches only: BatchNorm needs two rows, OneCycle a count
             idx = np.sort(order[s * self.batch : (s + 1) * self.batch])

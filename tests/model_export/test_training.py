@@ -13,7 +13,7 @@ from csi.bundle import UNCERTAINTY_OUTPUT_NAME
 from csi.features import convert_layout
 from csi.noise import PolarNoise
 from csi.store import CsiStore
-from model_export.augment import NoiseAugmenter, modulus_range
+from model_export.augment import POOL_BATCHES, DrawPool, NoiseAugmenter, modulus_range
 from model_export.build import build_model, get_profile
 from model_export.defaults import PROFILE_NAMES
 from model_export.evaluation import model_inputs
@@ -82,11 +82,15 @@ def _train(
 ) -> dict[str, torch.Tensor]:
     calls = {"n": 0}
 
-    def identity(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        calls["n"] += 1
-        if stop_after is not None and calls["n"] > stop_after:
-            raise Interrupt
-        return x
+    class Identity:  # an augmenter that changes nothing and counts its batches
+        def __call__(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+            calls["n"] += 1
+            if stop_after is not None and calls["n"] > stop_after:
+                raise Interrupt
+            return x
+
+        def for_epoch(self, rng: np.random.Generator, batch_shape: tuple[int, int]) -> Identity:
+            return self
 
     torch.manual_seed(0)
     model = build_model(prep, "grid-tiny")
@@ -96,7 +100,7 @@ def _train(
     span = prep.target_span_mm
     split = prep.split
     fit(model, prep.x, prep.y, split.train, split.val, span, config,
-        augment=identity if augment else None, state_path=state)  # fmt: skip
+        augment=Identity() if augment else None, state_path=state)  # fmt: skip
     return model.state_dict()
 
 
@@ -160,14 +164,17 @@ def test_augmenter_adds_the_papers_noise_only_where_asked(prep: Prepared) -> Non
         NoiseAugmenter(prep.layout, span, ("loud",))
 
 
-def test_augmenter_draws_the_papers_noise_and_repeats_it(prep: Prepared) -> None:
-    """Its draws come from torch's generator: the same spread as ``PolarNoise`` itself gives
-    at each level, and the same rows again from the same seed."""
+@pytest.mark.parametrize("pooled", [False, True], ids=["fresh", "epoch-pool"])
+def test_augmenter_draws_the_papers_noise_and_repeats_it(prep: Prepared, pooled: bool) -> None:
+    """Its draws come from torch's generator, fresh or from an epoch's pool: the same spread as
+    ``PolarNoise`` itself gives at each level, and the same rows again from the same seed."""
     rows = prep.split.train[:256]
     span = modulus_range(prep.x, prep.layout, prep.split.train)
     polar = convert_layout(prep.x[rows], prep.layout, "polar")
     for level in ("low", "high"):
         augment = NoiseAugmenter(prep.layout, span, (level,))
+        if pooled:
+            augment = augment.for_epoch(np.random.default_rng(7), (len(rows), prep.x.shape[1]))
         noisy = augment(prep.x[rows], np.random.default_rng(3))
         ours = convert_layout(noisy, prep.layout, "polar")
         paper = PolarNoise(span, level)(polar, np.random.default_rng(3))
@@ -181,6 +188,25 @@ def test_augmenter_draws_the_papers_noise_and_repeats_it(prep: Prepared) -> None
                 ours_d, paper_d = np.angle(np.exp(1j * ours_d)), np.angle(np.exp(1j * paper_d))
             assert np.std(ours_d) == pytest.approx(np.std(paper_d), rel=0.02)
         np.testing.assert_array_equal(noisy, augment(prep.x[rows], np.random.default_rng(3)))
+
+
+def test_an_epochs_batches_read_stretches_of_one_pool(prep: Prepared) -> None:
+    pool = DrawPool(np.arange(1000, dtype=np.float32))
+    first, second = (pool.take((2, 3, 5), np.random.default_rng(seed)) for seed in (0, 1))
+    for taken in (first, second):  # a contiguous stretch of the pool, shaped
+        assert taken.shape == (2, 3, 5)
+        np.testing.assert_array_equal(taken.ravel(), np.arange(30) + taken.flat[0])
+    assert first.flat[0] != second.flat[0]  # at an offset of each batch's own
+    fresh = pool.take((40, 30), np.random.default_rng(0))  # more than it holds: fresh draws
+    assert fresh.shape == (40, 30) and abs(float(fresh.mean())) < 0.1
+    span = modulus_range(prep.x, prep.layout, prep.split.train)
+    batch = (64, prep.x.shape[1])
+    epoch = NoiseAugmenter(prep.layout, span, ("low",)).for_epoch(np.random.default_rng(0), batch)
+    assert epoch.pool is not None
+    assert epoch.pool.values.shape == (POOL_BATCHES * 2 * 64 * prep.x.shape[1] // 2,)
+    rows = prep.split.train[:64]
+    a, b = (epoch(prep.x[rows], np.random.default_rng(seed)) for seed in (0, 1))
+    assert np.abs(a - b).mean() > 0.01  # the same rows, other noise
 
 
 def test_grid_bundle_exports_position_and_std(tiny_store: CsiStore, tmp_path: Path) -> None:
