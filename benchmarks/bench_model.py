@@ -7,7 +7,9 @@
 ``--train-step`` times one training step (forward, backward, AdamW) per row for each profile
 and antenna count at 1 thread and at every core, from raw rows and from the rows' cached
 weight-free transforms (as training without augmentation runs), and prints where the time goes
-(the top operators of torch's profiler).
+(the top operators of torch's profiler); then the cached step with PyTorch's default AdamW
+against the fused one training uses, and the noise experts' augmentation of a batch with fresh
+draws against an epoch's pool (``model_export.augment.DrawPool``).
 
 Everything compared is measured in the same run and printed with its ratio; times are the best
 of several runs (the machine is shared), so read the ratios rather than the absolute numbers.
@@ -21,6 +23,7 @@ import argparse
 import tempfile
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +33,7 @@ import torch
 from csi.channel import ChannelModel
 from csi.features import to_features
 from csi.geometry import antenna_indices, grid_positions_mm
+from model_export.augment import NoiseAugmenter
 from model_export.build import get_profile, new_model
 from model_export.export import export_onnx, ort_session, quantise_int8
 from model_export.gridnet import GridProfile
@@ -190,11 +194,35 @@ def bench_train_step(profiles: list[str], antennas: list[int], batch: int = 128)
                 for e in events[:5]
             )
             torch.set_num_threads(cores)
+            fused = torch.optim.AdamW(model.parameters(), fused=True)
+            fused_step = training_step(fused, model.scaled_fixed, fixed, y)
+            fused_s = best_seconds(fused_step, repeat=5) / batch
             print(
                 f"  {name:<12} {a:2d} ant: {per[1] * 1e3:7.3f} (1 thread)  "
                 f"{per[cores] * 1e3:7.3f} ({cores}) | {cached[1] * 1e3:7.3f} (1)  "
-                f"{cached[cores] * 1e3:7.3f} ({cores})   1 thread, raw rows: {top}"
+                f"{cached[cores] * 1e3:7.3f} ({cores})   1 thread, raw rows: {top}\n"
+                f"  {'':<12} {a:2d} ant: cached, {cores} threads, AdamW default / fused "
+                f"{cached[cores] * 1e3:7.3f} / {fused_s * 1e3:7.3f}  x{cached[cores] / fused_s:.2f}"
             )
+
+
+def bench_augment(antennas: list[int], batch: int = 128) -> None:
+    """ms per batch of the noise experts' augmentation (the paper's low, medium and high noise
+    drawn per row): fresh draws, and an epoch's pool read at a random offset."""
+    print(f"\nNoise augmentation of a batch of {batch} (low / medium / high per row), ms")
+    for a in antennas:
+        x = sample_features(a, batch)
+        moduli = x[:, 0::2]
+        augment = NoiseAugmenter("polar", (float(moduli.min()), float(moduli.max())),
+                                 ("low", "medium", "high"))  # fmt: skip
+        rng = np.random.default_rng(0)
+        epoch = augment.for_epoch(rng, x.shape)
+        fresh = best_seconds(partial(augment, x, rng), repeat=20)
+        pooled = best_seconds(partial(epoch, x, rng), repeat=20)
+        print(
+            f"  {a:2d} ant: fresh draws {fresh * 1e3:6.2f}  epoch pool {pooled * 1e3:6.2f}  "
+            f"x{fresh / pooled:.2f}"
+        )
 
 
 def main() -> None:
@@ -216,6 +244,7 @@ def main() -> None:
     args = p.parse_args()
     if args.train_step:
         bench_train_step(args.train_profiles, args.antennas)
+        bench_augment(args.antennas)
     torch.set_num_threads(args.threads)
     if not args.skip_tinto:
         for a in (8, 64):
