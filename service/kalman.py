@@ -108,6 +108,12 @@ class FilterTuning:
     #: weighs them with this multiple of their covariance. The gate and the kidnapping test,
     #: which judge one fix or a few, use the covariance itself.
     fix_covariance_scale: float = 8.0
+    #: The same for a unicycle track (one that has the robot's odometry): its prediction
+    #: between fixes drifts by the odometry's slip and heading error, so older fixes are worth
+    #: less to it and newer ones more. Replayed on five draws of the experiment grid with
+    #: odometry (service/README.md), 8 -> 4 took the cells beyond 0.5 x the raw error or 2 s
+    #: of recovery from 23 to 19 and the mean ratio 6-8 % lower; 2, 3, 5 and 6 gave 20-21.
+    odometry_fix_covariance_scale: float = 4.0
     #: Heading hypotheses, evenly spread on the circle, a unicycle track starts with when
     #: nothing tells its heading (after a re-localisation, or a start without one): a bank of
     #: EKFs driven by the same odometry, weighed by how well each explains the fixes.
@@ -335,7 +341,10 @@ class TrackFilter:
         k = _misfit(held) if held else 1.0
         d2 = motion.mahalanobis2(x, P, zv, Rz)  # kept unscaled: the misfit's evidence
         accepted = motion.mahalanobis2(x, P, zv, _scaled(k, Rz)) <= self.config.gate_chi2
-        Ru = _scaled(max(self.tuning.fix_covariance_scale, k), Rz)
+        scale = self.tuning.fix_covariance_scale
+        if self.state.model == "unicycle":
+            scale = self.tuning.odometry_fix_covariance_scale
+        Ru = _scaled(max(scale, k), Rz)
         fix = [zv[0] - x[0], zv[1] - x[1], *Rz, _fix_misfit(d2, P, Rz)]
         window = max(_KEPT_FIXES, 4 * self.config.reinit_after)
         self.state.recent_fixes = [*kept, fix][-window:]

@@ -24,7 +24,7 @@ SIGMA_M = 0.1  # measurement noise, m
 R = SIGMA_M**2 * np.eye(2)
 #: These tests draw white measurement noise: weigh each fix by its own covariance (the
 #: default inflates it for the correlated errors of a real model).
-WHITE = FilterTuning(fix_covariance_scale=1.0)
+WHITE = FilterTuning(fix_covariance_scale=1.0, odometry_fix_covariance_scale=1.0)
 
 
 def straight_route(n: int = 100, dt: float = 0.1, speed: float = 0.5) -> tuple[np.ndarray, ...]:
@@ -129,6 +129,29 @@ def test_odometry_switches_to_the_unicycle_and_beats_csi_alone_on_a_circle() -> 
     assert both.state.model == "unicycle"
     assert np.mean(err_both) < 0.3 * np.mean(err_csi)
     assert abs(np.hypot(*r.x[2:]) - v) < 0.01  # the reported velocity is the odometry's
+
+
+def test_each_track_weighs_fixes_by_its_own_scale() -> None:
+    """A constant-velocity track inflates a fix's covariance by ``fix_covariance_scale``, a
+    unicycle track (odometry) by ``odometry_fix_covariance_scale``; neither reads the other's."""
+    odom = Odometry(0.06, 0.0, 1e-6, 1e-6)
+
+    def moved(tuning: FilterTuning, heading: float | None) -> float:
+        """How far towards a fix 0.15 m to the side of a track started at a given pose."""
+        f = TrackFilter(KalmanConfig(initial_speed_std=0.01), R, tuning=tuning)
+        f.set_pose([0.0, 0.0], t=0.0, heading=heading)
+        with_odometry = odom if heading is not None else None
+        f.step(None if heading is None else [0.03, 0.15], 0.5, with_odometry)
+        f.step([0.06 if heading is not None else 0.0, 0.15], 1.0, with_odometry)
+        return float(f.state.x[1])
+
+    base = FilterTuning(fix_covariance_scale=8.0, odometry_fix_covariance_scale=8.0)
+    odometry, csi_only = "odometry_fix_covariance_scale", "fix_covariance_scale"
+    for heading, own, other in ((0.0, odometry, csi_only), (None, csi_only, odometry)):
+        y = moved(base, heading)
+        assert moved(replace(base, **{other: 1.0}), heading) == y  # the other scale: no effect
+        # its own: a quarter of the covariance, about four times the pull (P << R here)
+        assert moved(replace(base, **{own: 2.0}), heading) > 2.0 * y > 0.0
 
 
 def _scaled_wheels_run(tuning: FilterTuning, steps: int = 700) -> tuple[TrackFilter, float]:
