@@ -108,11 +108,11 @@ class FilterTuning:
     #: weighs them with this multiple of their covariance. The gate and the kidnapping test,
     #: which judge one fix or a few, use the covariance itself.
     fix_covariance_scale: float = 8.0
-    #: The same for a unicycle track (one that has the robot's odometry): its prediction
-    #: between fixes drifts by the odometry's slip and heading error, so older fixes are worth
-    #: less to it and newer ones more. Replayed on five draws of the experiment grid with
-    #: odometry (service/README.md), 8 -> 4 took the cells beyond 0.5 x the raw error or 2 s
-    #: of recovery from 23 to 19 and the mean ratio 6-8 % lower; 2, 3, 5 and 6 gave 20-21.
+    #: The same for a unicycle track (one that has the robot's odometry): between fixes it
+    #: dead-reckons, drifting with the wheels' slip and the heading's error, so its newer fixes
+    #: are worth more to it. On the experiment grid with odometry (README.md), 8 -> 4 gave 46
+    #: instead of 45 of 48 cells at half the raw error or less with each of two seeds, the same
+    #: recoveries, and a learnt wheel scale nearer the simulator's.
     odometry_fix_covariance_scale: float = 4.0
     #: Heading hypotheses, evenly spread on the circle, a unicycle track starts with when
     #: nothing tells its heading (after a re-localisation, or a start without one): a bank of
