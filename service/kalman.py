@@ -110,9 +110,10 @@ class FilterTuning:
     fix_covariance_scale: float = 8.0
     #: The same for a unicycle track (one that has the robot's odometry): between fixes it
     #: dead-reckons, drifting with the wheels' slip and the heading's error, so its newer fixes
-    #: are worth more to it. On the experiment grid with odometry (README.md), 8 -> 4 gave 46
-    #: instead of 45 of 48 cells at half the raw error or less with each of two seeds, the same
-    #: recoveries, and a learnt wheel scale nearer the simulator's.
+    #: are worth more to it. Over five seeds of the experiment grid with the default bundles
+    #: (``benchmarks/replay_grid.py --seeds 0 1 2 3 4``, README.md), 8 -> 4 gave 224 instead of
+    #: 219 of 240 cells at half the raw error or less, the same 68 of 80 recoveries and a lower
+    #: mean ratio with every seed; 2 gave 225 and 69, within a draw's difference of 4.
     odometry_fix_covariance_scale: float = 4.0
     #: Heading hypotheses, evenly spread on the circle, a unicycle track starts with when
     #: nothing tells its heading (after a re-localisation, or a start without one): a bank of

@@ -1,0 +1,195 @@
+"""The experiment grid's tracking filters replayed offline, to compare filter tunings in seconds.
+
+``hynn simulate`` streams every run over HTTP (4-5 minutes for the 48 cells on two cores);
+the filter's part of it is deterministic, so this replays it without the service: the frames
+are made as the experiment makes them (``simulator_client.experiment.make_frames``, the same
+seeds), each bundle's ONNX graph gives the fixes and their per-frame stds, the wheel odometry is
+drawn as the experiment draws it, and each run goes through ``service.kalman.TrackFilter`` the
+way a session does (the true start pose, and heading with odometry; the arena as its area; the
+simulator's start speed std). The errors and recovery times are those of the grid run over HTTP
+with the same bundles and seed, to the printed digit. ``--tuning NAME=VALUE`` sets a field of
+``FilterTuning`` or ``KalmanConfig``; the fixes are computed once per seed and reused.
+
+    .venv/bin/python benchmarks/replay_grid.py --models models --seeds 0 1
+    .venv/bin/python benchmarks/replay_grid.py --tuning odometry_fix_covariance_scale=8
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from csi.bundle import UNCERTAINTY_OUTPUT_NAME
+from csi.features import convert_layout
+from csi.noise import NOISE_LEVELS
+from csi.paper import CASES
+from model_export.export import ort_predict, ort_session
+from service.area import Area
+from service.kalman import FilterTuning, KalmanConfig, Odometry, TrackFilter
+from simulator_client.csi_source import open_source
+from simulator_client.experiment import (
+    ExperimentConfig,
+    RunKey,
+    RunRecord,
+    arena_polygon,
+    make_frames,
+)
+from simulator_client.report import recovery_time_s
+from simulator_client.route import simulate, wheel_odometry
+from simulator_client.world import load_case
+
+ANTENNAS = (8, 16, 32, 64)
+#: ``hynn simulate --initial-speed-std``'s default: the robot starts at rest.
+INITIAL_SPEED_STD = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class Fixes:
+    """One run's frames: times (s), truth, the bundle's estimates and stds (m)."""
+
+    t_s: np.ndarray
+    true_xy_m: np.ndarray
+    raw_xy_m: np.ndarray
+    std_m: np.ndarray
+
+
+def grid_fixes(models: Path, store: Path, seed: int) -> dict[tuple[str, str, int], Fixes]:
+    """Every cell's fixes for one seed, as ``hynn simulate --seed SEED`` would get them."""
+    setup = open_source("channel", store, "ULA", seed)
+    config = ExperimentConfig(seed=seed)
+    out = {}
+    for n in ANTENNAS:
+        session = ort_session(models / f"ula-{n}" / "model.onnx", threads=0)
+        layout = json.loads((models / f"ula-{n}" / "manifest.json").read_text())["feature_layout"]
+        for case in CASES:
+            route = simulate(case)
+            for noise in NOISE_LEVELS:
+                frames = make_frames(route, setup.source, config, n, noise, setup.noise)
+                x = convert_layout(frames.features, "polar", layout)
+                raw = ort_predict(session, x) / 1000.0
+                std = ort_predict(session, x, output=UNCERTAINTY_OUTPUT_NAME) / 1000.0
+                out[case, noise, n] = Fixes(frames.t_s, frames.xy_m, raw, std)
+    return out
+
+
+def replay(
+    fixes: Fixes,
+    case_name: str,
+    n_antennas: int,
+    seed: int,
+    r_m2: np.ndarray,
+    config: KalmanConfig,
+    tuning: FilterTuning,
+    odometry: bool,
+) -> np.ndarray:
+    """The filtered positions [F, 2] (m) of one run, with or without the wheel odometry."""
+    route, case = simulate(case_name), load_case(case_name)
+    area = Area(tuple(arena_polygon(case)))
+    f = TrackFilter(config, r_m2, area=area, tuning=tuning)
+    f.set_pose([case.start.x, case.start.y], heading=case.start.yaw if odometry else None)
+    frame_at = {int(k): i for i, k in enumerate(np.rint(fixes.t_s / route.dt).astype(int))}
+    rng = np.random.default_rng([seed, CASES.index(case_name), n_antennas, 99])  # as the grid
+    track = wheel_odometry(route, rng)
+    out = np.full((len(fixes.t_s), 2), np.nan)
+    for k in range(len(track)) if odometry else sorted(frame_at):
+        twist = None
+        if odometry:
+            twist = Odometry(
+                float(track.v_m_s[k]),
+                float(track.omega_rad_s[k]),
+                float(track.v_var[k]),
+                float(track.omega_var[k]),
+            )
+        i = frame_at.get(k)
+        if i is None:
+            f.step(None, float(track.t_s[k]), twist)
+            continue
+        step = f.step(fixes.raw_xy_m[i], float(fixes.t_s[i]), twist, np.diag(fixes.std_m[i] ** 2))
+        out[i] = step.x[:2]
+    return out
+
+
+def parse_tuning(pairs: list[str]) -> tuple[KalmanConfig, FilterTuning]:
+    """``NAME=VALUE`` pairs onto the simulator's KalmanConfig and the default FilterTuning."""
+    config = KalmanConfig(initial_speed_std=INITIAL_SPEED_STD)
+    tuning = FilterTuning()
+    for pair in pairs:
+        name, _, value = pair.partition("=")
+        for obj in (tuning, config):
+            fields = {f.name: f for f in dataclasses.fields(obj)}
+            if name in fields:
+                kind = int if isinstance(getattr(obj, name), int) else float
+                if obj is tuning:
+                    tuning = dataclasses.replace(tuning, **{name: kind(value)})
+                else:
+                    config = dataclasses.replace(config, **{name: kind(value)})
+                break
+        else:
+            raise SystemExit(f"no field {name!r} in FilterTuning or KalmanConfig")
+    return config, tuning
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--models", type=Path, default=Path("models"), help="bundles (ula-N/)")
+    p.add_argument("--store", type=Path, default=Path("data/ula-20mm"))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--tuning", nargs="*", default=[], metavar="NAME=VALUE")
+    args = p.parse_args()
+    config, tuning = parse_tuning(args.tuning)
+    r_m2 = {
+        n: np.asarray(
+            json.loads((args.models / f"ula-{n}" / "manifest.json").read_text())[
+                "validation_error_covariance_mm2"
+            ]
+        )
+        / 1e6
+        for n in ANTENNAS
+    }
+    for seed in args.seeds:
+        started = time.perf_counter()
+        fixes = grid_fixes(args.models, args.store, seed)
+        made = time.perf_counter() - started
+        for odometry in (False, True):
+            started = time.perf_counter()
+            bound = 0.5 if odometry else 1.0
+            ratios, misses, recovered = [], [], 0
+            for (case, noise, n), fx in fixes.items():
+                est = replay(fx, case, n, seed, r_m2[n], config, tuning, odometry)
+                key = RunKey(case, noise, n, "tuned+odometry" if odometry else "tuned")
+                empty = np.zeros(len(fx.t_s))
+                record = RunRecord(key, fx.t_s, fx.true_xy_m, fx.raw_xy_m, est,
+                                   empty.astype(np.int8), empty.astype(bool), empty, empty,
+                                   kidnap_t_s=load_case(case).kidnap_t_s)  # fmt: skip
+                ratio = float(record.errors_mm().mean() / record.errors_mm("raw").mean())
+                ratios.append(ratio)
+                if ratio > bound:
+                    misses.append(f"{case} {noise} {n}: {ratio:.2f} x raw")
+                if case == "TC3":
+                    recovery = recovery_time_s(record)
+                    if recovery is not None and recovery <= 2.0:
+                        recovered += 1
+                    else:
+                        shown = "never" if recovery is None else f"{recovery:.2f} s"
+                        misses.append(f"{case} {noise} {n}: recovery {shown}")
+            runs = sum(1 for c, _, _ in fixes if c == "TC3")
+            within = len(ratios) - sum(" x raw" in m for m in misses)
+            print(
+                f"seed {seed} {'with odometry' if odometry else 'CSI only':13s}: "
+                f"{within} of {len(ratios)} cells at or below {bound} x raw, {recovered} of "
+                f"{runs} recovered within 2 s, mean ratio {np.mean(ratios):.3f} "
+                f"({time.perf_counter() - started:.1f} s; fixes {made:.0f} s)"
+            )
+            for miss in misses:
+                print(f"    {miss}")
+
+
+if __name__ == "__main__":
+    main()
