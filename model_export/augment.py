@@ -5,8 +5,8 @@ them to the bundle's layout, so rows here get the same: to polar, noise, back to
 Training draws the noise with torch's generator (seeded from the numpy one, so a resumed run
 repeats): a 64-antenna batch of 128 rows needs 1.6 M standard-normal draws, 34 ms with
 numpy's and 6 ms with torch's on this project's machine. That is still most of a batch's
-augmentation (7 of 11 ms, against 23 ms of training step), so an epoch draws one pool
-(:class:`DrawPool`) and every batch reads it at a random offset.
+augmentation, so an epoch draws one pool (:class:`DrawPool`) and every batch reads it at a
+random offset (`benchmarks/bench_model.py --train-step`: 11.6 against 4.2 ms a batch).
 """
 
 from __future__ import annotations
@@ -52,8 +52,8 @@ class DrawPool:
 
     Each row's noise is still independent standard-normal draws, one per feature; rows share
     draws only shifted against each other (an offset is any element, not a multiple of a row)
-    unless two offsets differ by a multiple of a row's length. A network sees no pattern in
-    that, and an epoch draws a few batches' worth instead of all of them.
+    unless two offsets differ by a multiple of a row's length; and an epoch draws a few
+    batches' worth instead of all of them.
     """
 
     values: np.ndarray

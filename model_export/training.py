@@ -288,8 +288,8 @@ class _Loop:
         self.steps = max(1, len(self.train_rows) // self.batch)
         # The std head is fitted after training, on held-out rows (uncertainty.py).
         params = [p for n, p in model.named_parameters() if not n.startswith("std_head.")]
-        # fused: one kernel for all parameters; a step of 128 rows took 19.1 against 21.1 ms
-        # at 64 antennas and 5.9 against 7.4 ms at 8 (the faster of 12 runs each, 2 cores)
+        # fused: one kernel over every parameter (`benchmarks/bench_model.py --train-step`: a
+        # cached step 1.12 x faster at 64 antennas, 1.35 x at 8)
         self.optimiser = torch.optim.AdamW(
             params,
             lr=config.learning_rate,
