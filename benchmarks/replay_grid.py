@@ -39,7 +39,7 @@ from simulator_client.experiment import (
     arena_polygon,
     make_frames,
 )
-from simulator_client.report import recovery_time_s
+from simulator_client.report import summarise, tuned_vs_raw
 from simulator_client.route import simulate, wheel_odometry
 from simulator_client.world import load_case
 
@@ -114,6 +114,10 @@ def replay(
     return out
 
 
+def _recovered_within(recovery_s: float | None, limit_s: float) -> bool:
+    return recovery_s is not None and recovery_s <= limit_s
+
+
 def parse_tuning(pairs: list[str]) -> tuple[KalmanConfig, FilterTuning]:
     """``NAME=VALUE`` pairs onto the simulator's KalmanConfig and the default FilterTuning."""
     config = KalmanConfig(initial_speed_std=INITIAL_SPEED_STD)
@@ -124,6 +128,10 @@ def parse_tuning(pairs: list[str]) -> tuple[KalmanConfig, FilterTuning]:
             fields = {f.name: f for f in dataclasses.fields(obj)}
             if name in fields:
                 kind = int if isinstance(getattr(obj, name), int) else float
+                try:
+                    kind(value)
+                except ValueError:
+                    raise SystemExit(f"--tuning {pair!r}: {name} takes a number") from None
                 if obj is tuning:
                     tuning = dataclasses.replace(tuning, **{name: kind(value)})
                 else:
@@ -144,6 +152,9 @@ def main() -> None:
     p.add_argument("--tuning", nargs="*", default=[], metavar="NAME=VALUE")
     args = p.parse_args()
     config, tuning = parse_tuning(args.tuning)
+    missing = [n for n in ANTENNAS if not (args.models / f"ula-{n}" / "manifest.json").is_file()]
+    if missing:
+        raise SystemExit(f"no bundle for {missing} antennas in {args.models} (hynn train)")
     r_m2 = {
         n: np.asarray(
             json.loads((args.models / f"ula-{n}" / "manifest.json").read_text())[
@@ -154,41 +165,39 @@ def main() -> None:
         for n in ANTENNAS
     }
     for seed in args.seeds:
+        print(f"seed {seed}: the bundles' fixes for the 48 cells ...", flush=True)
         started = time.perf_counter()
         fixes = grid_fixes(args.models, args.store, seed)
         made = time.perf_counter() - started
-        for odometry in (False, True):
+        for option, bound in (("tuned", 1.0), ("tuned+odometry", 0.5)):
             started = time.perf_counter()
-            bound = 0.5 if odometry else 1.0
-            ratios, misses, recovered = [], [], 0
+            records = []
             for (case, noise, n), fx in fixes.items():
+                odometry = option.endswith("odometry")
                 est = replay(fx, case, n, seed, r_m2[n], config, tuning, odometry)
-                key = RunKey(case, noise, n, "tuned+odometry" if odometry else "tuned")
                 empty = np.zeros(len(fx.t_s))
-                record = RunRecord(key, fx.t_s, fx.true_xy_m, fx.raw_xy_m, est,
-                                   empty.astype(np.int8), empty.astype(bool), empty, empty,
-                                   kidnap_t_s=load_case(case).kidnap_t_s)  # fmt: skip
-                ratio = float(record.errors_mm().mean() / record.errors_mm("raw").mean())
-                ratios.append(ratio)
-                if ratio > bound:
-                    misses.append(f"{case} {noise} {n}: {ratio:.2f} x raw")
-                if case == "TC3":
-                    recovery = recovery_time_s(record)
-                    if recovery is not None and recovery <= 2.0:
-                        recovered += 1
-                    else:
-                        shown = "never" if recovery is None else f"{recovery:.2f} s"
-                        misses.append(f"{case} {noise} {n}: recovery {shown}")
-            runs = sum(1 for c, _, _ in fixes if c == "TC3")
-            within = len(ratios) - sum(" x raw" in m for m in misses)
+                records.append(RunRecord(RunKey(case, noise, n, option), fx.t_s, fx.true_xy_m,
+                                         fx.raw_xy_m, est, empty.astype(np.int8),
+                                         empty.astype(bool), empty, empty,
+                                         kidnap_t_s=load_case(case).kidnap_t_s))  # fmt: skip
+            ok, total, misses = tuned_vs_raw(records, option, bound)
+            kidnapped = [r for r in records if r.kidnap_t_s is not None]
+            late = [r for r in kidnapped if not _recovered_within(summarise(r).recovery_s, 2.0)]
+            ratios = [r.errors_mm().mean() / r.errors_mm("raw").mean() for r in records]
             print(
-                f"seed {seed} {'with odometry' if odometry else 'CSI only':13s}: "
-                f"{within} of {len(ratios)} cells at or below {bound} x raw, {recovered} of "
-                f"{runs} recovered within 2 s, mean ratio {np.mean(ratios):.3f} "
-                f"({time.perf_counter() - started:.1f} s; fixes {made:.0f} s)"
+                f"seed {seed} {option:14s}: {ok} of {total} cells at or below {bound} x raw, "
+                f"{len(kidnapped) - len(late)} of {len(kidnapped)} recovered within 2 s, mean "
+                f"ratio {np.mean(ratios):.3f} ({time.perf_counter() - started:.1f} s; fixes "
+                f"{made:.0f} s)"
             )
             for miss in misses:
                 print(f"    {miss}")
+            for r in late:
+                shown = summarise(r).recovery_s
+                when = "never" if shown is None else f"{shown:.2f} s"
+                print(
+                    f"    {r.key.case} {r.key.noise} {r.key.n_antennas} antennas: recovery {when}"
+                )
 
 
 if __name__ == "__main__":
