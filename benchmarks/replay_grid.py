@@ -39,7 +39,7 @@ from simulator_client.experiment import (
     arena_polygon,
     make_frames,
 )
-from simulator_client.report import summarise, tuned_vs_raw
+from simulator_client.report import recovered_within, summarise, tuned_vs_raw
 from simulator_client.route import simulate, wheel_odometry
 from simulator_client.world import load_case
 
@@ -114,8 +114,8 @@ def replay(
     return out
 
 
-def _recovered_within(recovery_s: float | None, limit_s: float) -> bool:
-    return recovery_s is not None and recovery_s <= limit_s
+def _seconds(value: float | None) -> str:
+    return "never" if value is None else f"{value:.2f} s"
 
 
 def parse_tuning(pairs: list[str]) -> tuple[KalmanConfig, FilterTuning]:
@@ -181,23 +181,27 @@ def main() -> None:
                                          empty.astype(bool), empty, empty,
                                          kidnap_t_s=load_case(case).kidnap_t_s))  # fmt: skip
             ok, total, misses = tuned_vs_raw(records, option, bound)
-            kidnapped = [r for r in records if r.kidnap_t_s is not None]
-            late = [r for r in kidnapped if not _recovered_within(summarise(r).recovery_s, 2.0)]
+            kidnapped = [(r.key, summarise(r)) for r in records if r.kidnap_t_s is not None]
+            recovered = sum(recovered_within(s.recovery_s, 2.0) for _, s in kidnapped)
+            found = sum(recovered_within(s.relocalisation_s, 2.0) for _, s in kidnapped)
             ratios = [r.errors_mm().mean() / r.errors_mm("raw").mean() for r in records]
             print(
                 f"seed {seed} {option:14s}: {ok} of {total} cells at or below {bound} x raw, "
-                f"{len(kidnapped) - len(late)} of {len(kidnapped)} recovered within 2 s, mean "
-                f"ratio {np.mean(ratios):.3f} ({time.perf_counter() - started:.1f} s; fixes "
-                f"{made:.0f} s)"
+                f"{recovered} of {len(kidnapped)} recovered and {found} re-localised within "
+                f"2 s, mean ratio {np.mean(ratios):.3f} ({time.perf_counter() - started:.1f} s; "
+                f"fixes {made:.0f} s)"
             )
             for miss in misses:
                 print(f"    {miss}")
-            for r in late:
-                shown = summarise(r).recovery_s
-                when = "never" if shown is None else f"{shown:.2f} s"
-                print(
-                    f"    {r.key.case} {r.key.noise} {r.key.n_antennas} antennas: recovery {when}"
-                )
+            for key, s in kidnapped:
+                if not (
+                    recovered_within(s.recovery_s, 2.0)
+                    and recovered_within(s.relocalisation_s, 2.0)
+                ):
+                    print(
+                        f"    {key.case} {key.noise} {key.n_antennas} antennas: recovery "
+                        f"{_seconds(s.recovery_s)}, re-localisation {_seconds(s.relocalisation_s)}"
+                    )
 
 
 if __name__ == "__main__":

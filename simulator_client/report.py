@@ -1,9 +1,14 @@
 """The experiment report: the paper's three tables in its layout, ours beside its, and plots.
 
-Metrics: mean Euclidean error (the paper's ME), its 90th percentile, and the recovery time after
-the kidnapping: the time from the jump until the estimate's error falls below
-``max(100 mm, 2 x its median error before the jump)`` and stays there for
-:data:`RECOVERY_HOLD` consecutive frames. Plots use matplotlib's Agg backend (no display).
+Metrics: mean Euclidean error (the paper's ME), its 90th percentile, and two times after the
+kidnapping, each from the jump until the estimate's error falls below a bar and stays there for
+:data:`RECOVERY_HOLD` consecutive frames: the **recovery** time, back to its own accuracy
+(``max(100 mm, 2 x its median error before the jump)``), and the **re-localisation** time, back
+to the accuracy of the CSI it runs on (``max(100 mm, 2 x the raw fixes' median error before the
+jump)``, one bar for every filter of a run). A filter that tracked within 10 mm before the jump
+has only the new place's fixes after it, as a worse one has: the first time asks whether it is
+as good as before, the second whether it found the robot. Plots use matplotlib's Agg backend
+(no display).
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -39,8 +44,12 @@ _COLOURS = {
 }
 
 
-def recovery_time_s(record: RunRecord, which: str = "estimate") -> float | None:
-    """Seconds from the kidnapping until the estimate is back on track (None: never)."""
+def recovery_time_s(
+    record: RunRecord, which: str = "estimate", bar_from: str | None = None
+) -> float | None:
+    """Seconds from the kidnapping until ``which``'s error is back below ``max(100 mm, 2 x``
+    the pre-kidnap median error of ``bar_from`` (default: ``which`` itself)) for
+    :data:`RECOVERY_HOLD` frames (None: never)."""
     if record.kidnap_t_s is None:
         return None
     err = record.errors_mm(which)
@@ -48,7 +57,8 @@ def recovery_time_s(record: RunRecord, which: str = "estimate") -> float | None:
     after = np.flatnonzero(~before)
     if not before.any() or len(after) == 0:
         return None
-    threshold = max(RECOVERY_FLOOR_MM, 2.0 * float(np.median(err[before])))
+    reference = err if bar_from is None else record.errors_mm(bar_from)
+    threshold = max(RECOVERY_FLOOR_MM, 2.0 * float(np.median(reference[before])))
     ok = err[after] < threshold
     for i in range(len(after) - RECOVERY_HOLD + 1):
         if ok[i : i + RECOVERY_HOLD].all():
@@ -56,11 +66,23 @@ def recovery_time_s(record: RunRecord, which: str = "estimate") -> float | None:
     return None
 
 
+def relocalisation_time_s(record: RunRecord) -> float | None:
+    """Seconds from the kidnapping until the estimate is back within the CSI's accuracy: the
+    bar of :func:`recovery_time_s` from the raw fixes' error, the same for every filter."""
+    return recovery_time_s(record, bar_from="raw")
+
+
+def recovered_within(seconds: float | None, limit_s: float) -> bool:
+    """A recovery or re-localisation time (None: never) at most ``limit_s``."""
+    return seconds is not None and seconds <= limit_s
+
+
 @dataclass(frozen=True)
 class Summary:
     mean_mm: float
     p90_mm: float
     recovery_s: float | None
+    relocalisation_s: float | None
     frames: int
 
 
@@ -70,6 +92,7 @@ def summarise(record: RunRecord) -> Summary:
         mean_mm=float(err.mean()),
         p90_mm=float(np.percentile(err, 90)),
         recovery_s=recovery_time_s(record),
+        relocalisation_s=relocalisation_time_s(record),
         frames=len(err),
     )
 
@@ -117,8 +140,15 @@ def mean_error_table(records: Sequence[RunRecord], case: str) -> str:
     return "\n".join(lines)
 
 
-def metric_table(records: Sequence[RunRecord], case: str, metric: str) -> str:
-    """Ours only, same layout: ``p90`` (mm) or ``recovery`` (s after the kidnapping)."""
+def metric_table(
+    records: Sequence[RunRecord],
+    case: str,
+    metric: Literal["p90", "recovery", "relocalisation"],
+) -> str:
+    """Ours only, same layout: ``p90`` (mm), ``recovery`` or ``relocalisation`` (s after the
+    kidnapping)."""
+    if metric not in ("p90", "recovery", "relocalisation"):
+        raise ValueError(f"unknown metric {metric!r}")
     _, noises, antennas, kalman = _axes(records)
     idx = _index(records)
     head = ["noise", "Kalman", *(f"{n} antennas" for n in antennas)]
@@ -133,7 +163,8 @@ def metric_table(records: Sequence[RunRecord], case: str, metric: str) -> str:
                 elif metric == "p90":
                     row.append(_fmt(summarise(rec).p90_mm))
                 else:
-                    s = summarise(rec).recovery_s
+                    summary = summarise(rec)
+                    s = summary.recovery_s if metric == "recovery" else summary.relocalisation_s
                     row.append("not recovered" if s is None else f"{s:.2f}")
             lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
@@ -539,6 +570,13 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
                 f"{RECOVERY_HOLD} consecutive frames):",
                 "",
                 metric_table(records, case, "recovery"),
+                "",
+                f"Re-localisation time after the kidnapping (s of simulated time; error back "
+                f"below max({RECOVERY_FLOOR_MM:.0f} mm, 2 x the raw fixes' pre-kidnap median), "
+                f"the same bar for every filter of a run, for {RECOVERY_HOLD} consecutive "
+                f"frames):",
+                "",
+                metric_table(records, case, "relocalisation"),
             ]
     targets = (
         ("tuned", 1.0, "tuned filter (CSI only) at or below the raw error"),
@@ -555,16 +593,16 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
             f"Met in {ok} of {total} cells." + ("" if not misses else " Missed:"),
         ]
         out += [f"- {m}" for m in misses]
-        recov = [
-            summarise(r).recovery_s
-            for r in records
-            if r.key.kalman == option and r.kidnap_t_s is not None
+        kidnapped = [
+            summarise(r) for r in records if r.key.kalman == option and r.kidnap_t_s is not None
         ]
-        if recov:
-            within = sum(1 for s in recov if s is not None and s <= 2.0)
+        if kidnapped:
+            recovered = sum(recovered_within(s.recovery_s, 2.0) for s in kidnapped)
+            found = sum(recovered_within(s.relocalisation_s, 2.0) for s in kidnapped)
             out.append(
-                f"\nKidnapping: {_KALMAN_LABEL[option]} recovered within 2 s in {within} of "
-                f"{len(recov)} TC3 runs."
+                f"\nKidnapping: {_KALMAN_LABEL[option]} recovered (its own accuracy) within 2 s "
+                f"in {recovered} of {len(kidnapped)} TC3 runs, re-localised (the CSI's "
+                f"accuracy) within 2 s in {found} of {len(kidnapped)}."
             )
         learnt = wheel_scale_line(records, option)
         if learnt:

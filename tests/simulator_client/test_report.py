@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +19,12 @@ from simulator_client.experiment import (
     write_frames_csv,
 )
 from simulator_client.report import (
+    markdown,
     mean_error_table,
     metric_table,
+    recovered_within,
     recovery_time_s,
+    relocalisation_time_s,
     summarise,
     tuned_vs_raw,
     wheel_scale_line,
@@ -60,6 +64,29 @@ def test_mean_p90_and_recovery_by_hand() -> None:
     never = _record(RunKey("TC3", "none", 8, "tuned"), np.array([0.05] * 5 + [1.0] * 5), 5.0)
     assert recovery_time_s(never) is None
     assert recovery_time_s(_record(RunKey("TC1", "none", 8, "off"), err)) is None
+
+
+def test_relocalisation_takes_its_bar_from_the_raw_fixes() -> None:
+    """A track 10 mm off before the jump, whose fixes err 300 mm: back within the fixes'
+    accuracy (2 x 300 mm) two frames after the jump, back to its own (max(100, 2 x 10) mm) only
+    when it is within 100 mm of the truth for three frames."""
+    err = np.array([0.01] * 5 + [1.0, 1.0, 0.2, 0.15, 0.2, 0.2, 0.09, 0.08, 0.07] + [0.05] * 3)
+    rec = _record(RunKey("TC3", "high", 8, "tuned+odometry"), err, kidnap=5.0)
+    n = len(err)
+    truth = rec.true_xy_m
+    raw = truth + np.stack([np.full(n, 0.3), np.zeros(n)], 1)  # the fixes: 300 mm east
+    rec = dataclasses.replace(rec, raw_xy_m=raw)
+    s = summarise(rec)
+    assert s.relocalisation_s == pytest.approx(7.0 - 5.0) == relocalisation_time_s(rec)
+    assert s.recovery_s == pytest.approx(11.0 - 5.0) == recovery_time_s(rec)
+    assert recovery_time_s(rec, bar_from="raw") == s.relocalisation_s
+    # the raw fixes are always within their own accuracy
+    assert recovery_time_s(rec, which="raw") == pytest.approx(0.0)
+    assert recovered_within(s.relocalisation_s, 2.0) and not recovered_within(s.recovery_s, 2.0)
+    assert not recovered_within(None, 2.0)
+    assert "Re-localisation time" in markdown([rec], {}, [])
+    with pytest.raises(ValueError, match="unknown metric"):
+        metric_table([rec], "TC3", "recover")  # type: ignore[arg-type]
 
 
 def test_tables_put_ours_beside_the_papers() -> None:
