@@ -14,7 +14,9 @@ Two modes:
   them (or, at a rejected fix, the ``2 reinit_after`` fixes up to it, some of which the gate let
   through) agree with each other (a kidnapped robot: the fixes are consistent, the track is not),
   never after a run of scattered outliers, or at once at a single fix beyond ``jump_chi2``
-  (farther than any fix's error from the truth ever measured). With an
+  (farther than any fix's error from the truth ever measured). An odometry track that
+  re-localised keeps the track it left, dead-reckoned, for a few fixes, and goes back to it
+  when they favour it (two noisy fixes that err alike can pass for a kidnapping). With an
   :class:`~service.area.Area` the filtered position never leaves it.
 - ``paper``: the filter of Ballesteros-Jerez et al. reproduced: constant velocity from the
   given start pose, ``P0 = diag(0, 0, 1000, 1000)``, ``Q = 0.5 I``, ``R = 40 I`` (mm^2, here in
@@ -127,6 +129,13 @@ class FilterTuning:
     #: frames, and a bank that counts each as independent settles on a run of them. Measured
     #: on the experiment grid with odometry (service/README.md): 1, 0.25 and 0.125.
     heading_evidence: float = 0.25
+    #: After an odometry track re-localises, the track it left is kept, dead-reckoned on the
+    #: same odometry, for this many fixes: two noisy fixes that err alike can pass for a
+    #: kidnapping, and the fixes that follow tell which track explains them.
+    revert_fixes: int = 8
+    #: The log-likelihood ratio of those fixes (Student-t, under the covariance the update
+    #: weighs them with) beyond which the filter goes back to the track it left.
+    revert_llr: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -144,6 +153,18 @@ class Odometry:
             raise ValueError("odometry values must be finite")
         if not (self.v_var > 0 and self.omega_var > 0):
             raise ValueError("odometry variances must be positive")
+
+
+@dataclass
+class LeftTrack:
+    """A unicycle track a re-localisation left: its state, the fixes it held, and how much
+    better than the new track (log-likelihood ratio) the fixes since explained it."""
+
+    x: list[float]
+    P: list[list[float]]
+    recent_fixes: list[list[float]]
+    llr: float = 0.0
+    fixes: int = 0
 
 
 @dataclass
@@ -169,6 +190,8 @@ class FilterState:
     #: While the unicycle's heading is unknown: ``(weight, x, P)`` per heading hypothesis
     #: (:attr:`FilterTuning.heading_hypotheses`), ``x`` and ``P`` above their moments.
     hypotheses: list[tuple[float, list[float], list[list[float]]]] = field(default_factory=list)
+    #: The odometry track the latest re-localisation left, while the fixes judge it.
+    left_track: LeftTrack | None = None
 
     @property
     def initialised(self) -> bool:
@@ -273,6 +296,7 @@ class TrackFilter:
         self.state.rejections = 0
         self.state.recent_fixes = []
         self.state.hypotheses = []
+        self.state.left_track = None
         if not self.paper and heading is not None:
             var = 1e-4  # a given heading
             self._store(*motion.unicycle_from_cv(x, P, heading, var, self._scale()), "unicycle")
@@ -332,14 +356,15 @@ class TrackFilter:
         x, P = self._predict(x, P, dt)
         if odometry is not None:
             x, P = self._apply_odometry(x, P, odometry)
+        self._follow_left_track(dt, odometry)
         if zv is None:
             return self._finish(x, P, accepted=False, reinitialised=False, d2=None)
-        # The bundle's uncertainty is calibrated on clean CSI; on noisy CSI the fixes err
-        # several times their stated sigma. How much, the fixes tell while the track held
-        # (before the current run of rejections, so that a kidnapping's fixes do not count).
-        kept = [f for f in self.state.recent_fixes if len(f) == _FIX_FIELDS]  # (older layouts)
-        held = kept[: len(kept) - min(self.state.rejections, len(kept) - 1)]
-        k = _misfit(held) if held else 1.0
+        k, kept = self._misfit_now()
+        if self.state.left_track is not None and self._judge_left_track(
+            x, P, zv, _scaled(max(self.tuning.odometry_fix_covariance_scale, k), Rz)
+        ):
+            x, P = self.state.x, self.state.P
+            k, kept = self._misfit_now()
         d2 = motion.mahalanobis2(x, P, zv, Rz)  # kept unscaled: the misfit's evidence
         accepted = motion.mahalanobis2(x, P, zv, _scaled(k, Rz)) <= self.config.gate_chi2
         scale = self.tuning.fix_covariance_scale
@@ -361,7 +386,7 @@ class TrackFilter:
         run = min(self.state.rejections, len(self.state.recent_fixes) - 1)
         for m in ((1,) if far else ()) + (self.config.reinit_after,):
             if self.state.rejections >= m and self._kidnapped(P, k, m, run):
-                self._relocalise(x, m, k)
+                self._relocalise(x, P, m, k)
                 return self._result(accepted=True, reinitialised=True, d2=d2)
         # Fixes that state large errors may slip through the gate one by one after a
         # kidnapping (each within its own sigmas of the track, their mean far beyond): a wider
@@ -371,7 +396,7 @@ class TrackFilter:
         if not accepted and len(kept) >= 2 * m:
             before = _misfit(kept[: 1 - m])
             if self._kidnapped(P, before, m, m):
-                self._relocalise(x, m, before)
+                self._relocalise(x, P, m, before)
                 return self._result(accepted=True, reinitialised=True, d2=d2)
         if accepted:
             if self.state.hypotheses:
@@ -379,6 +404,47 @@ class TrackFilter:
             else:
                 x, P, _, _ = motion.update(x, P, motion.POSITION, zv, Ru)
         return self._finish(x, P, accepted=accepted, reinitialised=False, d2=d2)
+
+    def _misfit_now(self) -> tuple[float, list[list[float]]]:
+        """The fixes' misfit ``k`` and the kept fixes.
+
+        The bundle's uncertainty is calibrated on clean CSI; on noisy CSI the fixes err
+        several times their stated sigma. How much, the fixes tell while the track held
+        (before the current run of rejections, so that a kidnapping's fixes do not count)."""
+        kept = [f for f in self.state.recent_fixes if len(f) == _FIX_FIELDS]  # (older layouts)
+        held = kept[: len(kept) - min(self.state.rejections, len(kept) - 1)]
+        return (_misfit(held) if held else 1.0), kept
+
+    def _follow_left_track(self, dt: float, odometry: Odometry | None) -> None:
+        """Dead-reckon the track a re-localisation left on the same odometry."""
+        left = self.state.left_track
+        if left is None:
+            return
+        x, P = self._unicycle_predict(left.x, left.P, dt) if dt > 0.0 else (left.x, left.P)
+        if odometry is not None:
+            twist, R = (odometry.v, odometry.omega), (odometry.v_var, 0.0, odometry.omega_var)
+            x, P, _, _ = motion.update(x, P, motion.TWIST, twist, R)
+        left.x, left.P = x, P
+
+    def _judge_left_track(self, x: Vec, P: Mat, z: tuple[float, float], R: motion.Sym2) -> bool:
+        """Weigh a fix's evidence for the left track against the current one; go back to it
+        (True) once the fixes since the re-localisation favour it by ``revert_llr``; forget it
+        after ``revert_fixes`` fixes."""
+        left = self.state.left_track
+        assert left is not None
+        left.llr += _fix_log_likelihood(z, left.x, left.P, R) - _fix_log_likelihood(z, x, P, R)
+        left.fixes += 1
+        limit = self.tuning.revert_llr
+        if left.llr > limit:
+            self._store(left.x, left.P, "unicycle")
+            self.state.hypotheses = []
+            self.state.recent_fixes = left.recent_fixes
+            self.state.rejections = 0
+            self.state.left_track = None
+            return True
+        if left.fixes >= self.tuning.revert_fixes:
+            self.state.left_track = None
+        return False
 
     def _predict(self, x: Vec, P: Mat, dt: float) -> tuple[Vec, Mat]:
         if dt <= 0.0:
@@ -449,12 +515,11 @@ class TrackFilter:
         (a Student-t's, to the power :attr:`FilterTuning.heading_evidence`);
         drop the ones the fixes ruled out, and keep the one track once the heading is known."""
         bank = []
-        nu, power = _WEIGHT_DOF, self.tuning.heading_evidence
+        power = self.tuning.heading_evidence
         for w, xi, Pi in self.state.hypotheses:
-            det = (Pi[0][0] + R[0]) * (Pi[1][1] + R[2]) - (Pi[0][1] + R[1]) ** 2
-            xi, Pi, d2, _ = motion.update(xi, Pi, motion.POSITION, z, R)
-            likelihood = (1.0 + d2 / nu) ** (-(nu + 2) / 2) / math.sqrt(det)
-            bank.append((w * likelihood**power, xi, Pi))
+            evidence = math.exp(power * _fix_log_likelihood(z, xi, Pi, R))
+            xi, Pi, _, _ = motion.update(xi, Pi, motion.POSITION, z, R)
+            bank.append((w * evidence, xi, Pi))
         bank = _normalised(bank)
         top = max(w for w, _, _ in bank)
         bank = _normalised([h for h in bank if h[0] >= _NEGLIGIBLE_WEIGHT * top])
@@ -507,14 +572,18 @@ class TrackFilter:
         own = motion.sym2(self.R)
         return mean, (k * cov[0] + own[0], k * cov[1] + own[1], k * cov[2] + own[2])
 
-    def _relocalise(self, x: Vec, m: int, k: float) -> None:
+    def _relocalise(self, x: Vec, P: Mat, m: int, k: float) -> None:
         """Restart where the newest ``m`` fixes put the robot: the predicted position moved by
         their weighted mean innovation (the kidnapped robot's new place), weighed as one fix
         (their errors are correlated) that errs ``k`` times its stated covariance (the fixes'
         misfit): as the update weighs each of the fixes that follow.
 
         The heading went with the pose: a bank of heading hypotheses (or, without odometry,
-        the constant-velocity track) finds it again from the fixes that follow."""
+        the constant-velocity track) finds it again from the fixes that follow. An odometry
+        track with a known heading is kept aside (:class:`LeftTrack`) for the fixes to judge."""
+        left = None
+        if self.state.model == "unicycle" and not self.state.hypotheses:
+            left = LeftTrack(x, P, self.state.recent_fixes[:-m])
         recent = self.state.recent_fixes[-m:]
         (cx, cy), cov = motion.fuse(recent)
         self._initialise(
@@ -527,6 +596,7 @@ class TrackFilter:
             y0, y1, own = f[0] - cx, f[1] - cy, (f[2], f[3], f[4])
             kept.append([y0, y1, *own, motion.quadratic_sym(y0, y1, own) / _CHI2_MEDIAN])
         self.state.recent_fixes = kept
+        self.state.left_track = left
 
     def _finish(
         self, x: Vec, P: Mat, accepted: bool, reinitialised: bool, d2: float | None
@@ -558,6 +628,16 @@ class TrackFilter:
 
 def _scaled(k: float, S: motion.Sym2) -> motion.Sym2:
     return k * S[0], k * S[1], k * S[2]
+
+
+def _fix_log_likelihood(z: tuple[float, float], x: Vec, P: Mat, R: motion.Sym2) -> float:
+    """Log of a fix's Student-t likelihood (:data:`_WEIGHT_DOF`) under a track's predicted
+    position (covariance ``P``'s position block plus ``R``), up to a constant."""
+    S = (P[0][0] + R[0], P[0][1] + R[1], P[1][1] + R[2])
+    det = S[0] * S[2] - S[1] * S[1]
+    d2 = motion.quadratic_sym(z[0] - x[0], z[1] - x[1], S)
+    nu = _WEIGHT_DOF
+    return -(nu + 2) / 2 * math.log1p(d2 / nu) - 0.5 * math.log(det)
 
 
 def _normalised(bank: list[tuple[float, Vec, Mat]]) -> list[tuple[float, Vec, Mat]]:

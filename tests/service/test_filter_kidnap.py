@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from service import motion
-from service.kalman import KalmanConfig, Odometry, TrackFilter
+from service.kalman import FilterTuning, KalmanConfig, Odometry, TrackFilter
 
 DT = 0.086  # the simulator's step; odometry at every step
 FRAME_EVERY = 2  # a fix every other step: about 5.8 per second
@@ -32,13 +32,20 @@ def _run(
     config: KalmanConfig | None = None,
     outlier_at: int | None = None,
     stated_m: float = STATED_M,
+    burst_at: tuple[int, ...] = (),
+    tuning: FilterTuning | None = None,
 ) -> tuple[list[bool], np.ndarray, np.ndarray]:
     """Fixes that err ``error_m`` per axis while stating ``stated_m`` (the one at step
-    ``outlier_at`` 1 m off), from a model whose own error (the session's covariance) is
-    ``STATED_M``; reinitialisations per fix, the filtered and the raw errors (m)."""
+    ``outlier_at`` 1 m off, those at ``burst_at`` 0.5 m off the same way), from a model whose
+    own error (the session's covariance) is ``STATED_M``; reinitialisations per fix, the
+    filtered and the raw errors (m)."""
     rng = np.random.default_rng(seed)
     R = stated_m**2 * np.eye(2)
-    f = TrackFilter(config or KalmanConfig(initial_speed_std=0.1), STATED_M**2 * np.eye(2))
+    f = TrackFilter(
+        config or KalmanConfig(initial_speed_std=0.1),
+        STATED_M**2 * np.eye(2),
+        tuning=tuning or FilterTuning(),
+    )
     heading = float(np.arctan2(0.2, 1.0))
     f.set_pose(list(_truth(0, kidnapped)), t=0.0, heading=heading if odometry else None)
     reinit, err, raw = [], [], []
@@ -53,6 +60,8 @@ def _run(
         z = truth + rng.normal(0.0, error_m, 2)
         if k == outlier_at:
             z = truth + np.array([0.6, -0.8])
+        if k in burst_at:
+            z = truth + np.array([0.3, 0.4]) + rng.normal(0.0, error_m, 2)
         r = f.step(z, k * DT, twist, R)
         reinit.append(r.reinitialised)
         err.append(float(np.linalg.norm(r.x[:2] - truth)))
@@ -155,6 +164,56 @@ def test_scattered_outliers_with_odometry_never_relocalise() -> None:
         r = f.step(z if k % FRAME_EVERY == 0 else None, k * DT, Odometry(v, 0.0, 1e-5, 1e-4))
         assert not r.reinitialised, k
     assert np.linalg.norm(r.x[:2] - truth) < 2 * STATED_M
+
+
+def test_two_agreeing_outliers_are_taken_back_with_odometry() -> None:
+    """Two consecutive fixes 0.5 m off the same way look like a kidnapping, and the track
+    re-localises at them; the dead-reckoned track it left explains the fixes that follow, and
+    at the next one here the filter goes back to it. Without that (``revert_llr`` infinite)
+    the new track, which lost its heading, takes seconds to settle (a second after the jump it
+    was 65-480 mm off in these runs, against 5-10 mm)."""
+    burst = (200, 202)  # two consecutive fix steps
+    i = burst[1] // FRAME_EVERY - 1  # the second one's fix
+    soon = int(1 / (FRAME_EVERY * DT))  # fixes in 1 s
+    never = FilterTuning(revert_llr=float("inf"))
+    for seed in range(3):
+        reinit, err, _ = _run(STATED_M, True, kidnapped=False, seed=seed, burst_at=burst)
+        assert [j for j, r in enumerate(reinit) if r] == [i], seed
+        assert err[i] > 0.3 and np.all(err[i + soon : i + 4 * soon] < STATED_M), seed
+        reinit, kept, _ = _run(
+            STATED_M, True, kidnapped=False, seed=seed, burst_at=burst, tuning=never
+        )
+        assert [j for j, r in enumerate(reinit) if r] == [i], seed
+        assert kept[i + soon : i + 2 * soon].mean() > 2 * err[i + soon : i + 2 * soon].mean()
+
+
+def test_a_session_stored_while_the_left_track_is_judged_resumes_exactly() -> None:
+    """The left track is part of the stored state (the JSON a session store keeps)."""
+    from service.sessions import SessionRecord
+
+    rng = np.random.default_rng(0)
+    R = STATED_M**2 * np.eye(2)
+    config = KalmanConfig(initial_speed_std=0.1)
+    f = TrackFilter(config, R)
+    f.set_pose(list(_truth(0, False)), t=0.0, heading=float(np.arctan2(0.2, 1.0)))
+    twist = Odometry(SPEED * np.hypot(1.0, 0.2), 0.0, 1e-5, 1e-4)
+    resumed, judged = None, False
+    for k in range(1, 240):
+        z = None
+        if k % FRAME_EVERY == 0:
+            z = _truth(k, False) + rng.normal(0.0, STATED_M, 2)
+            if k in (200, 202):
+                z += np.array([0.3, 0.4])
+        r = f.step(z, k * DT, twist, R)
+        if resumed is not None:
+            again = resumed.step(z, k * DT, twist, R)
+            assert np.array_equal(again.x, r.x) and np.array_equal(again.P, r.P), k
+            judged |= f.state.left_track is None
+        if k == 202:
+            assert r.reinitialised and f.state.left_track is not None
+            stored = SessionRecord(model_id="m", filter=f.state).model_dump_json()
+            resumed = TrackFilter(config, R, SessionRecord.model_validate_json(stored).filter)
+    assert judged and np.linalg.norm(r.x[:2] - _truth(239, False)) < 2 * STATED_M
 
 
 def _turned_kidnap_run(
