@@ -139,6 +139,13 @@ class FilterTuning:
     #: false re-localisations of 240 odometry runs and none of the 80 kidnappings: 226 instead
     #: of 224 cells at half the raw error or less, the same recoveries; 3 and 4 gave 225.
     revert_llr: float = 2.0
+    #: The twist's stated variances are taken as this many times theirs: a wheel's slip
+    #: persists over many odometry messages (1 s in the simulator, 12 messages), while the
+    #: filter treats each twist as independent and would trust the dead-reckoned track too
+    #: long. Over five seeds of the experiment grid (``benchmarks/replay_grid.py``, README.md)
+    #: 2, 4 and 6 gave 228 instead of 226 of 240 cells at half the raw error or less and a lower
+    #: mean ratio to the raw error with every seed; 12 gave 227, 30 gave 221.
+    odometry_variance_scale: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -425,7 +432,7 @@ class TrackFilter:
             return
         x, P = self._unicycle_predict(left.x, left.P, dt) if dt > 0.0 else (left.x, left.P)
         if odometry is not None:
-            twist, R = (odometry.v, odometry.omega), (odometry.v_var, 0.0, odometry.omega_var)
+            twist, R = (odometry.v, odometry.omega), self._twist_covariance(odometry)
             x, P, _, _ = motion.update(x, P, motion.TWIST, twist, R)
         left.x, left.P = x, P
 
@@ -485,8 +492,7 @@ class TrackFilter:
             else:
                 self.state.hypotheses = self._heading_hypotheses(x, P, odom)
             self.state.model = "unicycle"
-        twist = (odom.v, odom.omega)
-        R = (odom.v_var, 0.0, odom.omega_var)
+        twist, R = (odom.v, odom.omega), self._twist_covariance(odom)
         if self.state.hypotheses:
             bank = [
                 (w, *motion.update(xi, Pi, motion.TWIST, twist, R)[:2])
@@ -497,13 +503,20 @@ class TrackFilter:
         x, P, _, _ = motion.update(x, P, motion.TWIST, twist, R)
         return x, P
 
+    def _twist_covariance(self, odom: Odometry) -> motion.Sym2:
+        """The twist's covariance as the filter takes it: its stated variances times
+        :attr:`FilterTuning.odometry_variance_scale`."""
+        q = self.tuning.odometry_variance_scale
+        return q * odom.v_var, 0.0, q * odom.omega_var
+
     def _heading_hypotheses(self, x: Vec, P: Mat, odom: Odometry) -> list[tuple[float, Vec, Mat]]:
         """Unicycle states at evenly spread headings from a constant-velocity one, each weighed
         by how well the odometry's speed along it explains the track's velocity."""
         n = self.tuning.heading_hypotheses
         spacing = 2 * math.pi / n
         scale = self._scale()
-        velocity = (P[2][2] + odom.v_var, P[2][3], P[3][3] + odom.v_var)
+        v_var = self._twist_covariance(odom)[0]
+        velocity = (P[2][2] + v_var, P[2][3], P[3][3] + v_var)
         speed = scale[0] * odom.v
         bank = []
         for i in range(n):

@@ -322,3 +322,55 @@ def test_a_track_started_without_a_heading_finds_it_and_resumes_from_its_stored_
     assert not f.state.hypotheses  # resolved
     assert r.heading is not None and abs(motion.wrap(r.heading - heading)) < np.radians(5)
     assert np.linalg.norm(r.x[:2] - truth) < sigma
+
+
+def test_the_twist_is_taken_at_its_stated_variances_times_the_scale() -> None:
+    """``odometry_variance_scale`` q: a twist stating variances (a, b) moves the filter as one
+    stating (q a, q b) does with the scale at 1, for one track and for the heading bank."""
+    for heading in (0.4, None):  # a known heading, and the bank of hypotheses
+        f = {
+            q: TrackFilter(KalmanConfig(), R, tuning=FilterTuning(odometry_variance_scale=q))
+            for q in (4.0, 1.0)
+        }
+        for flt in f.values():
+            flt.set_pose([0.0, 0.0], t=0.0, heading=heading)
+        for k in range(1, 30):
+            z = [0.05 * k * 0.086, 0.0] if k % 3 == 0 else None
+            a = f[4.0].step(z, k * 0.086, Odometry(0.05, 0.1, 1e-6, 1e-4))
+            b = f[1.0].step(z, k * 0.086, Odometry(0.05, 0.1, 4e-6, 4e-4))
+            np.testing.assert_allclose(a.x, b.x, rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(a.P, b.P, rtol=1e-12, atol=1e-18)
+
+
+def _slipping_run(scale: float, seed: int) -> float:
+    """Mean error (m) of a unicycle track on a winding route whose wheels slip with a 1 s
+    correlation (1.5 %), each twist stating its slip as if independent; fixes of 30 mm."""
+    dt, keep, sigma = 0.086, float(np.exp(-0.086)), 0.03
+    rng = np.random.default_rng(seed)
+    Rf = sigma**2 * np.eye(2)
+    tuning = FilterTuning(odometry_variance_scale=scale)
+    f = TrackFilter(KalmanConfig(initial_speed_std=0.1), Rf, tuning=tuning)
+    pose, slip, errors = np.array([0.0, 0.0, 0.3]), np.zeros(2), []
+    f.set_pose([0.0, 0.0], t=0.0, heading=0.3)
+    for k in range(1, 470):
+        v, omega = 0.06, 0.4 * np.sin(k * dt / 3)
+        slip = keep * slip + np.sqrt(1 - keep**2) * 0.015 * rng.standard_normal(2)
+        true_v, true_omega = v * (1 + slip[0]), omega * (1 + slip[1])
+        mid = pose[2] + 0.5 * true_omega * dt
+        pose = pose + dt * np.array([true_v * np.cos(mid), true_v * np.sin(mid), true_omega])
+        twist = Odometry(v, omega, (0.015 * v) ** 2, (0.015 * max(abs(omega), 0.05)) ** 2)
+        if k % 3:
+            f.step(None, k * dt, twist)
+            continue
+        r = f.step(pose[:2] + rng.normal(0.0, sigma, 2), k * dt, twist, Rf)
+        errors.append(float(np.linalg.norm(r.x[:2] - pose[:2])))
+    return float(np.mean(errors))
+
+
+def test_correlated_slip_is_followed_better_with_the_twist_variance_scaled() -> None:
+    """A wheel's slip lasts about a second, over a dozen twists the filter takes as
+    independent: taken at 4 times their stated variances (the default) the track leans on the
+    fixes soon enough and errs 3-8 % less than at their stated variances in these runs."""
+    assert FilterTuning().odometry_variance_scale == 4.0
+    for seed in range(6):
+        assert _slipping_run(4.0, seed) < _slipping_run(1.0, seed), seed
