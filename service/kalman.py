@@ -143,8 +143,9 @@ class FilterTuning:
     #: persists over many odometry messages (1 s in the simulator, 12 messages), while the
     #: filter treats each twist as independent and would trust the dead-reckoned track too
     #: long. Over five seeds of the experiment grid (``benchmarks/replay_grid.py``, README.md)
-    #: 2, 4 and 6 gave 228 instead of 226 of 240 cells at half the raw error or less and a lower
-    #: mean ratio to the raw error with every seed; 12 gave 227, 30 gave 221.
+    #: 2, 4 and 6 gave 228 instead of 226 of 240 cells at half the raw error or less, and 4 a
+    #: lower mean ratio to the raw error with four seeds (the same with the fifth); 12 gave 227,
+    #: 30 gave 221.
     odometry_variance_scale: float = 4.0
 
 
