@@ -7,7 +7,8 @@ seeds), each bundle's ONNX graph gives the fixes and their per-frame stds, the w
 drawn as the experiment draws it, and each run goes through ``service.kalman.TrackFilter`` the
 way a session does (the true start pose, and heading with odometry; the arena as its area; the
 simulator's start speed std). The errors and recovery times are those of the grid run over HTTP
-with the same bundles and seed, to the printed digit. ``--tuning NAME=VALUE`` sets a field of
+with the same bundles and seed, to the printed digit; it also prints each re-localisation
+that a filter took back (``StepResult.reverted``). ``--tuning NAME=VALUE`` sets a field of
 ``FilterTuning`` or ``KalmanConfig``; the fixes are computed once per seed and reused.
 
     .venv/bin/python benchmarks/replay_grid.py --models models --seeds 0 1
@@ -77,6 +78,16 @@ def grid_fixes(models: Path, store: Path, seed: int) -> dict[tuple[str, str, int
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class Replayed:
+    """One run through the filter: per frame, the filtered position (m), whether the filter
+    re-localised there and whether it went back to the track a re-localisation left."""
+
+    xy_m: np.ndarray  # [F, 2]
+    reinitialised: np.ndarray  # [F] bool
+    reverted: np.ndarray  # [F] bool
+
+
 def replay(
     fixes: Fixes,
     case_name: str,
@@ -86,8 +97,8 @@ def replay(
     config: KalmanConfig,
     tuning: FilterTuning,
     odometry: bool,
-) -> np.ndarray:
-    """The filtered positions [F, 2] (m) of one run, with or without the wheel odometry."""
+) -> Replayed:
+    """One run through the filter, with or without the wheel odometry."""
     route, case = simulate(case_name), load_case(case_name)
     area = Area(tuple(arena_polygon(case)))
     f = TrackFilter(config, r_m2, area=area, tuning=tuning)
@@ -95,7 +106,8 @@ def replay(
     frame_at = {int(k): i for i, k in enumerate(np.rint(fixes.t_s / route.dt).astype(int))}
     rng = np.random.default_rng([seed, CASES.index(case_name), n_antennas, 99])  # as the grid
     track = wheel_odometry(route, rng)
-    out = np.full((len(fixes.t_s), 2), np.nan)
+    n = len(fixes.t_s)
+    out = Replayed(np.full((n, 2), np.nan), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
     for k in range(len(track)) if odometry else sorted(frame_at):
         twist = None
         if odometry:
@@ -110,7 +122,8 @@ def replay(
             f.step(None, float(track.t_s[k]), twist)
             continue
         step = f.step(fixes.raw_xy_m[i], float(fixes.t_s[i]), twist, np.diag(fixes.std_m[i] ** 2))
-        out[i] = step.x[:2]
+        out.xy_m[i] = step.x[:2]
+        out.reinitialised[i], out.reverted[i] = step.reinitialised, step.reverted
     return out
 
 
@@ -171,28 +184,33 @@ def main() -> None:
         made = time.perf_counter() - started
         for option, bound in (("tuned", 1.0), ("tuned+odometry", 0.5)):
             started = time.perf_counter()
-            records = []
+            records, reverts = [], []
             for (case, noise, n), fx in fixes.items():
                 odometry = option.endswith("odometry")
-                est = replay(fx, case, n, seed, r_m2[n], config, tuning, odometry)
+                run = replay(fx, case, n, seed, r_m2[n], config, tuning, odometry)
+                reverts += [(case, noise, n, t) for t in fx.t_s[run.reverted]]
                 empty = np.zeros(len(fx.t_s))
                 records.append(RunRecord(RunKey(case, noise, n, option), fx.t_s, fx.true_xy_m,
-                                         fx.raw_xy_m, est, empty.astype(np.int8),
-                                         empty.astype(bool), empty, empty,
+                                         fx.raw_xy_m, run.xy_m, empty.astype(np.int8),
+                                         run.reinitialised, empty, empty,
                                          kidnap_t_s=load_case(case).kidnap_t_s))  # fmt: skip
             ok, total, misses = tuned_vs_raw(records, option, bound)
             kidnapped = [(r.key, summarise(r)) for r in records if r.kidnap_t_s is not None]
             recovered = sum(recovered_within(s.recovery_s, 2.0) for _, s in kidnapped)
             found = sum(recovered_within(s.relocalisation_s, 2.0) for _, s in kidnapped)
             ratios = [r.errors_mm().mean() / r.errors_mm("raw").mean() for r in records]
+            relocalised = sum(int(r.reinitialised.sum()) for r in records)
             print(
                 f"seed {seed} {option:14s}: {ok} of {total} cells at or below {bound} x raw, "
                 f"{recovered} of {len(kidnapped)} recovered and {found} re-localised within "
-                f"2 s, mean ratio {np.mean(ratios):.3f} ({time.perf_counter() - started:.1f} s; "
+                f"2 s, mean ratio {np.mean(ratios):.3f}; {relocalised} re-localisations, "
+                f"{len(reverts)} taken back ({time.perf_counter() - started:.1f} s; "
                 f"fixes {made:.0f} s)"
             )
             for miss in misses:
                 print(f"    {miss}")
+            for case, noise, n, t in reverts:
+                print(f"    {case} {noise} {n} antennas: taken back at {t:.2f} s")
             for key, s in kidnapped:
                 if not (
                     recovered_within(s.recovery_s, 2.0)

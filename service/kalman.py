@@ -230,6 +230,8 @@ class StepResult:
     heading: float | None = None  # rad, unicycle model only
     #: True over assumed wheel radius as the fixes tell it (unicycle model only)
     wheel_scale: float | None = None
+    #: the filter went back to the track its latest re-localisation left (:class:`LeftTrack`)
+    reverted: bool = False
 
 
 def transition(dt: float) -> np.ndarray:
@@ -371,9 +373,10 @@ class TrackFilter:
         if zv is None:
             return self._finish(x, P, accepted=False, reinitialised=False, d2=None)
         k, kept = self._misfit_now()
-        if self.state.left_track is not None and self._judge_left_track(
+        reverted = self.state.left_track is not None and self._judge_left_track(
             x, P, zv, _scaled(max(self.tuning.odometry_fix_covariance_scale, k), Rz)
-        ):
+        )
+        if reverted:
             x, P = self.state.x, self.state.P
             k, kept = self._misfit_now()
         d2 = motion.mahalanobis2(x, P, zv, Rz)  # kept unscaled: the misfit's evidence
@@ -398,7 +401,7 @@ class TrackFilter:
         for m in ((1,) if far else ()) + (self.config.reinit_after,):
             if self.state.rejections >= m and self._kidnapped(P, k, m, run):
                 self._relocalise(x, P, m, k)
-                return self._result(accepted=True, reinitialised=True, d2=d2)
+                return self._result(accepted=True, reinitialised=True, d2=d2, reverted=reverted)
         # Fixes that state large errors may slip through the gate one by one after a
         # kidnapping (each within its own sigmas of the track, their mean far beyond): a wider
         # group, rejected or not, judged with the misfit of the fixes before it (the ones it
@@ -408,13 +411,13 @@ class TrackFilter:
             before = _misfit(kept[: 1 - m])
             if self._kidnapped(P, before, m, m):
                 self._relocalise(x, P, m, before)
-                return self._result(accepted=True, reinitialised=True, d2=d2)
+                return self._result(accepted=True, reinitialised=True, d2=d2, reverted=reverted)
         if accepted:
             if self.state.hypotheses:
                 x, P = self._weigh_hypotheses(zv, Ru)
             else:
                 x, P, _, _ = motion.update(x, P, motion.POSITION, zv, Ru)
-        return self._finish(x, P, accepted=accepted, reinitialised=False, d2=d2)
+        return self._finish(x, P, accepted=accepted, reinitialised=False, d2=d2, reverted=reverted)
 
     def _misfit_now(self) -> tuple[float, list[list[float]]]:
         """The fixes' misfit ``k`` and the kept fixes.
@@ -616,7 +619,13 @@ class TrackFilter:
         self.state.left_track = left
 
     def _finish(
-        self, x: Vec, P: Mat, accepted: bool, reinitialised: bool, d2: float | None
+        self,
+        x: Vec,
+        P: Mat,
+        accepted: bool,
+        reinitialised: bool,
+        d2: float | None,
+        reverted: bool = False,
     ) -> StepResult:
         x = x[:]
         if self.area is not None:
@@ -626,9 +635,11 @@ class TrackFilter:
         if self.state.model == "unicycle":
             x[2] = motion.wrap(x[2])
         self._store(x, P, self.state.model)
-        return self._result(accepted, reinitialised, d2)
+        return self._result(accepted, reinitialised, d2, reverted)
 
-    def _result(self, accepted: bool, reinitialised: bool, d2: float | None) -> StepResult:
+    def _result(
+        self, accepted: bool, reinitialised: bool, d2: float | None, reverted: bool = False
+    ) -> StepResult:
         pv = self.state.position_velocity()
         assert pv is not None and self.state.x is not None
         unicycle = self.state.model == "unicycle"
@@ -640,6 +651,7 @@ class TrackFilter:
             mahalanobis2=d2,
             heading=self.state.x[2] if unicycle else None,
             wheel_scale=self.state.x[motion.SCALE] if unicycle else None,
+            reverted=reverted,
         )
 
 

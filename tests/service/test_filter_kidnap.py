@@ -188,7 +188,8 @@ def test_two_agreeing_outliers_are_taken_back_with_odometry() -> None:
 
 
 def test_a_session_stored_while_the_left_track_is_judged_resumes_exactly() -> None:
-    """The left track is part of the stored state (the JSON a session store keeps)."""
+    """The left track is part of the stored state (the JSON a session store keeps); the frame
+    that goes back to it says so."""
     from service.sessions import SessionRecord
 
     rng = np.random.default_rng(0)
@@ -197,7 +198,7 @@ def test_a_session_stored_while_the_left_track_is_judged_resumes_exactly() -> No
     f = TrackFilter(config, R)
     f.set_pose(list(_truth(0, False)), t=0.0, heading=float(np.arctan2(0.2, 1.0)))
     twist = Odometry(SPEED * np.hypot(1.0, 0.2), 0.0, 1e-5, 1e-4)
-    resumed, judged = None, False
+    resumed, judged, reverted = None, False, []
     for k in range(1, 240):
         z = None
         if k % FRAME_EVERY == 0:
@@ -205,6 +206,8 @@ def test_a_session_stored_while_the_left_track_is_judged_resumes_exactly() -> No
             if k in (200, 202):
                 z += np.array([0.3, 0.4])
         r = f.step(z, k * DT, twist, R)
+        if r.reverted:
+            reverted.append(k)
         if resumed is not None:
             again = resumed.step(z, k * DT, twist, R)
             assert np.array_equal(again.x, r.x) and np.array_equal(again.P, r.P), k
@@ -213,7 +216,8 @@ def test_a_session_stored_while_the_left_track_is_judged_resumes_exactly() -> No
             assert r.reinitialised and f.state.left_track is not None
             stored = SessionRecord(model_id="m", filter=f.state).model_dump_json()
             resumed = TrackFilter(config, R, SessionRecord.model_validate_json(stored).filter)
-    assert judged and np.linalg.norm(r.x[:2] - _truth(239, False)) < 2 * STATED_M
+    assert judged and reverted == [204]  # the first fix after the two outliers
+    assert np.linalg.norm(r.x[:2] - _truth(239, False)) < 2 * STATED_M
 
 
 def _turned_kidnap_run(
