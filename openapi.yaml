@@ -944,6 +944,13 @@ components:
           type: boolean
           title: Reinitialised
           default: false
+        reverted:
+          type: boolean
+          title: Reverted
+          description: 'The filter went back to the track its latest re-localisation left: the fixes since
+            showed that the ones it re-localised at had erred alike, not that the robot was moved (sessions
+            with odometry). The position jumps, as at a re-localisation.'
+          default: false
         mahalanobis2:
           anyOf:
           - type: number
@@ -1010,6 +1017,13 @@ components:
         reinitialised:
           type: boolean
           title: Reinitialised
+          default: false
+        reverted:
+          type: boolean
+          title: Reverted
+          description: 'The filter went back to the track its latest re-localisation left: the fixes since
+            showed that the ones it re-localised at had erred alike, not that the robot was moved (sessions
+            with odometry). The position jumps, as at a re-localisation.'
           default: false
         mahalanobis2:
           anyOf:

@@ -76,6 +76,7 @@ def _result(
         "covariance": None,
         "accepted": None,
         "reinitialised": False,
+        "reverted": False,
         "mahalanobis2": None,
     }
     if step is not None:
@@ -83,6 +84,7 @@ def _result(
         out["covariance"] = step.P[:2, :2].tolist()
         out["accepted"] = step.accepted
         out["reinitialised"] = step.reinitialised
+        out["reverted"] = step.reverted
         out["mahalanobis2"] = step.mahalanobis2
     return out
 

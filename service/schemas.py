@@ -306,6 +306,13 @@ class LocateResult(BaseModel):
     covariance: Matrix | None = Field(description="2 x 2 position covariance, m^2.")
     accepted: bool | None = Field(description="Did the gate accept the measurement?")
     reinitialised: bool = False
+    reverted: bool = Field(
+        default=False,
+        description="The filter went back to the track its latest re-localisation left: the "
+        "fixes since showed that the ones it re-localised at had erred alike, not that the "
+        "robot was moved (sessions with odometry). The position jumps, as at a "
+        "re-localisation.",
+    )
     mahalanobis2: float | None = None
 
 

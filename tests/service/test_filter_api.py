@@ -191,3 +191,27 @@ def test_reset_with_a_heading(client: httpx.Client) -> None:
     r = client.post(f"/sessions/{sid}/reset", json={"pose": {"x": -1.0, "y": 3.0, "yaw": 1.0}})
     assert r.status_code == 200, r.text
     assert r.json()["state"]["heading"] == pytest.approx(1.0)
+
+
+def test_a_relocalisation_at_two_agreeing_outliers_is_taken_back(client: httpx.Client) -> None:
+    """Two frames from 1 m away (fixes that err alike: the k-NN bundle puts both 0.7 m off)
+    re-localise a session with odometry; the frames that follow come from the robot's place
+    again, and one answer says the filter went back to the track it left."""
+    n = 40
+    route = np.stack([-1000.0 + 6.0 * np.arange(n), 3500.0 + 0.0 * np.arange(n)], axis=1)
+    seen = route.copy()
+    seen[20:22] += [800.0, -600.0]
+    sid = _session(client, initial_pose={"x": -1.0, "y": 3.5, "yaw": 0.0})
+    twist = {"v": 0.06, "omega": 0.0, "v_var": 1e-6, "omega_var": 1e-4}
+    answers = []
+    for i, frame in enumerate(frames_at(seen, 16, seed=3)):
+        body = {"session_id": sid, "timestamp": 0.1 * (i + 1), "csi": csi_json(frame)}
+        r = client.post("/locate", json={**body, "odometry": twist})
+        assert r.status_code == 200, r.text
+        answers.append(r.json())
+    reinit = [i for i, a in enumerate(answers) if a["reinitialised"]]
+    reverted = [i for i, a in enumerate(answers) if a["reverted"]]
+    assert len(reinit) == 1 and 20 <= reinit[0] <= 21, reinit
+    assert len(reverted) == 1 and reinit[0] < reverted[0] <= reinit[0] + 8, reverted
+    last = answers[-1]["filtered"]
+    assert np.hypot(last["x"] - route[-1, 0] / 1000, last["y"] - route[-1, 1] / 1000) < 0.05
