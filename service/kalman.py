@@ -136,8 +136,9 @@ class FilterTuning:
     #: The log-likelihood ratio of those fixes (Student-t, under the covariance the update
     #: weighs them with) beyond which the filter goes back to the track it left. Over five
     #: seeds of the experiment grid (``benchmarks/replay_grid.py``, README.md) 2 took back 9
-    #: false re-localisations of 240 odometry runs and none of the 80 kidnappings: 226 instead
-    #: of 224 cells at half the raw error or less, the same recoveries; 3 and 4 gave 225.
+    #: false re-localisations of 240 odometry runs and none of the 80 kidnappings; with the twist
+    #: at its stated variances, 226 instead of 224 cells at half the raw error or less, the same
+    #: recoveries; 3 and 4 gave 225.
     revert_llr: float = 2.0
     #: The twist's stated variances are taken as this many times theirs: a wheel's slip
     #: persists over many odometry messages (1 s in the simulator, 12 messages), while the
