@@ -6,7 +6,9 @@ A bundle is a directory such as ``models/ula-64/``::
     model.int8.onnx   optional: the same with MatMul/Gemm dynamically quantised
                       (either graph may also output position_std_mm float32 [B, 2]: per-axis
                       1-sigma in mm, calibrated on validation data; the manifest's
-                      ``uncertainty_output`` names it, None when the graph has no such output)
+                      ``uncertainty_output`` names it, None when the graph has no such output;
+                      and with it position_corr float32 [B, 1]: the correlation of the x and
+                      y errors, named by ``correlation_output``)
     manifest.json     everything a consumer needs to feed and trust the graph
 
 Scaling and the TINTO image are inside the graph, so a consumer only has to build the raw
@@ -17,9 +19,12 @@ sha256 and the declared shapes, and fails with :class:`BundleError` naming what 
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from csi.features import FEATURE_LAYOUTS, FeatureLayout, n_features
 from csi.geometry import ARRAY_NAMES, N_SUBCARRIERS, ArrayName, antenna_indices
@@ -30,8 +35,22 @@ INPUT_NAME = "features"
 OUTPUT_NAME = "position_mm"
 #: Optional second graph output: per-axis 1-sigma of the position estimate, float32 [B, 2], mm.
 UNCERTAINTY_OUTPUT_NAME = "position_std_mm"
+#: Optional third graph output: the correlation of the x and y errors, float32 [B, 1], in
+#: (-1, 1).
+#: A ULA places a source by its angle far better than by its range, so the errors lie along
+#: the line to the array, diagonal in x, y away from the array's axis.
+CORRELATION_OUTPUT_NAME = "position_corr"
 UNITS = "mm"
 FRAME = "KU Leuven dataset frame: x along the ULA (index 0 at +2205 mm), y away from the array"
+
+
+def stated_covariance(std: np.ndarray, corr: float | None = None) -> np.ndarray:
+    """The 2 x 2 error covariance a graph's outputs state for one estimate: per-axis stds
+    ``std`` and their correlation ``corr`` (None, or NaN: uncorrelated, as a graph without a
+    correlation output states it), in the stds' units squared."""
+    sx, sy = float(std[0]), float(std[1])
+    cxy = 0.0 if corr is None or math.isnan(corr) else float(corr) * sx * sy
+    return np.array([[sx * sx, cxy], [cxy, sy * sy]])
 
 
 class BundleError(Exception):
@@ -60,6 +79,9 @@ class BundleManifest:
     output_name: str = OUTPUT_NAME
     #: Name of the graph's per-frame standard deviation output, or None (older bundles).
     uncertainty_output: str | None = None
+    #: Name of the graph's per-frame x-y error correlation output, or None (then the errors
+    #: are taken as uncorrelated).
+    correlation_output: str | None = None
     units: str = UNITS
     frame: str = FRAME
 
@@ -94,6 +116,13 @@ class BundleManifest:
                 f"uncertainty_output must be {UNCERTAINTY_OUTPUT_NAME!r} or null, "
                 f"got {self.uncertainty_output!r}"
             )
+        if self.correlation_output not in (None, CORRELATION_OUTPUT_NAME):
+            raise BundleError(
+                f"correlation_output must be {CORRELATION_OUTPUT_NAME!r} or null, "
+                f"got {self.correlation_output!r}"
+            )
+        if self.correlation_output is not None and self.uncertainty_output is None:
+            raise BundleError("a correlation_output needs an uncertainty_output")
         if "fp32" not in self.variants:
             raise BundleError("a bundle needs an 'fp32' variant")
 

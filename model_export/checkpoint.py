@@ -18,7 +18,7 @@ import torch
 
 from csi.features import n_features
 from model_export.build import new_model
-from model_export.hynn import HyNN, Localiser, LocaliserNet, NoiseGatedLocaliser
+from model_export.hynn import HyNN, Localiser, LocaliserNet, NoiseGatedLocaliser, StdHead
 from model_export.inputs import DelaySpread
 from model_export.tinto import TintoMap, blur_stamp
 
@@ -90,8 +90,19 @@ def load_checkpoint(path: Path) -> tuple[Localiser, dict[str, Any]]:
     if gate is not None:
         expert = network(gate["expert_tinto_map"])
         model = NoiseGatedLocaliser(DelaySpread(layout, n), clean, expert, gate["threshold"])
+    _match_std_heads(model, ckpt["state_dict"])
     model.load_state_dict(ckpt["state_dict"])
     return model.eval(), ckpt
+
+
+def _match_std_heads(model: Localiser, state_dict: dict[str, Any]) -> None:
+    """A checkpoint made before the correlation output holds std heads without it: the model
+    gets uncorrelated heads to load them into."""
+    for name, module in model.named_modules():
+        if isinstance(module, LocaliserNet) and module.std_head is not None:
+            key = f"{name}.std_head.corr.weight" if name else "std_head.corr.weight"
+            if key not in state_dict:
+                module.std_head = StdHead(module.std_head.linear.in_features, correlated=False)
 
 
 def save_state(state: dict[str, Any], path: Path) -> None:

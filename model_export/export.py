@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from csi.bundle import (
+    CORRELATION_OUTPUT_NAME,
     INPUT_NAME,
     OUTPUT_NAME,
     UNCERTAINTY_OUTPUT_NAME,
@@ -25,13 +26,15 @@ OPSET = 17
 def export_onnx(model: Localiser, n_features: int, path: Path) -> Path:
     """One self-contained graph, dynamic batch axis: raw features [B, F] -> mm [B, 2].
 
-    A model that also returns standard deviations gets the output ``position_std_mm`` [B, 2].
+    A model that also returns standard deviations gets the output ``position_std_mm`` [B, 2],
+    and one that returns their correlation too ``position_corr`` [B, 1].
     """
     model = model.cpu().eval()
     dummy = torch.zeros(2, n_features, dtype=torch.float32)
     with torch.no_grad():
-        with_std = isinstance(model(dummy), tuple)
-    outputs = [OUTPUT_NAME] + ([UNCERTAINTY_OUTPUT_NAME] if with_std else [])
+        out = model(dummy)
+    n_outputs = len(out) if isinstance(out, tuple) else 1
+    outputs = [OUTPUT_NAME, UNCERTAINTY_OUTPUT_NAME, CORRELATION_OUTPUT_NAME][:n_outputs]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
@@ -118,7 +121,8 @@ def verify_bundle(bundle_dir: Path) -> BundleManifest:
 
     Raises :class:`BundleError` when a file is corrupted or a graph's input/output does not
     have the names and shapes the manifest declares ([B, F] -> [B, 2], dynamic batch, plus the
-    [B, 2] standard deviations when the manifest names an ``uncertainty_output``).
+    [B, 2] standard deviations when the manifest names an ``uncertainty_output`` and the
+    [B, 1] correlation when it names a ``correlation_output``).
     """
     import onnx
 
@@ -132,6 +136,8 @@ def verify_bundle(bundle_dir: Path) -> BundleManifest:
         expected = {manifest.input_name: manifest.n_features, manifest.output_name: 2}
         if manifest.uncertainty_output is not None:
             expected[manifest.uncertainty_output] = 2
+        if manifest.correlation_output is not None:
+            expected[manifest.correlation_output] = 1
         for value in [*graph.input, *graph.output]:
             if value.name not in expected:
                 raise BundleError(f"{path}: unexpected graph input/output {value.name!r}")

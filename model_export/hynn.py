@@ -224,23 +224,45 @@ class MinMax(nn.Module):
         self.shift.copy_(torch.from_numpy(np.asarray(fitted.shift, dtype=np.float32)))
 
 
-class StdHead(nn.Module):
-    """Per-axis 1-sigma (mm) of the position from the head's last hidden layer.
+#: The largest correlation the std head states: a covariance stays invertible.
+MAX_CORRELATION = 0.98
 
-    ``softplus(W e + b) * scale``: ``W``, ``b`` are fitted by Gaussian likelihood on held-out
-    residuals and ``scale`` (mm per scaled unit, times a calibration factor) so that the
-    1- and 2-sigma ellipses hold their share of validation points (see uncertainty.py).
+
+class StdHead(nn.Module):
+    """Per-axis 1-sigma (mm) of the position, and the correlation of its x and y errors, from
+    the head's last hidden layer.
+
+    ``softplus(W e + b) * scale`` for the stds and ``MAX_CORRELATION * tanh(w e + c)`` for the
+    correlation: fitted by the Gaussian likelihood of held-out residuals and ``scale`` (mm per
+    scaled unit, times a calibration factor) so that the 1- and 2-sigma ellipses hold their
+    share of validation points (see uncertainty.py). ``correlated=False`` is the head of
+    bundles made before the correlation (stds only, uncorrelated errors).
     """
 
     scale: torch.Tensor
 
-    def __init__(self, n_in: int) -> None:
+    def __init__(self, n_in: int, correlated: bool = True) -> None:
         super().__init__()
+        self.correlated = correlated
         self.linear = nn.Linear(n_in, 2)
+        self.corr: nn.Linear | None = None
+        if correlated:
+            # made without drawing from torch's generator, so that the networks train as they
+            # did before the correlation (the head is fitted after training, from zeros)
+            self.corr = nn.utils.skip_init(nn.Linear, n_in, 1)
+            with torch.no_grad():
+                self.corr.weight.zero_()
+                self.corr.bias.zero_()
         self.register_buffer("scale", torch.ones(2))
 
     def unit_std(self, embedding: torch.Tensor) -> torch.Tensor:
         return nn.functional.softplus(self.linear(embedding)) + 1e-4
+
+    def correlation(self, embedding: torch.Tensor) -> torch.Tensor:
+        """The x-y error correlation [B, 1] (zeros for an uncorrelated head)."""
+        if self.corr is None:
+            return torch.zeros(embedding.shape[0], 1, dtype=embedding.dtype)
+        return MAX_CORRELATION * torch.tanh(self.corr(embedding))
 
     def forward(self, embedding: torch.Tensor) -> torch.Tensor:
         return self.unit_std(embedding) * self.scale
@@ -251,7 +273,8 @@ class LocaliserNet(nn.Module):
 
     ``inputs`` turns raw features into what ``net`` reads (a min-max scaler for the HyNN, the
     frame normaliser for the grid network); ``net`` has ``embed``, ``out`` and
-    ``dense_inputs``. With a ``std_head`` the forward pass returns ``(position, std)``.
+    ``dense_inputs``. With a ``std_head`` the forward pass returns ``(position, std)``, and
+    ``(position, std, correlation)`` when the head is correlated.
     """
 
     def __init__(
@@ -287,12 +310,15 @@ class LocaliserNet(nn.Module):
         """The head's last hidden layer (the std head reads it)."""
         return self.net.embed_columns(self.fixed(features))
 
-    def forward(self, features: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, features: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
         embedding = self.embed(features)
         position = self.target_unscaler(self.net.out(embedding))
-        if self.std_head is None:
+        head = self.std_head
+        if head is None:
             return position
-        return position, self.std_head(embedding)
+        if head.correlated:
+            return position, head(embedding), head.correlation(embedding)
+        return position, head(embedding)
 
 
 def count_parameters(module: nn.Module) -> int:
@@ -305,7 +331,8 @@ class NoiseGatedLocaliser(nn.Module):
     No single network is best both on clean CSI and under the paper's noise (a network trained
     on noisy rows loses precision on clean ones, a clean one fails on noisy ones), and a frame
     says which it is: ``spread`` (:class:`model_export.inputs.DelaySpread`) above ``threshold``
-    sends the row to the expert. Both return ``(position, std)``; so does this module. Each
+    sends the row to the expert. Both return ``(position, std)`` (or ``(position, std,
+    correlation)``, both alike); so does this module. Each
     row goes through its network only (gathered, then put back in order), so a batch costs
     about one network, not two.
     """
@@ -325,16 +352,17 @@ class NoiseGatedLocaliser(nn.Module):
         """Which rows the expert answers: bool [B]."""
         return self.spread(features) > self.threshold
 
-    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, ...]:
         noisy = self.noisy(features)
         clean_rows = torch.nonzero(~noisy).squeeze(1)
         expert_rows = torch.nonzero(noisy).squeeze(1)
-        position, std = self.clean(features.index_select(0, clean_rows))
-        expert_position, expert_std = self.expert(features.index_select(0, expert_rows))
+        clean = self.clean(features.index_select(0, clean_rows))
+        expert = self.expert(features.index_select(0, expert_rows))
+        assert isinstance(clean, tuple) and isinstance(expert, tuple)
         order = torch.argsort(torch.cat([clean_rows, expert_rows]))
-        return (
-            torch.cat([position, expert_position]).index_select(0, order),
-            torch.cat([std, expert_std]).index_select(0, order),
+        return tuple(
+            torch.cat([mine, theirs]).index_select(0, order)
+            for mine, theirs in zip(clean, expert, strict=True)
         )
 
 

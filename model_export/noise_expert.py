@@ -21,7 +21,7 @@ import torch
 from csi.noise import NOISE_LEVELS
 from model_export.augment import NoiseAugmenter, modulus_range, noisy_rows
 from model_export.defaults import NOISE_EXPERT_EPOCHS
-from model_export.hynn import LocaliserNet, NoiseGatedLocaliser
+from model_export.hynn import LocaliserNet, NoiseGatedLocaliser, StdHead
 from model_export.inputs import DelaySpread
 from model_export.prepare import Prepared
 from model_export.training import TrainConfig, train_model
@@ -103,6 +103,9 @@ def train_noise_expert(
     expert_config = replace(config, augment=levels, epochs=config.epochs or NOISE_EXPERT_EPOCHS)
     branches = clean.net.branches
     expert, result = train_model(prep, profile, expert_config, branches, state_path, x_val)
+    if clean.std_head is not None and expert.std_head is not None and not clean.std_head.correlated:
+        # a bundle from before the correlation output: both networks answer alike
+        expert.std_head = StdHead(expert.std_head.linear.in_features, correlated=False)
     uncertainty = fit_std_head(expert, x_val, prep.y[val], prep.target_span_mm, config.seed)
 
     spread, threshold, spreads = fit_gate(prep, levels, config.seed)

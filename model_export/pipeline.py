@@ -23,7 +23,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from csi.bundle import UNCERTAINTY_OUTPUT_NAME, BundleError, BundleManifest
+from csi.bundle import (
+    CORRELATION_OUTPUT_NAME,
+    UNCERTAINTY_OUTPUT_NAME,
+    BundleError,
+    BundleManifest,
+)
 from csi.features import FeatureLayout, feature_names
 from csi.geometry import antenna_indices
 from csi.noise import NOISE_LEVELS
@@ -88,22 +93,32 @@ def _test_metrics(
     for variant, session in sessions.items():
         out[variant] = localisation_metrics(ort_predict(session, raw), truth)
     fp32 = sessions["fp32"]
-    out["uncertainty"] = ellipse_coverage(
-        ort_predict(fp32, raw), ort_predict(fp32, raw, output=UNCERTAINTY_OUTPUT_NAME), truth
-    )
+    out["uncertainty"] = _coverage(fp32, raw, truth)
     out["noise"] = {}
     for level in NOISE_LEVELS:
         noisy = noisy_rows(prep, test, level)
         metrics: dict[str, Any] = dict(localisation_metrics(ort_predict(fp32, noisy), truth))
-        metrics["uncertainty"] = ellipse_coverage(
-            ort_predict(fp32, noisy),
-            ort_predict(fp32, noisy, output=UNCERTAINTY_OUTPUT_NAME),
-            truth,
-        )
+        metrics["uncertainty"] = _coverage(fp32, noisy, truth)
         if isinstance(model, NoiseGatedLocaliser):
             metrics["expert_share"] = _expert_share(model, noisy)
         out["noise"][level] = metrics
     return out
+
+
+def _coverage(session: Any, raw: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """The graph's ellipse shares on ``raw`` rows (with its correlation output if it has one)."""
+    names = {o.name for o in session.get_outputs()}
+    corr = None
+    if CORRELATION_OUTPUT_NAME in names:
+        corr = ort_predict(session, raw, output=CORRELATION_OUTPUT_NAME)[:, 0]
+    std = ort_predict(session, raw, output=UNCERTAINTY_OUTPUT_NAME)
+    return ellipse_coverage(ort_predict(session, raw), std, truth, corr)
+
+
+def _correlated(model: Localiser) -> bool:
+    """Whether the model's graph outputs the x-y error correlation."""
+    clean = model.clean if isinstance(model, NoiseGatedLocaliser) else model
+    return clean.std_head is not None and clean.std_head.correlated
 
 
 def _write_bundle(
@@ -147,6 +162,7 @@ def _write_bundle(
         validation_error_covariance_mm2=error_covariance_mm2(val_pred, prep.xy_mm[val]),
         variants=variants,
         uncertainty_output=UNCERTAINTY_OUTPUT_NAME,
+        correlation_output=CORRELATION_OUTPUT_NAME if _correlated(model) else None,
         test_metrics=test_metrics,
         training=training,
     ).write(bundle)

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from csi.bundle import (
+    CORRELATION_OUTPUT_NAME,
     INPUT_NAME,
     OUTPUT_NAME,
     UNCERTAINTY_OUTPUT_NAME,
@@ -22,6 +23,7 @@ from csi.store import MANIFEST_FILE, CsiStore
 from model_export.checkpoint import CHECKPOINT_FILE, load_checkpoint
 from model_export.data import make_split
 from model_export.export import ort_predict, ort_session, verify_bundle
+from model_export.pipeline import reexport_bundle
 
 
 def test_manifest_describes_the_bundle(tiny_bundle: Path, tiny_store: CsiStore) -> None:
@@ -37,6 +39,7 @@ def test_manifest_describes_the_bundle(tiny_bundle: Path, tiny_store: CsiStore) 
     assert len(m.training["code"]["commit"]) in (7, 40) or m.training["code"]["commit"] == "unknown"
     assert m.training["split"]["name"] == "random"
     assert m.uncertainty_output == UNCERTAINTY_OUTPUT_NAME
+    assert m.correlation_output == CORRELATION_OUTPUT_NAME
     assert set(m.test_metrics["noise"]) == {"none", "low", "medium", "high"}
 
 
@@ -45,11 +48,14 @@ def test_onnx_matches_pytorch_on_the_test_split(tiny_bundle: Path, tiny_store: C
     raw = tiny_store.features(split.test, 8)
     model, _ = load_checkpoint(tiny_bundle / CHECKPOINT_FILE)
     with torch.no_grad():
-        expected, expected_std = (t.numpy() for t in model(torch.from_numpy(raw)))
+        expected, expected_std, expected_corr = (t.numpy() for t in model(torch.from_numpy(raw)))
     session = ort_session(tiny_bundle / "model.onnx")
     got = ort_predict(session, raw, batch=37)  # odd batch size
     std = ort_predict(session, raw, output=UNCERTAINTY_OUTPUT_NAME)
     assert np.abs(std - expected_std).max() <= 0.1 and (std > 0).all()
+    corr = ort_predict(session, raw, output=CORRELATION_OUTPUT_NAME)
+    assert corr.shape == (len(split.test), 1) and np.abs(corr - expected_corr).max() <= 1e-4
+    assert (np.abs(corr) < 1.0).all()
     assert got.shape == (len(split.test), 2)
     assert np.abs(got - expected).max() <= 0.1
     int8 = ort_predict(ort_session(tiny_bundle / "model.int8.onnx"), raw)
@@ -92,11 +98,14 @@ def test_shape_mismatch_is_rejected(bundle_copy: Path) -> None:
 
 
 def test_manifest_without_uncertainty_field_still_loads(bundle_copy: Path) -> None:
-    """Bundles written before the field existed have no ``uncertainty_output`` key."""
+    """Bundles written before the fields existed have no ``uncertainty_output`` and no
+    ``correlation_output`` key."""
     raw = json.loads((bundle_copy / MANIFEST_FILE).read_text())
     raw.pop("uncertainty_output", None)
+    raw.pop("correlation_output", None)
     (bundle_copy / MANIFEST_FILE).write_text(json.dumps(raw))
-    assert BundleManifest.load(bundle_copy).uncertainty_output is None
+    m = BundleManifest.load(bundle_copy)
+    assert m.uncertainty_output is None and m.correlation_output is None
 
 
 def test_unknown_uncertainty_output_is_rejected(bundle_copy: Path) -> None:
@@ -104,4 +113,36 @@ def test_unknown_uncertainty_output_is_rejected(bundle_copy: Path) -> None:
     raw["uncertainty_output"] = "sigma"
     (bundle_copy / MANIFEST_FILE).write_text(json.dumps(raw))
     with pytest.raises(BundleError, match="uncertainty_output"):
+        BundleManifest.load(bundle_copy)
+
+
+def test_a_bundle_from_before_the_correlation_output_reexports_as_it_was(
+    bundle_copy: Path, tmp_path: Path
+) -> None:
+    """Its checkpoint's std heads have no correlation weights and its manifest no
+    ``correlation_output``: the graph keeps its two outputs, and the service takes its errors
+    as uncorrelated."""
+    path = bundle_copy / CHECKPOINT_FILE
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt["state_dict"] = {k: v for k, v in ckpt["state_dict"].items() if ".corr." not in k}
+    assert len(ckpt["state_dict"]) < len(torch.load(path, weights_only=False)["state_dict"])
+    torch.save(ckpt, path)
+    raw = json.loads((bundle_copy / MANIFEST_FILE).read_text())
+    raw.pop("correlation_output")
+    (bundle_copy / MANIFEST_FILE).write_text(json.dumps(raw))
+    model, _ = load_checkpoint(path)
+    with torch.no_grad():
+        assert len(model(torch.zeros(2, raw["n_subcarriers"] * 8 * 2))) == 2
+    out = reexport_bundle(bundle_copy, tmp_path / "again")
+    m = verify_bundle(out)
+    assert m.correlation_output is None and m.uncertainty_output == UNCERTAINTY_OUTPUT_NAME
+    names = [o.name for o in ort_session(out / "model.onnx").get_outputs()]
+    assert names == [OUTPUT_NAME, UNCERTAINTY_OUTPUT_NAME]
+
+
+def test_a_correlation_output_needs_the_stds(bundle_copy: Path) -> None:
+    raw = json.loads((bundle_copy / MANIFEST_FILE).read_text())
+    raw["uncertainty_output"] = None
+    (bundle_copy / MANIFEST_FILE).write_text(json.dumps(raw))
+    with pytest.raises(BundleError, match="correlation_output"):
         BundleManifest.load(bundle_copy)

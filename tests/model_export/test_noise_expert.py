@@ -83,6 +83,9 @@ def test_expert_levels_are_noisy_levels() -> None:
 def test_each_row_is_answered_by_the_network_its_spread_picks(prep: Prepared) -> None:
     torch.manual_seed(0)
     clean, expert = build_model(prep, "grid-tiny"), build_model(prep, "grid-tiny", seed=1)
+    for net in (clean, expert):  # a correlation to tell the two apart (a fresh head states 0)
+        assert net.std_head is not None and net.std_head.corr is not None
+        torch.nn.init.normal_(net.std_head.corr.weight)
     gated = NoiseGatedLocaliser(DelaySpread(prep.layout, 8), clean, expert, 0.12).eval()
     rows = prep.split.test[:32]
     mixed = prep.x[rows].copy()
@@ -90,14 +93,17 @@ def test_each_row_is_answered_by_the_network_its_spread_picks(prep: Prepared) ->
     x = torch.from_numpy(mixed)
     with torch.no_grad():
         noisy = gated.noisy(x).numpy()
-        got_pos, got_std = gated(x)
-        pos_c, std_c = clean(x)
-        pos_e, std_e = expert(x)
+        got_pos, got_std, got_corr = gated(x)
+        pos_c, std_c, corr_c = clean(x)
+        pos_e, std_e, corr_e = expert(x)
     np.testing.assert_array_equal(noisy, np.arange(32) % 2 == 0)
     np.testing.assert_array_equal(got_pos[noisy], pos_e[noisy])
     np.testing.assert_array_equal(got_pos[~noisy], pos_c[~noisy])
     np.testing.assert_array_equal(got_std[noisy], std_e[noisy])
-    assert not torch.equal(pos_c, pos_e)  # the test would prove nothing with equal networks
+    np.testing.assert_array_equal(got_corr[noisy], corr_e[noisy])
+    np.testing.assert_array_equal(got_corr[~noisy], corr_c[~noisy])
+    assert not torch.equal(pos_c, pos_e)
+    assert not torch.equal(corr_c, corr_e)  # the test would prove nothing with equal networks
     torch.testing.assert_close(positions(gated, x), got_pos)
 
 
