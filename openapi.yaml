@@ -918,7 +918,16 @@ components:
           - $ref: '#/components/schemas/Position'
           - type: 'null'
           description: The estimate's per-axis standard deviation, m, from the bundle's own calibrated
-            uncertainty output (null for bundles without one); the filter's R.
+            uncertainty output (null for bundles without one); with raw_corr, the filter's R.
+        raw_corr:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Raw Corr
+          description: 'The correlation of the estimate''s x and y errors, in (-1, 1), from the bundle''s
+            graph (null for bundles without it: then the errors are taken as uncorrelated). An array places
+            a source by its angle far better than by its range, so the errors lie along the line to the
+            array.'
         filtered:
           anyOf:
           - $ref: '#/components/schemas/FilteredState'
@@ -992,7 +1001,16 @@ components:
           - $ref: '#/components/schemas/Position'
           - type: 'null'
           description: The estimate's per-axis standard deviation, m, from the bundle's own calibrated
-            uncertainty output (null for bundles without one); the filter's R.
+            uncertainty output (null for bundles without one); with raw_corr, the filter's R.
+        raw_corr:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Raw Corr
+          description: 'The correlation of the estimate''s x and y errors, in (-1, 1), from the bundle''s
+            graph (null for bundles without it: then the errors are taken as uncorrelated). An array places
+            a source by its angle far better than by its range, so the errors lie along the line to the
+            array.'
         filtered:
           anyOf:
           - $ref: '#/components/schemas/FilteredState'

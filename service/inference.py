@@ -72,13 +72,17 @@ class Model:
 
     @property
     def outputs(self) -> list[str]:
-        """The position, then the per-axis 1-sigma when the bundle's graph has it."""
+        """The position, then the per-axis 1-sigma and the x-y error correlation when the
+        bundle's graph has them."""
         m = self.manifest
-        return [m.output_name] + ([m.uncertainty_output] if m.uncertainty_output else [])
+        extra = [name for name in (m.uncertainty_output, m.correlation_output) if name]
+        return [m.output_name, *extra]
 
     def run(self, features: np.ndarray) -> np.ndarray:
         """features float32 [B, F] -> positions mm [B, 2], followed by the position's per-axis
-        standard deviation, mm, as columns 2-3 when the bundle has it ([B, 4]) (blocking)."""
+        standard deviation, mm, as columns 2-3 when the bundle has it ([B, 4]) and the
+        correlation of its x and y errors as column 4 when it has that too ([B, 5])
+        (blocking)."""
         out = self.session.run(self.outputs, {self.manifest.input_name: features})
         return np.concatenate([np.asarray(o, dtype=np.float32) for o in out], axis=1)
 

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from fastapi import HTTPException
 
+from csi.bundle import stated_covariance
 from service.deps import AppState
 from service.inference import Model
 from service.kalman import Odometry, OutOfOrderError, StepResult
@@ -66,12 +67,17 @@ async def session_of(state: AppState, session_id: str, caller: str | None) -> Se
 
 
 def _result(
-    t: float, raw_m: np.ndarray, step: StepResult | None, std_m: np.ndarray | None = None
+    t: float,
+    raw_m: np.ndarray,
+    step: StepResult | None,
+    std_m: np.ndarray | None = None,
+    corr: float | None = None,
 ) -> dict[str, Any]:
     out: dict[str, Any] = {
         "timestamp": t,
         "raw": {"x": float(raw_m[0]), "y": float(raw_m[1])},
         "raw_std": None if std_m is None else {"x": float(std_m[0]), "y": float(std_m[1])},
+        "raw_corr": corr,
         "filtered": None,
         "covariance": None,
         "accepted": None,
@@ -133,10 +139,11 @@ async def locate_frames(
         raise PayloadError("frames must be in timestamp order")
     feats = np.stack([f.to_features(m.feature_layout) for f in frames])  # float32
     started = time.perf_counter()
-    out_m = (await state.batchers[model.model_id].predict(feats)).astype(float) / 1000.0
+    out = (await state.batchers[model.model_id].predict(feats)).astype(float)
     inference_ms = (time.perf_counter() - started) * 1000.0
-    raw_m, std_m = out_m[:, :2], (out_m[:, 2:4] if out_m.shape[1] >= 4 else None)
-    bad = ~np.isfinite(out_m).all(axis=1)
+    out_m = out[:, :4] / 1000.0  # the position and its stds; a correlation has no unit
+    raw_m, std_m = out_m[:, :2], (out_m[:, 2:4] if out.shape[1] >= 4 else None)
+    bad = ~np.isfinite(out).all(axis=1)
     if bad.any():  # never feed the filter (or the client) a NaN
         raise PayloadError(
             f"the model gave no finite estimate for frame {int(np.argmax(bad))}: "
@@ -144,10 +151,17 @@ async def locate_frames(
         )
     state.metrics.child(state.metrics.frames, model.model_id).inc(len(frames))
     stds: list[np.ndarray | None] = [None] * len(frames) if std_m is None else list(std_m)
+    corrs: list[float | None] = [None] * len(frames)
+    if out.shape[1] >= 5:
+        corrs = [float(c) for c in out[:, 4]]
     if record is None:
-        return model, [_result(t, z, None, s) for t, z, s in zip(times, raw_m, stds, strict=True)]
+        return model, [
+            _result(t, z, None, s, c) for t, z, s, c in zip(times, raw_m, stds, corrs, strict=True)
+        ]
     # The bundle's own per-frame uncertainty is the fix's R; else its validation covariance.
-    fix_r = None if std_m is None else [np.diag(s**2) for s in std_m]
+    fix_r = None
+    if std_m is not None:
+        fix_r = [stated_covariance(s, c) for s, c in zip(std_m, corrs, strict=True)]
     try:
         odometry = [f.odometry for f in frames]
         steps = await state.store.update(
@@ -164,7 +178,8 @@ async def locate_frames(
     if rejected:
         state.metrics.child(state.metrics.rejected, model.model_id).inc(rejected)
     return model, [
-        _result(t, z, step, s) for t, z, step, s in zip(times, raw_m, steps, stds, strict=True)
+        _result(t, z, step, s, c)
+        for t, z, step, s, c in zip(times, raw_m, steps, stds, corrs, strict=True)
     ]
 
 

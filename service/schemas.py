@@ -300,7 +300,15 @@ class LocateResult(BaseModel):
     raw_std: Position | None = Field(
         default=None,
         description="The estimate's per-axis standard deviation, m, from the bundle's own "
-        "calibrated uncertainty output (null for bundles without one); the filter's R.",
+        "calibrated uncertainty output (null for bundles without one); with raw_corr, the "
+        "filter's R.",
+    )
+    raw_corr: float | None = Field(
+        default=None,
+        description="The correlation of the estimate's x and y errors, in (-1, 1), from the "
+        "bundle's graph (null for bundles without it: then the errors are taken as "
+        "uncorrelated). An array places a source by its angle far better than by its range, "
+        "so the errors lie along the line to the array.",
     )
     filtered: FilteredState | None = Field(description="Kalman state (sessions with a filter).")
     covariance: Matrix | None = Field(description="2 x 2 position covariance, m^2.")

@@ -111,9 +111,11 @@ def test_a_bundle_with_uncertainty_gives_each_position_its_std(models_dir: Path)
     hynn = Model.load(models_dir / "ula-8", threads=1)  # trained here: has position_std_mm
     knn = Model.load(models_dir / "ula-16-knn", threads=1)  # an older contract: position only
     assert hynn.manifest.uncertainty_output == "position_std_mm"
-    assert knn.manifest.uncertainty_output is None
+    assert hynn.manifest.correlation_output == "position_corr"
+    assert knn.manifest.uncertainty_output is None and knn.manifest.correlation_output is None
     out = hynn.run(np.zeros((3, hynn.manifest.n_features), dtype=np.float32))
-    assert out.shape == (3, 4) and (out[:, 2:] > 0).all()  # x, y, then 1-sigma per axis
+    # x, y, then 1-sigma per axis, then the correlation of the two errors
+    assert out.shape == (3, 5) and (out[:, 2:4] > 0).all() and (np.abs(out[:, 4]) < 1).all()
     assert knn.run(np.zeros((3, knn.manifest.n_features), dtype=np.float32)).shape == (3, 2)
 
 
@@ -133,9 +135,10 @@ def test_locate_answers_carry_the_bundles_std_and_the_filter_uses_it(models_dir:
             return with_std, without, (await client.get(f"/sessions/{sid}")).json()
 
     with_std, without, session = asyncio.run(run())
-    std = with_std["raw_std"]
+    std, corr = with_std["raw_std"], with_std["raw_corr"]
     assert std["x"] > 0 and std["y"] > 0 and without["raw_std"] is None
+    assert -1 < corr < 1 and without["raw_corr"] is None
     # The session started at this fix with the fix's own R: its position covariance is R.
-    np.testing.assert_allclose(
-        np.diag(session["covariance"]), [std["x"] ** 2, std["y"] ** 2], rtol=1e-6
-    )
+    cxy = corr * std["x"] * std["y"]
+    expected = [[std["x"] ** 2, cxy], [cxy, std["y"] ** 2]]
+    np.testing.assert_allclose(session["covariance"], expected, rtol=1e-6, atol=1e-12)
