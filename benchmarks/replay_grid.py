@@ -3,7 +3,8 @@
 ``hynn simulate`` streams every run over HTTP (4-5 minutes for the 48 cells on two cores);
 the filter's part of it is deterministic, so this replays it without the service: the frames
 are made as the experiment makes them (``simulator_client.experiment.make_frames``, the same
-seeds), each bundle's ONNX graph gives the fixes and their per-frame stds, the wheel odometry is
+seeds), each bundle's ONNX graph gives the fixes and their per-frame stds and correlations
+(the fix's R, as the service takes it: ``csi.bundle.stated_covariance``), the wheel odometry is
 drawn as the experiment draws it, and each run goes through ``service.kalman.TrackFilter`` the
 way a session does (the true start pose, and heading with odometry; the arena as its area; the
 simulator's start speed std). The errors and recovery times are those of the grid run over HTTP
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from csi.bundle import UNCERTAINTY_OUTPUT_NAME
+from csi.bundle import CORRELATION_OUTPUT_NAME, UNCERTAINTY_OUTPUT_NAME, stated_covariance
 from csi.features import convert_layout
 from csi.noise import NOISE_LEVELS
 from csi.paper import CASES
@@ -51,12 +52,17 @@ INITIAL_SPEED_STD = 0.1
 
 @dataclasses.dataclass(frozen=True)
 class Fixes:
-    """One run's frames: times (s), truth, the bundle's estimates and stds (m)."""
+    """One run's frames: times (s), truth, the bundle's estimates and stds (m), and the
+    correlation of each estimate's x and y errors (None: a bundle without it)."""
 
     t_s: np.ndarray
     true_xy_m: np.ndarray
     raw_xy_m: np.ndarray
     std_m: np.ndarray
+    corr: np.ndarray | None = None
+
+    def fix_covariance_m2(self, i: int) -> np.ndarray:
+        return stated_covariance(self.std_m[i], None if self.corr is None else self.corr[i])
 
 
 def grid_fixes(models: Path, store: Path, seed: int) -> dict[tuple[str, str, int], Fixes]:
@@ -66,7 +72,8 @@ def grid_fixes(models: Path, store: Path, seed: int) -> dict[tuple[str, str, int
     out = {}
     for n in ANTENNAS:
         session = ort_session(models / f"ula-{n}" / "model.onnx", threads=0)
-        layout = json.loads((models / f"ula-{n}" / "manifest.json").read_text())["feature_layout"]
+        manifest = json.loads((models / f"ula-{n}" / "manifest.json").read_text())
+        layout, correlated = manifest["feature_layout"], manifest.get("correlation_output")
         for case in CASES:
             route = simulate(case)
             for noise in NOISE_LEVELS:
@@ -74,7 +81,10 @@ def grid_fixes(models: Path, store: Path, seed: int) -> dict[tuple[str, str, int
                 x = convert_layout(frames.features, "polar", layout)
                 raw = ort_predict(session, x) / 1000.0
                 std = ort_predict(session, x, output=UNCERTAINTY_OUTPUT_NAME) / 1000.0
-                out[case, noise, n] = Fixes(frames.t_s, frames.xy_m, raw, std)
+                corr = None
+                if correlated:
+                    corr = ort_predict(session, x, output=CORRELATION_OUTPUT_NAME)[:, 0]
+                out[case, noise, n] = Fixes(frames.t_s, frames.xy_m, raw, std, corr)
     return out
 
 
@@ -121,7 +131,7 @@ def replay(
         if i is None:
             f.step(None, float(track.t_s[k]), twist)
             continue
-        step = f.step(fixes.raw_xy_m[i], float(fixes.t_s[i]), twist, np.diag(fixes.std_m[i] ** 2))
+        step = f.step(fixes.raw_xy_m[i], float(fixes.t_s[i]), twist, fixes.fix_covariance_m2(i))
         out.xy_m[i] = step.x[:2]
         out.reinitialised[i], out.reverted[i] = step.reinitialised, step.reverted
     return out

@@ -125,6 +125,7 @@ class Estimate:
     server_latency_ms: float
     round_trip_ms: float
     raw_std: tuple[float, float] | None = None  # the bundle's 1-sigma per axis, m
+    raw_corr: float | None = None  # the correlation of its x and y errors, when the bundle has it
     heading: float | None = None  # rad, once the session has odometry
     wheel_scale: float | None = None  # the filter's true/assumed wheel radius, with odometry
 
@@ -146,6 +147,7 @@ class Estimate:
             server_latency_ms=float(data["latency_ms"]),
             round_trip_ms=round_trip_ms,
             raw_std=None if std is None else (float(std["x"]), float(std["y"])),
+            raw_corr=None if data.get("raw_corr") is None else float(data["raw_corr"]),
             heading=None if filt is None or "heading" not in filt else float(filt["heading"]),
             wheel_scale=(
                 None if filt is None or "wheel_scale" not in filt else float(filt["wheel_scale"])

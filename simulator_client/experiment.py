@@ -66,6 +66,7 @@ class RunRecord:
     kidnap_t_s: float | None = None
     # What a recording needs beyond the CSV (simulator_client.recording); None when not known.
     raw_std_m: np.ndarray | None = None  # [F, 2], the bundle's 1-sigma per axis, NaN if none
+    raw_corr: np.ndarray | None = None  # [F], the correlation of its x and y errors, NaN if none
     covariance_m2: np.ndarray | None = None  # [F, 2, 2], the filter's, NaN without one
     heading_rad: np.ndarray | None = None  # [F], the filter's, NaN before it has odometry
     wheel_scale: np.ndarray | None = None  # [F], the filter's estimate, NaN without odometry
@@ -208,6 +209,7 @@ def run_frames(
     n = len(frames)
     raw = np.empty((n, 2))
     raw_std = np.full((n, 2), np.nan)
+    raw_corr = np.full(n, np.nan)
     cov = np.full((n, 2, 2), np.nan)
     heading = np.full(n, np.nan)
     scale = np.full(n, np.nan)
@@ -234,6 +236,8 @@ def run_frames(
             raw[i] = est.raw_xy
             if est.raw_std is not None:
                 raw_std[i] = est.raw_std
+            if est.raw_corr is not None:
+                raw_corr[i] = est.raw_corr
             if est.filtered is not None:
                 filt[i] = est.filtered[:2]
             if est.covariance is not None:
@@ -260,6 +264,7 @@ def run_frames(
         round_trip_ms=rtt,
         kidnap_t_s=kidnap_t_s,
         raw_std_m=raw_std,
+        raw_corr=raw_corr,
         covariance_m2=cov,
         heading_rad=heading,
         wheel_scale=scale,

@@ -5,8 +5,9 @@ runs in one file, each under its own namespace ``/<case>_<noise>_a<antennas>_<ka
 
 - ``ground_truth``: the simulator's pose, ``geometry_msgs/msg/PoseWithCovarianceStamped`` in
   ``map``, covariance zero;
-- ``csi_fix``: the model's raw fix, covariance ``diag(raw_std^2)`` from the answer (a bundle
-  without its own uncertainty: its validation covariance, as the service's filter uses it);
+- ``csi_fix``: the model's raw fix, covariance from the answer's ``raw_std`` and ``raw_corr``
+  (a bundle without its own uncertainty: its validation covariance, as the service's filter
+  uses it);
 - ``pose``: the filtered pose (runs with a filter), covariance the answer's 2x2; the heading
   as orientation once the session has odometry;
 - ``odom``: the wheel odometry the robot sent (runs with odometry), ``nav_msgs/msg/Odometry``
@@ -29,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from csi.bundle import stated_covariance
 from simulator_client.experiment import RunRecord
 from simulator_client.route import OdometryTrack
 
@@ -131,6 +133,7 @@ def pose_messages(
     n = len(record.t_s)
     yaw = record.true_yaw_rad if record.true_yaw_rad is not None else np.full(n, np.nan)
     std = record.raw_std_m if record.raw_std_m is not None else np.full((n, 2), np.nan)
+    corr = record.raw_corr if record.raw_corr is not None else np.full(n, np.nan)
     cov = record.covariance_m2 if record.covariance_m2 is not None else np.full((n, 2, 2), np.nan)
     heading = record.heading_rad if record.heading_rad is not None else np.full(n, np.nan)
     out: dict[str, list[tuple[float, dict[str, Any]]]] = {"ground_truth": [], "csi_fix": []}
@@ -139,7 +142,7 @@ def pose_messages(
     for i, t in enumerate(map(float, record.t_s)):
         x, y = record.true_xy_m[i]
         out["ground_truth"].append((t, _stamped(t, "map", x, y, yaw[i], covariance6())))
-        fix = np.diag(std[i] ** 2) if np.isfinite(std[i]).all() else fix_cov_m2
+        fix = stated_covariance(std[i], corr[i]) if np.isfinite(std[i]).all() else fix_cov_m2
         x, y = record.raw_xy_m[i]
         out["csi_fix"].append((t, _stamped(t, "map", x, y, None, covariance6(fix))))
         if record.filtered and np.isfinite(record.filtered_xy_m[i]).all():

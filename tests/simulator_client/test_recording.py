@@ -50,6 +50,7 @@ def record(kalman: str = "tuned", n: int = 4, with_std: bool = True) -> RunRecor
         server_latency_ms=np.ones(n),
         round_trip_ms=np.ones(n) * 2,
         raw_std_m=std,
+        raw_corr=np.full(n, -0.5) if with_std else np.full(n, np.nan),
         covariance_m2=cov if filtered else np.full((n, 2, 2), np.nan),
         heading_rad=np.full(n, np.pi / 2) if filtered else np.full(n, np.nan),
         true_yaw_rad=np.full(n, np.pi),
@@ -96,7 +97,8 @@ def test_one_run_on_the_robots_topics_with_stamps_and_covariances(tmp_path: Path
                 np.testing.assert_allclose([q.z, q.w], [1.0, 0.0], atol=1e-12)  # yaw pi
             elif topic.endswith("csi_fix"):
                 np.testing.assert_allclose(xy, run.raw_xy_m[i])
-                np.testing.assert_allclose(cov2(msg), np.diag([0.05**2, 0.07**2]))
+                c = -0.5 * 0.05 * 0.07  # the answer's correlation
+                np.testing.assert_allclose(cov2(msg), [[0.05**2, c], [c, 0.07**2]])
             else:
                 np.testing.assert_allclose(xy, run.filtered_xy_m[i])
                 assert run.covariance_m2 is not None
@@ -144,8 +146,9 @@ def test_several_runs_each_under_its_namespace(tmp_path: Path) -> None:
     # a bundle without its own std: the fix gets the validation covariance it was given
     for _, _, msg, _ in topics["/tc3_none_a8_off/epuck2/csi_fix"]:
         np.testing.assert_allclose(cov2(msg), fallback[8])
+    c = -0.5 * 0.05 * 0.07
     for _, _, msg, _ in topics["/tc3_none_a8_tuned/epuck2/csi_fix"]:
-        np.testing.assert_allclose(cov2(msg), np.diag([0.05**2, 0.07**2]))
+        np.testing.assert_allclose(cov2(msg), [[0.05**2, c], [c, 0.07**2]])
     # each run's odometry has frames of its own, each placed in map
     odom = [m for _, _, m, _ in topics["/tc3_none_a8_tuned_odometry/epuck2/odom"]]
     assert {(m.header.frame_id, m.child_frame_id) for m in odom} == {
