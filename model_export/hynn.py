@@ -261,7 +261,7 @@ class StdHead(nn.Module):
     def correlation(self, embedding: torch.Tensor) -> torch.Tensor:
         """The x-y error correlation [B, 1] (zeros for an uncorrelated head)."""
         if self.corr is None:
-            return torch.zeros(embedding.shape[0], 1, dtype=embedding.dtype)
+            return embedding.new_zeros(embedding.shape[0], 1)
         return MAX_CORRELATION * torch.tanh(self.corr(embedding))
 
     def forward(self, embedding: torch.Tensor) -> torch.Tensor:

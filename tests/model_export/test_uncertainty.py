@@ -84,3 +84,18 @@ def test_the_std_head_learns_a_correlation_that_changes_sign_with_the_embedding(
         rho = head.correlation(emb)[:, 0].numpy()
     assert abs(rho[side > 0].mean() - 0.8) < 0.05 and abs(rho[side < 0].mean() + 0.8) < 0.05
     assert abs(info["validation_within_2_sigma"] - EXPECTED_COVERAGE[2]) < 0.02
+
+
+def test_an_uncorrelated_head_fits_the_stds_alone() -> None:
+    """The head of a bundle from before the correlation output (a noise expert added to one)."""
+    rng = np.random.default_rng(5)
+    n = 4000
+    res, std = _correlated_residuals(rng, n, np.zeros(n))
+    head = StdHead(1, correlated=False)
+    emb = torch.ones(n, 1)
+    info = fit_head(
+        head, emb, torch.from_numpy((res / 1000.0).astype(np.float32)), np.ones(2) * 1e3
+    )
+    assert head.corr is None and not head.correlation(emb).any()
+    assert "validation_median_abs_corr" not in info
+    np.testing.assert_allclose(head(emb)[0].detach().numpy(), std[0], rtol=0.05)
