@@ -5,14 +5,14 @@ standard deviations and the correlation of the x and y errors by Gaussian likeli
 validation residuals; one scale factor then makes the 1- and 2-sigma ellipses hold their share
 of validation points (39.3 % and 86.5 % for a 2-D Gaussian). The test split checks the result
 (:func:`ellipse_coverage`). The correlation matters: a ULA places a source by its angle far
-better than by its range (radial errors 2.8-3.2 times the tangential ones at 8 and 16
-antennas), so away from the array's axis the errors are diagonal in x, y, and axis-aligned
-ellipses hold too many points at 1 sigma and too few at 2 (model_export/README.md).
+better than by its range, so away from the array's axis the errors are diagonal in x, y, and
+axis-aligned ellipses hold too many points at 1 sigma and too few at 2 (model_export/README.md).
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import torch
@@ -35,9 +35,13 @@ def mahalanobis(
     z = (np.asarray(pred_mm) - np.asarray(true_mm)) / np.asarray(std_mm)
     if corr is None:
         return np.sqrt((z**2).sum(axis=1))
-    rho = np.asarray(corr, dtype=np.float64)
-    d2 = (z[:, 0] ** 2 - 2.0 * rho * z[:, 0] * z[:, 1] + z[:, 1] ** 2) / (1.0 - rho**2)
-    return np.sqrt(d2)
+    return np.sqrt(_squared_distance(z, np.asarray(corr, dtype=np.float64)))
+
+
+def _squared_distance(z: Any, rho: Any) -> Any:
+    """Squared Mahalanobis distance of per-axis standardised errors ``z`` [B, 2] with
+    correlation ``rho`` [B] (numpy arrays or torch tensors alike)."""
+    return (z[:, 0] ** 2 - 2.0 * rho * z[:, 0] * z[:, 1] + z[:, 1] ** 2) / (1.0 - rho * rho)
 
 
 def ellipse_coverage(
@@ -103,7 +107,6 @@ def fit_head(
     likelihood); the calibration factor scales the stds only.
     """
     torch.manual_seed(seed)
-    emb = embedding
     # Start from the validation RMS, so the first steps are already sensible.
     with torch.no_grad():
         head.linear.weight.zero_()
@@ -115,11 +118,17 @@ def fit_head(
     optimiser = torch.optim.Adam(head.parameters(), lr=1e-2)
     for _ in range(STEPS):
         optimiser.zero_grad()
-        _gaussian_nll(residual, head.unit_std(emb), head.correlation(emb)[:, 0]).backward()
+        _gaussian_nll(
+            residual, head.unit_std(embedding), head.correlation(embedding)[:, 0]
+        ).backward()
         optimiser.step()
     with torch.no_grad():
-        unit = head.unit_std(emb).numpy().astype(np.float64)
-        rho = head.correlation(emb)[:, 0].numpy().astype(np.float64) if head.correlated else None
+        unit = head.unit_std(embedding).numpy().astype(np.float64)
+        rho = (
+            head.correlation(embedding)[:, 0].numpy().astype(np.float64)
+            if head.correlated
+            else None
+        )
     span = np.asarray(span_mm, dtype=np.float64)
     # a correlation is the same in scaled units and in mm (each axis only scaled)
     m = mahalanobis(residual.numpy(), unit, np.zeros_like(unit), rho)
@@ -134,8 +143,5 @@ def fit_head(
 def _gaussian_nll(residual: torch.Tensor, std: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
     """Mean negative log-likelihood (constant dropped) of 2-D residuals under N(0, S), S of
     stds ``std`` [B, 2] and correlation ``rho`` [B]."""
-    z = residual / std
-    one_minus = 1.0 - rho * rho
-    d2 = (z[:, 0] ** 2 - 2.0 * rho * z[:, 0] * z[:, 1] + z[:, 1] ** 2) / one_minus
-    log_det = torch.log(std).sum(dim=1) + 0.5 * torch.log(one_minus)
-    return (log_det + 0.5 * d2).mean()
+    log_det = torch.log(std).sum(dim=1) + 0.5 * torch.log(1.0 - rho * rho)
+    return (log_det + 0.5 * _squared_distance(residual / std, rho)).mean()
