@@ -131,8 +131,8 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
         "--threads",
         type=int,
         default=DEFAULT_THREADS,
-        help="CPU threads for training (0 = every core); on a CPU shared with other jobs, "
-        "1 can be several times faster (README.md)",
+        help="CPU threads for training (0 = every core, shared among the --jobs); on a CPU "
+        "shared with other work, 1 can be several times faster (README.md)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -156,6 +156,13 @@ def register(subparsers: Any) -> None:
         help="'random' 85/10/5 (the paper) or 'spatial' (whole 250 mm blocks held out)",
     )
     p.add_argument("--no-int8", action="store_true", help="skip the int8 variant")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=0,
+        help="bundles trained at once, one process each (0 = as many as the cores and the "
+        "memory allow; 1 = one after the other in this process)",
+    )
     p.set_defaults(func=_train)
 
     p = subparsers.add_parser(
@@ -260,24 +267,43 @@ def _train(args: argparse.Namespace) -> int:
         store, config = _store_and_config(args)
     except (StoreError, ValueError) as exc:
         return _fail("train", str(exc))
+    from model_export.parallel import (
+        available_memory_bytes,
+        plan_jobs,
+        train_bundles,
+        usable_cores,
+    )
     from model_export.pipeline import train_bundle
 
-    for n in args.antennas:
-        try:
-            bundle = train_bundle(
-                store,
-                n,
-                args.out,
-                profile=args.profile,
-                split=args.split,
-                layout=args.layout,
-                config=config,
-                int8=not args.no_int8,
-                noise_expert=tuple(args.noise_expert),
-            )
-        except (StoreError, ValueError) as exc:
-            return _fail("train", str(exc))
-        _print_bundle(bundle)
+    try:
+        jobs = plan_jobs(
+            args.antennas,
+            len(store),
+            cores=usable_cores(),
+            memory_bytes=available_memory_bytes(),
+            jobs=args.jobs,
+        )
+    except ValueError as exc:
+        return _fail("train", str(exc))
+    options = {
+        "profile": args.profile,
+        "split": args.split,
+        "layout": args.layout,
+        "int8": not args.no_int8,
+        "noise_expert": tuple(args.noise_expert),
+    }
+    try:
+        if jobs == 1:
+            for n in args.antennas:
+                _print_bundle(train_bundle(store, n, args.out, config=config, **options))
+            return 0
+        print(f"hynn train: {len(args.antennas)} bundles, {jobs} at a time", flush=True)
+        for bundle in train_bundles(
+            args.data, args.antennas, args.out, jobs=jobs, config=config, **options
+        ):
+            _print_bundle(bundle)
+    except (StoreError, ValueError) as exc:
+        return _fail("train", str(exc))
     return 0
 
 

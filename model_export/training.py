@@ -73,6 +73,9 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     progress: bool = True
+    #: The terminal line of the progress bars (one per process when bundles train at once);
+    #: None: tqdm's own (below the bars already open).
+    progress_position: int | None = None
     #: CPU threads for torch; 0 = torch's default (every core).
     threads: int = DEFAULT_THREADS
     #: Noise levels drawn per training row (csi.noise); () = no augmentation.
@@ -126,7 +129,7 @@ class TrainConfig:
     def fingerprint(self) -> dict[str, Any]:
         """What must match for a saved training state to be resumed."""
         out = asdict(self)
-        for key in ("progress", "device", "threads"):
+        for key in ("progress", "progress_position", "device", "threads"):
             out.pop(key)
         out["augment"] = list(self.augment)
         return out
@@ -402,7 +405,13 @@ class _Loop:
         resumed = first - 1
         start = time.perf_counter() - (saved["seconds"] if saved is not None else 0.0)
         epochs = range(first, config.schedule_epochs + 1)
-        bar = tqdm(epochs, desc=desc, disable=not config.progress, unit="epoch")
+        bar = tqdm(
+            epochs,
+            desc=desc,
+            disable=not config.progress,
+            unit="epoch",
+            position=config.progress_position,
+        )
         epoch = resumed
         stopped = wait >= config.stop_patience
         for epoch in bar:
