@@ -3,6 +3,11 @@
     .venv/bin/python benchmarks/bench_model.py                     # untrained graphs, grid
     .venv/bin/python benchmarks/bench_model.py --models models/    # the bundles of hynn train
     .venv/bin/python benchmarks/bench_model.py --train-step --skip-tinto --skip-onnx
+    .venv/bin/python benchmarks/bench_model.py --train-jobs --train-profiles angle-taps \
+        --skip-tinto --skip-onnx
+
+``--train-jobs`` compares the cached step's rate in one process on every core with that of one
+process per core, one thread each, side by side (``hynn train --jobs``).
 
 ``--train-step`` times one training step (forward, backward, AdamW) per row for each profile
 and antenna count at 1 thread and at every core, from raw rows and from the rows' cached
@@ -206,6 +211,48 @@ def bench_train_step(profiles: list[str], antennas: list[int], batch: int = 128)
             )
 
 
+def cached_step_seconds(n_antennas: int, profile: str, threads: int, steps: int = 60) -> float:
+    """Mean seconds of a cached training step (fused AdamW) on ``threads`` threads; also what
+    each process of :func:`bench_train_jobs` runs."""
+    torch.set_num_threads(threads)
+    model = untrained_model(n_antennas, profile).train()
+    with torch.no_grad():
+        fixed = model.fixed(torch.from_numpy(sample_features(n_antennas, 128)))
+    optimiser = torch.optim.AdamW(model.parameters(), fused=True)
+    step = training_step(optimiser, model.scaled_fixed, fixed, torch.rand(128, 2))
+    for _ in range(5):
+        step()
+    t = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return (time.perf_counter() - t) / steps
+
+
+def bench_train_jobs(profile: str, antennas: list[int]) -> None:
+    """Training steps per second of one process on every core against one process per core
+    with one thread each, side by side (what ``hynn train --jobs`` runs)."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from model_export.parallel import usable_cores
+
+    cores = usable_cores()
+    print(f"\nCached training steps of {profile} (batch 128, fused AdamW), steps per second")
+    for a in antennas:
+        together = cached_step_seconds(a, profile, cores)
+        alone = cached_step_seconds(a, profile, 1)
+        with ProcessPoolExecutor(cores, mp_context=get_context("spawn")) as pool:
+            side = list(pool.map(cached_step_seconds, [a] * cores, [profile] * cores, [1] * cores))
+        rate = sum(1 / s for s in side)
+        print(
+            f"  {a:2d} ant: one process, {cores} threads {1 / together:6.1f} "
+            f"({together * 1e3:.1f} ms a step) | one process, 1 thread {1 / alone:6.1f} "
+            f"({alone * 1e3:.1f} ms) | {cores} processes of 1 thread side by side "
+            f"{rate:6.1f} ({', '.join(f'{s * 1e3:.1f}' for s in side)} ms)  "
+            f"x{rate * together:.2f}"
+        )
+
+
 def bench_augment(antennas: list[int], batch: int = 128) -> None:
     """ms per batch of the noise experts' augmentation (the paper's low, medium and high noise
     drawn per row): fresh draws, and an epoch's pool read at a random offset."""
@@ -233,6 +280,11 @@ def main() -> None:
     p.add_argument("--profile", default="grid", help="profile of untrained graphs")
     p.add_argument("--train-step", action="store_true", help="time and profile training steps")
     p.add_argument(
+        "--train-jobs",
+        action="store_true",
+        help="training steps of one process on every core against one process per core",
+    )
+    p.add_argument(
         "--train-profiles", nargs="+", default=["grid", "angle-delay", "compact"], help="profiles"
     )
     p.add_argument("--skip-onnx", action="store_true")
@@ -245,6 +297,9 @@ def main() -> None:
     if args.train_step:
         bench_train_step(args.train_profiles, args.antennas)
         bench_augment(args.antennas)
+    if args.train_jobs:
+        for name in args.train_profiles:
+            bench_train_jobs(name, args.antennas)
     torch.set_num_threads(args.threads)
     if not args.skip_tinto:
         for a in (8, 64):

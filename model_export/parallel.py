@@ -1,12 +1,12 @@
 """Training the bundles of several antenna counts at once, one process each.
 
-A training step of these networks keeps two cores only partly busy: on this project's 2-core
-machine an 8-antenna step takes 6.9 ms on two threads and 7.5 ms on one, a 64-antenna step
-19.2 against 29.3 ms, and two one-thread processes side by side run at 7.9 and 30.3 ms a step
-(scratch measurements, README.md "Training"). So ``hynn train`` runs one process per antenna
-count, as many at once as the cores and the memory allow, each with its share of the threads.
-A process holds its count's features in memory (the store's memory map is shared), which is
-what bounds the jobs on a large store.
+A training step of these networks keeps two cores only partly busy. On this project's 2-core
+machine (``benchmarks/bench_model.py --train-jobs``) one process on both cores makes 167 / 47
+cached steps a second at 8 / 64 antennas, and two one-thread processes side by side 235 / 66
+between them: 1.4-1.6 x the work at every antenna count. So ``hynn train`` runs one process
+per antenna count, as many at once as the cores and the memory allow, each with its share of
+the threads. A process holds its count's features in memory (the store's memory map is
+shared), which is what bounds the jobs on a large store.
 """
 
 from __future__ import annotations
