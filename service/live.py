@@ -70,6 +70,7 @@ def session_update(record: SessionRecord, after_seq: int) -> dict[str, Any]:
         "accepted": record.accepted,
         "rejected": record.rejected,
         "relocalisations": record.relocalisations,
+        "reverts": record.reverts,
         "area": record.area,
         "rows": rows,
         "skipped": max(0, first - after_seq - 1) if rows else 0,

@@ -215,6 +215,9 @@ def _filter_and_remember(
             if step.reinitialised:
                 flags |= TRAIL_FLAGS["reinitialised"]
                 record.relocalisations += seq > 1  # the first fix only starts the filter
+            if step.reverted:
+                flags |= TRAIL_FLAGS["reverted"]
+                record.reverts += 1
             row.append(flags)
         row.append(round(inference_ms, 3))
         rows.append(row)

@@ -34,8 +34,9 @@ TRAIL_FIELDS = (
     "seq", "wall", "t", "raw_x", "raw_y", "raw_sx", "raw_sy",
     "x", "y", "pxx", "pxy", "pyy", "flags", "inference_ms",
 )  # fmt: skip
-#: Bits of a trail row's ``flags``: the gate accepted / rejected the fix, the filter re-localised.
-TRAIL_FLAGS = {"accepted": 1, "rejected": 2, "reinitialised": 4}
+#: Bits of a trail row's ``flags``: the gate accepted / rejected the fix, the filter re-localised,
+#: the filter took a re-localisation back (went back to the track it had left).
+TRAIL_FLAGS = {"accepted": 1, "rejected": 2, "reinitialised": 4, "reverted": 8}
 #: Rows a session keeps: enough for a map polling a few times a second at robot rates, and short
 #: because the record is serialised into the store on every frame.
 TRAIL_LENGTH = 20
@@ -61,6 +62,7 @@ class SessionRecord(BaseModel):
     last_step: dict[str, Any] | None = None
     last_frame_t: float | None = None  # the timestamp of that frame, s
     relocalisations: int = 0  # frames after the first that re-initialised the filter
+    reverts: int = 0  # frames that took a re-localisation back
     #: The latest results, oldest first, one row per frame (:data:`TRAIL_FIELDS`), each kept as
     #: its JSON text: the store is the one place that sees every frame of every worker, so the
     #: live map reads it there, and strings keep the copy and the JSON round trip a record

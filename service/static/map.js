@@ -120,7 +120,8 @@ function addRows(s) {
     if (entry) sessions.delete(s.session_id);
     entry = {
       id: s.session_id, colour: COLOURS[nextColour++ % COLOURS.length], points: [],
-      lastSeq: 0, rejections: 0, relocalisations: 0, maxStep: 0, skipped: 0, endedAt: null,
+      lastSeq: 0, rejections: 0, relocalisations: 0, reverts: 0, maxStep: 0, skipped: 0,
+      endedAt: null,
     };
     sessions.set(s.session_id, entry);
   }
@@ -135,12 +136,14 @@ function addRows(s) {
       x: row[F.x], y: row[F.y], pxx: row[F.pxx], pxy: row[F.pxy], pyy: row[F.pyy],
       rejected: (row[F.flags] & FLAG.rejected) !== 0,
       reinit: (row[F.flags] & FLAG.reinitialised) !== 0 && seq > 1,
+      reverted: (row[F.flags] & (FLAG.reverted ?? 0)) !== 0, // a server without the flag: never
       ms: row[F.inference_ms],
     };
     const prev = lastFiltered(entry);
     if (prev && p.x !== null) entry.maxStep = Math.max(entry.maxStep, Math.hypot(p.x - prev.x, p.y - prev.y));
     if (p.rejected) entry.rejections += 1;
     if (p.reinit) entry.relocalisations += 1;
+    if (p.reverted) entry.reverts += 1;
     entry.points.push(p);
   }
   if (entry.points.length > KEEP_POINTS) entry.points.splice(0, entry.points.length - KEEP_POINTS);
@@ -177,18 +180,19 @@ function renderTable() {
     if (entry.endedAt && now - entry.endedAt > KEEP_ENDED_MS) sessions.delete(id);
   }
   const rows = [];
-  let live = 0, points = 0, rejections = 0, relocs = 0;
+  let live = 0, points = 0, rejections = 0, relocs = 0, reverts = 0;
   for (const entry of sessions.values()) {
     const s = entry.info;
     if (!entry.endedAt) live += 1;
     points += entry.points.length;
     rejections += entry.rejections;
     relocs += entry.relocalisations;
+    reverts += entry.reverts;
     const tr = document.createElement("tr");
     Object.assign(tr.dataset, {
       sessionId: entry.id, state: entry.endedAt ? "ended" : "live", points: entry.points.length,
-      rejected: entry.rejections, relocalised: entry.relocalisations, maxStep: entry.maxStep.toFixed(3),
-      frames: s.frames,
+      rejected: entry.rejections, relocalised: entry.relocalisations, reverted: entry.reverts,
+      maxStep: entry.maxStep.toFixed(3), frames: s.frames,
     });
     const cells = [
       "", entry.id.slice(0, 8), s.model_id, s.frames, s.rejected, s.relocalisations,
@@ -203,6 +207,7 @@ function renderTable() {
         dot.style.background = entry.colour;
         td.append(dot);
       } else td.textContent = String(text);
+      if (i === 5) td.title = `${s.reverts ?? 0} taken back`;
       tr.append(td);
     });
     tr.title = entry.id;
@@ -210,11 +215,14 @@ function renderTable() {
   }
   tbody.replaceChildren(...rows);
   document.getElementById("empty").hidden = sessions.size > 0;
-  Object.assign(counters.dataset, { sessions: live, points, rejections, relocalisations: relocs, updates });
+  Object.assign(counters.dataset, {
+    sessions: live, points, rejections, relocalisations: relocs, reverts, updates,
+  });
   document.getElementById("n-sessions").textContent = live;
   document.getElementById("n-points").textContent = points;
   document.getElementById("n-rejections").textContent = rejections;
   document.getElementById("n-relocalisations").textContent = relocs;
+  document.getElementById("n-reverts").textContent = reverts;
 }
 
 // --- the canvas ------------------------------------------------------------------------------
@@ -332,11 +340,11 @@ function drawSession(P, entry) {
       ctx.globalAlpha = entry.endedAt ? 0.35 : 1;
     }
   }
-  ctx.strokeStyle = colour; ctx.lineWidth = 2; // the filtered track, broken at re-localisations
+  ctx.strokeStyle = colour; ctx.lineWidth = 2; // the filtered track, broken where it jumps
   let prev = null;
   for (const p of entry.points) {
     if (p.x === null) continue;
-    if (prev && p.reinit) {
+    if (prev && (p.reinit || p.reverted)) {
       ctx.setLineDash([2, 4]); ctx.strokeStyle = "#555"; ctx.lineWidth = 1;
       ctx.beginPath(); ctx.moveTo(P.px(prev.x), P.py(prev.y)); ctx.lineTo(P.px(p.x), P.py(p.y)); ctx.stroke();
       ctx.setLineDash([]); ctx.strokeStyle = colour; ctx.lineWidth = 2;
@@ -345,10 +353,11 @@ function drawSession(P, entry) {
     }
     prev = p;
   }
-  for (const p of entry.points) { // re-localisations
-    if (!p.reinit || p.x === null) continue;
+  for (const p of entry.points) { // re-localisations (filled) and those taken back (hollow)
+    if (!(p.reinit || p.reverted) || p.x === null) continue;
     const x = P.px(p.x), y = P.py(p.y);
-    ctx.fillStyle = "#000"; ctx.strokeStyle = "#fff"; ctx.lineWidth = 1.5;
+    ctx.fillStyle = p.reverted ? "#fff" : "#000"; ctx.strokeStyle = p.reverted ? "#000" : "#fff";
+    ctx.lineWidth = 1.5;
     ctx.beginPath(); ctx.moveTo(x, y - 8); ctx.lineTo(x + 6, y); ctx.lineTo(x, y + 8); ctx.lineTo(x - 6, y); ctx.closePath();
     ctx.fill(); ctx.stroke();
   }

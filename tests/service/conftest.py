@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import orjson
 import pytest
 from fastapi import FastAPI
 
@@ -25,6 +26,19 @@ from tests.service.bundles import write_knn_bundle
 
 ROOT = Path(__file__).resolve().parents[2]
 STARTUP_S = 60.0
+
+
+def events(response: httpx.Response) -> Iterator[tuple[str, Any]]:
+    """The Server-Sent Events of a streamed response (the live map's feed), as (name, JSON
+    payload)."""
+    name = None
+    for line in response.iter_lines():
+        if line.startswith("event: "):
+            name = line[7:]
+        elif line.startswith("data: "):
+            assert name is not None
+            yield name, orjson.loads(line[6:])
+            name = None
 
 
 def free_port() -> int:

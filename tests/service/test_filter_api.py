@@ -10,7 +10,8 @@ import pytest
 
 from service.area import Area
 from service.kalman import KalmanConfig, Odometry, TrackFilter
-from tests.service.conftest import Server
+from service.sessions import TRAIL_FIELDS, TRAIL_FLAGS
+from tests.service.conftest import Server, events
 from tests.service.frames import csi_json, features_bytes, frames_at, locate_msgpack
 
 KNN16 = "ula-16-knn"
@@ -215,3 +216,11 @@ def test_a_relocalisation_at_two_agreeing_outliers_is_taken_back(client: httpx.C
     assert len(reverted) == 1 and reinit[0] < reverted[0] <= reinit[0] + 8, reverted
     last = answers[-1]["filtered"]
     assert np.hypot(last["x"] - route[-1, 0] / 1000, last["y"] - route[-1, 1] / 1000) < 0.05
+    # the live map's feed: the session counts it, and its trail flags that frame alone
+    with client.stream("GET", "/live", params={"interval": 0.05}) as response:
+        update = next(data for name, data in events(response) if name == "update")
+    (mine,) = [s for s in update["sessions"] if s["session_id"] == sid]
+    assert mine["reverts"] == 1 and mine["relocalisations"] == 1
+    col = {f: i for i, f in enumerate(TRAIL_FIELDS)}
+    flagged = [r[col["seq"]] for r in mine["rows"] if r[col["flags"]] & TRAIL_FLAGS["reverted"]]
+    assert flagged == [reverted[0] + 1]

@@ -8,28 +8,15 @@ from collections.abc import Iterator
 from typing import Any
 
 import httpx
-import orjson
 import pytest
 
 from service.sessions import TRAIL_FIELDS, TRAIL_LENGTH
 from service.ui import ASSETS, STATIC
-from tests.service.conftest import Redis, Server, ServerFactory
+from tests.service.conftest import Redis, Server, ServerFactory, events
 from tests.service.frames import features_bytes, frames_at, straight_route_mm
 
 KNN8 = "ula-8-knn"
 ALPHA, BETA = "alpha-key", "beta-key"
-
-
-def events(response: httpx.Response) -> Iterator[tuple[str, Any]]:
-    """The Server-Sent Events of a streamed response, as (name, JSON payload)."""
-    name = None
-    for line in response.iter_lines():
-        if line.startswith("event: "):
-            name = line[7:]
-        elif line.startswith("data: "):
-            assert name is not None
-            yield name, orjson.loads(line[6:])
-            name = None
 
 
 def next_update(stream: Iterator[tuple[str, Any]]) -> dict[str, Any]:
