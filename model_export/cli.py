@@ -23,7 +23,6 @@ from model_export.defaults import (
     DEFAULT_THREADS,
     DEFAULT_WEIGHT_DECAY,
     LOSSES,
-    NOISE_EXPERT_EPOCHS,
     PROFILE_NAMES,
     SCHEDULES,
 )
@@ -86,7 +85,7 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="epochs of the schedule (default: by antenna count, "
         + ", ".join(f"{e} from {a}" for a, e in DEFAULT_EPOCHS)
-        + f"; the noise expert {NOISE_EXPERT_EPOCHS}); early stopping after a quarter of them "
+        + ", the noise expert's the same); early stopping after a quarter of them "
         "(at least 10) without a better validation error",
     )
     p.add_argument("--device", default="auto", help="'auto' (GPU when present), 'cpu', 'cuda:0'")

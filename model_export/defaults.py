@@ -24,11 +24,13 @@ PROFILE_NAMES = (
     "grid-tiny",
 )
 DEFAULT_PROFILE = "angle-taps"
-#: Epochs of the schedule by antenna count: ``(from_antennas, epochs)`` pairs, the last one at
-#: or below the count applies (``--epochs N`` sets one for all). An 8-antenna epoch costs a
-#: sixth of a 64-antenna one and its network still improves at epoch 60; the 64-antenna one
-#: gains 2 mm from 60 to 90 epochs, which the cached input transforms pay for (README.md,
-#: "Ablation").
+#: Epochs of the schedule by antenna count, of the clean network and of the noise expert:
+#: ``(from_antennas, epochs)`` pairs, the last one at or below the count applies (``--epochs N``
+#: sets one for all). An 8-antenna epoch costs a sixth of a 64-antenna one and its network
+#: still improves at epoch 60; the 64-antenna one gains 2 mm from 60 to 90 epochs, which the
+#: cached input transforms pay for (README.md, "Ablation"). The experts' longer schedules at 8
+#: and 64 antennas fit the 20 minutes since the counts train side by side
+#: (model_export/README.md, "The noise experts' epochs").
 DEFAULT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 150), (16, 60), (64, 90))
 DEFAULT_BATCH_SIZE = 128
 #: Peak learning rate of the one-cycle schedule (the constant rate with ``--schedule constant``).
@@ -83,7 +85,3 @@ DEFAULT_AUGMENT: tuple[str, ...] = ()
 #: Noise levels the noise expert of a bundle is trained on (its gate picks it per frame);
 #: () = one network only.
 DEFAULT_NOISE_EXPERT: tuple[str, ...] = ("low", "medium", "high")
-#: The noise expert's epochs at every antenna count unless ``--epochs`` is given: its error is
-#: the noise's (hundreds of mm at 8 antennas), and a longer schedule there would cost 100 s of
-#: the four bundles' 20 minutes.
-NOISE_EXPERT_EPOCHS = 60

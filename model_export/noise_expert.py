@@ -20,7 +20,6 @@ import torch
 
 from csi.noise import NOISE_LEVELS
 from model_export.augment import NoiseAugmenter, modulus_range, noisy_rows
-from model_export.defaults import NOISE_EXPERT_EPOCHS
 from model_export.hynn import LocaliserNet, NoiseGatedLocaliser, StdHead
 from model_export.inputs import DelaySpread
 from model_export.prepare import Prepared
@@ -100,7 +99,8 @@ def train_noise_expert(
     x_val = NoiseAugmenter(prep.layout, span, levels)(
         prep.x[val], np.random.default_rng(config.seed + 1)
     )
-    expert_config = replace(config, augment=levels, epochs=config.epochs or NOISE_EXPERT_EPOCHS)
+    # the clean network's epochs (defaults.DEFAULT_EPOCHS unless given)
+    expert_config = replace(config, augment=levels).for_antennas(prep.n_antennas)
     branches = clean.net.branches
     expert, result = train_model(prep, profile, expert_config, branches, state_path, x_val)
     if clean.std_head is not None and expert.std_head is not None and not clean.std_head.correlated:
