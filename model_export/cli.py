@@ -130,8 +130,8 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
         "--threads",
         type=int,
         default=DEFAULT_THREADS,
-        help="CPU threads for training (0 = every core, shared among the --jobs); on a CPU "
-        "shared with other work, 1 can be several times faster (README.md)",
+        help="CPU threads for training (0 = every core; hynn train shares them among its --jobs); "
+        "on a CPU shared with other work, 1 can be several times faster (README.md)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
