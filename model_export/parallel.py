@@ -115,10 +115,9 @@ def train_bundles(
     """Train one bundle per antenna count with ``jobs`` processes, yielding each bundle as it
     is written; the largest counts start first, so the longest job does not start last.
 
-    ``config``: with ``threads`` 0, each
-    process gets an equal share of the usable cores. ``options`` go to
-    :func:`~model_export.pipeline.train_bundle`. A job that fails cancels those not started
-    and raises its error once the running ones have finished.
+    ``config``: with ``threads`` 0, each process gets an equal share of the usable cores.
+    ``options`` go to :func:`~model_export.pipeline.train_bundle`. A job that fails cancels
+    those not started and raises its error once the running ones have finished.
     """
     threads = config.threads or max(1, usable_cores() // jobs)
     order = sorted(counts, reverse=True)
