@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -291,15 +292,18 @@ def _train(args: argparse.Namespace) -> int:
         "int8": not args.no_int8,
         "noise_expert": tuple(args.noise_expert),
     }
-    try:
-        if jobs == 1:
-            for n in args.antennas:
-                _print_bundle(train_bundle(store, n, args.out, config=config, **options))
-            return 0
+    bundles: Iterator[Path]
+    if jobs == 1:  # in this process, one after the other
+        bundles = (
+            train_bundle(store, n, args.out, config=config, **options) for n in args.antennas
+        )
+    else:
         print(f"hynn train: {len(args.antennas)} bundles, {jobs} at a time", flush=True)
-        for bundle in train_bundles(
+        bundles = train_bundles(
             args.data, args.antennas, args.out, jobs=jobs, config=config, **options
-        ):
+        )
+    try:
+        for bundle in bundles:
             _print_bundle(bundle)
     except (StoreError, ValueError) as exc:
         return _fail("train", str(exc))
