@@ -61,7 +61,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", type=Path, default=Path("results"), help="results directory")
     p.add_argument("--port", type=int, default=0, help="service port on 127.0.0.1 (0: any free)")
     p.add_argument(
-        "--loadtest-duration", type=float, default=5.0, help="seconds per load-test point"
+        "--loadtest-duration",
+        type=float,
+        # 32 points (4 antenna counts x 2 encodings x 4 loads): 4 s each keeps a cached demo,
+        # the odometry runs included, under 5 minutes on a 2-core machine
+        default=4.0,
+        help="seconds per load-test point",
     )
     p.add_argument(
         "--stages",
@@ -167,7 +172,9 @@ def _simulate_command(args: argparse.Namespace, url: str) -> list[str]:
     quick = QUICK_SIMULATE if args.quick else ()
     out = ["--out", str(args.out / "experiments")]
     where = ["--url", url, "--store", str(args.data)]
-    return _hynn("simulate", *where, "--antennas", *args.antennas, *quick, *out)
+    # every robot has wheel odometry: the tables show the tuned filter with it and without
+    odometry = ["--odometry", "on", "off"]
+    return _hynn("simulate", *where, "--antennas", *args.antennas, *quick, *odometry, *out)
 
 
 def _loadtest_command(args: argparse.Namespace, url: str, pid: int) -> list[str]:
@@ -202,7 +209,7 @@ def run_demo(args: argparse.Namespace) -> int:
             with local_service(args.models, port=args.port, log=log) as (url, pid):
                 print(f"service ready at {url}", flush=True)
                 if "simulate" in args.stages:
-                    _step("4/5 experiments: TC1-TC3 x noise x antennas x Kalman over HTTP")
+                    _step("4/5 experiments: TC1-TC3 x noise x antennas x Kalman x odometry")
                     _run(_simulate_command(args, url))
                 if "loadtest" in args.stages:
                     _step("5/5 load test: frames/s and latency per antenna count")

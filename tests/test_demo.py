@@ -48,6 +48,7 @@ def test_demo_runs_every_stage_then_reuses_its_caches(tmp_path):
     ):
         assert section in report
     assert "synthetic CSI" in report
+    assert "| tuned + odometry |" in report  # the filter with the robot's wheel odometry
     assert (tmp_path / "results" / "loadtest" / "loadtest.json").is_file()
     assert (tmp_path / "results" / "experiments" / "frames.csv").is_file()
     assert "service stopped" not in first.stderr  # the service's log goes to its own file
