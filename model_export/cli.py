@@ -132,7 +132,8 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
         type=int,
         default=DEFAULT_THREADS,
         help="CPU threads for training (0 = every core; hynn train shares them among its --jobs); "
-        "on a CPU shared with other work, 1 can be several times faster (README.md)",
+        "on a CPU shared with other work, 1 can be several times faster "
+        "(model_export/README.md, 'Training cost')",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 

@@ -1,6 +1,6 @@
 """The training defaults of ``hynn train``: one home, importable without numpy or torch.
 
-They are the best configuration measured on the 20 mm store (see README.md, "Ablation");
+They are the best configuration measured on the 20 mm store (model_export/README.md, "Ablation");
 ``training.py``, ``pipeline.py``, ``cli.py`` and ``hynn demo`` all read them from here.
 """
 
@@ -28,8 +28,9 @@ DEFAULT_PROFILE = "angle-taps"
 #: ``(from_antennas, epochs)`` pairs, the last one at or below the count applies (``--epochs N``
 #: sets one for all). An 8-antenna epoch costs a sixth of a 64-antenna one and its network
 #: still improves at epoch 60; the 64-antenna one gains 2 mm from 60 to 90 epochs, which the
-#: cached input transforms pay for (README.md, "Ablation"). The experts' longer schedules at 8
-#: and 64 antennas fit the 20 minutes since the counts train side by side
+#: cached input transforms pay for (model_export/README.md, "Cached input transforms, and 90
+#: epochs at 64 antennas"). The experts' longer schedules at 8 and 64 antennas fit the 20
+#: minutes since the counts train side by side
 #: (model_export/README.md, "The noise experts' epochs").
 DEFAULT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 150), (16, 60), (64, 90))
 DEFAULT_BATCH_SIZE = 128
@@ -46,7 +47,8 @@ DEFAULT_SCHEDULE = "onecycle"
 #: Training loss: ``mse`` = the mean squared error of the scaled coordinates; ``euclidean`` = the
 #: mean distance between estimate and truth, the error reported. The distance is 1-4 mm better
 #: on the random split at every antenna count but worse on the 8-antenna spatial split, for the
-#: int8 graphs at 16 and 32 antennas, and for the odometry filter at 64 (README.md, "Ablation").
+#: int8 graphs at 16 and 32 antennas, and for the odometry filter at 64 (model_export/README.md,
+#: "The angle x delay image, the loss, and epochs by antenna count").
 LOSSES = ("mse", "euclidean")
 DEFAULT_LOSS = "mse"
 #: Early stopping: epochs without a better validation mean error before training stops, at

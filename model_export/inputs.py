@@ -215,7 +215,8 @@ class DelaySpread(nn.Module):
     An inverse DFT over the subcarriers (unitary, so the frame's energy is unchanged) of only
     the taps in :data:`LINE_OF_SIGHT_TAPS`, on :data:`SPREAD_ANTENNAS` of the antennas: a
     clean frame keeps 94-99.7 % of its energy there, while the paper's noise spreads evenly
-    over all 100 taps (shares measured in README.md). Common phase and gain change nothing.
+    over all 100 taps (shares: docs/measurements.md, "Noise"). Common phase and gain change
+    nothing.
     """
 
     fs_re: torch.Tensor

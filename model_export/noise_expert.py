@@ -2,8 +2,8 @@
 
 A network trained on clean rows reads the phase of every element, which the paper's 'medium'
 and 'high' noise destroy; one trained on noisy rows loses a factor of two or more on clean
-rows (measured in README.md). A frame shows which case it is: the share of its energy away
-from the line-of-sight delay taps (:class:`~model_export.inputs.DelaySpread`) is below 0.07
+rows (docs/measurements.md, "Noise"). A frame shows which case it is: the share of its energy
+away from the line-of-sight delay taps (:class:`~model_export.inputs.DelaySpread`) is below 0.07
 on clean frames and above 0.2 with the paper's 'low' noise. So a bundle carries both networks
 and the threshold, fitted here on training rows, picks one per frame inside the graph.
 """

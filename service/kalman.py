@@ -111,11 +111,11 @@ class FilterTuning:
     #: which judge one fix or a few, use the covariance itself.
     fix_covariance_scale: float = 8.0
     #: The same for a unicycle track (one that has the robot's odometry): between fixes it
-    #: dead-reckons, drifting with the wheels' slip and the heading's error, so its newer fixes
-    #: are worth more to it. Over five seeds of the experiment grid with the default bundles
-    #: (``benchmarks/replay_grid.py --seeds 0 1 2 3 4``, README.md), 8 -> 4 gave 224 instead of
-    #: 219 of 240 cells at half the raw error or less, the same 68 of 80 recoveries and a lower
-    #: mean ratio with every seed; 2 gave 225 and 69, within a draw's difference of 4.
+    #: dead-reckons, drifting with the wheels' slip and the heading's error, so its newer fixes are
+    #: worth more to it. Over five seeds of the experiment grid with the default bundles
+    #: (``benchmarks/replay_grid.py --seeds 0 1 2 3 4``, docs/measurements.md), 8 -> 4 gave 224
+    #: instead of 219 of 240 cells at half the raw error or less, the same 68 of 80 recoveries and a
+    #: lower mean ratio with every seed; 2 gave 225 and 69, within a draw's difference of 4.
     odometry_fix_covariance_scale: float = 4.0
     #: Heading hypotheses, evenly spread on the circle, a unicycle track starts with when
     #: nothing tells its heading (after a re-localisation, or a start without one): a bank of
@@ -133,20 +133,19 @@ class FilterTuning:
     #: same odometry, for this many fixes: two noisy fixes that err alike can pass for a
     #: kidnapping, and the fixes that follow tell which track explains them.
     revert_fixes: int = 8
-    #: The log-likelihood ratio of those fixes (Student-t, under the covariance the update
-    #: weighs them with) beyond which the filter goes back to the track it left. Over five
-    #: seeds of the experiment grid (``benchmarks/replay_grid.py``, README.md) 2 took back 9
-    #: false re-localisations of 240 odometry runs and none of the 80 kidnappings; with the twist
-    #: at its stated variances, 226 instead of 224 cells at half the raw error or less, the same
+    #: The log-likelihood ratio of those fixes (Student-t, under the covariance the update weighs
+    #: them with) beyond which the filter goes back to the track it left. Over five seeds of the
+    #: experiment grid (``benchmarks/replay_grid.py``, docs/measurements.md) 2 took back 9 false
+    #: re-localisations of 240 odometry runs and none of the 80 kidnappings; with the twist at its
+    #: stated variances, 226 instead of 224 cells at half the raw error or less, the same
     #: recoveries; 3 and 4 gave 225.
     revert_llr: float = 2.0
-    #: The twist's stated variances are taken as this many times theirs: a wheel's slip
-    #: persists over many odometry messages (1 s in the simulator, 12 messages), while the
-    #: filter treats each twist as independent and would trust the dead-reckoned track too
-    #: long. Over five seeds of the experiment grid (``benchmarks/replay_grid.py``, README.md)
-    #: 2, 4 and 6 gave 228 instead of 226 of 240 cells at half the raw error or less, and 4 a
-    #: lower mean ratio to the raw error with four seeds (the same with the fifth); 12 gave 227,
-    #: 30 gave 221.
+    #: The twist's stated variances are taken as this many times theirs: a wheel's slip persists
+    #: over many odometry messages (1 s in the simulator, 12 messages), while the filter treats each
+    #: twist as independent and would trust the dead-reckoned track too long. Over five seeds of the
+    #: experiment grid (``benchmarks/replay_grid.py``, docs/measurements.md) 2, 4 and 6 gave 228
+    #: instead of 226 of 240 cells at half the raw error or less, and 4 a lower mean ratio to the
+    #: raw error with four seeds (the same with the fifth); 12 gave 227, 30 gave 221.
     odometry_variance_scale: float = 4.0
 
 

@@ -63,7 +63,7 @@ def test_the_papers_noise_separates_from_clean_frames(prep: Prepared) -> None:
     spread = DelaySpread(prep.layout, 8)
     clean = delay_spread(spread, prep.x[rows])
     low = delay_spread(spread, noisy_rows(prep, rows, "low"))
-    assert clean.max() < 0.1 and low.min() > 0.15  # README's shares: <= 0.05 and >= 0.22
+    assert clean.max() < 0.1 and low.min() > 0.15  # measured shares: <= 0.05 and >= 0.22
     threshold = fit_threshold(clean, low)
     assert clean.max() < threshold < low.min()
 
