@@ -30,9 +30,12 @@ DEFAULT_PROFILE = "angle-taps"
 #: still improves at epoch 60; the 64-antenna one gains 2 mm from 60 to 90 epochs, which the
 #: cached input transforms pay for (model_export/README.md, "Cached input transforms, and 90
 #: epochs at 64 antennas"). The experts' longer schedules at 8 and 64 antennas fit the 20
-#: minutes since the counts train side by side
-#: (model_export/README.md, "The noise experts' epochs").
-DEFAULT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 150), (16, 60), (64, 90))
+#: minutes since the counts train side by side (model_export/README.md, "The noise experts'
+#: epochs"); both 16-antenna networks were still improving at epoch 60, and 90 epochs err 17 %
+#: less without noise and 7 % less at 'high' noise for 74 s more (model_export/README.md, "90
+#: epochs at 16 antennas"). 32 antennas keep 60: the process that trains 8, 16 and 32 antennas
+#: one after the other is the longer of the two.
+DEFAULT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 150), (16, 90), (32, 60), (64, 90))
 DEFAULT_BATCH_SIZE = 128
 #: Peak learning rate of the one-cycle schedule (the constant rate with ``--schedule constant``).
 DEFAULT_LEARNING_RATE = 2e-3

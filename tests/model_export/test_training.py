@@ -126,7 +126,7 @@ def test_an_interrupted_run_resumes_to_the_same_weights(prep: Prepared, tmp_path
 
 def test_epochs_patience_and_weight_decay_follow_the_antenna_count_unless_given() -> None:
     by_count = {n: TrainConfig().for_antennas(n) for n in (8, 16, 32, 64)}
-    assert {n: c.epochs for n, c in by_count.items()} == {8: 150, 16: 60, 32: 60, 64: 90}
+    assert {n: c.epochs for n, c in by_count.items()} == {8: 150, 16: 90, 32: 60, 64: 90}
     assert {n: c.decay for n, c in by_count.items()} == {8: 1e-2, 16: 1e-2, 32: 1e-2, 64: 1e-1}
     assert TrainConfig(weight_decay=0.0).for_antennas(64).decay == 0.0
     assert by_count[8].stop_patience == 37 and by_count[64].stop_patience == 22
