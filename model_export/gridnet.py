@@ -160,8 +160,8 @@ class GridNet(nn.Module):
                     self.angle_taps = AngleTaps(n_antennas, n_columns)
                 shape = (2, n_antennas, n_columns)
             c1, c2, c3 = profile.conv_channels
-            # Stride 2 from the first layer and ReLU: a full-resolution first layer and GELU took 65
-            # % of a 64-antenna training step (profile in model_export/README.md, "Training cost").
+            # Stride 2 from the first layer and ReLU: a full-resolution first layer and GELU
+            # took 65 % of a 64-antenna training step (model_export/README.md, "Training cost").
             convs = nn.Sequential(
                 nn.Conv2d(shape[0], c1, 3, stride=2, padding=1),
                 nn.ReLU(),
