@@ -26,6 +26,7 @@ from service.inference import MicroBatcher, Model, discover_bundles
 from service.observability import MetricsMiddleware
 from service.openapi import openapi_schema
 from service.payloads import PayloadError
+from service.quotas import Refused
 from service.routes import router
 from service.sessions import SessionStore, StoreUnavailable, open_store
 from service.settings import Settings
@@ -195,9 +196,17 @@ async def _payload_error(_: Request, exc: PayloadError) -> JSONResponse:
     return _problem(exc.status, str(exc))
 
 
-async def _store_unavailable(_: Request, exc: StoreUnavailable) -> JSONResponse:
+async def _store_unavailable(request: Request, exc: StoreUnavailable) -> JSONResponse:
+    request.app.state.hynn.metrics.refused("store_unavailable")
     response = _problem(503, str(exc))
     response.headers["Retry-After"] = str(exc.retry_after_s)
+    return response
+
+
+async def _refused(request: Request, exc: Refused) -> JSONResponse:
+    request.app.state.hynn.metrics.refused(exc.reason)
+    response = _problem(exc.status, str(exc))
+    response.headers["Retry-After"] = exc.retry_after
     return response
 
 
@@ -234,6 +243,7 @@ def _install_error_handlers(app: FastAPI) -> None:
         RequestValidationError: _validation_error,
         PayloadError: _payload_error,
         StoreUnavailable: _store_unavailable,
+        Refused: _refused,
         Exception: _unexpected_error,
     }
     for exc_type, handler in handlers.items():

@@ -12,6 +12,7 @@ from fastapi.security import APIKeyHeader
 
 from service.inference import MicroBatcher, Model
 from service.observability import Metrics
+from service.quotas import FrameBudget, Slots
 from service.sessions import SessionStore
 from service.settings import Settings
 
@@ -30,6 +31,16 @@ class AppState:
     ready: bool = False
     in_flight: int = 0  # /locate requests being served (a hint for the micro-batchers)
     load_error: str | None = None
+    #: Per-key limits (this worker's share): frames per second, live feeds, /stream sockets.
+    frame_budget: FrameBudget = field(init=False)
+    feeds: Slots = field(init=False)
+    streams: Slots = field(init=False)
+
+    def __post_init__(self) -> None:
+        s = self.settings
+        self.frame_budget = FrameBudget(s.frames_per_s_per_key, s.frame_burst_per_key)
+        self.feeds = Slots("feeds", s.max_feeds_per_key, s.max_feeds)
+        self.streams = Slots("streams", s.max_streams_per_key, s.max_streams)
 
 
 async def get_state(request: Request) -> AppState:

@@ -69,6 +69,14 @@ class Metrics:
             registry=r,
         )
         self.sessions = Gauge("hynn_sessions_live", "Live robot sessions.", registry=r)
+        self.refusals = Counter(
+            "hynn_refusals",
+            "Requests, frames and connections refused by a limit or an unavailable dependency, "
+            "by reason (frame_rate, session_quota, sessions, feeds_per_key, feeds, "
+            "streams_per_key, streams, overloaded, body_too_large, store_unavailable).",
+            ["reason"],
+            registry=r,
+        )
         self._children: dict[tuple[MetricWrapperBase, tuple[str, ...]], Any] = {}
 
     def child(self, metric: MetricWrapperBase, *labels: str) -> Any:
@@ -79,6 +87,10 @@ class Metrics:
         if found is None:
             found = self._children[key] = metric.labels(*labels)
         return found
+
+    def refused(self, reason: str, n: int = 1) -> None:
+        """Count ``n`` refusals for ``reason``."""
+        self.child(self.refusals, reason).inc(n)
 
     def observe_inference(self, model_id: str, batch: int, seconds: float) -> None:
         self.child(self.batch_size, model_id).observe(batch)

@@ -1,0 +1,147 @@
+"""What one API key may use: a token bucket of frames, and slots for long-lived connections.
+
+Every limit raises :class:`Refused`, which every transport answers the same way (HTTP: its
+status with ``Retry-After``; ``/stream``: a per-message error) and ``/metrics`` counts by its
+``reason``. The counters live in the worker process: with ``--workers N`` and replicas each
+process grants its own budget (a shared budget would cost a store round trip per frame).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+#: The owner of requests made without an API key (a server with no keys configured).
+ANONYMOUS = "-"
+
+
+class Refused(Exception):
+    """A limit refused the request: ``status`` (429: this key's limit; 503: the server's),
+    a ``reason`` for the metrics and a ``retry_after_s`` for the client."""
+
+    def __init__(self, status: int, reason: str, detail: str, retry_after_s: float = 1.0) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.reason = reason
+        self.retry_after_s = retry_after_s
+
+    @property
+    def retry_after(self) -> str:
+        """The ``Retry-After`` header's value: whole seconds, at least 1."""
+        return str(max(1, math.ceil(self.retry_after_s)))
+
+
+@dataclass
+class TokenBucket:
+    """``rate`` tokens a second, at most ``burst`` saved up."""
+
+    rate: float
+    burst: float
+    tokens: float
+    stamp: float
+
+    def take(self, n: float, now: float) -> float:
+        """Take ``n`` tokens: 0.0 when granted, else the seconds until they would be."""
+        self.tokens = min(self.burst, self.tokens + (now - self.stamp) * self.rate)
+        self.stamp = now
+        if n <= self.tokens:
+            self.tokens -= n
+            return 0.0
+        return (n - self.tokens) / self.rate
+
+
+@dataclass
+class FrameBudget:
+    """A token bucket of frames per owner; buckets left full are dropped (memory stays bounded
+    by the owners active within ``burst / rate`` seconds)."""
+
+    rate: float
+    burst: int
+    clock: Callable[[], float] = time.monotonic
+    _buckets: dict[str, TokenBucket] = field(default_factory=dict)
+
+    def charge(self, owner: str | None, frames: int) -> None:
+        """Spend ``frames`` of ``owner``'s budget, or raise :class:`Refused` (429)."""
+        now = self.clock()
+        key = owner or ANONYMOUS
+        bucket = self._buckets.get(key)
+        if bucket is None:
+            if len(self._buckets) > 4096:
+                self._forget_full(now)
+            bucket = self._buckets[key] = TokenBucket(self.rate, self.burst, self.burst, now)
+        if frames > self.burst:
+            raise Refused(
+                429,
+                "frame_rate",
+                f"{frames} frames at once exceed this key's burst of "
+                f"{self.burst}; send fewer per request",
+                self.burst / self.rate,
+            )
+        wait = bucket.take(frames, now)
+        if wait > 0.0:
+            raise Refused(
+                429, "frame_rate", f"this API key is over its {self.rate:g} frames/s", wait
+            )
+
+    def _forget_full(self, now: float) -> None:
+        full = [
+            k for k, b in self._buckets.items() if b.tokens + (now - b.stamp) * b.rate >= b.burst
+        ]
+        for k in full:
+            del self._buckets[k]
+
+
+@dataclass
+class Slots:
+    """Counted slots for long-lived connections (feeds, WebSockets): at most ``per_key`` per
+    owner and ``total`` in all."""
+
+    kind: str  # what the slots are for, in messages and reasons ('feeds', 'streams')
+    per_key: int
+    total: int
+    _held: dict[str, int] = field(default_factory=dict)
+    _count: int = 0
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    def held_by(self, owner: str | None) -> int:
+        return self._held.get(owner or ANONYMOUS, 0)
+
+    def acquire(self, owner: str | None) -> None:
+        """Take a slot for ``owner`` or raise :class:`Refused` (429 per key, 503 in all)."""
+        key = owner or ANONYMOUS
+        if self._held.get(key, 0) >= self.per_key:
+            raise Refused(
+                429,
+                f"{self.kind}_per_key",
+                f"this API key already has {self.per_key} open {self.kind}; close one first",
+                5.0,
+            )
+        if self._count >= self.total:
+            raise Refused(
+                503, self.kind, f"the server has {self.total} open {self.kind}; retry later", 5.0
+            )
+        self._held[key] = self._held.get(key, 0) + 1
+        self._count += 1
+
+    def release(self, owner: str | None) -> None:
+        key = owner or ANONYMOUS
+        left = self._held.get(key, 0) - 1
+        if left > 0:
+            self._held[key] = left
+        else:
+            self._held.pop(key, None)
+        self._count = max(0, self._count - 1)
+
+    @contextmanager
+    def hold(self, owner: str | None) -> Iterator[None]:
+        self.acquire(owner)
+        try:
+            yield
+        finally:
+            self.release(owner)

@@ -1,0 +1,47 @@
+"""The per-key limits' building blocks: the frame token bucket and the connection slots."""
+
+from __future__ import annotations
+
+import pytest
+
+from service.quotas import FrameBudget, Refused, Slots, TokenBucket
+
+
+def test_token_bucket_grants_the_burst_then_the_rate() -> None:
+    bucket = TokenBucket(rate=10.0, burst=5.0, tokens=5.0, stamp=0.0)
+    assert bucket.take(5, now=0.0) == 0.0
+    assert bucket.take(1, now=0.0) == pytest.approx(0.1)
+    assert bucket.take(1, now=0.1) == 0.0  # one token came back in 0.1 s
+    assert bucket.take(10, now=0.1) == pytest.approx(1.0)
+
+
+def test_frame_budget_is_per_owner_with_retry_after() -> None:
+    now = [0.0]
+    budget = FrameBudget(rate=100.0, burst=10, clock=lambda: now[0])
+    budget.charge("b", 10)
+    with pytest.raises(Refused) as refused:
+        budget.charge("b", 5)
+    assert refused.value.status == 429 and refused.value.reason == "frame_rate"
+    assert refused.value.retry_after == "1"  # 0.05 s rounds up to whole seconds
+    budget.charge("a", 10)  # another key's budget is untouched
+    now[0] = 0.05
+    budget.charge("b", 5)
+    with pytest.raises(Refused):
+        budget.charge("a", 11)  # more than the burst at once can never pass
+
+
+def test_slots_cap_per_key_and_in_all() -> None:
+    slots = Slots("feeds", per_key=2, total=3)
+    slots.acquire("a")
+    slots.acquire("a")
+    with pytest.raises(Refused) as per_key:
+        slots.acquire("a")
+    assert (per_key.value.status, per_key.value.reason) == (429, "feeds_per_key")
+    slots.acquire("b")
+    with pytest.raises(Refused) as total:
+        slots.acquire("c")
+    assert (total.value.status, total.value.reason) == (503, "feeds")
+    slots.release("a")
+    with slots.hold("c"):
+        assert slots.held_by("c") == 1 and slots.count == 3
+    assert slots.held_by("c") == 0 and slots.count == 2
