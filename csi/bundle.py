@@ -57,6 +57,20 @@ class BundleError(Exception):
     """A bundle is missing, corrupted, or does not match what its manifest declares."""
 
 
+def _check_file_name(variant: str, name: object) -> None:
+    """A variant's file is a plain name in the bundle's folder: no path, no way out of it."""
+    if (
+        not isinstance(name, str)
+        or name in ("", ".", "..")
+        or any(c in name for c in "/\\\0")
+        or Path(name).name != name
+    ):
+        raise BundleError(
+            f"variant {variant!r}: the file {name!r} must be a plain file name inside the "
+            "bundle folder (no path, no '..')"
+        )
+
+
 @dataclass
 class BundleManifest:
     """What ``manifest.json`` of a bundle holds (schema version 1)."""
@@ -123,16 +137,32 @@ class BundleManifest:
             )
         if self.correlation_output is not None and self.uncertainty_output is None:
             raise BundleError("a correlation_output needs an uncertainty_output")
+        if not isinstance(self.variants, dict):
+            raise BundleError("variants must map a variant name to its file name")
         if "fp32" not in self.variants:
             raise BundleError("a bundle needs an 'fp32' variant")
+        for variant, name in self.variants.items():
+            _check_file_name(variant, name)
+
+    def variant_path(self, bundle_dir: Path | str, variant: str) -> Path:
+        """The file of ``variant``: inside ``bundle_dir`` even after following symlinks, so a
+        manifest can never make a consumer read (or checksum) a file outside its bundle."""
+        name = self.variants[variant]
+        _check_file_name(variant, name)
+        path = Path(bundle_dir) / name
+        if not path.resolve().is_relative_to(Path(bundle_dir).resolve()):
+            raise BundleError(
+                f"variant {variant!r}: {path} is a link to {path.resolve()}, outside the bundle"
+            )
+        return path
 
     def write(self, bundle_dir: Path | str) -> None:
         """Checksum the variant files and write ``manifest.json`` next to them."""
         bundle_dir = Path(bundle_dir)
         self.validate()
         self.files = {}
-        for name in sorted(set(self.variants.values())):
-            path = bundle_dir / name
+        paths = [self.variant_path(bundle_dir, v) for v in self.variants]
+        for name, path in sorted({p.name: p for p in paths}.items()):
             if not path.is_file():
                 raise BundleError(f"{path} does not exist")
             self.files[name] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
@@ -154,10 +184,11 @@ class BundleManifest:
         except TypeError as exc:
             raise BundleError(f"{path}: {exc}") from None
         manifest.validate()
+        files = [manifest.variant_path(bundle_dir, v) for v in manifest.variants]
         if verify:
-            for name in manifest.variants.values():
+            for file in files:
+                name = file.name
                 entry = manifest.files.get(name)
-                file = bundle_dir / name
                 if entry is None:
                     raise BundleError(f"{path} lists no checksum for {name}")
                 if not file.is_file():

@@ -5,17 +5,24 @@ profile, TINTO maps, the noise gate's threshold, a probe of raw test rows for th
 check). The training state
 (``training-state.pt``, written after every epoch and removed when training ends) holds the
 optimiser, schedule and RNG states so an interrupted ``hynn train`` continues where it stopped.
+
+Both hold only tensors and plain types and load with ``weights_only=True``: a bundle's
+checkpoint is data someone may hand over, and unpickling anything else could run code. (A
+checkpoint from before this kept its probe as a numpy array and no longer loads: retrain.)
 """
 
 from __future__ import annotations
 
 import os
+import pickle
+import re
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from csi.bundle import BundleError
 from csi.features import n_features
 from model_export.build import new_model
 from model_export.hynn import HyNN, Localiser, LocaliserNet, NoiseGatedLocaliser, StdHead
@@ -24,6 +31,24 @@ from model_export.tinto import TintoMap, blur_stamp
 
 CHECKPOINT_FILE = "checkpoint.pt"
 TRAINING_STATE_FILE = "training-state.pt"
+
+
+class CheckpointError(BundleError):
+    """A checkpoint or training state holds more than tensors and plain types."""
+
+
+def _load_plain(path: Path, what: str) -> Any:
+    """``torch.load`` of tensors, numbers, strings, lists and dicts only: nothing in the file
+    can make unpickling call a function."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(exc))
+        holds = f" (it holds {found.group(1)})" if found else ""
+        raise CheckpointError(
+            f"{path}: refused to load the {what}: it holds more than tensors and plain "
+            f"types{holds}, which could run code when unpickled; retrain to get a plain one"
+        ) from None
 
 
 def _tinto_map(model: LocaliserNet) -> dict[str, Any] | None:
@@ -66,7 +91,7 @@ def save_checkpoint(
         "layout": layout,
         "n_antennas": n_antennas,
         "array": array,
-        "probe": np.asarray(probe, dtype=np.float32),
+        "probe": torch.from_numpy(np.array(probe, dtype=np.float32)),  # a tensor: plain data
     }
     if isinstance(model, NoiseGatedLocaliser):
         ckpt["noise_gate"] = {
@@ -77,7 +102,9 @@ def save_checkpoint(
 
 
 def load_checkpoint(path: Path) -> tuple[Localiser, dict[str, Any]]:
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt: dict[str, Any] = _load_plain(path, "checkpoint")
+    if isinstance(ckpt.get("probe"), torch.Tensor):
+        ckpt["probe"] = ckpt["probe"].numpy()
     n, layout = int(ckpt["n_antennas"]), ckpt["layout"]
 
     def network(saved_tinto: dict[str, Any] | None) -> LocaliserNet:
@@ -116,5 +143,5 @@ def load_state(path: Path | None, fingerprint: dict[str, Any]) -> dict[str, Any]
     """The saved training state when it belongs to the same run (same ``fingerprint``)."""
     if path is None or not path.is_file():
         return None
-    state: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=False)
+    state: dict[str, Any] = _load_plain(path, "training state")
     return state if state.get("fingerprint") == fingerprint else None
