@@ -12,12 +12,32 @@ paths:
       summary: Create Session
       description: 'Start a robot session: which model, how to filter, optionally where it starts.'
       operationId: create_session_sessions_post
+      security:
+      - {}
+      - APIKeyHeader: []
+      parameters:
+      - name: idempotency-key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            minLength: 1
+            maxLength: 255
+          - type: 'null'
+          description: 'A client''s name for this creation (a UUID): the same key with the same body within
+            the session idle time answers 201 with the session it created (and `Idempotent-Replayed: true`)
+            instead of a second session; with another body, 422.'
+          title: Idempotency-Key
+        description: 'A client''s name for this creation (a UUID): the same key with the same body within
+          the session idle time answers 201 with the session it created (and `Idempotent-Replayed: true`)
+          instead of a second session; with another body, 422.'
       requestBody:
+        required: true
         content:
           application/json:
             schema:
               $ref: '#/components/schemas/SessionCreate'
-        required: true
       responses:
         '201':
           description: Successful Response
@@ -44,8 +64,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, odometry before any position, or several models fit the request
-            (name one).
+          description: Out-of-order frame, a different frame at the timestamp of one already applied,
+            odometry before any position, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -68,8 +88,26 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: 'This API key is over one of its limits (frames per second, session creations per
+            second, live sessions under the ''refuse'' policy): retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '503':
-          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          description: 'Models still loading, the server at a limit of its own (sessions, queued frames)
+            or the session store unavailable: retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
           content:
             application/json:
               schema:
@@ -80,9 +118,6 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
-      security:
-      - {}
-      - APIKeyHeader: []
   /sessions/{session_id}:
     get:
       summary: Get Session
@@ -123,8 +158,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, odometry before any position, or several models fit the request
-            (name one).
+          description: Out-of-order frame, a different frame at the timestamp of one already applied,
+            odometry before any position, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -147,8 +182,26 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: 'This API key is over one of its limits (frames per second, session creations per
+            second, live sessions under the ''refuse'' policy): retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '503':
-          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          description: 'Models still loading, the server at a limit of its own (sessions, queued frames)
+            or the session store unavailable: retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
           content:
             application/json:
               schema:
@@ -188,8 +241,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, odometry before any position, or several models fit the request
-            (name one).
+          description: Out-of-order frame, a different frame at the timestamp of one already applied,
+            odometry before any position, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -212,8 +265,26 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: 'This API key is over one of its limits (frames per second, session creations per
+            second, live sessions under the ''refuse'' policy): retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '503':
-          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          description: 'Models still loading, the server at a limit of its own (sessions, queued frames)
+            or the session store unavailable: retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
           content:
             application/json:
               schema:
@@ -269,8 +340,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, odometry before any position, or several models fit the request
-            (name one).
+          description: Out-of-order frame, a different frame at the timestamp of one already applied,
+            odometry before any position, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -293,8 +364,26 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: 'This API key is over one of its limits (frames per second, session creations per
+            second, live sessions under the ''refuse'' policy): retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '503':
-          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          description: 'Models still loading, the server at a limit of its own (sessions, queued frames)
+            or the session store unavailable: retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
           content:
             application/json:
               schema:
@@ -356,8 +445,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, odometry before any position, or several models fit the request
-            (name one).
+          description: Out-of-order frame, a different frame at the timestamp of one already applied,
+            odometry before any position, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -380,8 +469,26 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: 'This API key is over one of its limits (frames per second, session creations per
+            second, live sessions under the ''refuse'' policy): retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '503':
-          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          description: 'Models still loading, the server at a limit of its own (sessions, queued frames)
+            or the session store unavailable: retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
           content:
             application/json:
               schema:
@@ -446,8 +553,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, odometry before any position, or several models fit the request
-            (name one).
+          description: Out-of-order frame, a different frame at the timestamp of one already applied,
+            odometry before any position, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -470,8 +577,26 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: 'This API key is over one of its limits (frames per second, session creations per
+            second, live sessions under the ''refuse'' policy): retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '503':
-          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          description: 'Models still loading, the server at a limit of its own (sessions, queued frames)
+            or the session store unavailable: retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
           content:
             application/json:
               schema:
@@ -528,8 +653,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, odometry before any position, or several models fit the request
-            (name one).
+          description: Out-of-order frame, a different frame at the timestamp of one already applied,
+            odometry before any position, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -552,8 +677,26 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: 'This API key is over one of its limits (frames per second, session creations per
+            second, live sessions under the ''refuse'' policy): retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '503':
-          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          description: 'Models still loading, the server at a limit of its own (sessions, queued frames)
+            or the session store unavailable: retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
           content:
             application/json:
               schema:
@@ -595,8 +738,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
-          description: Out-of-order frame, odometry before any position, or several models fit the request
-            (name one).
+          description: Out-of-order frame, a different frame at the timestamp of one already applied,
+            odometry before any position, or several models fit the request (name one).
           content:
             application/json:
               schema:
@@ -619,8 +762,26 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: 'This API key is over one of its limits (frames per second, session creations per
+            second, live sessions under the ''refuse'' policy): retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '503':
-          description: 'Models still loading, or the session store unreachable: retry after Retry-After.'
+          description: 'Models still loading, the server at a limit of its own (sessions, queued frames)
+            or the session store unavailable: retry after Retry-After.'
+          headers:
+            Retry-After:
+              description: Whole seconds to wait before trying again (at least 1).
+              schema:
+                type: integer
           content:
             application/json:
               schema:
@@ -646,7 +807,12 @@ paths:
   /readyz:
     get:
       summary: Readyz
-      description: 'Readiness: every bundle loaded and warmed up, and the session store reachable.'
+      description: 'Readiness: every bundle loaded and warmed up. The session store''s state is in the
+        body
+
+        (``session_store``: ``ok`` or ``unavailable``) but does not make it 503: stateless /locate
+
+        still serves while the store is down, and session routes answer 503 themselves.'
       operationId: readyz_readyz_get
       responses:
         '200':
@@ -687,16 +853,23 @@ paths:
   /live:
     get:
       summary: The live map's feed (Server-Sent Events)
-      description: "Server-Sent Events of the caller's sessions, read from the session store every\n`interval`\
-        \ seconds (so every worker's and replica's frames show):\n\n* `map` once: `squares` (the dataset's\
-        \ four squares, `[x0, y0, x1, y1]` m), `models` (per model:\n  array, antenna count, antenna positions\
-        \ `[[x, y], ...]` m), and the names of a trail row's\n  fields (`trail_fields`) and flag bits\
-        \ (`trail_flags`);\n* `update` when something changed: `sessions` (per session with new results:\
-        \ model, counters,\n  area, `rows`: the new trail rows, `skipped`: frames that left the trail\
-        \ before this feed saw\n  them) and `ended` (session ids gone since the last update);\n* `error`\
-        \ when the session store is unreachable (the feed keeps polling).\n\nA key sees only its own sessions;\
-        \ a server without keys shows every session. Send the key in\nthe `X-API-Key` header (read the\
-        \ stream with `fetch()`: `EventSource` cannot send headers)."
+      description: "Server-Sent Events of the caller's sessions. The server reads the session store\n\
+        once per key for all of that key's feeds (so every worker's and replica's frames show), at the\n\
+        shortest `interval` its feeds asked for, and sends a feed at most one event per its `interval`:\n\
+        \n* `map` once: `squares` (the dataset's four squares, `[x0, y0, x1, y1]` m), `models` (per model:\n\
+        \  array, antenna count, antenna positions `[[x, y], ...]` m), the names of a trail row's\n  fields\
+        \ (`trail_fields`) and flag bits (`trail_flags`), and this feed's `interval`, `limit`\n  and `lifetime_s`\
+        \ as the server bounded them;\n* `update` when something changed, and always once first: `sessions`\
+        \ (per session with new\n  results: model, counters, area, `rows`: the new trail rows, `skipped`:\
+        \ frames that left the\n  trail before this feed saw them; the first update has every live session)\
+        \ and `ended`\n  (session ids gone since the last update);\n* `error` when the session store is\
+        \ unreachable (the feed keeps polling);\n* `end` when the feed has lasted the server's `HYNN_LIVE_MAX_LIFETIME_S`:\
+        \ the stream closes,\n  reconnect (the new feed sends every session's trail again).\n\nThe server\
+        \ bounds every feed: an `interval` under its `HYNN_LIVE_MIN_INTERVAL_S` is raised to\nit, a `limit`\
+        \ over its `HYNN_LIVE_MAX_LIMIT` is lowered to it, and a key may hold\n`HYNN_MAX_FEEDS_PER_KEY`\
+        \ open feeds (then 429), the server `HYNN_MAX_FEEDS` (then 503), both\nwith `Retry-After`.\n\n\
+        A key sees only its own sessions; a server without keys shows every session. Send the key in\n\
+        the `X-API-Key` header (read the stream with `fetch()`: `EventSource` cannot send headers)."
       operationId: live_live_get
       security:
       - {}
@@ -709,10 +882,12 @@ paths:
           type: number
           maximum: 10.0
           minimum: 0.05
-          description: Seconds between two polls of the store.
+          description: Seconds between two polls of the store, so at least between two events (raised
+            to the server's minimum).
           default: 0.25
           title: Interval
-        description: Seconds between two polls of the store.
+        description: Seconds between two polls of the store, so at least between two events (raised to
+          the server's minimum).
       - name: limit
         in: query
         required: false
@@ -720,13 +895,13 @@ paths:
           type: integer
           maximum: 500
           minimum: 1
-          description: At most this many sessions, latest first.
+          description: At most this many sessions, latest first (lowered to the server's maximum).
           default: 50
           title: Limit
-        description: At most this many sessions, latest first.
+        description: At most this many sessions, latest first (lowered to the server's maximum).
       responses:
         '200':
-          description: An endless stream of events.
+          description: A stream of events, until the feed's lifetime ends.
           content:
             text/event-stream:
               schema:
@@ -743,6 +918,18 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '429':
+          description: 'This key has its most open feeds: close one (see `Retry-After`).'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'The server has its most open feeds: retry after `Retry-After`.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
 components:
   schemas:
     AreaSpec:
@@ -751,37 +938,51 @@ components:
           anyOf:
           - prefixItems:
             - type: number
+              maximum: 10000.0
+              minimum: -10000.0
             - type: number
+              maximum: 10000.0
+              minimum: -10000.0
             - type: number
+              maximum: 10000.0
+              minimum: -10000.0
             - type: number
+              maximum: 10000.0
+              minimum: -10000.0
             type: array
             maxItems: 4
             minItems: 4
           - type: 'null'
           title: Box
-          description: '[x_min, y_min, x_max, y_max], m.'
+          description: '[x_min, y_min, x_max, y_max], m, |value| <= 10000.'
         polygon:
           anyOf:
           - items:
               prefixItems:
               - type: number
+                maximum: 10000.0
+                minimum: -10000.0
               - type: number
+                maximum: 10000.0
+                minimum: -10000.0
               type: array
               maxItems: 2
               minItems: 2
             type: array
-            maxItems: 1000
+            maxItems: 64
             minItems: 3
           - type: 'null'
           title: Polygon
-          description: Vertices [[x, y], ...] in order (either orientation), m.
+          description: Vertices [[x, y], ...] in order (either orientation), m, |value| <= 10000; at most
+            64, none repeated, the edges not crossing.
       additionalProperties: false
       type: object
       title: AreaSpec
-      description: 'Where the robot can be: a box (``x_min < x_max``, ``y_min < y_max``) or a polygon
-        whose
+      description: 'Where the robot can be: a box (``x_min < x_max``, ``y_min < y_max``) or a simple polygon
 
-        vertices enclose a surface, m; filtered positions stay inside.'
+        (its vertices enclose a surface, none repeated, no two edges crossing or touching but at
+
+        their shared corner), m; filtered positions stay inside.'
     FilteredState:
       properties:
         x:
@@ -1148,21 +1349,21 @@ components:
         v_var:
           type: number
           maximum: 1000000.0
-          exclusiveMinimum: 0.0
+          minimum: 1.0e-12
           title: V Var
-          description: Variance of v, (m/s)^2.
+          description: Variance of v, (m/s)^2, at least 1e-12.
         omega_var:
           type: number
           maximum: 1000000.0
-          exclusiveMinimum: 0.0
+          minimum: 1.0e-12
           title: Omega Var
-          description: Variance of omega, (rad/s)^2.
+          description: Variance of omega, (rad/s)^2, at least 1e-12.
         timestamp:
           type: number
-          maximum: 1000000000000.0
+          maximum: 10000000000.0
           minimum: 0.0
           title: Timestamp
-          description: Time of the twist, s (the frames' clock).
+          description: Time of the twist, s, in [0, 10,000,000,000] (the frames' clock).
       additionalProperties: false
       type: object
       required:
@@ -1180,24 +1381,32 @@ components:
       properties:
         x:
           type: number
+          maximum: 10000.0
+          minimum: -10000.0
           title: X
-          description: m
+          description: m, |value| <= 10000
         y:
           type: number
+          maximum: 10000.0
+          minimum: -10000.0
           title: Y
-          description: m
+          description: m, |value| <= 10000
         vx:
           anyOf:
           - type: number
+            maximum: 100.0
+            minimum: -100.0
           - type: 'null'
           title: Vx
-          description: m/s (with vy)
+          description: m/s, |value| <= 100 (with vy)
         vy:
           anyOf:
           - type: number
+            maximum: 100.0
+            minimum: -100.0
           - type: 'null'
           title: Vy
-          description: m/s (with vx)
+          description: m/s, |value| <= 100 (with vx)
         yaw:
           anyOf:
           - type: number
@@ -1354,6 +1563,8 @@ components:
         real:
           items:
             items:
+              maximum: 3.4028234663852886e+38
+              minimum: -3.4028234663852886e+38
               type: number
             maxItems: 100
             minItems: 100
@@ -1365,6 +1576,8 @@ components:
         imag:
           items:
             items:
+              maximum: 3.4028234663852886e+38
+              minimum: -3.4028234663852886e+38
               type: number
             maxItems: 100
             minItems: 100
@@ -1425,12 +1638,18 @@ components:
       additionalProperties: false
       properties:
         timestamp:
-          default: 0.0
-          description: Frame time, s.
-          maximum: 1000000000000.0
-          minimum: 0.0
+          anyOf:
+          - description: s, in [0, 10,000,000,000] (Unix time reaches the bound in 2286; a clock in milliseconds
+              is out of range)
+            maximum: 10000000000.0
+            minimum: 0.0
+            type: number
+          - type: 'null'
+          default: null
+          description: 'Frame time, s, in [0, 10,000,000,000]: required in a session (it orders the frames,
+            and the same timestamp with the same features is a retry, answered as before; with others,
+            a 409); a stateless frame without one is answered at 0.'
           title: Timestamp
-          type: number
         odometry:
           anyOf:
           - $ref: '#/components/schemas/Odometry'
@@ -1451,12 +1670,18 @@ components:
       description: One frame (``application/json`` or ``application/msgpack``).
       properties:
         timestamp:
-          default: 0.0
-          description: Frame time, s.
-          maximum: 1000000000000.0
-          minimum: 0.0
+          anyOf:
+          - description: s, in [0, 10,000,000,000] (Unix time reaches the bound in 2286; a clock in milliseconds
+              is out of range)
+            maximum: 10000000000.0
+            minimum: 0.0
+            type: number
+          - type: 'null'
+          default: null
+          description: 'Frame time, s, in [0, 10,000,000,000]: required in a session (it orders the frames,
+            and the same timestamp with the same features is a retry, answered as before; with others,
+            a 409); a stateless frame without one is answered at 0.'
           title: Timestamp
-          type: number
         odometry:
           anyOf:
           - $ref: '#/components/schemas/Odometry'
@@ -1522,15 +1747,15 @@ components:
           title: Omega
           type: number
         v_var:
-          description: Variance of v, (m/s)^2.
-          exclusiveMinimum: 0.0
+          description: Variance of v, (m/s)^2, at least 1e-12.
           maximum: 1000000.0
+          minimum: 1.0e-12
           title: V Var
           type: number
         omega_var:
-          description: Variance of omega, (rad/s)^2.
-          exclusiveMinimum: 0.0
+          description: Variance of omega, (rad/s)^2, at least 1e-12.
           maximum: 1000000.0
+          minimum: 1.0e-12
           title: Omega Var
           type: number
       required:
@@ -1547,6 +1772,7 @@ components:
         modulus:
           items:
             items:
+              maximum: 3.4028234663852886e+38
               minimum: 0.0
               type: number
             maxItems: 100
@@ -1560,6 +1786,8 @@ components:
           description: radians
           items:
             items:
+              maximum: 3.4028234663852886e+38
+              minimum: -3.4028234663852886e+38
               type: number
             maxItems: 100
             minItems: 100
@@ -1576,7 +1804,7 @@ components:
   securitySchemes:
     APIKeyHeader:
       type: apiKey
-      description: Required by a server started with API keys (hynn serve --api-key, HYNN_API_KEYS); a
-        server without keys accepts every request.
+      description: Required by a server started with API keys (HYNN_API_KEYS, hynn serve --api-keys-file);
+        a server without keys accepts every request.
       in: header
       name: X-API-Key

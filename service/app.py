@@ -17,6 +17,8 @@ from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
+from starlette.requests import ClientDisconnect
+from starlette.routing import get_route_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from csi.bundle import BundleError
@@ -36,27 +38,37 @@ from service.ui import router as ui_router
 log = logging.getLogger("service.app")
 
 
+def _too_large(limit: int, path: str) -> str:
+    return f"request body over {limit} bytes, the limit of {path}"
+
+
 class BodyTooLarge(HTTPException):
     """An HTTPException, so FastAPI's own body parsing passes it through as a 413."""
 
-    def __init__(self, limit: int) -> None:
-        super().__init__(413, f"request body over {limit} bytes")
+    def __init__(self, limit: int, path: str) -> None:
+        super().__init__(413, _too_large(limit, path))
 
 
 class BodyLimitMiddleware:
-    """Refuse bodies over ``limit`` bytes, whether announced by Content-Length or streamed."""
+    """Refuse bodies over their route's limit (``limits`` by path, else ``default``) bytes,
+    whether announced by Content-Length or streamed: one frame's route, a batch's and every
+    other route each take what their largest valid body needs, so no body costs more to read
+    and parse than its route can use."""
 
-    def __init__(self, app: ASGIApp, limit: int) -> None:
+    def __init__(self, app: ASGIApp, limits: dict[str, int], default: int) -> None:
         self.app = app
-        self.limit = limit
+        self.limits = limits
+        self.default = default
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        path = get_route_path(scope)
+        limit = self.limits.get(path, self.default)
         for name, value in scope["headers"]:
-            if name == b"content-length" and value.isdigit() and int(value) > self.limit:
-                await _send_problem(send, 413, f"request body over {self.limit} bytes")
+            if name == b"content-length" and value.isdigit() and int(value) > limit:
+                await _send_problem(send, 413, _too_large(limit, path))
                 return
         seen = 0
 
@@ -64,8 +76,8 @@ class BodyLimitMiddleware:
             nonlocal seen
             message = await receive()
             seen += len(message.get("body", b""))
-            if seen > self.limit:
-                raise BodyTooLarge(self.limit)
+            if seen > limit:
+                raise BodyTooLarge(limit, path)
             return message
 
         await self.app(scope, limited, send)
@@ -97,6 +109,8 @@ async def _load_models(state: AppState) -> None:
                 enabled=s.batching,
                 observer=state.metrics.observe_inference,
                 in_flight=lambda: state.in_flight,
+                max_queued_frames=s.max_queued_frames,
+                deadline_s=s.queue_deadline_ms / 1000.0,
             )
             batcher.start()
             state.models[model.model_id] = model
@@ -127,6 +141,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
                 await batcher.stop()
             for model in state.models.values():
                 model.executor.shutdown(wait=False)
+            await state.live.close()  # its pollers read the store
             await state.store.close()
 
     app = FastAPI(
@@ -143,8 +158,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     )
     state = AppState(
         settings=settings,
-        store=store
-        or open_store(settings.session_store, settings.max_sessions, settings.session_idle_s),
+        store=store or open_store(settings),
     )
     app.state.hynn = state
     app.openapi = lambda: openapi_schema(app)  # type: ignore[method-assign]
@@ -155,7 +169,11 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
         direct = [DirectRoute(_api_route(path), "POST") for path in DIRECT_PATHS]
         app.add_middleware(DirectDispatch, routes=direct, handlers=app.exception_handlers)
     # The last added is the outermost: metrics count what the body limit refuses, too.
-    app.add_middleware(BodyLimitMiddleware, limit=settings.max_body_bytes)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        limits={"/locate": settings.max_frame_body_bytes, "/locate/batch": settings.max_body_bytes},
+        default=settings.max_small_body_bytes,
+    )
     app.add_middleware(MetricsMiddleware, metrics=state.metrics, access_log=settings.access_log)
     _install_error_handlers(app)
     return app
@@ -228,6 +246,12 @@ def _method_not_allowed(routes: list[APIRoute]) -> Any:
     return handler
 
 
+async def _client_gone(_: Request, exc: ClientDisconnect) -> JSONResponse:
+    """The client left, or its body timed out (service.connections), before its request was
+    read: nobody to answer, and nothing went wrong here (the status is for the metrics)."""
+    return _problem(408, "the client went away before its request arrived")
+
+
 async def _unexpected_error(_: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error", exc_info=exc)
     return _problem(500, "internal error (logged)")
@@ -244,6 +268,7 @@ def _install_error_handlers(app: FastAPI) -> None:
         PayloadError: _payload_error,
         StoreUnavailable: _store_unavailable,
         Refused: _refused,
+        ClientDisconnect: _client_gone,
         Exception: _unexpected_error,
     }
     for exc_type, handler in handlers.items():

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -55,11 +55,15 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--threads", type=int, default=None, help="ONNX Runtime intra-op threads (else 2)"
     )
     serve.add_argument(
-        "--api-key",
-        action="append",
+        "--api-keys-file",
+        type=Path,
         default=None,
-        help="accepted X-API-Key, repeatable (HYNN_API_KEYS; else no auth)",
+        help="file of accepted X-API-Key values, one 'ID:KEY' (or 'KEY') a line, '#' comments "
+        "(HYNN_API_KEYS_FILE; HYNN_API_KEYS: a JSON list; neither: no auth)",
     )
+    # Keys on the command line are visible to every local user (ps, /proc): refused, and named
+    # exactly so that argparse does not take it for an abbreviation of --api-keys-file.
+    serve.add_argument("--api-key", action="append", default=None, help=argparse.SUPPRESS)
     serve.add_argument(
         "--log-level",
         choices=("debug", "info", "warning", "error"),
@@ -104,6 +108,11 @@ def serve_command(args: argparse.Namespace) -> int:
         return _fail(f"models directory {models} does not exist")
     if not 0 < args.port < 65536:
         return _fail(f"--port {args.port} is not a TCP port")
+    if args.api_key:
+        return _fail(
+            "--api-key is gone: keys on the command line are visible to every local user; "
+            "list them in a file (--api-keys-file, HYNN_API_KEYS_FILE) or in HYNN_API_KEYS"
+        )
     flags = {
         "HYNN_MODELS": str(models.resolve()),
         "HYNN_SESSION_STORE": store,
@@ -114,7 +123,7 @@ def serve_command(args: argparse.Namespace) -> int:
         "HYNN_INTRA_OP_THREADS": args.threads,
         "HYNN_LOG_LEVEL": args.log_level,
         "HYNN_ACCESS_LOG": "true" if args.access_log else None,
-        "HYNN_API_KEYS": json.dumps(args.api_key) if args.api_key else None,
+        "HYNN_API_KEYS_FILE": str(args.api_keys_file.resolve()) if args.api_keys_file else None,
     }
     # worker processes build their Settings from the environment
     os.environ.update({k: str(v) for k, v in flags.items() if v is not None})
@@ -122,12 +131,15 @@ def serve_command(args: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
 
+    from service import connections, stream
+    from service.deps import ApiKeys, ApiKeysError
     from service.observability import log_config
     from service.settings import Settings
 
     try:
         settings = Settings()
-    except ValidationError as exc:
+        ApiKeys.from_settings(settings)  # a bad keys file stops here, not in every worker
+    except (ValidationError, ApiKeysError) as exc:
         return _fail(str(exc))
     uvicorn.run(
         "service.app:create_app_from_env",
@@ -138,6 +150,11 @@ def serve_command(args: argparse.Namespace) -> int:
         log_config=log_config(settings.log_level),
         access_log=False,
         timeout_graceful_shutdown=5,
+        http=connections.PROTOCOL,  # a deadline on each request's head and body
+        limit_concurrency=settings.limit_concurrency,
+        timeout_keep_alive=max(1, math.ceil(settings.keep_alive_s)),  # uvicorn: whole seconds
+        ws_max_size=stream.WS_MAX_SIZE,
+        ws_max_queue=stream.WS_MAX_QUEUE,
     )
     return 0
 

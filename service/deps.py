@@ -11,12 +11,93 @@ from fastapi import Depends, HTTPException, Request
 from fastapi.security import APIKeyHeader
 
 from service.inference import MicroBatcher, Model
+from service.live import LiveHub
 from service.observability import Metrics
-from service.quotas import FrameBudget, Slots
+from service.quotas import ANONYMOUS, RateBudget, Slots
 from service.sessions import SessionStore
 from service.settings import Settings
 
 API_KEY_HEADER = "X-API-Key"
+
+
+class ApiKeysError(ValueError):
+    """The configured API keys cannot be used (a start-up error, with the file and line)."""
+
+
+@dataclass(frozen=True)
+class ApiKeys:
+    """The accepted ``X-API-Key`` values, as SHA-256 digests, and the owner each one names.
+
+    An entry is ``ID:KEY`` or a bare ``KEY``. ``ID:KEY``'s owner (of sessions, feeds and
+    budgets) is ``ID``, so a key is rotated by listing the same ID with the new key until every
+    client has it: both are accepted and the sessions stay the ID's. A bare key's owner is
+    ``sha256(KEY)[:32]`` (hex), so it cannot be rotated without orphaning its sessions; listing
+    ``<that digest>:KEY`` keeps them and makes it rotatable. A key containing ``:`` needs an ID.
+    """
+
+    entries: tuple[tuple[bytes, str], ...] = ()  # (sha256 of the key's bytes, owner)
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> ApiKeys:
+        """``HYNN_API_KEYS`` and the lines of ``HYNN_API_KEYS_FILE`` (read now: at start-up)."""
+        entries = [(e, "HYNN_API_KEYS") for e in settings.api_keys]
+        path = settings.api_keys_file
+        if path is not None:
+            try:
+                text = path.read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError) as exc:
+                raise ApiKeysError(f"cannot read the API keys file {path}: {exc}") from None
+            for n, line in enumerate(text.splitlines(), start=1):
+                line = line.strip()
+                if line and not line.startswith("#"):
+                    entries.append((line, f"{path}, line {n}"))
+        owners: dict[bytes, str] = {}
+        for entry, where in entries:
+            digest, owner = _parse_entry(entry.strip(), where)
+            if owners.setdefault(digest, owner) != owner:
+                raise ApiKeysError(f"{where}: this key is already listed for another ID")
+        return cls(tuple(owners.items()))
+
+    def owner(self, offered: str | None) -> str | None:
+        """The owner of the offered key, or None when no keys are configured; else 401.
+
+        The offered key is hashed and compared, as bytes, with every configured digest (no
+        early exit): the time taken says nothing about which key, or how much of one, matched,
+        and a header that is not ASCII is a 401 like any other wrong key."""
+        if not self.entries:
+            return None
+        found = None
+        if offered is not None:
+            digest = hashlib.sha256(_wire_bytes(offered)).digest()
+            for known, owner in self.entries:
+                if secrets.compare_digest(digest, known):
+                    found = owner
+        if found is None:
+            raise HTTPException(401, f"a valid {API_KEY_HEADER} header is required")
+        return found
+
+
+def _parse_entry(entry: str, where: str) -> tuple[bytes, str]:
+    """``ID:KEY`` or ``KEY`` -> (the key's digest, its owner)."""
+    owner, sep, key = entry.partition(":")
+    if not sep:
+        owner, key = "", entry
+    if not key or (sep and not owner):
+        raise ApiKeysError(f"{where}: an API key entry is 'ID:KEY' or 'KEY', with neither empty")
+    if any(c.isspace() or not c.isprintable() for c in entry):
+        raise ApiKeysError(f"{where}: an API key entry has no spaces or control characters")
+    if owner == ANONYMOUS:
+        raise ApiKeysError(f"{where}: the ID {ANONYMOUS!r} means no API key; pick another")
+    raw = key.encode()
+    return hashlib.sha256(raw).digest(), owner or hashlib.sha256(raw).hexdigest()[:32]
+
+
+def _wire_bytes(value: str) -> bytes:
+    """A header's bytes as sent: ASGI servers decode headers as Latin-1."""
+    try:
+        return value.encode("latin-1")
+    except UnicodeEncodeError:  # not from a server's headers; it cannot match a wire key
+        return value.encode("utf-8", "surrogatepass")
 
 
 @dataclass
@@ -31,16 +112,27 @@ class AppState:
     ready: bool = False
     in_flight: int = 0  # /locate requests being served (a hint for the micro-batchers)
     load_error: str | None = None
-    #: Per-key limits (this worker's share): frames per second, live feeds, /stream sockets.
-    frame_budget: FrameBudget = field(init=False)
+    #: Per-key limits (this worker's share): frames and session creations per second, live
+    #: feeds, /stream sockets.
+    frame_budget: RateBudget = field(init=False)
+    creation_budget: RateBudget = field(init=False)
     feeds: Slots = field(init=False)
     streams: Slots = field(init=False)
+    #: The accepted API keys and their owners (read once, at start-up).
+    api_keys: ApiKeys = field(init=False)
+    #: The live feeds' pollers of the session store: one per owner, whatever its feeds.
+    live: LiveHub = field(init=False)
 
     def __post_init__(self) -> None:
         s = self.settings
-        self.frame_budget = FrameBudget(s.frames_per_s_per_key, s.frame_burst_per_key)
+        self.frame_budget = RateBudget(s.frames_per_s_per_key, s.frame_burst_per_key)
+        self.creation_budget = RateBudget(
+            s.sessions_per_s_per_key, s.session_burst_per_key, "session creations", "session_rate"
+        )
         self.feeds = Slots("feeds", s.max_feeds_per_key, s.max_feeds)
         self.streams = Slots("streams", s.max_streams_per_key, s.max_streams)
+        self.api_keys = ApiKeys.from_settings(s)
+        self.live = LiveHub(self.store, s.live_min_interval_s, s.live_max_limit)
 
 
 async def get_state(request: Request) -> AppState:
@@ -54,19 +146,24 @@ State = Annotated[AppState, Depends(get_state)]
 _api_key = APIKeyHeader(
     name=API_KEY_HEADER,
     auto_error=False,
-    description="Required by a server started with API keys (hynn serve --api-key, "
-    "HYNN_API_KEYS); a server without keys accepts every request.",
+    description="Required by a server started with API keys (HYNN_API_KEYS, "
+    "hynn serve --api-keys-file); a server without keys accepts every request.",
 )
 
 
 async def get_caller(state: State, key: Annotated[str | None, Depends(_api_key)]) -> str | None:
-    """The caller's identity (a digest of its API key), or None when keys are not configured."""
-    keys = state.settings.api_keys
-    if not keys:
-        return None
-    if key is None or not any(secrets.compare_digest(key, k) for k in keys):
-        raise HTTPException(401, f"a valid {API_KEY_HEADER} header is required")
-    return hashlib.sha256(key.encode()).hexdigest()[:32]
+    """The caller's identity (its key's owner, see :class:`ApiKeys`), or None when keys are
+    not configured."""
+    return state.api_keys.owner(key)
 
 
 Caller = Annotated[str | None, Depends(get_caller)]
+
+
+async def charge_creation(state: State, caller: Caller) -> None:
+    """Spend one of the caller's session creations (429 past its rate), before the body is
+    validated: a flood of creations is refused at the cost of a header check."""
+    state.creation_budget.charge(caller)
+
+
+CreationAllowed = Annotated[None, Depends(charge_creation)]

@@ -34,7 +34,8 @@ def resolve_model(
     """The named model, or the one model for the array and antenna count: several -> 409; none
     -> ``unserved`` (404 when the request named them, 422 when a frame's shape implied them)."""
     if not state.ready:
-        raise HTTPException(503, state.load_error or "models are still loading; retry shortly")
+        detail = state.load_error or "models are still loading; retry shortly"
+        raise HTTPException(503, detail, headers={"Retry-After": "1"})
     if model_id is not None:
         model = state.models.get(model_id)
         if model is None:
@@ -137,6 +138,13 @@ async def locate_frames(
     times = [f.timestamp for f in frames]
     if any(b < a for a, b in zip(times, times[1:], strict=False)):
         raise PayloadError("frames must be in timestamp order")
+    if record is not None:
+        same = next((i for i in range(1, len(times)) if times[i] == times[i - 1]), None)
+        if same is not None:  # a session's timestamp names one frame
+            raise PayloadError(
+                f"frames {same - 1} and {same} share the timestamp {times[same]} s: a "
+                "session's frames need increasing timestamps"
+            )
     feats = np.stack([f.to_features(m.feature_layout) for f in frames])  # float32
     started = time.perf_counter()
     out = (await state.batchers[model.model_id].predict(feats)).astype(float)
@@ -164,10 +172,11 @@ async def locate_frames(
         fix_r = [stated_covariance(s, c) for s, c in zip(std_m, corrs, strict=True)]
     try:
         odometry = [f.odometry for f in frames]
+        digests = [f.digest() for f in frames]
         steps = await state.store.update(
             record.session_id,
             lambda rec: _filter_and_remember(
-                rec, model.r_m2, times, raw_m, odometry, fix_r, stds, inference_ms
+                rec, model.r_m2, times, raw_m, odometry, fix_r, stds, inference_ms, digests
             ),
         )
     except OutOfOrderError as exc:
@@ -192,11 +201,12 @@ def _filter_and_remember(
     fix_r: list[np.ndarray] | None,
     stds: Sequence[np.ndarray | None],
     inference_ms: float,
+    digests: Sequence[str],
 ) -> list[StepResult | None]:
     """:func:`apply_frames`, then the new frames' results on the session's trail (a frame sent
     again is answered from the session and leaves no second row)."""
     before = record.frames
-    steps = apply_frames(record, r_m2, times, raw_m, odometry, fix_r)
+    steps = apply_frames(record, r_m2, times, raw_m, odometry, fix_r, digests)
     wall = round(time.time(), 3)
     rows: list[list[float | None]] = []
     first = len(times) - (record.frames - before)

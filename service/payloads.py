@@ -8,11 +8,14 @@
   in the query's ``layout``), metadata in the query string.
 
 Everything wrong raises :class:`PayloadError` with a message that says what to fix (HTTP 422, or
-415 for an unknown content type).
+415 for an unknown content type). A session's frame needs its timestamp (the session's clock
+and a retry's identity); a stateless frame without one is answered at 0 s.
 """
 
 from __future__ import annotations
 
+import hashlib
+import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, cast
@@ -25,7 +28,7 @@ from pydantic import ValidationError
 from csi.features import FEATURE_LAYOUTS, FeatureLayout, convert_layout
 from csi.geometry import N_ANTENNAS, N_SUBCARRIERS
 from service.kalman import Odometry
-from service.schemas import FrameMeta, LocateMeta
+from service.schemas import FLOAT32_MAX, FrameMeta, LocateMeta
 from service.schemas import Odometry as OdometryModel
 
 JSON = "application/json"
@@ -34,6 +37,7 @@ OCTET = "application/octet-stream"
 CONTENT_TYPES = (JSON, *MSGPACK, OCTET)
 _PAIRS = (("modulus", "argument"), ("real", "imag"))  # in the order of FEATURE_LAYOUTS
 BYTES_PER_ANTENNA = 2 * N_SUBCARRIERS * 4  #: one antenna's float32 features in a raw body
+_TWIST = struct.Struct("<4d")
 
 
 class PayloadError(ValueError):
@@ -60,6 +64,16 @@ class Frame:
     def to_features(self, layout: FeatureLayout) -> np.ndarray:
         """float32 [A * 200] in the bundle's layout (no conversion when the layouts match)."""
         return convert_layout(self.features, self.layout, layout)
+
+    def digest(self) -> str:
+        """What identifies the frame besides its timestamp: its float32 features, their layout
+        and its odometry (a retry is the same frame; another frame at that time is not)."""
+        h = hashlib.blake2b(self.layout.encode(), digest_size=16)
+        h.update(np.ascontiguousarray(self.features, dtype="<f4").tobytes())
+        if self.odometry is not None:
+            o = self.odometry
+            h.update(_TWIST.pack(o.v, o.omega, o.v_var, o.omega_var))
+        return h.hexdigest()
 
 
 def _errors(exc: ValidationError, where: str = "") -> str:
@@ -102,6 +116,13 @@ def _array(value: Any, name: str) -> np.ndarray:
     if bad.any():
         a, s = np.argwhere(bad)[0]
         raise PayloadError(f"csi.{name} has NaN or Inf (antenna {a + 1}, subcarrier {s + 1})")
+    big = np.abs(arr) > FLOAT32_MAX  # would be Inf once a float32 feature
+    if big.any():
+        a, s = np.argwhere(big)[0]
+        raise PayloadError(
+            f"csi.{name} has {arr[a, s]:g} at antenna {a + 1}, subcarrier {s + 1}: out of "
+            f"float32 range (|value| <= {FLOAT32_MAX:.7g})"
+        )
     return arr
 
 
@@ -127,19 +148,30 @@ def _csi(value: Any) -> tuple[np.ndarray, FeatureLayout]:
     )
 
 
-def _frame(obj: Any, where: str) -> Frame:
+def _frame(obj: Any, where: str, session: bool) -> Frame:
+    """One frame's object; a ``session``'s frame must carry its timestamp."""
     if not isinstance(obj, Mapping):
         raise PayloadError(f"{where or 'body'} must be an object")
+    prefix = f"{where}." if where else ""
     if "csi" not in obj:
-        raise PayloadError(f"{where}{'.' if where else ''}csi is required")
+        raise PayloadError(f"{prefix}csi is required")
     rest = {k: v for k, v in obj.items() if k != "csi"}
     try:
         meta = FrameMeta.model_validate(rest)
     except ValidationError as exc:
         raise PayloadError(_errors(exc, where)) from None
+    if meta.timestamp is None and session:
+        raise PayloadError(_NEEDS_TIME.format(f"{prefix}timestamp"))
     features, layout = _csi(obj["csi"])
     odometry = meta.odometry.to_filter() if meta.odometry is not None else None
-    return Frame(timestamp=meta.timestamp, features=features, layout=layout, odometry=odometry)
+    t = 0.0 if meta.timestamp is None else meta.timestamp
+    return Frame(timestamp=t, features=features, layout=layout, odometry=odometry)
+
+
+_NEEDS_TIME = (
+    "{} is required in a session's frame (s, on the robot's clock): it orders the frames and "
+    "tells a retry from a new frame"
+)
 
 
 def _decode(body: bytes, content_type: str) -> Any:
@@ -223,9 +255,11 @@ def _float(value: str, name: str) -> float:
 
 def _timestamp(value: float, name: str = "timestamp") -> float:
     try:
-        return FrameMeta(timestamp=value).timestamp
+        t = FrameMeta(timestamp=value).timestamp
     except ValidationError as exc:
         raise PayloadError(_errors(exc).replace("timestamp", name)) from None
+    assert t is not None
+    return t
 
 
 #: The query parameters of a binary frame's odometry: ``odom_v``, ``odom_omega``, ...
@@ -277,13 +311,18 @@ def parse_locate(
     """The body of ``POST /locate`` -> metadata and one frame (with its odometry)."""
     if content_type == OCTET:
         meta, layout = octet_query(query)
-        ts = _float(query.get("timestamp", "0"), "timestamp")
+        raw = query.get("timestamp")
+        if raw is None and meta.session_id is not None:
+            raise PayloadError(_NEEDS_TIME.format("?timestamp="))
+        ts = _float("0" if raw is None else raw, "timestamp")
         return meta, _binary_frames(body, layout, [ts], _query_odometry(query))[0]
     obj = _decode(body, content_type)
     if not isinstance(obj, Mapping):
         raise PayloadError("the body must be an object")
     _unknown(obj, {*_META_KEYS, *_FRAME_KEYS})
-    return _meta(obj, _META_KEYS), _frame({k: obj[k] for k in _FRAME_KEYS if k in obj}, "")
+    meta = _meta(obj, _META_KEYS)
+    frame = {k: obj[k] for k in _FRAME_KEYS if k in obj}
+    return meta, _frame(frame, "", meta.session_id is not None)
 
 
 def parse_batch(
@@ -318,4 +357,6 @@ def parse_batch(
             _unknown(f, set(_FRAME_KEYS))
         else:
             raise PayloadError(f"frames.{i} must be an object")
-    return _meta(obj, _META_KEYS), [_frame(f, f"frames.{i}") for i, f in enumerate(frames)]
+    meta = _meta(obj, _META_KEYS)
+    session = meta.session_id is not None
+    return meta, [_frame(f, f"frames.{i}", session) for i, f in enumerate(frames)]

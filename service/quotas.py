@@ -1,4 +1,5 @@
-"""What one API key may use: a token bucket of frames, and slots for long-lived connections.
+"""What one API key may use: token buckets (frames, session creations), and slots for
+long-lived connections.
 
 Every limit raises :class:`Refused`, which every transport answers the same way (HTTP: its
 status with ``Retry-After``; ``/stream``: a per-message error) and ``/metrics`` counts by its
@@ -54,37 +55,36 @@ class TokenBucket:
 
 
 @dataclass
-class FrameBudget:
-    """A token bucket of frames per owner; buckets left full are dropped (memory stays bounded
-    by the owners active within ``burst / rate`` seconds)."""
+class RateBudget:
+    """A token bucket per API key of some ``unit`` (frames, session creations); buckets left
+    full are dropped (memory stays bounded by the keys active within ``burst / rate``
+    seconds). Requests without a key are not charged: a server without keys is one tenant,
+    bounded by load shedding alone."""
 
     rate: float
     burst: int
+    unit: str = "frames"
+    reason: str = "frame_rate"  # the refusals' label in /metrics
     clock: Callable[[], float] = time.monotonic
     _buckets: dict[str, TokenBucket] = field(default_factory=dict)
 
-    def charge(self, owner: str | None, frames: int) -> None:
-        """Spend ``frames`` of ``owner``'s budget, or raise :class:`Refused` (429)."""
+    def charge(self, owner: str | None, n: int = 1) -> None:
+        """Spend ``n`` of ``owner``'s budget, or raise :class:`Refused` (429)."""
+        if owner is None:
+            return
         now = self.clock()
-        key = owner or ANONYMOUS
-        bucket = self._buckets.get(key)
+        bucket = self._buckets.get(owner)
         if bucket is None:
             if len(self._buckets) > 4096:
                 self._forget_full(now)
-            bucket = self._buckets[key] = TokenBucket(self.rate, self.burst, self.burst, now)
-        if frames > self.burst:
-            raise Refused(
-                429,
-                "frame_rate",
-                f"{frames} frames at once exceed this key's burst of "
-                f"{self.burst}; send fewer per request",
-                self.burst / self.rate,
-            )
-        wait = bucket.take(frames, now)
+            bucket = self._buckets[owner] = TokenBucket(self.rate, self.burst, self.burst, now)
+        if n > self.burst:
+            detail = f"{n} {self.unit} at once exceed this key's burst of {self.burst}"
+            raise Refused(429, self.reason, f"{detail}; send fewer", self.burst / self.rate)
+        wait = bucket.take(n, now)
         if wait > 0.0:
-            raise Refused(
-                429, "frame_rate", f"this API key is over its {self.rate:g} frames/s", wait
-            )
+            detail = f"this API key is over its {self.rate:g} {self.unit}/s"
+            raise Refused(429, self.reason, detail, wait)
 
     def _forget_full(self, now: float) -> None:
         full = [
@@ -97,7 +97,7 @@ class FrameBudget:
 @dataclass
 class Slots:
     """Counted slots for long-lived connections (feeds, WebSockets): at most ``per_key`` per
-    owner and ``total`` in all."""
+    API key and ``total`` in all (requests without a key: ``total`` only)."""
 
     kind: str  # what the slots are for, in messages and reasons ('feeds', 'streams')
     per_key: int
@@ -115,7 +115,7 @@ class Slots:
     def acquire(self, owner: str | None) -> None:
         """Take a slot for ``owner`` or raise :class:`Refused` (429 per key, 503 in all)."""
         key = owner or ANONYMOUS
-        if self._held.get(key, 0) >= self.per_key:
+        if owner is not None and self._held.get(key, 0) >= self.per_key:
             raise Refused(
                 429,
                 f"{self.kind}_per_key",

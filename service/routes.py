@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
+import hashlib
 import time
 from functools import partial
-from typing import Any
+from typing import Annotated, Any
 
 import orjson
-from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi import APIRouter, Header, HTTPException, Request, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from csi.geometry import N_ANTENNAS
-from service.deps import AppState, Caller, State
+from service.deps import AppState, Caller, CreationAllowed, State
 from service.kalman import FilterState, NotInitialisedError, OutOfOrderError
 from service.locating import filtered_dict, locate_frames, resolve_model, session_of
 from service.observability import label_model
@@ -38,7 +39,12 @@ from service.schemas import (
     SessionInfo,
     SessionReset,
 )
-from service.sessions import SessionNotFound, SessionRecord, StoreUnavailable
+from service.sessions import (
+    IdempotencyConflict,
+    SessionNotFound,
+    SessionRecord,
+    StoreUnavailable,
+)
 from service.tracking import apply_odometry, new_session, reset
 
 router = APIRouter()
@@ -49,14 +55,24 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
         401: "Missing or wrong API key (a server started with API keys).",
         403: "The session belongs to another API key.",
         404: "Unknown session or model; POST /sessions: no model for the array and antennas.",
-        409: "Out-of-order frame, odometry before any position, or several models fit the "
-        "request (name one).",
+        409: "Out-of-order frame, a different frame at the timestamp of one already applied, "
+        "odometry before any position, or several models fit the request (name one).",
         413: "Body over the limit.",
         415: "Unsupported Content-Type.",
         422: "Invalid request: the message says what to fix.",
-        503: "Models still loading, or the session store unreachable: retry after Retry-After.",
+        429: "This API key is over one of its limits (frames per second, session creations "
+        "per second, live sessions under the 'refuse' policy): retry after Retry-After.",
+        503: "Models still loading, the server at a limit of its own (sessions, queued frames) "
+        "or the session store unavailable: retry after Retry-After.",
     }.items()
 }
+_RETRY_AFTER = {
+    "Retry-After": {
+        "description": "Whole seconds to wait before trying again (at least 1).",
+        "schema": {"type": "integer"},
+    }
+}
+_ERRORS[429]["headers"] = _ERRORS[503]["headers"] = _RETRY_AFTER
 #: Routes whose JSON body FastAPI parses: a body that is not JSON at all is its 400.
 _PARSED_BODY_ERRORS = {
     **_ERRORS,
@@ -149,7 +165,23 @@ def _json(payload: dict[str, Any], status: int = 200) -> Response:
 @router.post(
     "/sessions", status_code=201, response_model=SessionInfo, responses=_PARSED_BODY_ERRORS
 )
-async def create_session(body: SessionCreate, state: State, caller: Caller) -> SessionInfo:
+async def create_session(
+    _: CreationAllowed,
+    body: SessionCreate,
+    state: State,
+    caller: Caller,
+    response: Response,
+    idempotency_key: Annotated[
+        str | None,
+        Header(
+            min_length=1,
+            max_length=255,
+            description="A client's name for this creation (a UUID): the same key with the same "
+            "body within the session idle time answers 201 with the session it created (and "
+            "`Idempotent-Replayed: true`) instead of a second session; with another body, 422.",
+        ),
+    ] = None,
+) -> SessionInfo:
     """Start a robot session: which model, how to filter, optionally where it starts."""
     model = resolve_model(state, body.model, body.array, body.n_antennas)
     record = new_session(
@@ -162,8 +194,16 @@ async def create_session(body: SessionCreate, state: State, caller: Caller) -> S
         heading=body.initial_pose.yaw if body.initial_pose is not None else None,
         area=body.area.to_area() if body.area is not None else None,
     )
-    await state.store.create(record)
-    return _session_info(record, state)
+    fingerprint = hashlib.sha256(body.model_dump_json().encode()).hexdigest()
+    try:
+        stored = await state.store.create(record, idempotency_key, fingerprint)
+    except IdempotencyConflict:
+        raise HTTPException(
+            422, "this Idempotency-Key was already used with a different body; use a new key"
+        ) from None
+    if stored.session_id != record.session_id:
+        response.headers["Idempotent-Replayed"] = "true"
+    return _session_info(stored, state)
 
 
 @router.get("/sessions/{session_id}", response_model=SessionInfo, responses=_ERRORS)
@@ -211,6 +251,7 @@ async def session_odometry(
     """An odometry-only update between CSI frames: the twist of nav_msgs/Odometry (v, omega
     and their variances) at ``timestamp``, on the frames' clock. The filter predicts to it and
     applies the odometry (a robot's first one switches its session to the unicycle model)."""
+    state.frame_budget.charge(caller, 1)  # an update costs the filter what a frame does
     record = await session_of(state, session_id, caller)
     model = resolve_model(state, record.model_id, None, None)
     twist = body.to_filter()
@@ -249,6 +290,7 @@ async def locate(request: Request, state: State, caller: Caller) -> Response:
     async with _InFlight(state):
         ctype = media_type(request.headers.get("content-type"))
         meta, frame = parse_locate(await request.body(), ctype, request.query_params)
+        state.frame_budget.charge(caller, 1)
         model, results = await locate_frames(
             state, caller, meta, [frame], partial(label_model, request)
         )
@@ -276,6 +318,7 @@ async def locate_batch(request: Request, state: State, caller: Caller) -> Respon
         meta, frames = parse_batch(
             await request.body(), ctype, request.query_params, state.settings.max_batch_frames
         )
+        state.frame_budget.charge(caller, len(frames))
         model, results = await locate_frames(
             state, caller, meta, frames, partial(label_model, request)
         )
@@ -306,18 +349,19 @@ async def healthz() -> dict[str, str]:
 
 @router.get("/readyz", responses={503: {"model": Problem, "description": "Not ready yet."}})
 async def readyz(state: State) -> Response:
-    """Readiness: every bundle loaded and warmed up, and the session store reachable."""
+    """Readiness: every bundle loaded and warmed up. The session store's state is in the body
+    (``session_store``: ``ok`` or ``unavailable``) but does not make it 503: stateless /locate
+    still serves while the store is down, and session routes answer 503 themselves."""
     if not state.ready:
         return JSONResponse(
             {"detail": state.load_error or "models are still loading"}, status_code=503
         )
+    store = "ok"
     try:
         await state.store.ping()
-    except StoreUnavailable as exc:
-        return JSONResponse(
-            {"detail": str(exc)}, status_code=503, headers={"Retry-After": str(exc.retry_after_s)}
-        )
-    return JSONResponse({"status": "ready", "models": sorted(state.models)})
+    except StoreUnavailable:
+        store = "unavailable"
+    return JSONResponse({"status": "ready", "models": sorted(state.models), "session_store": store})
 
 
 @router.get("/metrics", response_class=Response)

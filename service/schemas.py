@@ -17,12 +17,28 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from csi.geometry import N_ANTENNAS
 from csi.paper import ArrayName
 from service import kalman
-from service.area import Area
+from service.area import MAX_VERTICES, Area
 from service.kalman import KalmanConfig, KalmanMode
 
 #: Numbers as JSON Schema has them: ``true`` is none (strict: no coercion from booleans or
 #: strings; an integer is still a valid float).
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+
+#: Positions and areas lie within this many metres of the dataset's origin: far more than any
+#: building or site, and a bound on what a client can make the filter compute with.
+MAX_COORDINATE_M = 1e4
+#: Speeds are at most this, m/s: far more than any indoor robot.
+MAX_SPEED_M_S = 100.0
+#: Timestamps are seconds in [0, this]: Unix time reaches it in the year 2286, so a session on a
+#: Unix clock (or a clock since boot) always has room for a later frame, while a clock in
+#: milliseconds (1.7e12 today) is refused instead of being read as seconds and running a
+#: session's clock into the bound.
+MAX_TIMESTAMP_S = 1e10
+#: The largest magnitude of a CSI value: features are float32.
+FLOAT32_MAX = 3.4028234663852886e38
+
+Coordinate = Annotated[FiniteFloat, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M)]
+Speed = Annotated[FiniteFloat, Field(ge=-MAX_SPEED_M_S, le=MAX_SPEED_M_S)]
 
 
 def _no_bool(value: object) -> object:
@@ -106,11 +122,15 @@ class KalmanOptions(Strict):
         return KalmanConfig(**self.model_dump(exclude={"enabled"}))
 
 
+_M = f"m, |value| <= {MAX_COORDINATE_M:g}"
+_M_S = f"m/s, |value| <= {MAX_SPEED_M_S:g}"
+
+
 class Pose(Strict):
-    x: FiniteFloat = Field(description="m")
-    y: FiniteFloat = Field(description="m")
-    vx: FiniteFloat | None = Field(default=None, description="m/s (with vy)")
-    vy: FiniteFloat | None = Field(default=None, description="m/s (with vx)")
+    x: Coordinate = Field(description=_M)
+    y: Coordinate = Field(description=_M)
+    vx: Speed | None = Field(default=None, description=f"{_M_S} (with vy)")
+    vy: Speed | None = Field(default=None, description=f"{_M_S} (with vx)")
     yaw: FiniteFloat | None = Field(
         default=None,
         ge=-10.0,
@@ -124,6 +144,11 @@ class Pose(Strict):
         return [self.x, self.y]
 
 
+#: The smallest odometry variance taken: a subnormal one (5e-324) makes the filter's matrices
+#: singular, and no wheel encoder is that certain.
+MIN_VARIANCE = 1e-12
+
+
 class Odometry(Strict):
     """Wheel odometry as nav_msgs/Odometry's twist carries it: forward speed and turn rate
     (``twist.twist.linear.x``, ``twist.twist.angular.z``) with their variances
@@ -133,28 +158,34 @@ class Odometry(Strict):
     omega: FiniteFloat = Field(
         ge=-100.0, le=100.0, description="Turn rate, rad/s, counter-clockwise."
     )
-    v_var: FiniteFloat = Field(gt=0.0, le=1e6, description="Variance of v, (m/s)^2.")
-    omega_var: FiniteFloat = Field(gt=0.0, le=1e6, description="Variance of omega, (rad/s)^2.")
+    v_var: FiniteFloat = Field(
+        ge=MIN_VARIANCE, le=1e6, description="Variance of v, (m/s)^2, at least 1e-12."
+    )
+    omega_var: FiniteFloat = Field(
+        ge=MIN_VARIANCE, le=1e6, description="Variance of omega, (rad/s)^2, at least 1e-12."
+    )
 
     def to_filter(self) -> kalman.Odometry:
         return kalman.Odometry(self.v, self.omega, self.v_var, self.omega_var)
 
 
-Point = tuple[FiniteFloat, FiniteFloat]
+Point = tuple[Coordinate, Coordinate]
 
 
 class AreaSpec(Strict):
-    """Where the robot can be: a box (``x_min < x_max``, ``y_min < y_max``) or a polygon whose
-    vertices enclose a surface, m; filtered positions stay inside."""
+    """Where the robot can be: a box (``x_min < x_max``, ``y_min < y_max``) or a simple polygon
+    (its vertices enclose a surface, none repeated, no two edges crossing or touching but at
+    their shared corner), m; filtered positions stay inside."""
 
-    box: tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat] | None = Field(
-        default=None, description="[x_min, y_min, x_max, y_max], m."
+    box: tuple[Coordinate, Coordinate, Coordinate, Coordinate] | None = Field(
+        default=None, description=f"[x_min, y_min, x_max, y_max], {_M}."
     )
     polygon: list[Point] | None = Field(
         default=None,
         min_length=3,
-        max_length=1000,
-        description="Vertices [[x, y], ...] in order (either orientation), m.",
+        max_length=MAX_VERTICES,
+        description=f"Vertices [[x, y], ...] in order (either orientation), {_M}; at most "
+        f"{MAX_VERTICES}, none repeated, the edges not crossing.",
     )
 
     @model_validator(mode="after")
@@ -226,12 +257,14 @@ class SessionInfo(BaseModel):
 
 # --- locate -----------------------------------------------------------------------------------
 
+#: A CSI value: finite as a float32 (larger magnitudes are refused, not turned into Inf).
+Float32 = Annotated[float, Field(ge=-FLOAT32_MAX, le=FLOAT32_MAX)]
 CsiRows = Annotated[
-    list[Annotated[list[float], Field(min_length=100, max_length=100)]],
+    list[Annotated[list[Float32], Field(min_length=100, max_length=100)]],
     Field(min_length=1, max_length=64),
 ]
 ModulusRows = Annotated[
-    list[Annotated[list[Annotated[float, Field(ge=0.0)]], Field(min_length=100, max_length=100)]],
+    list[Annotated[list[Annotated[Float32, Field(ge=0.0)]], Field(min_length=100, max_length=100)]],
     Field(min_length=1, max_length=64),
 ]
 
@@ -265,11 +298,24 @@ class LocateMeta(Strict):
     array: ArrayName | None = Field(default=None, description="Array (stateless).")
 
 
-Timestamp = Annotated[FiniteFloat, Field(ge=0.0, le=1e12, description="s")]
+Timestamp = Annotated[
+    FiniteFloat,
+    Field(
+        ge=0.0,
+        le=MAX_TIMESTAMP_S,
+        description=f"s, in [0, {MAX_TIMESTAMP_S:,.0f}] (Unix time reaches the bound in 2286; a "
+        "clock in milliseconds is out of range)",
+    ),
+]
 
 
 class FrameMeta(Strict):
-    timestamp: Timestamp = Field(default=0.0, description="Frame time, s.")
+    timestamp: Timestamp | None = Field(
+        default=None,
+        description=f"Frame time, s, in [0, {MAX_TIMESTAMP_S:,.0f}]: required in a session (it "
+        "orders the frames, and the same timestamp with the same features is a retry, answered "
+        "as before; with others, a 409); a stateless frame without one is answered at 0.",
+    )
     odometry: Odometry | None = Field(
         default=None, description="The robot's wheel odometry at the frame's time."
     )
@@ -328,7 +374,9 @@ class OdometryUpdate(Odometry):
     """An odometry-only update of a session, between CSI frames (robots publish odometry at
     10-50 Hz and CSI at a few Hz)."""
 
-    timestamp: Timestamp = Field(description="Time of the twist, s (the frames' clock).")
+    timestamp: Timestamp = Field(
+        description=f"Time of the twist, s, in [0, {MAX_TIMESTAMP_S:,.0f}] (the frames' clock)."
+    )
 
 
 class OdometryResult(BaseModel):

@@ -36,10 +36,10 @@ class Settings(BaseSettings):
     )
     # --- load shedding: a frame that cannot be served soon is refused (503), not queued ----
     max_queued_frames: int = Field(
-        default=1024, ge=1, description="Frames waiting for one model's inference, at most."
+        default=4096, ge=1, description="Frames waiting for one model's inference, at most."
     )
     queue_deadline_ms: float = Field(
-        default=500.0, gt=0.0, description="Longest a frame may wait for inference (else 503)."
+        default=1000.0, gt=0.0, description="Longest a frame may wait for inference (else 503)."
     )
     # --- sessions ---------------------------------------------------------------------------
     session_store: str = Field(default="memory", description="'memory' or a redis:// URL.")
@@ -58,23 +58,29 @@ class Settings(BaseSettings):
     # --- the session store as a dependency that can fail ------------------------------------
     redis_connect_timeout_s: float = Field(default=0.5, gt=0.0, description="Redis connect.")
     redis_socket_timeout_s: float = Field(default=0.5, gt=0.0, description="One Redis reply.")
-    redis_pool_size: int = Field(default=64, ge=1, description="Redis connections per worker.")
+    redis_pool_size: int = Field(default=128, ge=1, description="Redis connections per worker.")
     redis_pool_timeout_s: float = Field(
-        default=0.5, gt=0.0, description="Wait for a free Redis connection, s."
+        default=1.0, gt=0.0, description="Wait for a free Redis connection, s."
     )
     redis_password_file: Path | None = Field(
         default=None,
         description="A file holding the Redis password (a Docker secret), instead of the URL.",
     )
     store_deadline_s: float = Field(
-        default=1.0, gt=0.0, description="Longest one session-store call may take (else 503)."
+        default=1.2, gt=0.0, description="Longest one session-store call may take (else 503)."
     )
     # --- per-key rates and connections (per worker process) ---------------------------------
     frames_per_s_per_key: float = Field(
         default=500.0, gt=0.0, description="Sustained frames/s of one API key (token bucket)."
     )
     frame_burst_per_key: int = Field(
-        default=1_000, ge=1, description="Frames one API key may send at once (bucket size)."
+        default=1_024, ge=1, description="Frames one API key may send at once (bucket size)."
+    )
+    sessions_per_s_per_key: float = Field(
+        default=10.0, gt=0.0, description="Sustained session creations/s of one API key."
+    )
+    session_burst_per_key: int = Field(
+        default=100, ge=1, description="Session creations one API key may make at once."
     )
     max_feeds_per_key: int = Field(default=4, ge=1, description="Open /live feeds of one key.")
     max_feeds: int = Field(default=64, ge=1, description="Open /live feeds in all.")

@@ -9,6 +9,11 @@ message gets one text message back, in order: ``/locate``'s JSON plus ``seq`` (t
 index on the connection), or ``{"seq", "status", "detail"}`` with HTTP's 4xx status and text;
 a bad frame never closes the connection.
 
+Limits: a message over :data:`WS_MAX_SIZE` (the largest valid one) closes the connection with
+code 1009; every message is charged to the key's frame budget as it arrives (over it: a 429
+answer for that message, which is not located); a key's open sockets and the server's are
+capped at the handshake (429 / 503 with ``Retry-After``).
+
 Frames a client sends without waiting queue up while the previous ones are located; the next
 batch takes all that wait (one inference, the session's filter in order). Should the batch as
 a whole be refused, its frames are located one by one, so each error belongs to its frame.
@@ -29,9 +34,11 @@ from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 
 from csi.features import FeatureLayout
+from csi.geometry import N_ANTENNAS
 from service.deps import API_KEY_HEADER, AppState, get_caller
 from service.locating import locate_frames, session_of
-from service.payloads import Frame, PayloadError, octet_frame, octet_query
+from service.payloads import BYTES_PER_ANTENNA, Frame, PayloadError, octet_frame, octet_query
+from service.quotas import Refused
 from service.schemas import LocateMeta
 from service.sessions import StoreUnavailable
 
@@ -45,6 +52,17 @@ MAGIC = b"HYNS"
 VERSION = 1
 FLAG_ODOMETRY = 1
 _DENIAL = "websocket.http.response"  # the ASGI extension for an HTTP answer to a handshake
+
+#: The largest message uvicorn reads (``ws_max_size``): the largest valid frame (the header and
+#: every antenna's features), with a little slack. A bigger one is refused from its frame
+#: header, before its payload is buffered, and closes the connection (1009).
+WS_MAX_SIZE = HEADER.size + N_ANTENNAS * BYTES_PER_ANTENNA + 1024
+#: Messages uvicorn's WebSocket implementation may hold for the app (``ws_max_queue``).
+WS_MAX_QUEUE = 4
+#: Messages waiting on one connection to be located. A robot has a frame or two in flight;
+#: the bound caps a connection's memory at a few of :data:`WS_MAX_SIZE`, and a client that
+#: outpaces inference waits (TCP backpressure) instead of queueing without end.
+QUEUE_SIZE = 8
 
 
 def parse_message(data: bytes, layout: FeatureLayout) -> Frame:
@@ -71,6 +89,8 @@ def problem(exc: Exception) -> tuple[int, str]:
     """The HTTP status and text of an error, as the HTTP routes would answer it."""
     if isinstance(exc, HTTPException):
         return exc.status_code, str(exc.detail)
+    if isinstance(exc, Refused):
+        return exc.status, str(exc)
     if isinstance(exc, PayloadError):
         return exc.status, str(exc)
     if isinstance(exc, StoreUnavailable):
@@ -84,6 +104,7 @@ class _Message:
     seq: int
     received: float  # perf_counter when it arrived: the answer's latency starts here
     data: bytes | None  # None: a text message
+    refused: Refused | None = None  # over the key's frame budget: answered, never located
 
 
 @dataclass
@@ -95,7 +116,7 @@ class _Connection:
     caller: str | None
     meta: LocateMeta
     layout: FeatureLayout
-    queue: asyncio.Queue[_Message | None] = field(default_factory=lambda: asyncio.Queue(64))
+    queue: asyncio.Queue[_Message | None] = field(default_factory=lambda: asyncio.Queue(QUEUE_SIZE))
     open: bool = True
 
     async def send(self, payload: dict[str, Any]) -> None:
@@ -129,6 +150,9 @@ class _Connection:
         outcome: dict[int, dict[str, Any] | Exception] = {}
         frames: dict[int, Frame] = {}
         for m in batch:
+            if m.refused is not None:
+                outcome[m.seq] = m.refused
+                continue
             try:
                 if m.data is None:
                     raise PayloadError("/stream reads binary messages (header + float32 features)")
@@ -147,7 +171,8 @@ class _Connection:
                 await self.send(result)
 
     async def _locate(self, frames: dict[int, Frame]) -> dict[int, dict[str, Any] | Exception]:
-        """All frames at once; if that is refused and there are several, each on its own."""
+        """All frames at once; if that is refused and there are several, each on its own,
+        unless the server refused them (a limit, the store): each would only be refused again."""
         try:
             self.state.in_flight += 1  # a hint for the micro-batchers, as an HTTP request is
             try:
@@ -157,6 +182,11 @@ class _Connection:
             finally:
                 self.state.in_flight -= 1
         except Exception as exc:
+            if isinstance(exc, Refused | StoreUnavailable):
+                self.state.metrics.refused(
+                    exc.reason if isinstance(exc, Refused) else "store_unavailable", len(frames)
+                )
+                return dict.fromkeys(frames, exc)
             if len(frames) == 1:
                 return dict.fromkeys(frames, exc)
             out: dict[int, dict[str, Any] | Exception] = {}
@@ -168,26 +198,36 @@ class _Connection:
         return dict(zip(frames, results, strict=True))
 
     async def receive(self) -> None:
-        """Queue every message (waiting while the queue is full) until the client leaves."""
+        """Queue every message (waiting while the queue is full) until the client leaves; each
+        is charged to the key's frame budget here, as it arrives, so a refused one is never
+        parsed or located (its 429 still comes in order)."""
         seq = 0
+        budget, metrics = self.state.frame_budget, self.state.metrics
         try:
             while True:
                 message = await self.websocket.receive()
                 if message["type"] == "websocket.disconnect":
                     return
-                data = message.get("bytes")
-                await self.queue.put(_Message(seq, time.perf_counter(), data))
+                item = _Message(seq, time.perf_counter(), message.get("bytes"))
+                try:
+                    budget.charge(self.caller, 1)
+                except Refused as exc:
+                    metrics.refused(exc.reason)
+                    item.data, item.refused = None, exc
+                await self.queue.put(item)
                 seq += 1
         finally:
             self.open = False
             await self.queue.put(None)
 
 
-async def _refuse(websocket: WebSocket, status: int, detail: str) -> None:
+async def _refuse(
+    websocket: WebSocket, status: int, detail: str, headers: dict[str, str] | None = None
+) -> None:
     """Answer the handshake with the HTTP status, or (a server without the denial extension)
     accept and close at once with code 4000 + status and the text as the reason."""
     if _DENIAL in websocket.scope.get("extensions", {}):
-        await websocket.send_denial_response(JSONResponse({"detail": detail}, status))
+        await websocket.send_denial_response(JSONResponse({"detail": detail}, status, headers))
         return
     await websocket.accept()
     await websocket.close(code=4000 + status, reason=detail[:120])
@@ -202,13 +242,21 @@ async def stream(websocket: WebSocket) -> None:
         meta, layout = octet_query(websocket.query_params)
         if meta.session_id is not None:
             await session_of(state, meta.session_id, caller)
+        state.streams.acquire(caller)  # the last check: nothing to release when one fails
+    except Refused as exc:
+        state.metrics.refused(exc.reason)
+        await _refuse(websocket, exc.status, str(exc), {"Retry-After": exc.retry_after})
+        return
     except (HTTPException, PayloadError, StoreUnavailable) as exc:
         await _refuse(websocket, *problem(exc))
         return
-    await websocket.accept()
-    connection = _Connection(websocket, state, caller, meta, layout)
-    worker = asyncio.create_task(connection.answer())
     try:
-        await connection.receive()
+        await websocket.accept()
+        connection = _Connection(websocket, state, caller, meta, layout)
+        worker = asyncio.create_task(connection.answer())
+        try:
+            await connection.receive()
+        finally:
+            await worker
     finally:
-        await worker
+        state.streams.release(caller)

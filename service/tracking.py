@@ -12,17 +12,37 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import fields
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
 from service.area import Area
-from service.kalman import KalmanConfig, Odometry, StepResult, TrackFilter, check_order
+from service.kalman import (
+    KalmanConfig,
+    Odometry,
+    OutOfOrderError,
+    StepResult,
+    TrackFilter,
+    check_order,
+)
 from service.sessions import SessionRecord
 
 
+class FrameConflict(OutOfOrderError):
+    """A frame at the timestamp of the session's last frame that is not that frame: a session's
+    timestamp names one frame, so it is neither a retry nor a newer frame (HTTP 409)."""
+
+
+@lru_cache(maxsize=1024)
+def _area(vertices: tuple[tuple[float, float], ...]) -> Area:
+    """The parsed area of a stored polygon, checked when its session was created: a session's
+    frames share it (parsing a polygon costs more than the frame's filter step)."""
+    return Area(vertices, check=False)
+
+
 def _filter(record: SessionRecord, r_m2: np.ndarray) -> TrackFilter:
-    area = Area(tuple((float(x), float(y)) for x, y in record.area)) if record.area else None
+    area = _area(tuple((x, y) for x, y in record.area)) if record.area else None
     return TrackFilter(record.kalman, r_m2, record.filter, area=area)
 
 
@@ -60,7 +80,8 @@ def reset(
     f = _filter(record, r_m2)
     f.set_pose(pose, heading=heading)
     record.filter = f.state
-    record.last_step = record.last_frame_t = None  # nothing to replay across a reset
+    # nothing to replay across a reset
+    record.last_step = record.last_frame_t = record.last_frame_digest = None
     return record
 
 
@@ -77,6 +98,7 @@ def apply_frames(
     positions_m: np.ndarray,
     odometry: Sequence[Odometry | None] | None = None,
     covariances_m2: Sequence[np.ndarray | None] | None = None,
+    digests: Sequence[str | None] | None = None,
 ) -> list[StepResult | None]:
     """Run measured positions [N, 2] (m) at ``times`` (s, in order) through the session, each
     with the robot's odometry and the fix's own covariance when given.
@@ -84,11 +106,15 @@ def apply_frames(
     With the filter on, every frame is a filter step; with it off, the frames only advance the
     session's clock (``None`` results). Either way a frame older than the session's last one
     raises :class:`~service.kalman.OutOfOrderError`. A frame at exactly the last frame's
-    timestamp is that frame sent again (a retry after a lost answer): it gets the stored answer,
-    and nothing changes.
+    timestamp with the same ``digests`` entry (of its features and odometry) is that frame sent
+    again (a retry after a lost answer): it gets the stored answer, and nothing changes; with
+    another digest it raises :class:`FrameConflict`.
     """
+    digest = list(digests) if digests is not None else [None] * len(times)
     replays: list[StepResult | None] = []
-    while len(replays) < len(times) and _is_replay(record, times[len(replays)]):
+    while len(replays) < len(times) and _is_replay(
+        record, times[len(replays)], digest[len(replays)]
+    ):
         replays.append(_step_from_json(record.last_step))
     k = len(replays)
     if k == len(times):
@@ -113,13 +139,24 @@ def apply_frames(
     record.accepted += sum(1 for s in steps if s is not None and s.accepted)
     record.rejected += sum(1 for s in steps if s is not None and not s.accepted)
     record.last_frame_t = times[-1]
+    record.last_frame_digest = digest[-1]
     return replays + steps
 
 
-def _is_replay(record: SessionRecord, t: float) -> bool:
-    """The last CSI frame again (odometry-only updates in between do not count as frames)."""
+def _is_replay(record: SessionRecord, t: float, digest: str | None) -> bool:
+    """The last CSI frame again (odometry-only updates in between do not count as frames).
+
+    A frame without a digest, or a session stored without one, is compared by its timestamp
+    alone (what sessions stored by an older service remember)."""
     if record.last_frame_t is None or t != record.last_frame_t:
         return False
+    stored = record.last_frame_digest
+    if digest is not None and stored is not None and digest != stored:
+        raise FrameConflict(
+            f"a different frame with timestamp {t} s was already applied to this session; "
+            "a frame sent again must be the same (features and odometry), a new one needs a "
+            "later timestamp"
+        )
     return record.last_step is not None or not record.kalman_enabled
 
 

@@ -27,6 +27,7 @@ const sessions = new Map(); // session_id -> entry
 let nextColour = 0;
 let updates = 0;
 let scheduled = false;
+let fresh = false; // a new feed: its first update names every live session
 
 function setStatus(text, state) {
   statusEl.textContent = text;
@@ -51,10 +52,11 @@ async function connect() {
     keyForm.hidden = false;
     return;
   }
-  if (!response.ok) {
+  if (!response.ok) { // 429: this key's feeds are all open; 503: the server's
     const body = await response.json().catch(() => ({}));
+    const after = Number(response.headers.get("Retry-After"));
     setStatus(`feed refused: HTTP ${response.status} ${body.detail || ""}`, "error");
-    return retry(5000);
+    return retry(after > 0 ? after * 1000 : 5000);
   }
   keyForm.hidden = true;
   setStatus("live", "live");
@@ -94,18 +96,25 @@ function onEvent(block) {
   if (name === "map") onMap(payload);
   else if (name === "update") onUpdate(payload);
   else if (name === "error") setStatus(`session store: ${payload.detail}`, "error");
+  else if (name === "end") setStatus("reconnecting…", "offline"); // the feed's lifetime is up
 }
 
 function onMap(payload) {
   world = payload;
   F = Object.fromEntries(payload.trail_fields.map((name, i) => [name, i]));
   FLAG = payload.trail_flags;
+  fresh = true;
   setStatus("live", "live");
   render();
 }
 
 function onUpdate(payload) {
   updates += 1;
+  if (fresh) { // sessions that ended while the page was reconnecting
+    const live = new Set(payload.sessions.map((s) => s.session_id));
+    for (const entry of sessions.values()) if (!live.has(entry.id) && !entry.endedAt) entry.endedAt = Date.now();
+    fresh = false;
+  }
   for (const s of payload.sessions) addRows(s);
   for (const id of payload.ended) {
     const entry = sessions.get(id);

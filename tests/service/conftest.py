@@ -112,14 +112,38 @@ def start_server(
 ServerFactory = Callable[..., Server]
 
 
+def serve_cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    """``hynn serve ARGS`` run to its end (a refused configuration exits at once)."""
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", "serve", *args],
+        env={**os.environ, **(env or {})},
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
 @pytest.fixture
 def server_factory(models_dir: Path, tmp_path: Path) -> Iterator[ServerFactory]:
-    """Start servers with extra flags; all stopped at the end of the test."""
+    """Start servers with extra flags and ``HYNN_*`` variables (``env``); ``api_keys`` go in
+    a keys file (``--api-keys-file``: keys never appear on a command line). All are stopped at
+    the end of the test."""
     started: list[Server] = []
 
-    def make(*args: str, models: Path | None = None, probe: str = "/readyz") -> Server:
+    def make(
+        *args: str,
+        models: Path | None = None,
+        probe: str = "/readyz",
+        env: dict[str, str] | None = None,
+        api_keys: list[str] | None = None,
+    ) -> Server:
         log = tmp_path / f"server-{len(started)}.log"
-        s = start_server(models or models_dir, log, *args, probe=probe)
+        if api_keys is not None:
+            keys = tmp_path / f"api-keys-{len(started)}"
+            keys.write_text("".join(f"{k}\n" for k in api_keys))
+            args = (*args, "--api-keys-file", str(keys))
+        s = start_server(models or models_dir, log, *args, env=env, probe=probe)
         started.append(s)
         return s
 

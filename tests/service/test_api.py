@@ -256,7 +256,7 @@ def test_bad_input_gets_a_clear_4xx(client: httpx.Client, server: Server) -> Non
     )
     _bad(client, 422, "timestamp", json={"model": HYNN, "timestamp": "soon", "csi": good})
     _bad(client, 422, "unknown fields", json={"model": HYNN, "csi": good, "colour": "red"})
-    _bad(client, 404, "unknown session", json={"session_id": "nope", "csi": good})
+    _bad(client, 404, "unknown session", json={"session_id": "nope", "timestamp": 0.0, "csi": good})
     _bad(client, 404, "unknown model", json={"model": "ula-99", "csi": good})
     _bad(client, 415, "Content-Type", content=b"x", headers={"content-type": "text/plain"})
     _bad(client, 422, "not valid", content=b"{", headers={"content-type": "application/json"})

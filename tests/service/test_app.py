@@ -78,10 +78,12 @@ def test_body_limit_refuses_announced_and_streamed_bodies_on_every_route() -> No
         ("POST", "/locate", big),
         ("POST", "/sessions", big),
         ("POST", "/locate", chunked),
-        max_body_bytes=1024,
+        max_frame_body_bytes=1024,
+        max_small_body_bytes=1024,
     )
-    for r in answers:
-        assert r.status_code == 413 and r.json() == {"detail": "request body over 1024 bytes"}
+    for r, path in zip(answers, ("/locate", "/sessions", "/locate"), strict=True):
+        assert r.status_code == 413
+        assert r.json() == {"detail": f"request body over 1024 bytes, the limit of {path}"}
 
 
 def test_metrics_label_requests_by_route_template_and_status() -> None:

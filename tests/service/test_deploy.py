@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -14,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.service.conftest import ROOT, Redis, ServerFactory
+from tests.service.conftest import ROOT, Redis, ServerFactory, serve_cli
 from tests.service.frames import csi_json, frames_at, straight_route_mm
 
 MODEL = "ula-16-knn"
@@ -102,7 +101,7 @@ def test_two_workers_share_one_redis(
 def test_api_keys_guard_routes_and_sessions(
     server_factory: ServerFactory, one_bundle: Path
 ) -> None:
-    s = server_factory("--api-key", "alpha", "--api-key", "beta", models=one_bundle)
+    s = server_factory(models=one_bundle, api_keys=["alpha", "beta"])
     with s.client() as c:
         assert c.get("/models").status_code == 401
         assert c.get("/models", headers={"X-API-Key": "wrong"}).status_code == 401
@@ -111,7 +110,7 @@ def test_api_keys_guard_routes_and_sessions(
         assert r.status_code == 201
         sid = r.json()["session_id"]
         h = frames_at(np.array([[-800.0, 1800.0]]), 16)[0]
-        body = {"session_id": sid, "csi": csi_json(h)}
+        body = {"session_id": sid, "timestamp": 0.0, "csi": csi_json(h)}
         assert c.post("/locate", json=body, headers={"X-API-Key": "alpha"}).status_code == 200
         assert c.post("/locate", json=body).status_code == 401  # the DirectRoute checks keys too
         assert c.post("/locate/batch", json=body, headers={"X-API-Key": "no"}).status_code == 401
@@ -120,27 +119,16 @@ def test_api_keys_guard_routes_and_sessions(
         assert c.delete(f"/sessions/{sid}", headers={"X-API-Key": "beta"}).status_code == 403
 
 
-def _serve(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "service.cli", "serve", *args],
-        env={**os.environ, **(env or {})},
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-
-
 def test_cli_refuses_bad_configurations(one_bundle: Path, tmp_path: Path) -> None:
-    r = _serve("--models", str(one_bundle), "--workers", "2")
+    r = serve_cli("--models", str(one_bundle), "--workers", "2")
     assert r.returncode == 2 and "redis://" in r.stderr
-    r = _serve("--models", str(tmp_path / "missing"))
+    r = serve_cli("--models", str(tmp_path / "missing"))
     assert r.returncode == 2 and "does not exist" in r.stderr
-    r = _serve("--models", str(one_bundle), "--port", "70000")
+    r = serve_cli("--models", str(one_bundle), "--port", "70000")
     assert r.returncode == 2 and "port" in r.stderr
-    r = _serve("--models", str(one_bundle), "--max-batch", "0")
+    r = serve_cli("--models", str(one_bundle), "--max-batch", "0")
     assert r.returncode == 2 and "max_batch" in r.stderr
-    r = _serve("--models", str(one_bundle), env={"HYNN_MAX_WAIT_MS": "-1"})  # env is read too
+    r = serve_cli("--models", str(one_bundle), env={"HYNN_MAX_WAIT_MS": "-1"})  # env is read too
     assert r.returncode == 2 and "max_wait_ms" in r.stderr
 
 

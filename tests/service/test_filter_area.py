@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+import re
+
 import numpy as np
 import pytest
 
-from service.area import Area
+from service.area import MAX_VERTICES, Area
 from service.kalman import KalmanConfig, TrackFilter
 
 L_SHAPE = Area(((0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)))
@@ -42,3 +45,49 @@ def test_filtered_positions_stay_inside() -> None:
         truth = np.array([0.95, 0.5 + 0.4 * np.sin(0.05 * k)])  # hugging the right wall
         r = f.step(truth + rng.normal(0.0, 0.3, 2), 0.2 * k)
         assert area.contains(float(r.x[0]), float(r.x[1]))
+
+
+@pytest.mark.parametrize(
+    ("vertices", "needle"),
+    [
+        (((0, 0), (1, 0), (1, 1), (0, 0), (0, 1)), "repeats the vertex [0.0, 0.0]"),
+        (((0, 0), (1, 0), (1, 0), (1, 1), (0, 1)), "repeats the vertex [1.0, 0.0]"),
+        (((0, 0), (1, 1), (1, 0), (0, 1)), "edges 0 and 2 cross"),  # a bow tie
+        (((0, 0), (2, 0), (2, 2), (1, 0), (0, 2)), "not a simple polygon"),  # touches an edge
+        (((0, 0), (2, 0), (1, 0), (1, 1)), "fold back"),
+    ],
+)
+def test_repeated_vertices_and_crossing_edges_are_refused(
+    vertices: tuple[tuple[float, float], ...], needle: str
+) -> None:
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        Area(vertices)
+
+
+def test_projection_of_a_ring_of_the_most_vertices() -> None:
+    n = MAX_VERTICES
+    ring = Area(
+        tuple(
+            (2 * math.cos(2 * math.pi * k / n), 2 * math.sin(2 * math.pi * k / n)) for k in range(n)
+        )
+    )
+    assert ring.project(5.0, 0.0) == pytest.approx((2.0, 0.0))
+    assert ring.project(0.5, 0.5) == (0.5, 0.5)
+    x, y = ring.project(-3.0, 3.0)
+    assert ring.contains(x, y) and math.hypot(x, y) == pytest.approx(2.0, rel=1e-3)
+
+
+def test_a_stored_area_with_a_repeated_vertex_still_projects() -> None:
+    """Sessions created before the check keep filtering: a zero-length edge is skipped, where it
+    raised ZeroDivisionError on every frame outside the area."""
+    from service.tracking import apply_frames, new_session
+
+    stored = ((0, 0), (1, 0), (1, 0), (1, 1), (0, 1))
+    area = Area(stored, check=False)
+    assert area.project(2.0, 0.5) == pytest.approx((1.0, 0.5))
+    assert area.project(1.5, -0.5) == pytest.approx((1.0, 0.0))
+    R = 0.01 * np.eye(2)
+    record = new_session("m", R)
+    record.area = [list(v) for v in stored]
+    steps = apply_frames(record, R, [0.0, 0.2], np.array([[3.0, 0.5], [3.0, 0.5]]))
+    assert all(s is not None and area.contains(float(s.x[0]), float(s.x[1])) for s in steps)

@@ -70,7 +70,7 @@ def test_schemathesis_all_checks_pass_without_api_keys(server: Server) -> None:
 
 
 def test_schemathesis_all_checks_pass_with_api_keys(server_factory: ServerFactory) -> None:
-    keyed = server_factory("--api-key", "alpha")
+    keyed = server_factory(api_keys=["alpha"])
     _schemathesis(keyed.url, "-H", "X-API-Key: alpha")
     with keyed.client() as c:  # ...and without the key every route but the probes says 401
         assert c.get("/models").status_code == 401 and c.get("/healthz").status_code == 200

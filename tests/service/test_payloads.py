@@ -149,3 +149,46 @@ def test_batches_in_every_format_and_their_limits() -> None:
         parse_batch(raw, OCTET, {}, 10)
     with pytest.raises(PayloadError, match="3 frame"):
         parse_batch(raw[:-4], OCTET, {"timestamps": "0,0.1,0.2"}, 10)
+
+
+def test_values_beyond_float32_are_refused_naming_the_field() -> None:
+    good = csi_json(H)
+    big = {"modulus": [row[:] for row in good["modulus"]], "argument": good["argument"]}
+    big["modulus"][2][9] = 1e39  # finite as a float64, Inf as a float32
+    for body, ctype in ((_json({"csi": big}), JSON), (msgpack.packb({"csi": big}), MSGPACK[0])):
+        _refused(
+            422, "csi.modulus has 1e+39 at antenna 3, subcarrier 10: out of float32", body, ctype
+        )
+    top = {"modulus": [row[:] for row in good["modulus"]], "argument": good["argument"]}
+    top["modulus"][0][0] = 3.4e38  # the largest float32s still pass
+    _, frame = parse_locate(_json({"csi": top}), JSON, {})
+    assert np.isfinite(frame.features).all()
+
+
+def test_a_session_frame_needs_its_timestamp_a_stateless_one_does_not() -> None:
+    csi = csi_json(H)
+    _refused(
+        422, "timestamp is required in a session's frame", _json({"session_id": "s", "csi": csi})
+    )
+    raw = to_features(H, "polar").astype("<f4").tobytes()
+    _refused(422, "?timestamp= is required", raw, OCTET, session_id="s")
+    with pytest.raises(PayloadError, match=r"frames\.1\.timestamp is required"):
+        frames = [{"timestamp": 1.0, "csi": csi}, {"csi": csi}]
+        parse_batch(_json({"session_id": "s", "frames": frames}), JSON, {}, 10)
+    assert parse_locate(_json({"csi": csi}), JSON, {})[1].timestamp == 0.0
+    assert parse_locate(raw, OCTET, {})[1].timestamp == 0.0
+    _refused(422, "less than or equal to 10000000000", _json({"csi": csi, "timestamp": 1e12}))
+    _refused(422, "timestamp", raw, OCTET, timestamp="1.7e12")
+
+
+def test_a_frames_digest_is_its_features_layout_and_odometry() -> None:
+    body = {"timestamp": 1.0, "csi": csi_json(H, "cartesian")}
+    _, frame = parse_locate(_json(body), JSON, {})
+    _, packed = parse_locate(
+        msgpack.packb({"timestamp": 1.0, "csi": csi_msgpack(H)}), MSGPACK[0], {}
+    )
+    assert frame.digest() == packed.digest()  # the same float32 features, however sent
+    odo = {"v": 0.5, "omega": 0.0, "v_var": 0.01, "omega_var": 0.01}
+    _, moving = parse_locate(_json({**body, "odometry": odo}), JSON, {})
+    _, other = parse_locate(_json({**body, "csi": csi_json(H * 1.01, "cartesian")}), JSON, {})
+    assert len({frame.digest(), moving.digest(), other.digest()}) == 3

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from service.quotas import FrameBudget, Refused, Slots, TokenBucket
+from service.quotas import RateBudget, Refused, Slots, TokenBucket
 
 
 def test_token_bucket_grants_the_burst_then_the_rate() -> None:
@@ -17,7 +17,7 @@ def test_token_bucket_grants_the_burst_then_the_rate() -> None:
 
 def test_frame_budget_is_per_owner_with_retry_after() -> None:
     now = [0.0]
-    budget = FrameBudget(rate=100.0, burst=10, clock=lambda: now[0])
+    budget = RateBudget(rate=100.0, burst=10, clock=lambda: now[0])
     budget.charge("b", 10)
     with pytest.raises(Refused) as refused:
         budget.charge("b", 5)
@@ -28,6 +28,17 @@ def test_frame_budget_is_per_owner_with_retry_after() -> None:
     budget.charge("b", 5)
     with pytest.raises(Refused):
         budget.charge("a", 11)  # more than the burst at once can never pass
+    for _ in range(100):
+        budget.charge(None, 1000)  # no API key: one tenant, bounded by load shedding only
+
+
+def test_slots_without_a_key_have_only_the_servers_cap() -> None:
+    slots = Slots("streams", per_key=1, total=3)
+    for _ in range(3):
+        slots.acquire(None)
+    with pytest.raises(Refused) as total:
+        slots.acquire(None)
+    assert total.value.status == 503
 
 
 def test_slots_cap_per_key_and_in_all() -> None:

@@ -1,5 +1,6 @@
-"""The session store going away and coming back: 503 with Retry-After, never a 500, and the
-sessions resume (Redis with its append-only file) once it is back."""
+"""The session store going away and coming back: 503 with Retry-After on the session routes,
+never a 500, /readyz still ready (stateless serving goes on), and the sessions resume (Redis
+with its append-only file) once it is back."""
 
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ class AwayStore:
     async def _away(self, *args: Any) -> Any:
         raise StoreUnavailable("session store unreachable: connection refused")
 
-    create = get = delete = count = ping = _away
+    create = get = delete = count = ping = poll_owner = sessions_of = _away
 
     async def update(self, session_id: str, change: Callable[[SessionRecord], Any]) -> Any:
         return await self._away()
@@ -33,12 +34,18 @@ class AwayStore:
         return None
 
 
-def test_an_unreachable_store_is_a_503_with_retry_after_on_every_route(models_dir: Path) -> None:
+def test_an_unreachable_store_is_a_503_with_retry_after_on_every_session_route(
+    models_dir: Path,
+) -> None:
     h = frames_at(HERE_MM, 8)[0]
 
     async def run() -> list[tuple[str, int, str | None, str]]:
         out = []
         async with in_process(models_dir, store=AwayStore()) as (_, client):
+            ready = await client.get("/readyz")  # ready: stateless /locate still serves
+            assert ready.status_code == 200 and ready.json()["session_store"] == "unavailable"
+            stateless = await client.post("/locate", json={"model": "ula-8", "csi": csi_json(h)})
+            assert stateless.status_code == 200, stateless.text
             for method, path, body in (
                 ("POST", "/sessions", {"model": "ula-8"}),
                 ("GET", "/sessions/abc", None),
@@ -48,7 +55,6 @@ def test_an_unreachable_store_is_a_503_with_retry_after_on_every_route(models_di
                     "/locate/batch",
                     {"session_id": "abc", "frames": [{"timestamp": 0.0, "csi": csi_json(h)}]},
                 ),
-                ("GET", "/readyz", None),
             ):
                 r = await client.request(method, path, json=body)
                 out.append((path, r.status_code, r.headers.get("Retry-After"), r.json()["detail"]))
@@ -72,7 +78,7 @@ def test_a_redis_restart_raises_store_unavailable_then_the_session_resumes(tmp_p
         proc.terminate()
         proc.wait(10)
         for call in (store.get(record.session_id), store.ping(), store.count()):
-            with pytest.raises(StoreUnavailable, match="session store unreachable"):
+            with pytest.raises(StoreUnavailable, match="session store unavailable: unreachable"):
                 await call
         proc = start_redis(tmp_path, port, appendonly=True).process  # the same append-only file
         back = await store.get(record.session_id)

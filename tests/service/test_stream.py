@@ -260,3 +260,85 @@ def test_a_client_that_leaves_mid_stream_leaves_the_session_usable(client: TestC
     assert answer["seq"] == 0 and answer["filtered"] is not None
     located = client.get(f"/sessions/{sid}").json()["frames"]
     assert 2 <= located <= 7  # the first, maybe those queued before the close, and the last
+
+
+THIRD = "key-three"
+
+
+@pytest.fixture
+def limited(models_dir: Path) -> Iterator[TestClient]:
+    """An app with small /stream limits: a burst of 3 frames per key (and almost no refill),
+    one socket per key, two in all."""
+    settings = Settings(
+        models=models_dir,
+        intra_op_threads=1,
+        api_keys=[KEY, OTHER, THIRD],
+        frames_per_s_per_key=0.001,
+        frame_burst_per_key=3,
+        max_streams_per_key=1,
+        max_streams=2,
+    )
+    app = create_app(settings)
+    with TestClient(app, headers={"X-API-Key": KEY}) as c:
+        for _ in range(600):
+            if app.state.hynn.ready or app.state.hynn.load_error:
+                break
+            time.sleep(0.05)
+        assert app.state.hynn.ready, app.state.hynn.load_error
+        yield c
+
+
+def refusals(client: TestClient, reason: str) -> float:
+    app: Any = client.app
+    get = app.state.hynn.metrics.registry.get_sample_value
+    return float(get("hynn_refusals_total", {"reason": reason}) or 0.0)
+
+
+def test_frames_over_the_keys_budget_get_429_and_are_not_located(limited: TestClient) -> None:
+    mine, theirs = new_session(limited), new_session(limited, OTHER)
+    bodies = route(5)
+    with limited.websocket_connect(f"/stream?session_id={mine}&layout=cartesian") as ws:
+        for i, body in enumerate(bodies):
+            ws.send_bytes(message(body, 0.25 * i))
+        answers = [ws.receive_json() for _ in bodies]
+    assert [a["seq"] for a in answers] == [0, 1, 2, 3, 4]
+    assert [a.get("status") for a in answers] == [None, None, None, 429, 429]
+    assert "frames/s" in answers[3]["detail"]
+    assert limited.get(f"/sessions/{mine}").json()["frames"] == 3  # refused: never located
+    assert refusals(limited, "frame_rate") == 2
+    url = f"/stream?session_id={theirs}&layout=cartesian"  # the other key's budget is its own
+    with limited.websocket_connect(url, headers={"X-API-Key": OTHER}) as ws:
+        ws.send_bytes(message(bodies[0], 0.0))
+        answer = ws.receive_json()
+    assert "status" not in answer and answer["filtered"] is not None
+
+
+def test_open_sockets_are_capped_per_key_and_in_all(limited: TestClient) -> None:
+    url = f"/stream?model={KNN16}&layout=cartesian"
+    body = route(1)[0]
+
+    def refused(key: str) -> WebSocketDenialResponse:
+        with (
+            pytest.raises(WebSocketDenialResponse) as denial,
+            limited.websocket_connect(url, headers={"X-API-Key": key}),
+        ):
+            pass
+        return denial.value
+
+    with limited.websocket_connect(url) as first:
+        again = refused(KEY)
+        assert again.status_code == 429 and "already has 1 open streams" in again.json()["detail"]
+        assert again.headers["retry-after"] == "5"
+        with limited.websocket_connect(url, headers={"X-API-Key": OTHER}) as other:
+            full = refused(THIRD)
+            assert full.status_code == 503 and "2 open streams" in full.json()["detail"]
+            other.send_bytes(message(body, 0.0))  # both open sockets still serve
+            assert other.receive_json()["seq"] == 0
+        first.send_bytes(message(body, 0.0))
+        assert first.receive_json()["seq"] == 0
+    assert refusals(limited, "streams_per_key") == 1 and refusals(limited, "streams") == 1
+    with limited.websocket_connect(url, headers={"X-API-Key": THIRD}) as third:  # released
+        third.send_bytes(message(body, 0.0))
+        assert third.receive_json()["seq"] == 0
+    app: Any = limited.app
+    assert app.state.hynn.streams.count == 0

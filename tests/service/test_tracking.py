@@ -9,7 +9,7 @@ import pytest
 
 from service.kalman import KalmanConfig, Odometry, OutOfOrderError, TrackFilter
 from service.sessions import MemorySessionStore
-from service.tracking import apply_frames, apply_odometry, new_session, reset
+from service.tracking import FrameConflict, apply_frames, apply_odometry, new_session, reset
 
 R = 0.01 * np.eye(2)  # m^2
 
@@ -158,3 +158,46 @@ def test_a_session_stored_by_the_previous_filter_layout_loads_and_keeps_filterin
     assert all(s is not None and s.accepted for s in steps)
     assert old.frames == 8
     assert all(len(f) != 5 for f in old.filter.recent_fixes)
+
+
+def test_a_frame_is_its_timestamp_and_digest_another_at_that_time_is_a_conflict() -> None:
+    times, z = _track(3)
+    record = new_session("m", R)
+    digests = ["a", "b", "c"]
+    first = apply_frames(record, R, times, z, digests=digests)
+    before = record.model_copy(deep=True)
+    again = apply_frames(record, R, times[-1:], z[-1:], digests=["c"])[0]  # a retry
+    assert again is not None and first[-1] is not None
+    assert np.array_equal(again.x, first[-1].x) and record == before
+    with pytest.raises(FrameConflict, match="a different frame with timestamp 0.4 s"):
+        apply_frames(record, R, times[-1:], z[-1:] + 0.5, digests=["other"])
+    with pytest.raises(FrameConflict):  # ...also at the head of a batch
+        apply_frames(record, R, [times[-1], 1.0], z[:2], digests=["other", "d"])
+    assert record == before
+    assert isinstance(FrameConflict("x"), OutOfOrderError)  # the routes' 409
+    apply_frames(record, R, [times[-1], 1.0], z[:2], digests=["c", "d"])  # replay, then new
+    assert record.frames == 4 and record.last_frame_digest == "d"
+    reset(record, R, None)
+    assert record.last_frame_digest is None
+
+
+def test_a_sessions_area_is_parsed_once_not_per_frame(monkeypatch: pytest.MonkeyPatch) -> None:
+    from service import tracking
+    from service.area import Area
+
+    built = []
+    check = Area.__post_init__
+
+    def counted(self: Area, check_simple: bool) -> None:
+        built.append(self.vertices)
+        check(self, check_simple)
+
+    tracking._area.cache_clear()
+    monkeypatch.setattr(Area, "__post_init__", counted)
+    record = new_session("m", R, area=Area.box(-1.0, 0.0, 1.0, 3.0))
+    built.clear()
+    times, z = _track(6)
+    for i in range(6):
+        apply_frames(record, R, times[i : i + 1], z[i : i + 1] + [5.0, 0.0])  # outside
+    assert len(built) == 1
+    assert record.filter.x is not None and record.filter.x[0] <= 1.0

@@ -26,9 +26,13 @@ def next_update(stream: Iterator[tuple[str, Any]]) -> dict[str, Any]:
     raise AssertionError("the feed ended")
 
 
-def post_frames(client: httpx.Client, session_id: str, times: list[float]) -> None:
-    """The frames of a straight route at ``times``, in one /locate/batch (one store update)."""
-    route = frames_at(straight_route_mm((-800.0, 1500.0), (10.0, 5.0), len(times)), 8)
+def post_frames(
+    client: httpx.Client, session_id: str, times: list[float], last_of: int | None = None
+) -> None:
+    """The frames of a straight route at ``times``, in one /locate/batch (one store update);
+    ``last_of``: only the last frame of the ``last_of`` such frames (one sent again)."""
+    route = frames_at(straight_route_mm((-800.0, 1500.0), (10.0, 5.0), last_of or len(times)), 8)
+    route = route[-len(times) :]
     r = client.post(
         "/locate/batch",
         content=features_bytes(route),
@@ -57,7 +61,7 @@ def test_page_and_its_files_are_served_and_need_nothing_online(server: Server) -
 
 
 def test_feed_refuses_bad_queries_and_missing_keys(server_factory: ServerFactory) -> None:
-    keyed = server_factory("--api-key", ALPHA)
+    keyed = server_factory(api_keys=[ALPHA])
     with keyed.client() as c:
         assert c.get("/live").status_code == 401
         assert c.get("/ui").status_code == 200  # the page itself asks for the key
@@ -73,7 +77,7 @@ def test_feed_refuses_bad_queries_and_missing_keys(server_factory: ServerFactory
 def test_feed_shows_each_key_its_own_sessions_with_every_new_result(
     server_factory: ServerFactory,
 ) -> None:
-    keyed = server_factory("--api-key", ALPHA, "--api-key", BETA)
+    keyed = server_factory(api_keys=[ALPHA, BETA])
     with (
         keyed.client(headers={"X-API-Key": ALPHA}) as a,
         keyed.client(headers={"X-API-Key": BETA}) as b,
@@ -81,7 +85,7 @@ def test_feed_shows_each_key_its_own_sessions_with_every_new_result(
         mine = a.post("/sessions", json={"model": KNN8}).json()["session_id"]
         theirs = b.post("/sessions", json={"model": KNN8}).json()["session_id"]
         post_frames(a, mine, [0.0, 0.2, 0.4])
-        post_frames(a, mine, [0.4])  # the last frame again (a retry): no second row
+        post_frames(a, mine, [0.4], last_of=3)  # the last frame again (a retry): no second row
         post_frames(b, theirs, [0.0])
         with a.stream("GET", "/live", params={"interval": 0.05}) as response:
             assert response.status_code == 200
@@ -90,6 +94,8 @@ def test_feed_shows_each_key_its_own_sessions_with_every_new_result(
             name, world = next(stream)
             assert name == "map" and world["trail_fields"] == list(TRAIL_FIELDS)
             assert len(world["squares"]) == 4 and len(world["models"][KNN8]["antennas"]) == 8
+            # the feed as the server bounded it: 0.05 s raised to HYNN_LIVE_MIN_INTERVAL_S
+            assert (world["interval"], world["limit"]) == (0.1, 50)
             first = next_update(stream)
             assert [s["session_id"] for s in first["sessions"]] == [mine]  # never theirs
             (s,) = first["sessions"]

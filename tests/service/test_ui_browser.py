@@ -171,7 +171,7 @@ def test_the_page_asks_for_a_key_and_shows_only_that_keys_sessions(
 ) -> None:
     from selenium.webdriver.common.by import By
 
-    server = server_factory("--api-key", "alpha", "--api-key", "beta")
+    server = server_factory(api_keys=["alpha", "beta"])
     browser.get(f"{server.url}/ui?interval=0.1")
     status = browser.find_element(By.ID, "status")
     wait_for("the key form", lambda: status.get_attribute("data-state") == "key")
