@@ -31,8 +31,9 @@ if ! "$DOCKER" info >/dev/null 2>&1; then
 fi
 
 # --- base images: the official ones, else stand-ins from Debian packages -----------------
-base_image() {  # VARIABLE OFFICIAL STANDIN DEBIAN-PACKAGES
+base_image() {  # VARIABLE OFFICIAL STANDIN DEBIAN-PACKAGES [MMDEBSTRAP-OPTION...]
     local var=$1 official=$2 standin=$3 packages=$4
+    shift 4
     if "$DOCKER" image inspect "$official" >/dev/null 2>&1 \
         || timeout 60 "$DOCKER" pull -q "$official" >/dev/null 2>&1; then
         export "$var=$official"
@@ -40,14 +41,16 @@ base_image() {  # VARIABLE OFFICIAL STANDIN DEBIAN-PACKAGES
     fi
     if ! "$DOCKER" image inspect "$standin" >/dev/null 2>&1; then
         log "$official cannot be pulled: making $standin from Debian packages ($packages)"
-        mmdebstrap --quiet --variant=minbase --include="$packages" bookworm - \
+        mmdebstrap --quiet --variant=minbase --include="$packages" "$@" bookworm - \
             | "$DOCKER" import - "$standin" >/dev/null
     fi
     export "$var=$standin"
 }
 base_image HYNN_PYTHON_IMAGE python:3.11-slim-bookworm hynn-standin/python:3.11 \
     python3,python3-venv,ca-certificates
-base_image HYNN_REDIS_IMAGE redis:7-bookworm hynn-standin/redis:7 redis-server,redis-tools
+# Redis runs as uid 999 with its data in /data, as in the official image.
+base_image HYNN_REDIS_IMAGE redis:7-bookworm hynn-standin/redis:7-data redis-server,redis-tools \
+    --customize-hook='mkdir -p "$1/data" && chown 999:999 "$1/data"'
 base_image HYNN_NGINX_IMAGE nginx:1.27-alpine hynn-standin/nginx:1.27 nginx-light
 log "base images: $HYNN_PYTHON_IMAGE, $HYNN_REDIS_IMAGE, $HYNN_NGINX_IMAGE"
 
@@ -74,7 +77,22 @@ for target in runtime train; do
     log "built hynn-locate:$target in $(($(date +%s) - start)) s, $((size / 1000000)) MB"
 done
 
+# --- secrets: made for this run, never committed, removed at the end -----------------------
+# A directory only its owner can enter; the files in it readable by the containers' unprivileged
+# users (each is bind-mounted into the containers that name it, at /run/secrets/NAME).
+HYNN_SECRETS_DIR=$(mktemp -d /tmp/hynn-secrets.XXXXXX)
+export HYNN_SECRETS_DIR
+trap 'rm -rf "$HYNN_SECRETS_DIR"' EXIT
+token() { "$PYTHON" -c 'import secrets; print(secrets.token_hex(24))'; }
+simulator_key=$(token)
+# The simulator's key and two fleets' for the drills (tests/compose reads this file).
+printf '%s\n' "simulator:$simulator_key" "fleet-a:$(token)" "fleet-b:$(token)" \
+    >"$HYNN_SECRETS_DIR/hynn_api_keys"
+printf '%s\n' "$simulator_key" >"$HYNN_SECRETS_DIR/simulator_api_key"
+token >"$HYNN_SECRETS_DIR/redis_password"
+token >"$HYNN_SECRETS_DIR/redis_admin_password"
+chmod 0444 "$HYNN_SECRETS_DIR"/*
+
 # --- the topology and its drills ----------------------------------------------------------
-export HYNN_REDIS_PASSWORD=${HYNN_REDIS_PASSWORD:-$("$PYTHON" -c 'import secrets; print(secrets.token_hex(16))')}
 export HYNN_COMPOSE_TEST=1
-exec "$PYTHON" -m pytest -m compose tests/compose "$@"
+"$PYTHON" -m pytest -m compose tests/compose "$@"

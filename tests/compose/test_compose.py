@@ -1,8 +1,10 @@
 """The docker-compose topology, run for real, and its fault drills (``make compose-test``).
 
 Deselected from ``make test`` (marker ``compose``): ``docker/compose-test.sh`` builds the images,
-makes base-image stand-ins where Docker Hub cannot be reached, and runs this module. The host
-talks to the proxy's loopback port only; every drill leaves two healthy replicas behind it.
+makes base-image stand-ins where Docker Hub cannot be reached, writes the secrets (API keys, Redis
+passwords) into ``HYNN_SECRETS_DIR`` and runs this module. The host talks to the proxy's loopback
+port only, with the API keys of two fleets; what is not public (``/metrics``, Redis's admin user)
+is reached from inside the containers. Every drill leaves two healthy replicas behind it.
 """
 
 from __future__ import annotations
@@ -40,6 +42,13 @@ DOCKER = os.environ.get("DOCKER", "docker")
 URL = "http://127.0.0.1:8080"
 RESULTS = ROOT / "results" / "compose-test"
 FRAME_INTERVAL_S = 0.2
+#: A new session's body (POST /sessions).
+SESSION = {"array": "ULA", "n_antennas": 8}
+#: Run inside a locator container: its own /metrics (nginx answers 404 for it).
+SCRAPE = (
+    "import urllib.request as u; "
+    "print(u.urlopen('http://127.0.0.1:8000/metrics', timeout=5).read().decode())"
+)
 
 
 def compose(*args: str, timeout: float = 600.0) -> str:
@@ -62,6 +71,21 @@ def logs(container: str) -> list[str]:
     """A container's log lines (the service logs JSON lines to stderr)."""
     done = subprocess.run([DOCKER, "logs", container], capture_output=True, text=True, timeout=60)
     return (done.stdout + done.stderr).splitlines()
+
+
+def api_keys() -> dict[str, str]:
+    """ID -> KEY, from the key file docker/compose-test.sh wrote (the locators' secret)."""
+    path = Path(os.environ["HYNN_SECRETS_DIR"]) / "hynn_api_keys"
+    return dict(line.split(":", 1) for line in path.read_text().split())
+
+
+def redis_admin(*args: str) -> str:
+    """A redis-cli command as Redis's ``admin`` user, inside the redis container (the password
+    read there from its secret: it is on no command line)."""
+    script = (
+        'REDISCLI_AUTH="$(cat /run/secrets/redis_admin_password)" exec redis-cli --user admin "$@"'
+    )
+    return compose("exec", "-T", "redis", "sh", "-c", script, "redis-admin", *args).strip()
 
 
 def locators() -> list[str]:
@@ -90,7 +114,7 @@ def wait_healthy(n: int, timeout_s: float = 180.0) -> list[str]:
 
 @pytest.fixture(scope="module")
 def topology() -> Iterator[None]:
-    for variable in ("HYNN_REDIS_PASSWORD", "HYNN_PYTHON_IMAGE", "HYNN_REDIS_IMAGE"):
+    for variable in ("HYNN_SECRETS_DIR", "HYNN_PYTHON_IMAGE", "HYNN_REDIS_IMAGE"):
         if not os.environ.get(variable):
             pytest.fail(f"{variable} is unset: run this module through docker/compose-test.sh")
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -100,7 +124,7 @@ def topology() -> Iterator[None]:
         start = time.monotonic()
         compose("up", "-d", "--no-build", "proxy", timeout=1200)
         wait_healthy(2)
-        with LocateClient(URL) as client:
+        with LocateClient(URL, api_key=api_keys()["fleet-a"]) as client:
             client.wait_ready(timeout_s=120)
         print(f"topology up in {time.monotonic() - start:.0f} s (training included)")
         yield
@@ -117,6 +141,22 @@ def frames() -> list[np.ndarray]:
     xy = np.stack([np.linspace(-1300.0, -400.0, 60), np.full(60, 1800.0)], axis=1)
     csi = ChannelModel().csi(xy, np.random.default_rng(0))[:, list(antenna_indices("ULA", 8))]
     return [to_features(h) for h in csi]
+
+
+def post_frame(
+    frame: np.ndarray, timestamp: float, key: str, session: str | None = None
+) -> httpx.Response:
+    """One binary /locate through the proxy, not retried (the drills read the first answer)."""
+    params: dict[str, str | float] = {"timestamp": timestamp, "layout": "polar"}
+    if session is not None:
+        params["session_id"] = session
+    return httpx.post(
+        f"{URL}/locate",
+        params=params,
+        content=frame.astype("<f4").tobytes(),
+        headers={"Content-Type": "application/octet-stream", "X-API-Key": key},
+        timeout=10.0,
+    )
 
 
 def stream(
@@ -153,7 +193,7 @@ def test_losing_a_replica_mid_route_costs_no_frame(
 ) -> None:
     seen = {address(c) for c in locators()}
     victim = locators()[0]
-    with LocateClient(URL) as client:
+    with LocateClient(URL, api_key=api_keys()["fleet-a"]) as client:
         session = client.create_session(8, KalmanSpec.named("tuned"))
         trips = stream(client, session, frames, during=(20, lambda: docker("kill", victim)))
         info = client.session(session)
@@ -166,7 +206,7 @@ def test_losing_a_replica_mid_route_costs_no_frame(
     network = docker(
         "inspect", "-f", "{{range $k, $v := .NetworkSettings.Networks}}{{$k}}{{end}}", victim
     ).strip()
-    docker("rm", victim)
+    docker("rm", "-f", victim)  # killed by hand: its restart policy leaves it stopped
     # Docker would hand the freed address straight back: a placeholder holds it meanwhile.
     placeholder = docker(
         "run", "-d", "--rm", "--network", network, os.environ["HYNN_REDIS_IMAGE"], "sleep", "300"
@@ -187,7 +227,7 @@ def test_losing_a_replica_mid_route_costs_no_frame(
         docker("rm", "-f", placeholder)
     print(f"new replica at {address(newcomer)} (earlier addresses: {sorted(seen)})")
     logs_before = len(logs(newcomer))
-    with LocateClient(URL) as client:
+    with LocateClient(URL, api_key=api_keys()["fleet-a"]) as client:
         session = client.create_session(8, KalmanSpec.named("tuned"))
         stream(client, session, frames[:30])
     served = [line for line in logs(newcomer)[logs_before:] if "/locate" in line]
@@ -195,19 +235,16 @@ def test_losing_a_replica_mid_route_costs_no_frame(
 
 
 def test_a_redis_restart_costs_no_session(topology: None, frames: list[np.ndarray]) -> None:
-    with LocateClient(URL) as client:
+    with LocateClient(URL, api_key=api_keys()["fleet-a"]) as client:
         session = client.create_session(8, KalmanSpec.named("tuned"))
         stream(client, session, frames[:20])
         compose("stop", "redis")
-        away = httpx.post(
-            f"{URL}/locate",
-            params={"session_id": session, "timestamp": 20 * FRAME_INTERVAL_S, "layout": "polar"},
-            content=frames[20].astype("<f4").tobytes(),
-            headers={"Content-Type": "application/octet-stream"},
-            timeout=10.0,
-        )
+        away = post_frame(frames[20], 20 * FRAME_INTERVAL_S, api_keys()["fleet-a"], session)
         assert away.status_code == 503, away.text
         assert float(away.headers["Retry-After"]) > 0
+        # Still ready (stateless /locate needs no store), and saying which part is not.
+        ready = httpx.get(f"{URL}/readyz", timeout=10.0)
+        assert ready.status_code == 200 and ready.json()["session_store"] == "unavailable"
         back = threading.Timer(3.0, lambda: compose("start", "redis"))
         back.start()
         trips = stream(client, session, frames[20:], t0=20 * FRAME_INTERVAL_S)
@@ -216,3 +253,100 @@ def test_a_redis_restart_costs_no_session(topology: None, frames: list[np.ndarra
     print(f"redis away ~3 s: the waiting frame took {trips[0]:.1f} s")
     assert info["frames"] == len(frames)
     assert info["accepted"] + info["rejected"] == len(frames)
+
+
+def test_operator_routes_are_not_public_and_keys_are_required(topology: None) -> None:
+    for route in ("/metrics", "/docs", "/redoc", "/openapi.json"):
+        public = httpx.get(f"{URL}{route}", timeout=10.0)
+        assert public.status_code == 404, (route, public.status_code)
+    # From inside the network the exposition is there.
+    scraped = docker("exec", locators()[0], "python", "-c", SCRAPE)
+    assert "# TYPE hynn_" in scraped
+    keyless = httpx.post(f"{URL}/sessions", json=SESSION, timeout=10.0)
+    assert keyless.status_code == 401, keyless.text
+    wrong = httpx.get(f"{URL}/models", headers={"X-API-Key": "not-a-key"}, timeout=10.0)
+    assert wrong.status_code == 401, wrong.text
+
+
+def test_docker_inspect_shows_no_secret(topology: None) -> None:
+    """Commands, entrypoints, environment and health checks of every container: no password
+    or API key (each is a file under /run/secrets)."""
+    secrets = Path(os.environ["HYNN_SECRETS_DIR"])
+    values = [v.split(":", 1)[-1] for v in (secrets / "hynn_api_keys").read_text().split()]
+    values += [
+        (secrets / n).read_text().strip() for n in ("redis_password", "redis_admin_password")
+    ]
+    containers = compose("ps", "-q").split()
+    assert len(containers) >= 4  # redis, two locators, the proxy
+    inspected = docker("inspect", *containers)
+    assert "/run/secrets/" in inspected
+    for value in values:
+        assert value not in inspected
+
+
+def test_a_replica_whose_process_exits_is_restarted_by_its_policy(
+    topology: None, frames: list[np.ndarray]
+) -> None:
+    """``restart: unless-stopped``: a server that exits (not stopped by hand) comes back in the
+    same container, and frames meanwhile go to the other replica."""
+    victim = locators()[0]
+    before = int(docker("inspect", "-f", "{{.RestartCount}}", victim))
+    with LocateClient(URL, api_key=api_keys()["fleet-a"]) as client:
+        session = client.create_session(8, KalmanSpec.named("tuned"))
+        exit_now = lambda: docker("exec", victim, "sh", "-c", "kill -TERM 1")  # noqa: E731
+        stream(client, session, frames[:30], during=(10, exit_now))
+        assert client.session(session)["frames"] == 30
+    deadline = time.monotonic() + 60
+    while int(docker("inspect", "-f", "{{.RestartCount}}", victim)) == before:
+        assert time.monotonic() < deadline, "the replica was not restarted"
+        time.sleep(0.5)
+    assert victim in wait_healthy(2)  # the same container, healthy again
+
+
+def test_a_full_redis_refuses_session_writes_and_keeps_every_session(
+    topology: None, frames: list[np.ndarray]
+) -> None:
+    """Redis at its memory limit (noeviction): session requests answer 503 with Retry-After,
+    the stateless /locate still answers, and once there is room again both fleets' sessions go
+    on where they were: none was dropped to make room, no refused frame was counted."""
+    keys = api_keys()
+    with (
+        LocateClient(URL, api_key=keys["fleet-a"]) as fleet_a,
+        LocateClient(URL, api_key=keys["fleet-b"]) as fleet_b,
+    ):
+        session_a = fleet_a.create_session(8, KalmanSpec.named("tuned"))
+        session_b = fleet_b.create_session(8, KalmanSpec.named("tuned"))
+        stream(fleet_a, session_a, frames[:10])
+        stream(fleet_b, session_b, frames[:10])
+        limit = redis_admin("CONFIG", "GET", "maxmemory").split()[-1]
+        # Below what it holds already: every write that could grow it is refused (OOM).
+        assert redis_admin("CONFIG", "SET", "maxmemory", "1") == "OK"
+        try:
+            refused_frame = post_frame(
+                frames[10], 10 * FRAME_INTERVAL_S, keys["fleet-a"], session_a
+            )
+            refused_create = httpx.post(
+                f"{URL}/sessions",
+                json=SESSION,
+                headers={"X-API-Key": keys["fleet-b"]},
+                timeout=10.0,
+            )
+            stateless = post_frame(frames[10], 0.0, keys["fleet-a"])
+            ready = httpx.get(f"{URL}/readyz", timeout=10.0)
+        finally:
+            assert redis_admin("CONFIG", "SET", "maxmemory", limit) == "OK"
+        for refused in (refused_frame, refused_create):
+            assert refused.status_code == 503, refused.text
+            assert float(refused.headers["Retry-After"]) > 0
+            assert "memory" in refused.json()["detail"]  # full, not refused for another reason
+        assert stateless.status_code == 200, stateless.text
+        assert ready.status_code == 200, ready.text
+        print(f"store full: frame 503 '{refused_frame.json()['detail']}'")
+        # Room again: the refused frame is sent again and counted once; both sessions go on.
+        stream(fleet_a, session_a, frames[10:20], t0=10 * FRAME_INTERVAL_S)
+        assert fleet_b.session(session_b)["frames"] == 10  # fleet b's session untouched
+        stream(fleet_b, session_b, frames[10:20], t0=10 * FRAME_INTERVAL_S)
+        info_a, info_b = fleet_a.session(session_a), fleet_b.session(session_b)
+        assert fleet_b.create_session(8, KalmanSpec.named("tuned"))
+    assert info_a["frames"] == info_b["frames"] == 20
+    assert info_a["accepted"] + info_a["rejected"] == 20
