@@ -10,7 +10,7 @@ import subprocess
 import sys
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +19,7 @@ import httpx
 import orjson
 import pytest
 from fastapi import FastAPI
+from fastapi.testclient import TestClient
 
 from csi.store import CsiStore
 from service.sessions import SessionStore
@@ -232,3 +233,15 @@ async def in_process(
         transport = httpx.ASGITransport(app=app, raise_app_exceptions=False)
         async with httpx.AsyncClient(transport=transport, base_url="http://app") as client:
             yield app, client
+
+
+@contextmanager
+def loaded_client(app: FastAPI, **kw: Any) -> Iterator[TestClient]:
+    """A ``TestClient`` of ``app`` (its lifespan entered) once its models are loaded."""
+    with TestClient(app, **kw) as client:
+        deadline = time.monotonic() + STARTUP_S
+        while not (app.state.hynn.ready or app.state.hynn.load_error):
+            assert time.monotonic() < deadline, "the models did not load in time"
+            time.sleep(0.05)
+        assert app.state.hynn.ready, app.state.hynn.load_error
+        yield client

@@ -7,7 +7,6 @@ from __future__ import annotations
 import hashlib
 import json
 import socket
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,7 @@ from starlette.testclient import TestClient, WebSocketDenialResponse
 from service.app import create_app
 from service.deps import ApiKeys, ApiKeysError
 from service.settings import Settings
-from tests.service.conftest import Redis, ServerFactory, serve_cli
+from tests.service.conftest import Redis, ServerFactory, loaded_client, serve_cli
 from tests.service.frames import csi_json, frames_at
 
 KNN16 = "ula-16-knn"
@@ -102,12 +101,7 @@ def overlap(models_dir: Path) -> Iterator[TestClient]:
     """An app mid-rotation: fleet's old and new keys both listed, and another owner's key."""
     keys = ["fleet:old-key", "fleet:new-key", "other:third-key"]
     app = create_app(Settings(models=models_dir, intra_op_threads=1, api_keys=keys))
-    with TestClient(app) as c:
-        for _ in range(600):
-            if app.state.hynn.ready or app.state.hynn.load_error:
-                break
-            time.sleep(0.05)
-        assert app.state.hynn.ready, app.state.hynn.load_error
+    with loaded_client(app) as c:
         yield c
 
 

@@ -19,6 +19,7 @@ from starlette.testclient import TestClient, WebSocketDenialResponse
 from service.app import create_app
 from service.settings import Settings
 from service.stream import HEADER, _Connection, _Message
+from tests.service.conftest import loaded_client
 from tests.service.frames import features_bytes, frames_at, straight_route_mm
 
 KNN16 = "ula-16-knn"  # cartesian k-NN bundle: the only 16-antenna model of models_dir
@@ -41,12 +42,7 @@ def route(n: int = 12) -> list[bytes]:
 @pytest.fixture(scope="module")
 def client(models_dir: Path) -> Iterator[TestClient]:
     app = create_app(Settings(models=models_dir, intra_op_threads=1, api_keys=[KEY, OTHER]))
-    with TestClient(app, headers={"X-API-Key": KEY}) as c:
-        for _ in range(600):
-            if app.state.hynn.ready or app.state.hynn.load_error:
-                break
-            time.sleep(0.05)
-        assert app.state.hynn.ready, app.state.hynn.load_error
+    with loaded_client(app, headers={"X-API-Key": KEY}) as c:
         yield c
 
 
@@ -279,12 +275,7 @@ def limited(models_dir: Path) -> Iterator[TestClient]:
         max_streams=2,
     )
     app = create_app(settings)
-    with TestClient(app, headers={"X-API-Key": KEY}) as c:
-        for _ in range(600):
-            if app.state.hynn.ready or app.state.hynn.load_error:
-                break
-            time.sleep(0.05)
-        assert app.state.hynn.ready, app.state.hynn.load_error
+    with loaded_client(app, headers={"X-API-Key": KEY}) as c:
         yield c
 
 
