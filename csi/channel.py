@@ -71,14 +71,32 @@ class ChannelParams:
     quantise: bool = True
     #: Seed of the environment (scatterers, element offsets): the "room", fixed across runs.
     environment_seed: int = 2021
+    #: Measured per-element gains, (element, gain dB, phase rad) each, replacing those elements'
+    #: seed-drawn offsets: a site's calibration (csi.calibration). Empty: all drawn from the seed.
+    element_gains: tuple[tuple[int, float, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        for entry in self.element_gains:
+            if len(entry) != 3 or not 0 <= int(entry[0]) < 64:
+                raise ValueError(f"element gain {entry!r} is not (element 0..63, dB, rad)")
 
     def to_dict(self) -> dict[str, object]:
-        return dict(vars(self))
+        """JSON-ready fields; ``element_gains`` only when set, so the manifests of stores made
+        with the seed's gains are those of before the field existed."""
+        values = dict(vars(self))
+        if not self.element_gains:
+            del values["element_gains"]
+        return values
 
     @classmethod
     def from_dict(cls, values: dict[str, object]) -> ChannelParams:
         """Inverse of :meth:`to_dict` (JSON turns tuples into lists)."""
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})  # type: ignore[arg-type]
+        return cls(**{k: _tuples(v) for k, v in values.items()})  # type: ignore[arg-type]
+
+
+def _tuples(value: object) -> object:
+    """Lists (JSON's arrays) back into the tuples the frozen parameters hold, nested too."""
+    return tuple(_tuples(v) for v in value) if isinstance(value, list) else value
 
 
 @dataclass
@@ -106,15 +124,14 @@ class ChannelModel:
         self._element_gain = 10 ** (env.normal(0.0, p.gain_offset_std_db, 64) / 20) * np.exp(
             2j * np.pi * env.random(64)
         )
+        for element, gain_db, phase_rad in p.element_gains:
+            self._element_gain[int(element)] = 10 ** (gain_db / 20) * np.exp(1j * phase_rad)
         self._images = _image_operators(p)
         k = np.arange(N_SUBCARRIERS)
         taper = (1 - p.taper_depth * np.exp(-k / p.taper_width)) * (
             1 - p.taper_depth * np.exp(-(N_SUBCARRIERS - 1 - k) / p.taper_width)
         )
-        delay_phase = np.exp(
-            -2j * np.pi * (k - (N_SUBCARRIERS - 1) / 2) * SUBCARRIER_SPACING_HZ * p.common_delay_s
-        )
-        self._per_subcarrier = taper * delay_phase  # [100]
+        self._per_subcarrier = taper * delay_phasor(p.common_delay_s)  # [100]
         # Scatterer -> element legs are fixed: precompute their length and element gain.
         leg = self._antennas_m[:, None, :] - self._scatterers_m[None, :, :]  # [64, S, 3]
         self._leg_m = np.linalg.norm(leg, axis=-1)
@@ -142,6 +159,27 @@ class ChannelModel:
 
     def _response(self, users_m: np.ndarray) -> np.ndarray:
         """Noise-free, unscaled frequency response [N, 64, 100] (complex64)."""
+        h = self._propagation(users_m)
+        h *= (self._element_gain[None, :, None] * self._per_subcarrier[None, None, :]).astype(
+            np.complex64
+        )
+        return h
+
+    @property
+    def taper(self) -> np.ndarray:
+        """The band-edge taper [100] (real) of every element."""
+        return np.abs(self._per_subcarrier)
+
+    def propagation(self, positions_mm: np.ndarray) -> np.ndarray:
+        """The room's response [N, 64, 100] at (x, y[, z]) mm before the element gains, the
+        taper, the common delay and the scale: what a site calibration fits those to."""
+        users = self._users_m(positions_mm)
+        return np.concatenate(
+            [self._propagation(users[i : i + 64]) for i in range(0, len(users), 64)]
+        )
+
+    def _propagation(self, users_m: np.ndarray) -> np.ndarray:
+        """The paths' sum [N, 64, 100] (complex64), before the element and subcarrier factors."""
         amp, delay = self._paths(users_m)
         f0 = subcarrier_frequencies_hz()[0]
         # Carrier phase in float64 (hundreds of cycles), reduced to one cycle before float32.
@@ -152,11 +190,7 @@ class ChannelModel:
         e0 *= amp.astype(np.complex64)[..., None]
         e1 = _unit_phasors(slope[..., None, :] * (10 * k)[:, None])  # [N, 64, k1, P]
         n, m = amp.shape[:2]
-        h = np.matmul(e1, e0).reshape(n, m, N_SUBCARRIERS)  # [N, 64, k1 * 10 + k0]
-        h *= (self._element_gain[None, :, None] * self._per_subcarrier[None, None, :]).astype(
-            np.complex64
-        )
-        return h
+        return np.matmul(e1, e0).reshape(n, m, N_SUBCARRIERS)  # [N, 64, k1 * 10 + k0]
 
     @cached_property
     def _reference_modulus(self) -> np.ndarray:
@@ -214,6 +248,12 @@ class ChannelModel:
         if self.params.quantise:
             h.real = np.round(h.real * 256) / 256
             h.imag = np.round(h.imag * 256) / 256
+
+
+def delay_phasor(delay_s: float) -> np.ndarray:
+    """Each subcarrier's phase factor [100] of a common delay (about the band's centre)."""
+    k = np.arange(N_SUBCARRIERS)
+    return np.exp(-2j * np.pi * (k - (N_SUBCARRIERS - 1) / 2) * SUBCARRIER_SPACING_HZ * delay_s)
 
 
 def _unit_phasors(phase: np.ndarray) -> np.ndarray:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -43,8 +44,68 @@ def register(subparsers: Any) -> None:
     p.add_argument("--snr-db", type=float, default=25.0, help="SNR of the AWGN (mean power)")
     p.add_argument("--no-quantise", action="store_true", help="skip the 1/256 quantisation")
     p.add_argument("--chunk", type=int, default=1024, help="positions generated per chunk")
+    p.add_argument(
+        "--channel",
+        type=Path,
+        default=None,
+        help="a calibrated site channel (hynn data calibrate) instead of the generator's own "
+        "site; its array is used, and --snr-db / --no-quantise still apply",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing store")
     p.set_defaults(func=_synth)
+
+    p = sub.add_parser(
+        "calibrate",
+        help="fit the channel model to a site from a survey (real frames at known positions)",
+        description="Fit the generator's site parameters to a survey: per-element complex gains "
+        "(and with them the amplitude scale), the common delay, the user antenna's height and "
+        "how much of the generator's room to keep (chosen by contiguous cross-validation along "
+        "the survey). Prints the fit per element and per subcarrier, on the survey and on "
+        "held-out contiguous blocks, and writes the calibrated channel for hynn data synth "
+        "--channel. With --bundle, also measures each bundle on the survey rows not fitted (all "
+        "rows when every row is fitted): its error and the share of fixes inside their stated "
+        "95 % ellipse, flagged as a misfit below half.",
+        formatter_class=_FMT,
+    )
+    p.add_argument(
+        "survey", type=Path, help="tidy CSV (A1S1Mod, ..., PositionX, PositionY) or store"
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, help="calibrated channel file to write (JSON)"
+    )
+    p.add_argument(
+        "--array",
+        choices=["ULA", "URA", "DIS"],
+        default="ULA",
+        help="array whose paper subset a CSV's A1..An columns are",
+    )
+    p.add_argument(
+        "--fit-rows",
+        default=None,
+        metavar="START:STOP",
+        help="fit on these survey rows only (0-based, STOP excluded), keeping the rest to test on",
+    )
+    p.add_argument("--folds", type=int, default=4, help="contiguous blocks of the cross-validation")
+    p.add_argument(
+        "--room-scale",
+        type=float,
+        default=None,
+        help="keep the generator's room (reflections and scatterers) at this scale instead of "
+        "the one cross-validation picks (1: the generator's whole room, 0: line of sight only)",
+    )
+    p.add_argument(
+        "--bundle",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="model bundles to check against the survey (needs the train extra: onnxruntime)",
+    )
+    p.add_argument(
+        "--record",
+        action="store_true",
+        help="record each bundle's check in its manifest (test_metrics.site_survey)",
+    )
+    p.set_defaults(func=_calibrate)
 
     p = sub.add_parser(
         "stats",
@@ -138,7 +199,12 @@ def _synth(args: argparse.Namespace) -> int:
 
     try:
         n = len(grid_positions_mm(args.grid_mm))
-        params = ChannelParams(snr_db=args.snr_db, quantise=not args.no_quantise)
+        params = ChannelParams()
+        if args.channel is not None:
+            from csi.calibration import read_channel
+
+            args.array, params = read_channel(args.channel)
+        params = replace(params, snr_db=args.snr_db, quantise=not args.no_quantise)
         with _bar(n, desc="synthesising") as bar:
             store = synthesise_store(
                 args.out,
@@ -157,6 +223,56 @@ def _synth(args: argparse.Namespace) -> int:
         f"wrote {len(store)} positions x 64 antennas x 100 subcarriers ({size_gb:.2f} GB) "
         f"to {store.path}"
     )
+    return 0
+
+
+def row_range(text: str | None, n: int) -> slice:
+    """``START:STOP`` (either may be empty) as a slice of ``n`` rows; ValueError if bad."""
+    if text is None:
+        return slice(0, n)
+    try:
+        start, stop = (int(v) if v else None for v in text.split(":"))
+    except ValueError:
+        raise ValueError(f"--fit-rows must be START:STOP, got {text!r}") from None
+    rows = slice(start, stop)
+    if len(range(*rows.indices(n))) < 2:
+        raise ValueError(f"--fit-rows {text} selects fewer than two of the {n} survey rows")
+    return rows
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from csi.calibration import ROOM_SCALES, Survey, calibrate, format_report
+    from csi.store import StoreError
+
+    try:
+        survey = Survey.read(args.survey, args.array)
+        n = len(survey.positions_mm)
+        fit = np.arange(n)[row_range(args.fit_rows, n)]
+        scales = ROOM_SCALES if args.room_scale is None else (args.room_scale,)
+        cal = calibrate(survey.rows(fit), folds=args.folds, room_scales=scales)
+    except (StoreError, ValueError) as exc:
+        return _fail(str(exc))
+    print(format_report(cal.report))
+    cal.write(args.out)
+    print(f"wrote the calibrated channel to {args.out} (hynn data synth --channel {args.out})")
+    if not args.bundle:
+        return 0
+    try:
+        from csi.bundle import BundleError
+        from model_export.site_check import check_site, format_check
+    except ImportError as exc:
+        return _fail(f"--bundle needs the train extra (onnxruntime): {exc}")
+    held_out = np.setdiff1d(np.arange(n), fit)
+    rows = held_out if len(held_out) else fit
+    print(f"bundles on the {len(rows)} survey rows {'not fitted' if len(held_out) else 'fitted'}:")
+    for bundle in args.bundle:
+        try:
+            result = check_site(bundle, survey.rows(rows), record=args.record)
+        except (BundleError, ValueError) as exc:
+            return _fail(f"{bundle}: {exc}")
+        print(format_check(bundle, result))
     return 0
 
 

@@ -229,6 +229,40 @@ def register(subparsers: Any) -> None:
     p.add_argument("--no-int8", action="store_true", help="skip the int8 variant")
     p.set_defaults(func=_export)
 
+    p = subparsers.add_parser(
+        "adapt",
+        help="fine-tune a bundle on a site survey, its synthetic store as the regulariser",
+        description="Fine-tune BUNDLE's clean network on the survey's frames (a tidy CSV or a "
+        "store of real frames at known positions) together with batches of the synthetic store "
+        "it was trained on, refit its std head on the store's validation rows, and write the "
+        "bundle to OUT/<name>/. Check it on survey rows it was not adapted on (hynn data "
+        "calibrate --bundle, or hynn replay).",
+        formatter_class=_FMT,
+    )
+    p.add_argument("bundle", type=Path, help="bundle directory written by hynn train")
+    p.add_argument("--survey", type=Path, required=True, help="tidy CSV or store of the survey")
+    p.add_argument(
+        "--data", type=Path, required=True, help="the synthetic store the bundle was trained on"
+    )
+    p.add_argument("--out", type=Path, required=True, help="directory of the adapted bundle")
+    p.add_argument(
+        "--fit-rows",
+        default=None,
+        metavar="START:STOP",
+        help="adapt on these survey rows only (0-based, STOP excluded)",
+    )
+    p.add_argument("--steps", type=int, default=300, help="fine-tuning steps")
+    p.add_argument("--lr", type=float, default=2e-4, help="AdamW learning rate")
+    p.add_argument(
+        "--survey-weight",
+        type=float,
+        default=0.5,
+        help="the survey's share of each step's loss (the rest: a batch of the store)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the store batches")
+    p.add_argument("--no-int8", action="store_true", help="skip the int8 variant")
+    p.set_defaults(func=_adapt)
+
 
 def _fail(command: str, message: str) -> int:
     print(f"hynn {command}: error: {message}", file=sys.stderr)
@@ -394,4 +428,47 @@ def _export(args: argparse.Namespace) -> int:
     except (BundleError, FileNotFoundError, ValueError) as exc:
         return _fail("export", str(exc))
     print(f"exported and verified {out}")
+    return 0
+
+
+def _adapt(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+
+    from csi.bundle import BundleError
+    from csi.calibration import Survey
+    from csi.cli import row_range
+    from csi.store import CsiStore, StoreError
+
+    try:
+        survey = Survey.read(args.survey)
+        n = len(survey.positions_mm)
+        survey = survey.rows(np.arange(n)[row_range(args.fit_rows, n)])
+        store = CsiStore.open(args.data)
+    except (StoreError, ValueError) as exc:
+        return _fail("adapt", str(exc))
+    from model_export.adapt import adapt_bundle
+
+    try:
+        out = adapt_bundle(
+            args.bundle,
+            survey,
+            store,
+            args.out,
+            steps=args.steps,
+            learning_rate=args.lr,
+            survey_weight=args.survey_weight,
+            seed=args.seed,
+            int8=not args.no_int8,
+        )
+    except (StoreError, BundleError, FileNotFoundError, ValueError) as exc:
+        return _fail("adapt", str(exc))
+    adapted = json.loads((out / "manifest.json").read_text())["training"]["adapted"]
+    print(
+        f"{out}: the {adapted['survey_frames']} survey frames err "
+        f"{adapted['survey_error_mm_before']:.0f} mm before, "
+        f"{adapted['survey_error_mm_after']:.0f} mm after {adapted['steps']} steps"
+    )
+    _print_bundle(out)
     return 0

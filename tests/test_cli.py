@@ -12,6 +12,7 @@ from hynn.cli import build_parser
 COMMANDS = [
     "data",
     "train",
+    "adapt",
     "evaluate",
     "export",
     "serve",
