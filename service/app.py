@@ -18,10 +18,9 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from starlette.requests import ClientDisconnect
-from starlette.routing import get_route_path
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from csi.bundle import BundleError
+from service.admission import AdmissionGate, BodyLimitMiddleware
 from service.deps import AppState
 from service.direct_route import DirectDispatch, DirectRoute
 from service.inference import MicroBatcher, Model, discover_bundles
@@ -36,58 +35,6 @@ from service.stream import router as stream_router
 from service.ui import router as ui_router
 
 log = logging.getLogger("service.app")
-
-
-def _too_large(limit: int, path: str) -> str:
-    return f"request body over {limit} bytes, the limit of {path}"
-
-
-class BodyTooLarge(HTTPException):
-    """An HTTPException, so FastAPI's own body parsing passes it through as a 413."""
-
-    def __init__(self, limit: int, path: str) -> None:
-        super().__init__(413, _too_large(limit, path))
-
-
-class BodyLimitMiddleware:
-    """Refuse bodies over their route's limit (``limits`` by path, else ``default``) bytes,
-    whether announced by Content-Length or streamed: one frame's route, a batch's and every
-    other route each take what their largest valid body needs, so no body costs more to read
-    and parse than its route can use."""
-
-    def __init__(self, app: ASGIApp, limits: dict[str, int], default: int) -> None:
-        self.app = app
-        self.limits = limits
-        self.default = default
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        path = get_route_path(scope)
-        limit = self.limits.get(path, self.default)
-        for name, value in scope["headers"]:
-            if name == b"content-length" and value.isdigit() and int(value) > limit:
-                await _send_problem(send, 413, _too_large(limit, path))
-                return
-        seen = 0
-
-        async def limited() -> Message:
-            nonlocal seen
-            message = await receive()
-            seen += len(message.get("body", b""))
-            if seen > limit:
-                raise BodyTooLarge(limit, path)
-            return message
-
-        await self.app(scope, limited, send)
-
-
-async def _send_problem(send: Send, status: int, detail: str) -> None:
-    body = JSONResponse({"detail": detail}, status).body
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    await send({"type": "http.response.start", "status": status, "headers": headers})
-    await send({"type": "http.response.body", "body": body})
 
 
 async def _load_models(state: AppState) -> None:
@@ -174,6 +121,9 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
         limits={"/locate": settings.max_frame_body_bytes, "/locate/batch": settings.max_body_bytes},
         default=settings.max_small_body_bytes,
     )
+    gated = [(_api_route(path), "frame_budget") for path in (*DIRECT_PATHS, ODOMETRY_PATH)]
+    gated.append((_api_route("/sessions"), "creation_budget"))
+    app.add_middleware(AdmissionGate, state=state, gated=gated)
     app.add_middleware(MetricsMiddleware, metrics=state.metrics, access_log=settings.access_log)
     _install_error_handlers(app)
     return app
@@ -181,10 +131,15 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
 
 #: The hot routes (every frame of every robot), served by :class:`DirectDispatch`.
 DIRECT_PATHS = ("/locate", "/locate/batch")
+ODOMETRY_PATH = "/sessions/{session_id}/odometry"
 
 
-def _api_route(path: str) -> APIRoute:
-    return next(r for r in router.routes if isinstance(r, APIRoute) and r.path == path)
+def _api_route(path: str, method: str = "POST") -> APIRoute:
+    return next(
+        r
+        for r in router.routes
+        if isinstance(r, APIRoute) and r.path == path and method in (r.methods or ())
+    )
 
 
 def create_app_from_env() -> FastAPI:

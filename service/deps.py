@@ -66,14 +66,19 @@ class ApiKeys:
         and a header that is not ASCII is a 401 like any other wrong key."""
         if not self.entries:
             return None
+        found = self.lookup(offered)
+        if found is None:
+            raise HTTPException(401, f"a valid {API_KEY_HEADER} header is required")
+        return found
+
+    def lookup(self, offered: str | None) -> str | None:
+        """The owner of the offered key, or None for no key or a wrong one (no exception)."""
         found = None
         if offered is not None:
             digest = hashlib.sha256(_wire_bytes(offered)).digest()
             for known, owner in self.entries:
                 if secrets.compare_digest(digest, known):
                     found = owner
-        if found is None:
-            raise HTTPException(401, f"a valid {API_KEY_HEADER} header is required")
         return found
 
 

@@ -86,6 +86,15 @@ class RateBudget:
             detail = f"this API key is over its {self.rate:g} {self.unit}/s"
             raise Refused(429, self.reason, detail, wait)
 
+    def wait(self, owner: str | None) -> float:
+        """Seconds until ``owner`` could spend one more (0.0: now), spending nothing: lets a
+        key that is already over its rate be refused before its request is read."""
+        bucket = self._buckets.get(owner) if owner is not None else None
+        if bucket is None:
+            return 0.0
+        tokens = bucket.tokens + (self.clock() - bucket.stamp) * bucket.rate
+        return 0.0 if tokens >= 1.0 else (1.0 - tokens) / bucket.rate
+
     def _forget_full(self, now: float) -> None:
         full = [
             k for k, b in self._buckets.items() if b.tokens + (now - b.stamp) * b.rate >= b.burst

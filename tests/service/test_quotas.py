@@ -56,3 +56,40 @@ def test_slots_cap_per_key_and_in_all() -> None:
     with slots.hold("c"):
         assert slots.held_by("c") == 1 and slots.count == 3
     assert slots.held_by("c") == 0 and slots.count == 2
+
+
+def test_a_key_over_its_rate_is_refused_before_its_body_is_read() -> None:
+    """The admission gate answers a key with an empty bucket from its header alone: a body
+    that the route would refuse as not JSON (422) gets the 429, another key's is still read."""
+    import asyncio
+
+    import httpx
+
+    from service.app import create_app
+    from service.sessions import MemorySessionStore
+    from service.settings import Settings
+
+    settings = Settings(
+        api_keys=["a:key-a", "b:key-b"], sessions_per_s_per_key=0.01, session_burst_per_key=2
+    )
+    a, b = {"X-API-Key": "key-a"}, {"X-API-Key": "key-b"}
+    as_json = {"content-type": "application/json"}
+
+    async def go() -> None:
+        app = create_app(settings, MemorySessionStore())  # no models: creations end in 503
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://app") as c:
+            for _ in range(2):  # b's burst, spent (the route charges before it finds no model)
+                assert (await c.post("/sessions", json={}, headers=b)).status_code == 503
+            over = await c.post("/sessions", content=b"{not json", headers={**b, **as_json})
+            assert over.status_code == 429 and int(over.headers["retry-after"]) >= 1
+            assert "session creations/s" in over.json()["detail"]
+            other = await c.post("/sessions", content=b"{not json", headers={**a, **as_json})
+            assert other.status_code == 422  # read: FastAPI refuses it as invalid JSON
+            wrong = await c.post("/sessions", json={}, headers={"X-API-Key": "nope"})
+            assert wrong.status_code == 401
+            text = (await c.get("/metrics")).text
+        assert 'hynn_refusals_total{reason="session_rate"} 1.0' in text
+        assert 'method="POST",model="",route="/sessions",status="429"} 1.0' in text
+
+    asyncio.run(go())

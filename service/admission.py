@@ -1,0 +1,116 @@
+"""Requests refused at the door, before the app reads them: bodies over their route's limit, and
+keys already over their rate.
+
+A key flooding the service past its budget is refused by the routes too, but only after the
+body was read and parsed and the framework's dependencies solved. This outer ASGI layer looks at
+the ``X-API-Key`` header alone: a known key whose bucket is empty gets its 429 at once, so a
+flood of refused requests costs the server a header check each and the other keys keep their
+latency. Nothing is spent here; the route still charges the request as before.
+"""
+
+from __future__ import annotations
+
+from fastapi import HTTPException
+from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
+from starlette.routing import Match, get_route_path
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.deps import API_KEY_HEADER, AppState
+from service.quotas import RateBudget, Refused
+
+_HEADER = API_KEY_HEADER.lower().encode()
+
+
+def _too_large(limit: int, path: str) -> str:
+    return f"request body over {limit} bytes, the limit of {path}"
+
+
+class BodyTooLarge(HTTPException):
+    """An HTTPException, so FastAPI's own body parsing passes it through as a 413."""
+
+    def __init__(self, limit: int, path: str) -> None:
+        super().__init__(413, _too_large(limit, path))
+
+
+class BodyLimitMiddleware:
+    """Refuse bodies over their route's limit (``limits`` by path, else ``default``) bytes,
+    whether announced by Content-Length or streamed: one frame's route, a batch's and every
+    other route each take what their largest valid body needs, so no body costs more to read
+    and parse than its route can use."""
+
+    def __init__(self, app: ASGIApp, limits: dict[str, int], default: int) -> None:
+        self.app = app
+        self.limits = limits
+        self.default = default
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        path = get_route_path(scope)
+        limit = self.limits.get(path, self.default)
+        for name, value in scope["headers"]:
+            if name == b"content-length" and value.isdigit() and int(value) > limit:
+                await send_problem(send, 413, _too_large(limit, path))
+                return
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            seen += len(message.get("body", b""))
+            if seen > limit:
+                raise BodyTooLarge(limit, path)
+            return message
+
+        await self.app(scope, limited, send)
+
+
+async def send_problem(
+    send: Send, status: int, detail: str, extra: list[tuple[bytes, bytes]] | None = None
+) -> None:
+    """A ``{"detail": ...}`` answer from a middleware, ahead of the app."""
+    body = JSONResponse({"detail": detail}, status).body
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    headers += extra or []
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+class AdmissionGate:
+    """429 for a request whose key is over the budget its route charges (``gated``: each
+    route with the attribute of :class:`~service.deps.AppState` naming its budget)."""
+
+    def __init__(self, app: ASGIApp, state: AppState, gated: list[tuple[APIRoute, str]]) -> None:
+        self.app = app
+        self.state = state
+        self.gated = gated
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and self.state.api_keys.entries:
+            refusal = self._refusal(scope)
+            if refusal is not None:
+                await self._refuse(scope, send, refusal)
+                return
+        await self.app(scope, receive, send)
+
+    def _refusal(self, scope: Scope) -> tuple[APIRoute, Refused] | None:
+        for route, budget_name in self.gated:
+            if route.matches(scope)[0] is not Match.FULL:
+                continue
+            key = next((v for k, v in scope["headers"] if k == _HEADER), None)
+            owner = self.state.api_keys.lookup(key.decode("latin-1")) if key else None
+            budget: RateBudget = getattr(self.state, budget_name)
+            wait = budget.wait(owner)
+            if wait <= 0.0:
+                return None
+            detail = f"this API key is over its {budget.rate:g} {budget.unit}/s"
+            return route, Refused(429, budget.reason, detail, wait)
+        return None
+
+    async def _refuse(self, scope: Scope, send: Send, refusal: tuple[APIRoute, Refused]) -> None:
+        route, exc = refusal
+        scope["route"] = route  # the metrics' label, as the route itself would have set
+        self.state.metrics.refused(exc.reason)
+        await send_problem(send, 429, str(exc), [(b"retry-after", exc.retry_after.encode())])
