@@ -5,7 +5,8 @@ A key flooding the service past its budget is refused by the routes too, but onl
 body was read and parsed and the framework's dependencies solved. This outer ASGI layer looks at
 the ``X-API-Key`` header alone: a known key whose bucket is empty gets its 429 at once, so a
 flood of refused requests costs the server a header check each and the other keys keep their
-latency. Nothing is spent here; the route still charges the request as before.
+latency. Nothing is spent here; the route still charges the request as before. Frame requests
+of one key are also served a few at a time (:class:`~service.quotas.Turns`).
 """
 
 from __future__ import annotations
@@ -79,8 +80,9 @@ async def send_problem(
 
 
 class AdmissionGate:
-    """429 for a request whose key is over the budget its route charges (``gated``: each
-    route with the attribute of :class:`~service.deps.AppState` naming its budget)."""
+    """For a request with a known key on a ``gated`` route (each with the attribute of
+    :class:`~service.deps.AppState` naming the budget it charges): 429 when that budget is
+    empty; and a frame request waits for one of its key's turns (:class:`Turns`)."""
 
     def __init__(self, app: ASGIApp, state: AppState, gated: list[tuple[APIRoute, str]]) -> None:
         self.app = app
@@ -88,29 +90,39 @@ class AdmissionGate:
         self.gated = gated
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http" and self.state.api_keys.entries:
-            refusal = self._refusal(scope)
-            if refusal is not None:
-                await self._refuse(scope, send, refusal)
-                return
-        await self.app(scope, receive, send)
-
-    def _refusal(self, scope: Scope) -> tuple[APIRoute, Refused] | None:
-        for route, budget_name in self.gated:
-            if route.matches(scope)[0] is not Match.FULL:
-                continue
-            key = next((v for k, v in scope["headers"] if k == _HEADER), None)
-            owner = self.state.api_keys.lookup(key.decode("latin-1")) if key else None
+        found = self._gate(scope) if scope["type"] == "http" else None
+        if found is None:
+            await self.app(scope, receive, send)
+            return
+        route, budget_name, owner = found
+        frames = budget_name == "frame_budget"
+        try:
             budget: RateBudget = getattr(self.state, budget_name)
             wait = budget.wait(owner)
-            if wait <= 0.0:
-                return None
-            detail = f"this API key is over its {budget.rate:g} {budget.unit}/s"
-            return route, Refused(429, budget.reason, detail, wait)
-        return None
+            if wait > 0.0:
+                detail = f"this API key is over its {budget.rate:g} {budget.unit}/s"
+                raise Refused(429, budget.reason, detail, wait)
+            if frames:
+                await self.state.turns.acquire(owner)
+        except Refused as exc:
+            scope["route"] = route  # the metrics' label, as the route itself would have set
+            self.state.metrics.refused(exc.reason)
+            await send_problem(send, 429, str(exc), [(b"retry-after", exc.retry_after.encode())])
+            return
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            if frames:
+                self.state.turns.release(owner)
 
-    async def _refuse(self, scope: Scope, send: Send, refusal: tuple[APIRoute, Refused]) -> None:
-        route, exc = refusal
-        scope["route"] = route  # the metrics' label, as the route itself would have set
-        self.state.metrics.refused(exc.reason)
-        await send_problem(send, 429, str(exc), [(b"retry-after", exc.retry_after.encode())])
+    def _gate(self, scope: Scope) -> tuple[APIRoute, str, str] | None:
+        """The gated route, its budget and the request's owner; None for a request without a
+        known key (the route answers it: 401, or no per-key limits without keys)."""
+        if not self.state.api_keys.entries:
+            return None
+        for route, budget_name in self.gated:
+            if route.matches(scope)[0] is Match.FULL:
+                key = next((v for k, v in scope["headers"] if k == _HEADER), None)
+                owner = self.state.api_keys.lookup(key.decode("latin-1")) if key else None
+                return None if owner is None else (route, budget_name, owner)
+        return None

@@ -72,7 +72,7 @@ class Metrics:
         self.refusals = Counter(
             "hynn_refusals",
             "Requests, frames and connections refused by a limit or an unavailable dependency, "
-            "by reason (frame_rate, session_rate, session_quota, sessions, feeds_per_key, feeds, "
+            "by reason (frame_rate, in_flight, session_rate, session_quota, sessions, feeds_per_key, feeds, "
             "streams_per_key, streams, overloaded, body_too_large, store_unavailable).",
             ["reason"],
             registry=r,

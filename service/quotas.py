@@ -9,6 +9,7 @@ process grants its own budget (a shared budget would cost a store round trip per
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 from collections.abc import Callable, Iterator
@@ -154,3 +155,48 @@ class Slots:
             yield
         finally:
             self.release(owner)
+
+
+@dataclass
+class Turns:
+    """At most ``per_key`` requests of one API key served at once, the later ones waiting their
+    turn (at most ``waiting`` of them, then 429): however many connections a key opens, the
+    event loop holds few of its requests at a time, so another key's frame is not queued
+    behind a whole flood of them. A fleet sending one frame per robot at a time rarely has
+    more than one or two in flight."""
+
+    per_key: int
+    waiting: int
+    _gates: dict[str, tuple[asyncio.Semaphore, list[int]]] = field(default_factory=dict)
+
+    async def acquire(self, owner: str) -> None:
+        """Wait for one of ``owner``'s turns, or raise :class:`Refused` (429) when too many
+        of its requests wait already."""
+        gate = self._gates.get(owner)
+        if gate is None:
+            gate = self._gates[owner] = (asyncio.Semaphore(self.per_key), [0])
+        semaphore, users = gate
+        if semaphore.locked() and users[0] - self.per_key >= self.waiting:
+            raise Refused(
+                429,
+                "in_flight",
+                f"this API key has {self.per_key} requests being served and {self.waiting} "
+                "waiting; wait for their answers",
+                1.0,
+            )
+        users[0] += 1
+        try:
+            await semaphore.acquire()
+        except BaseException:
+            self._leave(owner)
+            raise
+
+    def release(self, owner: str) -> None:
+        self._gates[owner][0].release()
+        self._leave(owner)
+
+    def _leave(self, owner: str) -> None:
+        users = self._gates[owner][1]
+        users[0] -= 1
+        if users[0] == 0:
+            del self._gates[owner]

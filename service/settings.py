@@ -76,6 +76,12 @@ class Settings(BaseSettings):
     frame_burst_per_key: int = Field(
         default=1_024, ge=1, description="Frames one API key may send at once (bucket size)."
     )
+    max_in_flight_per_key: int = Field(
+        default=4, ge=1, description="Frame requests of one API key served at once (then queued)."
+    )
+    max_waiting_per_key: int = Field(
+        default=256, ge=0, description="Frame requests of one API key queued for a turn (then 429)."
+    )
     sessions_per_s_per_key: float = Field(
         default=10.0, gt=0.0, description="Sustained session creations/s of one API key."
     )

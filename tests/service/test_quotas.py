@@ -93,3 +93,28 @@ def test_a_key_over_its_rate_is_refused_before_its_body_is_read() -> None:
         assert 'method="POST",model="",route="/sessions",status="429"} 1.0' in text
 
     asyncio.run(go())
+
+
+def test_turns_serve_a_few_requests_of_a_key_at_once_and_queue_the_rest() -> None:
+    import asyncio
+
+    from service.quotas import Turns
+
+    async def go() -> None:
+        turns = Turns(per_key=2, waiting=1)
+        await turns.acquire("b")
+        await turns.acquire("b")
+        third = asyncio.create_task(turns.acquire("b"))  # waits for a turn
+        await asyncio.sleep(0)
+        assert not third.done()
+        with pytest.raises(Refused) as refused:  # one waits already: the next is refused
+            await turns.acquire("b")
+        assert (refused.value.status, refused.value.reason) == (429, "in_flight")
+        await asyncio.wait_for(turns.acquire("a"), 1.0)  # another key is not held up
+        turns.release("b")
+        await asyncio.wait_for(third, 1.0)
+        for owner in ("b", "b", "a"):
+            turns.release(owner)
+        assert turns._gates == {}  # nothing kept for keys with nothing in flight
+
+    asyncio.run(go())
