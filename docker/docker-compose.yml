@@ -168,15 +168,12 @@ services:
 
   simulator:
     <<: *train-image
-    # The API key is read from its secret and appended to the command at start.
-    entrypoint:
-      - sh
-      - -c
-      - exec "$$@" --api-key "$$(cat /run/secrets/simulator_api_key)"
-      - simulator
+    # The API key is read from its secret file (never on a command line).
     command:
       - hynn
       - simulate
+      - --api-key-file
+      - /run/secrets/simulator_api_key
       - --url
       - http://proxy:8080
       - --store

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -34,7 +35,16 @@ def _rate(value: str) -> str | float:
 
 def _service_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--url", default="http://127.0.0.1:8000", help="base URL of the service")
-    p.add_argument("--api-key", default=None, help="X-API-Key, when the service wants one")
+    key = p.add_mutually_exclusive_group()
+    key.add_argument(
+        "--api-key",
+        default=os.environ.get("HYNN_API_KEY"),
+        help="X-API-Key, when the service wants one (else HYNN_API_KEY; a flag shows in the "
+        "process list: prefer the variable or --api-key-file)",
+    )
+    key.add_argument(
+        "--api-key-file", type=Path, default=None, help="read the X-API-Key from this file"
+    )
     p.add_argument(
         "--encoding",
         choices=("binary", "json"),
@@ -199,9 +209,15 @@ def _fail(command: str, message: str, code: int = 2) -> int:
 def _client(args: argparse.Namespace) -> LocateClient:
     from simulator_client.client import LocateClient
 
+    api_key = args.api_key
+    if args.api_key_file is not None:
+        try:
+            api_key = args.api_key_file.read_text().strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise SystemExit(f"hynn: error: cannot read --api-key-file: {exc}") from None
     return LocateClient(
         args.url,
-        api_key=args.api_key,
+        api_key=api_key,
         timeout_s=args.timeout,
         encoding=args.encoding,
         protocol=args.transport,

@@ -310,7 +310,9 @@ def test_api_keys_are_on_and_every_secret_is_a_generated_file():
     assert set(SERVICES["redis"]["secrets"]) == {"redis_password", "redis_admin_password"}
     simulator = SERVICES["simulator"]
     assert simulator["secrets"] == ["simulator_api_key"]
-    assert '--api-key "$$(cat /run/secrets/simulator_api_key)"' in simulator["entrypoint"][2]
+    command = simulator["command"]
+    assert command[command.index("--api-key-file") + 1] == "/run/secrets/simulator_api_key"
+    assert "--api-key" not in command
     assert set(COMPOSE["secrets"]) == set(SECRETS)
     for name, secret in COMPOSE["secrets"].items():
         # Files outside the repository, made by whoever runs the topology: never committed.
@@ -329,7 +331,7 @@ def test_no_secret_is_in_a_command_url_or_environment():
                 for text in _strings(service.get(key, [])):
                     assert set(re.findall(r"\$\{(\w+)", text)) <= images, (name, key, text)
                     assert not re.search(r"requirepass|--pass\b|\s-a\s|redis://[^@/]*:", text)
-                    assert "--api-key" not in text or "/run/secrets/" in text, (name, text)
+                    assert text != "--api-key", (name, text)  # a key's value would follow
             assert "REDISCLI_AUTH" not in service.get("environment", {}), name
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import httpx
 import numpy as np
 import pytest
@@ -75,3 +77,24 @@ def test_a_4xx_is_never_retried() -> None:
 def test_retry_s_must_not_be_negative() -> None:
     with pytest.raises(ValueError, match="retry_s"):
         LocateClient("http://test", retry_s=-1.0)
+
+
+def test_the_api_key_comes_from_a_file_or_the_environment(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A key on the command line shows in the process list: the client also reads it from a
+    file (a Docker secret) or HYNN_API_KEY."""
+    from hynn.cli import build_parser
+    from simulator_client.cli import _client
+
+    key_file = tmp_path / "key"
+    key_file.write_text("fleet-key\n")
+    args = build_parser().parse_args(["replay", "--csv", "x.csv", "--api-key-file", str(key_file)])
+    with _client(args) as client:
+        assert client.api_key == "fleet-key"
+    monkeypatch.setenv("HYNN_API_KEY", "from-env")
+    with _client(build_parser().parse_args(["replay", "--csv", "x.csv"])) as client:
+        assert client.api_key == "from-env"
+    missing = build_parser().parse_args(["replay", "--csv", "x.csv", "--api-key-file", "nope"])
+    with pytest.raises(SystemExit, match="cannot read --api-key-file"):
+        _client(missing)
