@@ -27,6 +27,8 @@ services:
     command:
       - hynn
       - simulate
+      - --api-key-file
+      - /run/secrets/simulator_api_key
       - --url
       - http://proxy:8080
       - --store

@@ -310,9 +310,9 @@ def test_api_keys_are_on_and_every_secret_is_a_generated_file():
     assert set(SERVICES["redis"]["secrets"]) == {"redis_password", "redis_admin_password"}
     simulator = SERVICES["simulator"]
     assert simulator["secrets"] == ["simulator_api_key"]
-    command = simulator["command"]
-    assert command[command.index("--api-key-file") + 1] == "/run/secrets/simulator_api_key"
-    assert "--api-key" not in command
+    for command in (simulator["command"], TEST_OVERRIDE["services"]["simulator"]["command"]):
+        assert command[command.index("--api-key-file") + 1] == "/run/secrets/simulator_api_key"
+        assert "--api-key" not in command
     assert set(COMPOSE["secrets"]) == set(SECRETS)
     for name, secret in COMPOSE["secrets"].items():
         # Files outside the repository, made by whoever runs the topology: never committed.
