@@ -222,7 +222,9 @@ def test_keep_alive_and_the_connection_limit_apply(
     assert _response(kept).startswith(b"HTTP/1.1 200 ")
     _closed_after(kept, 4.0)  # uvicorn's default keep-alive is 5 s
     held = [_open(s), _open(s)]  # with the next one, three open connections
-    time.sleep(0.2)
+    for sock in held:  # answered: the server holds both (for the 1 s keep-alive)
+        sock.sendall(HEAD)
+        assert _response(sock).startswith(b"HTTP/1.1 200 ")
     extra = _open(s)
     extra.sendall(HEAD)
     assert _response(extra).startswith(b"HTTP/1.1 503 ")

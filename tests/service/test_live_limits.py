@@ -169,7 +169,10 @@ def test_a_slow_feed_catches_up_at_once_and_each_feed_keeps_to_its_limit() -> No
         await fast.aclose()
         await slow.aclose()
         # the poll's limit is 1 now: robot 1 was never read at it, and comes in unwritten
-        await asyncio.sleep(0.2)
+        polled = store.polls[None]
+        async with asyncio.timeout(5.0):  # a poll at the new limit, whenever it comes
+            while store.polls[None] < polled + 2:
+                await asyncio.sleep(0.01)
         del store.records[ids[2]]
         _, update = await next_event(one)
         assert seqs(update, ids[1]) == [1] and update["ended"] == [ids[2]]
