@@ -298,7 +298,9 @@ def measure(kind: str | None, ctx: dict[str, Any], args: argparse.Namespace) -> 
             child.start()
             if queue.get(timeout=120) != "ready":
                 raise RuntimeError(f"the {kind} flood did not start")
+        cpu_start, started = cpu_seconds(pid), time.monotonic()
         probed = ctx["probe"](duration_s=args.duration)
+        cpu_during = (cpu_seconds(pid) - cpu_start) / (time.monotonic() - started)
         a = {**probed.summary(), "statuses": probed.status_counts}
         if child is not None:
             statuses = queue.get(timeout=args.duration + 90)
@@ -321,6 +323,7 @@ def measure(kind: str | None, ctx: dict[str, Any], args: argparse.Namespace) -> 
         "a_failed_frames": a["errors"] + feeder.failed - failed0,
         "rss_mib_before": round(rss0, 1),
         "rss_mib_after": round(rss1, 1),
+        "cpu_share_during": round(cpu_during, 3),
         "cpu_share_2s_after": round(cpu_after, 3),
         "b_statuses": statuses,
         "b_refused": sum(refused.values()),
@@ -330,8 +333,8 @@ def measure(kind: str | None, ctx: dict[str, Any], args: argparse.Namespace) -> 
 
 def table(rows: list[dict[str, Any]]) -> str:
     lines = [
-        "flood      A p50 ms x idle  A p99 ms x idle A lost A fail  RSS MiB before>after CPU 2s "
-        "B refused (by status)"
+        "flood      A p50 ms x idle  A p99 ms x idle A lost A fail  RSS MiB before>after "
+        "CPU during, 2s after  B refused (by status)"
     ]
     for r in rows:
         a = r["a"]
@@ -340,7 +343,8 @@ def table(rows: list[dict[str, Any]]) -> str:
         lines.append(
             f"{r['flood']:9s} {a['p50_ms']:9.2f} {r['a_p50_ratio']:6.2f} {a['p99_ms']:9.2f} "
             f"{r['a_p99_ratio']:6.2f} {r['a_lost_sessions']:6d} {r['a_failed_frames']:6d} "
-            f"{rss:>21s} {r['cpu_share_2s_after']:6.2f} {r['b_refused']} ({refused or '-'})"
+            f"{rss:>21s} {r['cpu_share_during']:6.2f} {r['cpu_share_2s_after']:6.2f}       "
+            f"{r['b_refused']} ({refused or '-'})"
         )
     return "\n".join(lines)
 

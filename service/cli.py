@@ -155,6 +155,7 @@ def serve_command(args: argparse.Namespace) -> int:
         timeout_keep_alive=max(1, math.ceil(settings.keep_alive_s)),  # uvicorn: whole seconds
         ws_max_size=stream.WS_MAX_SIZE,
         ws_max_queue=stream.WS_MAX_QUEUE,
+        ws_per_message_deflate=stream.WS_PER_MESSAGE_DEFLATE,
     )
     return 0
 

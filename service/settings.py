@@ -16,6 +16,9 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+#: ONNX Runtime's spin-waiting (:attr:`Settings.intra_op_spinning`).
+Spinning = Literal["during-runs", "always", "never"]
+
 ENV_PREFIX = "HYNN_"
 
 
@@ -29,11 +32,12 @@ class Settings(BaseSettings):
     )
     variant: Literal["fp32", "int8"] = Field(default="fp32", description="ONNX variant to serve.")
     intra_op_threads: int = Field(default=2, ge=1, description="ONNX Runtime intra-op threads.")
-    intra_op_spinning: bool = Field(
-        default=True,
-        description="Let ONNX Runtime's idle intra-op threads spin-wait for the next run: the "
-        "most frames/s, but they hold a core between frames; false on a host shared with other "
-        "busy processes.",
+    intra_op_spinning: Spinning = Field(
+        default="during-runs",
+        description="When ONNX Runtime's intra-op threads spin-wait for work instead of sleeping: "
+        "'during-runs' (inside a run, and stopped as soon as the last run returns, so an idle "
+        "or lightly loaded server holds no core), 'always' (between runs too: each thread keeps "
+        "a core busy while any frames arrive) or 'never'.",
     )
     batching: bool = Field(default=True, description="Micro-batch concurrent requests per model.")
     max_batch: int = Field(default=32, ge=1, le=4096, description="Largest micro-batch, frames.")

@@ -57,6 +57,10 @@ _DENIAL = "websocket.http.response"  # the ASGI extension for an HTTP answer to 
 #: every antenna's features), with a little slack. A bigger one is refused from its frame
 #: header, before its payload is buffered, and closes the connection (1009).
 WS_MAX_SIZE = STREAM_HEADER.size + N_ANTENNAS * BYTES_PER_ANTENNA + 1024
+#: No permessage-deflate (``ws_per_message_deflate``): a message then costs the server what it
+#: weighs on the wire, :data:`WS_MAX_SIZE` holds from the frame header (a compressed message is
+#: only known to be too big once inflated), and float32 CSI gains little from deflate anyway.
+WS_PER_MESSAGE_DEFLATE = False
 #: Messages uvicorn's WebSocket implementation may hold for the app (``ws_max_queue``).
 WS_MAX_QUEUE = 4
 #: Messages waiting on one connection to be located. A robot has a frame or two in flight;

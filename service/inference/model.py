@@ -13,6 +13,7 @@ import numpy as np
 import onnxruntime as ort
 
 from csi.bundle import MANIFEST_FILE, BundleError, BundleManifest
+from service.settings import Spinning
 
 log = logging.getLogger("service.inference.model")
 
@@ -38,7 +39,11 @@ class Model:
 
     @classmethod
     def load(
-        cls, bundle_dir: Path, variant: str = "fp32", threads: int = 2, spinning: bool = True
+        cls,
+        bundle_dir: Path,
+        variant: str = "fp32",
+        threads: int = 2,
+        spinning: Spinning = "during-runs",
     ) -> Model:
         manifest = BundleManifest.load(bundle_dir)
         if variant not in manifest.variants:
@@ -52,7 +57,10 @@ class Model:
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.add_session_config_entry("session.intra_op.allow_spinning", str(int(spinning)))
+        allow = "0" if spinning == "never" else "1"
+        options.add_session_config_entry("session.intra_op.allow_spinning", allow)
+        if spinning == "during-runs":  # the threads sleep once the last concurrent run returns
+            options.add_session_config_entry("session.force_spinning_stop", "1")
         session = ort.InferenceSession(
             str(manifest.variant_path(bundle_dir, variant)),
             sess_options=options,

@@ -111,7 +111,7 @@ class MemorySessionStore:
             seen, sid = self._idempotency[named]
             if seen != fingerprint:
                 raise IdempotencyConflict(idempotency_key)
-            return self._take(sid).record.model_copy(deep=True)
+            return self._take(sid).record.clone()
         owner = self._owners.get(key)
         quota = quota_of(record.owner, self.max_sessions_per_key, self.max_sessions)
         excess = (len(owner.used) if owner else 0) - quota + 1
@@ -134,7 +134,7 @@ class MemorySessionStore:
         return record
 
     async def get(self, session_id: str) -> SessionRecord:
-        return self._take(session_id).record.model_copy(deep=True)
+        return self._take(session_id).record.clone()
 
     async def delete(self, session_id: str) -> bool:
         return self._forget(session_id) is not None
@@ -144,7 +144,7 @@ class MemorySessionStore:
         # exception in ``change`` leaves the stored record untouched (and records handed out
         # by poll_owner never change under their reader).
         entry = self._take(session_id)
-        record = entry.record.model_copy(deep=True)
+        record = entry.record.clone()
         result = change(record)
         entry.record = record
         self._touch(session_id, entry, written=True)
@@ -165,9 +165,7 @@ class MemorySessionStore:
         return OwnerPoll(live, changed, self._version)
 
     async def sessions_of(self, owner: str | None, limit: int = 100) -> list[SessionRecord]:
-        return [
-            r.model_copy(deep=True) for r in (await self.poll_owner(owner, limit, None)).changed
-        ]
+        return [r.clone() for r in (await self.poll_owner(owner, limit, None)).changed]
 
     async def count(self) -> int:
         self._expire()

@@ -12,6 +12,7 @@ owner's sessions by write version (:meth:`SessionStore.poll_owner`).
 
 from __future__ import annotations
 
+import pickle
 import secrets
 import time
 from collections.abc import Callable
@@ -70,6 +71,13 @@ class SessionRecord(BaseModel):
     #: live map reads it there, and strings keep the copy and the JSON round trip a record
     #: takes on every frame cheap (a deep copy of numbers in lists cost 4 x more).
     trail: list[str] = Field(default_factory=list)
+
+    def clone(self) -> SessionRecord:
+        """A deep copy, by a pickle round trip: the record is plain data, and this costs about a
+        third of ``model_copy(deep=True)`` (``copy.deepcopy``), which the memory store pays twice
+        on every session frame."""
+        copy: SessionRecord = pickle.loads(pickle.dumps(self, pickle.HIGHEST_PROTOCOL))
+        return copy
 
     def remember(self, rows: list[list[float | None]]) -> None:
         """Append result rows to the trail, keeping the last :data:`TRAIL_LENGTH`."""

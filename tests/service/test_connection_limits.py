@@ -55,6 +55,9 @@ def test_oversized_messages_close_their_sockets_and_memory_stays_bounded(
         sid = c.post("/sessions", json={"model": KNN16}).json()["session_id"]
     url = ws_url(s, f"session_id={sid}&layout=cartesian")
     with connect(url, additional_headers=HEADERS, open_timeout=10) as ws:  # warm up the path
+        # the client offers permessage-deflate; the server takes none: a compressed message
+        # would be known to be too big only once inflated
+        assert "Sec-WebSocket-Extensions" not in ws.response.headers
         ws.send(valid_message(0.0))
         assert "filtered" in ws.recv(timeout=10)
     before = rss_mb(s.process.pid)

@@ -16,6 +16,7 @@ from csi.bundle import BundleError
 from service.inference.batcher import MicroBatcher
 from service.inference.model import Model, discover_bundles
 from service.quotas import Refused
+from service.settings import Spinning
 from tests.service.conftest import in_process
 from tests.service.frames import csi_json, frames_at
 
@@ -31,6 +32,24 @@ def test_discover_bundles(models_dir: Path, tmp_path: Path) -> None:
     assert discover_bundles(models_dir / "ula-8") == [models_dir / "ula-8"]
     with pytest.raises(BundleError, match="does not exist"):
         discover_bundles(tmp_path / "none")
+
+
+@pytest.mark.parametrize(
+    ("spinning", "allow", "stop"),
+    [("during-runs", "1", "1"), ("always", "1", None), ("never", "0", None)],
+)
+def test_spinning_setting_reaches_onnx_runtime(
+    models_dir: Path, spinning: Spinning, allow: str, stop: str | None
+) -> None:
+    """'during-runs' spins inside a run only: ONNX Runtime stops the threads when it returns."""
+    model = Model.load(models_dir / "ula-16-knn", threads=2, spinning=spinning)
+    got = model.session.get_session_options()
+    assert got.get_session_config_entry("session.intra_op.allow_spinning") == allow
+    if stop is None:
+        with pytest.raises(RuntimeError, match="does not have configuration"):
+            got.get_session_config_entry("session.force_spinning_stop")
+    else:
+        assert got.get_session_config_entry("session.force_spinning_stop") == stop
 
 
 def test_int8_variant_loads_and_agrees_with_fp32(models_dir: Path) -> None:
