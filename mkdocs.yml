@@ -19,6 +19,9 @@ nav:
   - Measurements: measurements.md
   - Decisions:
       - decisions/001-per-key-limits.md
+      - decisions/002-filter-tuning.md
+      - decisions/003-training-defaults.md
+      - decisions/004-load-generator.md
   - Reference:
       - Overview: reference/index.md
       - The wire protocol: reference/wire.md

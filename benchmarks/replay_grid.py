@@ -1,6 +1,6 @@
 """The experiment grid's tracking filters replayed offline, to compare filter tunings in seconds.
 
-``hynn simulate`` streams every run over HTTP (4-5 minutes for the 48 cells on two cores); the
+``hynn simulate`` streams every run over HTTP (minutes for the 48 cells on two cores); the
 filter's part of it is deterministic, so this replays it without the service: the frames are made
 as the experiment makes them (``simulator_client.experiment.make_frames``, the same seeds), each
 bundle's ONNX graph gives the fixes and their per-frame stds and correlations (the fix's R, as the

@@ -58,8 +58,9 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--loadtest-duration",
         type=float,
-        # 32 points (4 antenna counts x 2 encodings x 4 loads): 4 s each keeps a cached demo,
-        # the odometry runs included, under 5 minutes on a 2-core machine
+        # 32 points (4 antenna counts x 2 encodings x 4 loads), each short enough that a cached
+        # demo, the odometry runs included, stays within its target (docs/measurements.md, the
+        # demo's timings)
         default=4.0,
         help="seconds per load-test point",
     )

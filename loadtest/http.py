@@ -128,7 +128,8 @@ def run_load(
             if in_flight == 0 and (now >= end or sent >= max_requests):
                 break
             # Wake for the next due time only when a connection is free to send it: a busy
-            # wait for requests that must queue anyway took 77 % of a core from the server.
+            # wait for requests that must queue anyway takes the server's CPU
+            # (docs/decisions/004-load-generator.md).
             wait_for_due = rate is not None and idle and sent < max_requests
             timeout = max(0.0, min(0.05, next_due - now)) if wait_for_due else 0.05
             for key, _ in selector.select(timeout):

@@ -1,8 +1,8 @@
 """What both load generators share: the loopback target, a raw socket, and what a run measured.
 
 On a 2-core machine the client shares the CPU with the server, so it must cost far less than
-the server per request: one async httpx process saturates its own core near 800 requests/s, while
-a raw keep-alive client drives uvicorn past 3,000/s. So each request is a prepared byte string on
+the server per request: an async httpx client saturates its own core long before the server
+does (docs/decisions/004-load-generator.md). So each request is a prepared byte string on
 a non-blocking socket, one selector loop per run.
 
 Only loopback addresses are accepted: load is never sent anywhere else.

@@ -3,5 +3,5 @@
 ``nets`` holds the networks, ``train`` the data preparation and training, ``bundle`` the export
 and checkpoints, ``evaluate`` the measurements; ``pipeline`` joins them into ``hynn train``'s
 bundles, ``adapt`` and ``parallel`` build on it, and ``cli``/``commands`` are the ``hynn``
-subcommands (see README.md).
+subcommands (docs/getting-started.md).
 """

@@ -1,7 +1,8 @@
 """The training defaults of ``hynn train``: one home, importable without numpy or torch.
 
-They are the best configuration measured on the 20 mm store (docs/measurements.md, "Ablation");
-``train/config.py``, ``pipeline.py``, ``cli.py`` and ``hynn demo`` all read them from here.
+They are the best configuration measured on the 20 mm store
+(docs/decisions/003-training-defaults.md); ``train/config.py``, ``pipeline.py``, ``cli.py`` and
+``hynn demo`` all read them from here.
 """
 
 from __future__ import annotations
@@ -27,32 +28,24 @@ PROFILE_NAMES = (
 DEFAULT_PROFILE = "angle-taps"
 #: Epochs of the schedule by antenna count, of the clean network and of the noise expert:
 #: ``(from_antennas, epochs)`` pairs, the last one at or below the count applies (``--epochs N``
-#: sets one for all). An 8-antenna epoch costs a sixth of a 64-antenna one and its network
-#: still improves at epoch 60; the 64-antenna one gains 2 mm from 60 to 90 epochs, which the
-#: cached input transforms pay for (docs/measurements.md, "Cached input transforms, and 90
-#: epochs at 64 antennas"). The experts' longer schedules at 8 and 64 antennas fit the 20
-#: minutes since the counts train side by side (docs/measurements.md, "The noise experts'
-#: epochs"); both 16-antenna networks were still improving at epoch 60, and 90 epochs err 17 %
-#: less without noise and 7 % less at 'high' noise for 74 s more (docs/measurements.md, "90
-#: epochs at 16 antennas"). 32 antennas keep 60: the process that trains 8, 16 and 32 antennas
-#: one after the other is the longer of the two.
+#: sets one for all): as long as each count's network still gains, within the time the counts
+#: take side by side; 32 antennas keep the fewest, since the process that trains 8, 16 and 32
+#: antennas one after the other is the longer of the two (docs/decisions/003-training-defaults.md).
 DEFAULT_EPOCHS: tuple[tuple[int, int], ...] = ((8, 150), (16, 90), (32, 60), (64, 90))
 DEFAULT_BATCH_SIZE = 128
 #: Peak learning rate of the one-cycle schedule (the constant rate with ``--schedule constant``).
 DEFAULT_LEARNING_RATE = 2e-3
 #: AdamW's weight decay by antenna count, ``(from_antennas, decay)`` pairs as for the epochs
 #: (``--weight-decay D`` sets one for all). The 64-antenna network reads 12,800 inputs for
-#: 13,500 training rows and fits its training rows several times better than its validation
-#: rows; 1e-1 there measured 1-2 mm better on the random split with two seeds, while 5e-2 at 8,
-#: 16 and 32 antennas was no better (docs/measurements.md, "Weight decay by antenna count").
+#: 13,500 training rows and overfits them without a stronger decay, which the smaller networks
+#: do not need (docs/decisions/003-training-defaults.md).
 DEFAULT_WEIGHT_DECAY: tuple[tuple[int, float], ...] = ((8, 1e-2), (64, 1e-1))
 SCHEDULES = ("onecycle", "constant")
 DEFAULT_SCHEDULE = "onecycle"
 #: Training loss: ``mse`` = the mean squared error of the scaled coordinates; ``euclidean`` = the
-#: mean distance between estimate and truth, the error reported. The distance is 1-4 mm better
-#: on the random split at every antenna count but worse on the 8-antenna spatial split, for the
-#: int8 graphs at 16 and 32 antennas, and for the odometry filter at 64 (docs/measurements.md,
-#: "The angle x delay image, the loss, and epochs by antenna count").
+#: mean distance between estimate and truth, the error reported. The distance gains on the
+#: random split but loses on the spatial split, the int8 graphs and the odometry filter
+#: (docs/decisions/003-training-defaults.md).
 LOSSES = ("mse", "euclidean")
 DEFAULT_LOSS = "mse"
 #: Early stopping: epochs without a better validation mean error before training stops, at

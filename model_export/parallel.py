@@ -1,9 +1,8 @@
 """Training the bundles of several antenna counts at once, one process each.
 
-A training step of these networks keeps two cores only partly busy. On this project's 2-core
-machine (``benchmarks/bench_model.py --train-jobs``) one process on both cores makes 167 / 47
-cached steps a second at 8 / 64 antennas, and two one-thread processes side by side 235 / 66
-between them: 1.4-1.6 x the work at every antenna count. So ``hynn train`` runs one process
+A training step of these networks keeps two cores only partly busy: one-thread processes side
+by side do more work between them than one process on every core
+(docs/decisions/003-training-defaults.md). So ``hynn train`` runs one process
 per antenna count, as many at once as the cores and the memory allow, each with its share of
 the threads. A process holds its count's features in memory (the store's memory map is
 shared), which is what bounds the jobs on a large store.
@@ -22,8 +21,8 @@ from typing import Any
 from csi.geometry import N_SUBCARRIERS
 from model_export.train.config import TrainConfig
 
-#: A training process's peak resident memory over its features' size (float32 rows x A x 200):
-#: the 64-antenna bundle of the 20 mm store peaks at 3.1 GB for 0.81 GB of features.
+#: A training process's peak resident memory over its features' size (float32 rows x A x 200),
+#: with a margin over the largest measured (docs/decisions/003-training-defaults.md).
 MEMORY_PER_FEATURE_BYTE = 4.0
 #: Share of the available memory the jobs running at once may plan to use.
 MEMORY_SHARE = 0.8

@@ -104,7 +104,8 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
         "it: its protocol is in docs/api.md, section 'The /stream WebSocket'.",
         lifespan=lifespan,
         # /metrics is the service's telemetry; FastAPI's OpenTelemetry hook looked up the global
-        # providers (reading os.environ) on every request: 7 % of the GIL at 1,900 frames/s.
+        # providers (reading os.environ) on every request (docs/measurements.md, the server's
+        # time by stage, ``benchmarks/profile_service.py``).
         telemetry={"tracing": False, "metrics": False, "logs": False},
     )
     state = AppState(

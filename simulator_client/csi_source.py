@@ -129,8 +129,9 @@ def fit_noise(
 ) -> PolarNoise:
     """The paper's noise with its modulus range taken from (a seeded sample of) a store.
 
-    The store stands in for the training partition: its extremes over 85 % or 100 % of a dense
-    grid are the same to a few per mille, and sampling bounds the cost on the 252k-row store.
+    The store stands in for the training partition: on a dense grid its extremes hardly depend
+    on which share of it is taken (docs/decisions/003-training-defaults.md), and sampling bounds
+    the cost on the 252k-row store.
     """
     n = len(store)
     rows = (

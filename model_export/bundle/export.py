@@ -59,8 +59,8 @@ _EXACT_MODULES = ("/tinto/", "/spread/", "/delay_taps/", "/angle_taps/", "/angle
 
 def _exact_matmuls(model_path: Path) -> list[str]:
     """MatMul nodes of constant transforms (the TINTO painting, the noise gate's and the
-    network's DFTs): keep them exact, in fp32; int8 is for learned weights. The delay taps
-    quantised with the rest took the 8-antenna int8 graph to 175 mm against 47 in fp32.
+    network's DFTs): keep them exact, in fp32; int8 is for learned weights, and quantised
+    delay taps ruin the int8 graph's accuracy (docs/decisions/003-training-defaults.md).
     The exporter names nodes after the module path.
     """
     import onnx

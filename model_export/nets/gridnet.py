@@ -44,16 +44,13 @@ class GridProfile:
     image_width: int = 128
     head: int = 128
     #: Dropout after each dense layer by antenna count: ``(from_antennas, rate)`` pairs, the
-    #: last one at or below the network's count applies. Measured on the 20 mm store
-    #: (docs/measurements.md, "Dropout by antenna count"): at 8 and 16 antennas the networks
-    #: underfit in their 30 epochs and dropout cost accuracy on both splits; at 32 and 64
-    #: (6,400 and 12,800 inputs for 13,500 training rows) the spatial split needs it.
+    #: last one at or below the network's count applies: the small networks underfit and lose
+    #: accuracy with dropout, the large ones (6,400 and 12,800 inputs for 13,500 training rows)
+    #: need it on the spatial split (docs/decisions/003-training-defaults.md).
     dropout: tuple[tuple[int, float], ...] = ((8, 0.0), (32, 0.1))
     #: Share of training rows whose image-branch features the hybrid drops (:class:`RowDropout`),
-    #: by antenna count as ``dropout``. Measured on the 20 mm store (docs/measurements.md,
-    #: "Image rows dropped in training"): at 8 and 16 antennas, whose dense layers have no
-    #: dropout, 0.3 is 2-6 mm better on the random split and 2-7 mm worse on the spatial split
-    #: (two seeds each); at 32 and 64 it is 10-12 mm worse on the random split.
+    #: by antenna count as ``dropout``: the regulariser of the counts whose dense layers have no
+    #: dropout, a loss where they have it (docs/decisions/003-training-defaults.md).
     branch_dropout: tuple[tuple[int, float], ...] = ((8, 0.3), (32, 0.0))
     #: Read the frame's delay taps -T..T (:class:`~model_export.nets.inputs.DelayTaps`) instead of
     #: its 100 subcarriers; ``None`` = the subcarriers.
@@ -161,7 +158,7 @@ class GridNet(Backbone):
                 shape = (2, n_antennas, n_columns)
             c1, c2, c3 = profile.conv_channels
             # Stride 2 from the first layer and ReLU: a full-resolution first layer and GELU
-            # took 65 % of a 64-antenna training step (docs/measurements.md, "Training cost").
+            # dominated a training step (docs/decisions/003-training-defaults.md).
             convs = nn.Sequential(
                 nn.Conv2d(shape[0], c1, 3, stride=2, padding=1),
                 nn.ReLU(),

@@ -43,7 +43,7 @@ PROFILES: dict[str, Profile] = {
         cnn_dense=(256, 128, 64, 32),
         head=(64, 32, 16, 8),
     ),
-    # Chosen by measurement for a 2-core CPU (docs/measurements.md, "Training cost"): the first
+    # Chosen by measurement for a 2-core CPU (docs/decisions/003-training-defaults.md): the first
     # dense layer (F wide) and the first conv block (35 x 35) dominate the cost, so those are the
     # narrowed ones.
     "compact": Profile(

@@ -57,8 +57,8 @@ class FrameNormaliser(nn.Module):
 
     def forward(self, raw: torch.Tensor) -> torch.Tensor:
         # the frame's elements as one axis of (re, im) pairs: sums over one axis, and the polar
-        # layout's power straight from its moduli (64 antennas, 128 frames, one core: 10.0
-        # against 15.6 ms for the same algebra on [B, A, 100, 2] views)
+        # layout's power straight from its moduli: cheaper than the same algebra on
+        # [B, A, 100, 2] views (docs/decisions/003-training-defaults.md)
         width = 2 * self.n_antennas * N_SUBCARRIERS
         if self.layout == "cartesian" and self.kind == "cartesian":
             return raw.reshape(-1, width)
@@ -135,14 +135,14 @@ class AngleDelay(nn.Module):
         return torch.sqrt(dr * dr + di * di + _EPS).unsqueeze(1)
 
 
-#: Delay taps around tap 0 that hold a clean frame's line of sight and first reflections:
-#: 94 % of the synthetic channel's energy is in tap 0, 97.6 % of the real samples' in taps -2..2.
+#: Delay taps around tap 0 that hold a clean frame's line of sight and first reflections, in
+#: the synthetic channel and in the real samples alike (docs/decisions/003-training-defaults.md).
 LINE_OF_SIGHT_TAPS = (-2, -1, 0, 1, 2)
 
 
 #: Antennas the spread is measured on, evenly spaced over the array (edge elements see more
-#: delay spread than central ones): the noise is independent per element, so 800 elements
-#: estimate the share as well as 6,400 do, at an eighth of the cost.
+#: delay spread than central ones): the noise is independent per element, so a few antennas'
+#: elements estimate the share as well as all of them (docs/decisions/003-training-defaults.md).
 SPREAD_ANTENNAS = 8
 
 
@@ -170,8 +170,9 @@ class DelayTaps(nn.Module):
         self.register_buffer("fs_re", torch.from_numpy(fs_re))
         self.register_buffer("fs_im", torch.from_numpy(fs_im))
         # The complex product as one real one on the pairs as they lie (re, im per subcarrier
-        # in, re, im per tap out): 2.1 against 7.2 ms for four products on strided halves (64
-        # antennas, 128 frames, one core). fs_re, fs_im stay: bundles' checkpoints hold them.
+        # in, re, im per tap out), cheaper than four products on strided halves
+        # (docs/decisions/003-training-defaults.md). fs_re, fs_im stay: bundles' checkpoints hold
+        # them.
         pair = np.zeros((2 * N_SUBCARRIERS, 2 * self.n_taps), np.float32)
         pair[0::2, 0::2], pair[1::2, 0::2] = fs_re, -fs_im
         pair[0::2, 1::2], pair[1::2, 1::2] = fs_im, fs_re
@@ -203,10 +204,12 @@ class AngleTaps(nn.Module):
 
     def forward(self, taps: torch.Tensor) -> torch.Tensor:
         # antennas last and contiguous: one [B*T, A] x [A, A] product per part (the DFT matrix
-        # is symmetric); on strided views the products are 40 x slower
+        # is symmetric); strided views make the products far slower
+        # (docs/decisions/003-training-defaults.md)
         h = taps.reshape(-1, self.n_antennas, self.n_taps, 2).permute(3, 0, 2, 1).contiguous()
         ar, ai = complex_matmul(h[0], h[1], self.fa_re, self.fa_im)
-        return torch.stack([ar, ai], dim=1).transpose(2, 3).contiguous()  # 5-10 % off the CNN
+        # contiguous: cheaper for the CNN that reads it (docs/decisions/003-training-defaults.md)
+        return torch.stack([ar, ai], dim=1).transpose(2, 3).contiguous()
 
 
 class DelaySpread(nn.Module):
@@ -214,8 +217,8 @@ class DelaySpread(nn.Module):
 
     An inverse DFT over the subcarriers (unitary, so the frame's energy is unchanged) of only
     the taps in :data:`LINE_OF_SIGHT_TAPS`, on :data:`SPREAD_ANTENNAS` of the antennas: a
-    clean frame keeps 94-99.7 % of its energy there, while the paper's noise spreads evenly
-    over all 100 taps (shares: docs/measurements.md, "Noise"). Common phase and gain change
+    clean frame keeps nearly all of its energy there, while the paper's noise spreads evenly
+    over all 100 taps (docs/decisions/003-training-defaults.md). Common phase and gain change
     nothing.
     """
 

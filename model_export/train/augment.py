@@ -3,10 +3,9 @@
 The simulator adds :class:`csi.noise.PolarNoise` to polar features before a client converts
 them to the bundle's layout, so rows here get the same: to polar, noise, back to the layout.
 Training draws the noise with torch's generator (seeded from the numpy one, so a resumed run
-repeats): a 64-antenna batch of 128 rows needs 1.6 M standard-normal draws, 34 ms with
-numpy's and 6 ms with torch's on this project's machine. That is still most of a batch's
-augmentation, so an epoch draws one pool (:class:`DrawPool`) and every batch reads it at a
-random offset (`benchmarks/bench_model.py --train-step`: 11.6 against 4.2 ms a batch).
+repeats), which is faster than numpy's; drawing is still most of a batch's augmentation, so an
+epoch draws one pool (:class:`DrawPool`) and every batch reads it at a random offset
+(docs/decisions/003-training-defaults.md).
 """
 
 from __future__ import annotations

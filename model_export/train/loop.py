@@ -119,8 +119,8 @@ class _Loop:
         self.steps = max(1, len(self.train_rows) // self.batch)
         # The std head is fitted after training, on held-out rows (train/uncertainty.py).
         params = [p for n, p in model.named_parameters() if not n.startswith("std_head.")]
-        # fused: one kernel over every parameter (`benchmarks/bench_model.py --train-step`: a
-        # cached step 1.12 x faster at 64 antennas, 1.35 x at 8)
+        # fused: one kernel over every parameter, a faster step at every antenna count
+        # (docs/decisions/003-training-defaults.md)
         self.optimiser = torch.optim.AdamW(
             params,
             lr=config.learning_rate,
@@ -155,7 +155,8 @@ class _Loop:
 
     def cache_train_rows(self) -> None:
         """Compute the training rows' :meth:`LocaliserNet.fixed` once, when they fit in
-        :data:`FIXED_CACHE_BYTES` (a third of a 64-antenna step otherwise, every step)."""
+        :data:`FIXED_CACHE_BYTES`: otherwise every step recomputes them
+        (docs/decisions/003-training-defaults.md)."""
         width = int(self.val_fixed.shape[1])
         if len(self.train_rows) * width * 4 <= FIXED_CACHE_BYTES:
             self.cached_rows = np.unique(self.train_rows)

@@ -1,10 +1,10 @@
 """The noise expert: a second network trained on the paper's noise, and the gate in front of it.
 
 A network trained on clean rows reads the phase of every element, which the paper's 'medium'
-and 'high' noise destroy; one trained on noisy rows loses a factor of two or more on clean
-rows (docs/measurements.md, "Noise"). A frame shows which case it is: the share of its energy
-away from the line-of-sight delay taps (:class:`~model_export.nets.inputs.DelaySpread`) is
-below 0.07 on clean frames and above 0.2 with the paper's 'low' noise. So a bundle carries both
+and 'high' noise destroy; one trained on noisy rows is much worse on clean rows. A frame shows
+which case it is: the share of its energy away from the line-of-sight delay taps
+(:class:`~model_export.nets.inputs.DelaySpread`) is far lower on clean frames than with the
+paper's 'low' noise (docs/decisions/003-training-defaults.md). So a bundle carries both
 networks and the threshold, fitted here on training rows, picks one per frame inside the graph.
 """
 

@@ -69,7 +69,7 @@ class SessionRecord(BaseModel):
     #: The latest results, oldest first, one row per frame (:data:`TRAIL_FIELDS`), each kept as
     #: its JSON text: the store is the one place that sees every frame of every worker, so the
     #: live map reads it there, and strings keep the copy and the JSON round trip a record
-    #: takes on every frame cheap (a deep copy of numbers in lists cost 4 x more).
+    #: takes on every frame cheap (docs/measurements.md#what-the-live-maps-trail-costs-per-frame).
     trail: list[str] = Field(default_factory=list)
 
     def clone(self) -> SessionRecord:

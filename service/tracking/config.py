@@ -23,9 +23,9 @@ class KalmanConfig:
     #: Re-localise once this many rejected fixes agree with each other.
     reinit_after: int = 2
     #: Re-localise at a single rejected fix whose squared Mahalanobis distance from the track,
-    #: under the fix's own covariance, exceeds this: on the default bundles' test and
-    #: validation rows no fix's distance from the truth reached 150 (clean or noisy), while a
-    #: kidnapping by 1 m against fixes of 30-60 mm gives 280-1100.
+    #: under the fix's own covariance, exceeds this: beyond any distance the default bundles'
+    #: fixes reached from the truth, short of what a kidnapping by 1 m gives
+    #: (docs/decisions/002-filter-tuning.md).
     jump_chi2: float = 200.0
     #: Initial velocity standard deviation, m/s, when the filter starts from a measurement.
     initial_speed_std: float = 1.0
@@ -44,8 +44,8 @@ class FilterTuning:
     #: Heading variance, rad^2, when the heading is not known (uniform on the circle).
     unknown_heading_var: float = math.pi**2 / 3
     #: Prior variance of the wheel scale (true over assumed wheel radius): 1.5 % sigma, the
-    #: order of a datasheet's radius against a real wheel's. On the experiment grid's 24-40 s
-    #: routes a wider prior (2.5 %, 5 %) let correlated fix errors pull the scale about.
+    #: order of a datasheet's radius against a real wheel's; a wider prior lets correlated fix
+    #: errors pull the scale about (docs/decisions/002-filter-tuning.md).
     scale_prior_var: float = 0.015**2
     #: Random walk of the wheel scale, 1/s (it changes slowly: load, wear, floor).
     scale_var: float = 1e-6
@@ -58,10 +58,7 @@ class FilterTuning:
     fix_covariance_scale: float = 8.0
     #: The same for a unicycle track (one that has the robot's odometry): between fixes it
     #: dead-reckons, drifting with the wheels' slip and the heading's error, so its newer fixes are
-    #: worth more to it. Over five seeds of the experiment grid with the default bundles
-    #: (``benchmarks/replay_grid.py --seeds 0 1 2 3 4``, docs/measurements.md), 8 -> 4 gave 224
-    #: instead of 219 of 240 cells at half the raw error or less, the same 68 of 80 recoveries and a
-    #: lower mean ratio with every seed; 2 gave 225 and 69, within a draw's difference of 4.
+    #: worth more to it (docs/decisions/002-filter-tuning.md).
     odometry_fix_covariance_scale: float = 4.0
     #: Heading hypotheses, evenly spread on the circle, a unicycle track starts with when
     #: nothing tells its heading (after a re-localisation, or a start without one): a bank of
@@ -72,24 +69,20 @@ class FilterTuning:
     heading_resolved_var: float = math.radians(10.0) ** 2
     #: The share of an independent fix's evidence one fix brings when it weighs the heading
     #: hypotheses (its likelihood raised to this power): the fixes err alike for several
-    #: frames, and a bank that counts each as independent settles on a run of them. Chosen
-    #: among 1, 0.25 and 0.125 on the experiment grid with odometry (docs/measurements.md).
+    #: frames, and a bank that counts each as independent settles on a run of them
+    #: (docs/decisions/002-filter-tuning.md).
     heading_evidence: float = 0.25
     #: After an odometry track re-localises, the track it left is kept, dead-reckoned on the
     #: same odometry, for this many fixes: two noisy fixes that err alike can pass for a
     #: kidnapping, and the fixes that follow tell which track explains them.
     revert_fixes: int = 8
     #: The log-likelihood ratio of those fixes (Student-t, under the covariance the update weighs
-    #: them with) beyond which the filter goes back to the track it left. Over five seeds of the
-    #: experiment grid (``benchmarks/replay_grid.py``, docs/measurements.md) 2 took back 9 false
-    #: re-localisations of 240 odometry runs and none of the 80 kidnappings; with the twist at its
-    #: stated variances, 226 instead of 224 cells at half the raw error or less, the same
-    #: recoveries; 3 and 4 gave 225.
+    #: them with) beyond which the filter goes back to the track it left: low enough to take back
+    #: false re-localisations, high enough to keep every real kidnapping
+    #: (docs/decisions/002-filter-tuning.md).
     revert_llr: float = 2.0
     #: The twist's stated variances are taken as this many times theirs: a wheel's slip persists
     #: over many odometry messages (1 s in the simulator, 12 messages), while the filter treats each
-    #: twist as independent and would trust the dead-reckoned track too long. Over five seeds of the
-    #: experiment grid (``benchmarks/replay_grid.py``, docs/measurements.md) 2, 4 and 6 gave 228
-    #: instead of 226 of 240 cells at half the raw error or less, and 4 a lower mean ratio to the
-    #: raw error with four seeds (the same with the fifth); 12 gave 227, 30 gave 221.
+    #: twist as independent and would trust the dead-reckoned track too long
+    #: (docs/decisions/002-filter-tuning.md).
     odometry_variance_scale: float = 4.0

@@ -10,13 +10,13 @@
   which see the distance really covered, estimate it.
 
 States are lists of floats and covariances lists of rows, as a session stores them: at four
-and six states, Python floats are several times faster than numpy's small-matrix calls (about
-1-2 us each). Every transition is the identity plus a few entries (``F = I + E``), so
-``F P F'`` is written out as a few row and column updates; every update observes two adjacent
-components (``H`` a selection matrix), so ``S = P[i, i] + R`` and ``K = P[:, i] S^-1``, with
-the 2 x 2 inverse written out. ``tests/service/test_filter_motion.py`` checks each function
-against filterpy's Kalman filter (the unicycle's Jacobian against finite differences);
-``benchmarks/bench_kalman.py`` measures them.
+and six states, Python floats cost less than numpy's small-matrix calls
+(docs/decisions/002-filter-tuning.md). Every transition is the identity plus a few entries
+(``F = I + E``), so ``F P F'`` is written out as a few row and column updates; every update
+observes two adjacent components (``H`` a selection matrix), so ``S = P[i, i] + R`` and
+``K = P[:, i] S^-1``, with the 2 x 2 inverse written out. ``tests/service/test_filter_motion.py``
+checks each function against filterpy's Kalman filter (the unicycle's Jacobian against finite
+differences); ``benchmarks/bench_kalman.py`` measures them.
 """
 
 from __future__ import annotations
