@@ -73,7 +73,8 @@ class Metrics:
             "hynn_refusals",
             "Requests, frames and connections refused by a limit or an unavailable dependency, "
             "by reason (frame_rate, in_flight, session_rate, session_quota, sessions, "
-            "feeds_per_key, feeds, streams_per_key, streams, overloaded, store_unavailable).",
+            "feeds_per_key, feeds, stream_rate, streams_per_key, streams, overloaded, "
+            "store_unavailable).",
             ["reason"],
             registry=r,
         )

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -157,49 +158,87 @@ class Slots:
             self.release(owner)
 
 
+#: Another key that asked for a turn this recently makes the worker shared (s).
+SHARED_WINDOW_S = 1.0
+
+
+@dataclass
+class _KeyTurns:
+    served: int = 0  # requests of the key being served
+    waiters: deque[asyncio.Future[None]] = field(default_factory=deque)  # oldest first
+
+
 @dataclass
 class Turns:
-    """At most ``per_key`` requests of one API key served at once, the later ones waiting their
-    turn (at most ``waiting`` of them, then 429): however many connections a key opens, the
-    event loop holds few of its requests at a time, so another key's frame is not queued
-    behind a whole flood of them. A fleet sending one frame per robot at a time rarely has
-    more than one or two in flight."""
+    """How many requests of one API key are served at once: ``per_key`` while the key has the
+    worker to itself, ``shared_per_key`` while another key asked for a turn within
+    :data:`SHARED_WINDOW_S`; the later ones wait their turn in order (at most ``waiting``,
+    then 429).
+
+    The event loop interleaves the requests it holds, so another key's frame waits behind a
+    step of each request of a flooding key: one at a time keeps a flood from slowing the other
+    keys (docs/decisions/001-per-key-limits.md), and a key alone keeps the several in flight
+    that let its frames share a micro-batch. Frames of different keys still share batches."""
 
     per_key: int
     waiting: int
-    _gates: dict[str, tuple[asyncio.Semaphore, list[int]]] = field(default_factory=dict)
+    shared_per_key: int = 1
+    clock: Callable[[], float] = time.monotonic
+    _keys: dict[str, _KeyTurns] = field(default_factory=dict)
+    _asked: dict[str, float] = field(default_factory=dict)  # owner -> its latest request's clock
 
     async def acquire(self, owner: str) -> None:
         """Wait for one of ``owner``'s turns, or raise :class:`Refused` (429) when too many
         of its requests wait already."""
-        gate = self._gates.get(owner)
-        if gate is None:
-            gate = self._gates[owner] = (asyncio.Semaphore(self.per_key), [0])
-        semaphore, users = gate
-        if semaphore.locked() and users[0] - self.per_key >= self.waiting:
+        self._asked[owner] = self.clock()
+        turns = self._keys.setdefault(owner, _KeyTurns())
+        if not turns.waiters and turns.served < self._limit(owner):
+            turns.served += 1
+            return
+        if len(turns.waiters) >= self.waiting:
             raise Refused(
                 429,
                 "in_flight",
-                f"this API key has {self.per_key} requests being served and {self.waiting} "
-                "waiting; wait for their answers",
+                f"this API key has {turns.served} requests being served and "
+                f"{len(turns.waiters)} waiting; wait for their answers",
                 1.0,
             )
-        users[0] += 1
+        turn: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        turns.waiters.append(turn)
         try:
-            await semaphore.acquire()
+            await turn
         except BaseException:
-            self._leave(owner)
+            if turn.done() and not turn.cancelled():
+                self.release(owner)  # the turn came as the wait was cancelled: pass it on
+            else:
+                if turn in turns.waiters:  # (a release may have dropped it already)
+                    turns.waiters.remove(turn)
+                self._forget_if_idle(owner)
             raise
 
     def release(self, owner: str) -> None:
-        self._gates[owner][0].release()
-        self._leave(owner)
+        turns = self._keys[owner]
+        turns.served -= 1
+        limit = self._limit(owner)
+        while turns.waiters and turns.served < limit:
+            turn = turns.waiters.popleft()
+            if not turn.done():
+                turn.set_result(None)
+                turns.served += 1
+        self._forget_if_idle(owner)
 
-    def _leave(self, owner: str) -> None:
-        users = self._gates[owner][1]
-        users[0] -= 1
-        if users[0] == 0:
-            del self._gates[owner]
+    def _limit(self, owner: str) -> int:
+        """``shared_per_key`` if another key asked for a turn lately, else ``per_key``."""
+        now = self.clock()
+        for other in [o for o, t in self._asked.items() if now - t > SHARED_WINDOW_S]:
+            del self._asked[other]
+        shared = len(self._asked) > (owner in self._asked)
+        return min(self.shared_per_key, self.per_key) if shared else self.per_key
+
+    def _forget_if_idle(self, owner: str) -> None:
+        turns = self._keys.get(owner)
+        if turns is not None and turns.served == 0 and not turns.waiters:
+            del self._keys[owner]
 
 
 @dataclass

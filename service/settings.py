@@ -87,7 +87,16 @@ class Settings(BaseSettings):
         default=1_024, ge=1, description="Frames one API key may send at once (bucket size)."
     )
     max_in_flight_per_key: int = Field(
-        default=4, ge=1, description="Frame requests of one API key served at once (then queued)."
+        default=4,
+        ge=1,
+        description="Frame requests of one API key served at once while no other key is "
+        "sending (then queued).",
+    )
+    max_in_flight_per_key_shared: int = Field(
+        default=1,
+        ge=1,
+        description="Frame requests of one API key served at once while another key sent "
+        "within the last second (then queued): a key's flood does not slow the others.",
     )
     max_waiting_per_key: int = Field(
         default=256, ge=0, description="Frame requests of one API key queued for a turn (then 429)."
@@ -107,6 +116,15 @@ class Settings(BaseSettings):
     )
     max_held_refusals_per_key: int = Field(
         default=32, ge=0, description="Refusals of one API key held at once (later ones: at once)."
+    )
+    stream_opens_per_s_per_key: float = Field(
+        default=10.0,
+        gt=0.0,
+        description="Sustained /stream handshakes/s of one API key: a robot keeps its socket "
+        "open, and a client reconnecting in a loop costs a handshake every time.",
+    )
+    stream_open_burst_per_key: int = Field(
+        default=64, ge=1, description="/stream handshakes one API key may make at once."
     )
     max_feeds_per_key: int = Field(default=4, ge=1, description="Open /live feeds of one key.")
     max_feeds: int = Field(default=64, ge=1, description="Open /live feeds in all.")

@@ -120,6 +120,7 @@ class AppState:
     #: Per-key limits (this worker's share): frames and session creations per second, live
     #: feeds, /stream sockets.
     frame_budget: RateBudget = field(init=False)
+    stream_opens: RateBudget = field(init=False)
     creation_budget: RateBudget = field(init=False)
     turns: Turns = field(init=False)
     held_refusals: HeldRefusals = field(init=False)
@@ -136,7 +137,12 @@ class AppState:
         self.creation_budget = RateBudget(
             s.sessions_per_s_per_key, s.session_burst_per_key, "session creations", "session_rate"
         )
-        self.turns = Turns(s.max_in_flight_per_key, s.max_waiting_per_key)
+        self.stream_opens = RateBudget(
+            s.stream_opens_per_s_per_key, s.stream_open_burst_per_key, "stream opens", "stream_rate"
+        )
+        self.turns = Turns(
+            s.max_in_flight_per_key, s.max_waiting_per_key, s.max_in_flight_per_key_shared
+        )
         self.held_refusals = HeldRefusals(s.refusal_hold_s, s.max_held_refusals_per_key)
         self.feeds = Slots("feeds", s.max_feeds_per_key, s.max_feeds)
         self.streams = Slots("streams", s.max_streams_per_key, s.max_streams)

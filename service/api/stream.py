@@ -11,8 +11,9 @@ closes the connection.
 
 Limits: a message over :data:`WS_MAX_SIZE` (the largest valid one) closes the connection with
 code 1009; every message is charged to the key's frame budget as it arrives (over it: a 429
-answer for that message, which is not located); a key's open sockets and the server's are
-capped at the handshake (429 / 503 with ``Retry-After``).
+answer for that message, which is not located); a key's handshakes are a token bucket (a
+client reconnecting in a loop gets 429, held like the frames' refusals), and its open sockets
+and the server's are capped at the handshake (429 / 503 with ``Retry-After``).
 
 Frames a client sends without waiting queue up while the previous ones are located; the next
 batch takes all that wait (one inference, the session's filter in order). Should the batch as
@@ -239,9 +240,12 @@ async def stream(websocket: WebSocket) -> None:
         meta, layout = octet_query(websocket.query_params)
         if meta.session_id is not None:
             await session_of(state, meta.session_id, caller)
+        state.stream_opens.charge(caller)  # a client reconnecting in a loop is refused
         state.streams.acquire(caller)  # the last check: nothing to release when one fails
     except Refused as exc:
         state.metrics.refused(exc.reason)
+        if caller is not None and exc.reason == state.stream_opens.reason:
+            await state.held_refusals.hold(caller)
         await _refuse(websocket, exc.status, str(exc), {"Retry-After": exc.retry_after})
         return
     except (HTTPException, PayloadError, StoreUnavailable) as exc:

@@ -101,7 +101,7 @@ def test_turns_serve_a_few_requests_of_a_key_at_once_and_queue_the_rest() -> Non
     from service.quotas import Turns
 
     async def go() -> None:
-        turns = Turns(per_key=2, waiting=1)
+        turns = Turns(per_key=2, waiting=1, shared_per_key=2)
         await turns.acquire("b")
         await turns.acquire("b")
         third = asyncio.create_task(turns.acquire("b"))  # waits for a turn
@@ -115,7 +115,59 @@ def test_turns_serve_a_few_requests_of_a_key_at_once_and_queue_the_rest() -> Non
         await asyncio.wait_for(third, 1.0)
         for owner in ("b", "b", "a"):
             turns.release(owner)
-        assert turns._gates == {}  # nothing kept for keys with nothing in flight
+        assert turns._keys == {}  # nothing kept for keys with nothing in flight
+
+    asyncio.run(go())
+
+
+def test_a_key_gets_one_turn_at_a_time_while_another_key_is_sending() -> None:
+    import asyncio
+
+    from service.quotas import SHARED_WINDOW_S, Turns
+
+    now = [0.0]
+
+    async def go() -> None:
+        turns = Turns(per_key=4, waiting=8, shared_per_key=1, clock=lambda: now[0])
+        for _ in range(4):  # alone: four at once
+            await asyncio.wait_for(turns.acquire("b"), 1.0)
+        await asyncio.wait_for(turns.acquire("a"), 1.0)  # a's first request is not held up
+        turns.release("a")
+        waiting = [asyncio.create_task(turns.acquire("b")) for _ in range(2)]
+        for _ in range(3):  # b's four finish one by one: while a sends, b is served alone
+            turns.release("b")
+        await asyncio.sleep(0)
+        assert not any(w.done() for w in waiting)
+        turns.release("b")
+        await asyncio.sleep(0)
+        assert [w.done() for w in waiting] == [True, False]  # one turn, the oldest waiter's
+        now[0] += SHARED_WINDOW_S + 0.1  # a has gone quiet: b has the worker to itself again
+        turns.release("b")
+        await asyncio.wait_for(waiting[1], 1.0)
+        await asyncio.wait_for(turns.acquire("b"), 1.0)  # and more than one at once
+        turns.release("b")
+        turns.release("b")
+        assert turns._keys == {}
+
+    asyncio.run(go())
+
+
+def test_a_cancelled_wait_gives_its_turn_on() -> None:
+    import asyncio
+
+    from service.quotas import Turns
+
+    async def go() -> None:
+        turns = Turns(per_key=1, waiting=4)
+        await turns.acquire("b")
+        gone, next_one = (asyncio.create_task(turns.acquire("b")) for _ in range(2))
+        await asyncio.sleep(0)
+        gone.cancel()  # a client that went away while waiting
+        await asyncio.sleep(0)
+        turns.release("b")
+        await asyncio.wait_for(next_one, 1.0)
+        turns.release("b")
+        assert turns._keys == {}
 
     asyncio.run(go())
 

@@ -265,8 +265,8 @@ THIRD = "key-three"
 
 @pytest.fixture
 def limited(models_dir: Path) -> Iterator[TestClient]:
-    """An app with small /stream limits: a burst of 3 frames per key (and almost no refill),
-    one socket per key, two in all."""
+    """An app with small /stream limits: a burst of 3 frames and of 8 handshakes per key (and
+    almost no refill), one socket per key, two in all."""
     settings = Settings(
         models=models_dir,
         intra_op_threads=1,
@@ -276,6 +276,8 @@ def limited(models_dir: Path) -> Iterator[TestClient]:
         max_streams_per_key=1,
         max_streams=2,
         refusal_hold_s=0.3,
+        stream_opens_per_s_per_key=0.001,
+        stream_open_burst_per_key=8,
     )
     app = create_app(settings)
     with loaded_client(app, headers={"X-API-Key": KEY}) as c:
@@ -339,3 +341,25 @@ def test_open_sockets_are_capped_per_key_and_in_all(limited: TestClient) -> None
         assert third.receive_json()["seq"] == 0
     app: Any = limited.app
     assert app.state.hynn.streams.count == 0
+
+
+def test_a_key_reconnecting_in_a_loop_is_refused_at_the_handshake(limited: TestClient) -> None:
+    url = f"/stream?model={KNN16}&layout=cartesian"
+    body = route(1)[0]
+    for _ in range(8):  # the burst: each socket opened and closed at once
+        with limited.websocket_connect(url):
+            pass
+    start = time.monotonic()
+    with (
+        pytest.raises(WebSocketDenialResponse) as denial,
+        limited.websocket_connect(url),
+    ):
+        pass
+    assert time.monotonic() - start >= 0.3  # held, as the frames' refusals are
+    assert denial.value.status_code == 429
+    assert "stream opens/s" in denial.value.json()["detail"]
+    assert int(denial.value.headers["retry-after"]) >= 1
+    assert refusals(limited, "stream_rate") == 1
+    with limited.websocket_connect(url, headers={"X-API-Key": OTHER}) as other:  # its own
+        other.send_bytes(message(body, 0.0))
+        assert other.receive_json()["seq"] == 0
