@@ -1166,6 +1166,23 @@ components:
           - type: number
           - type: 'null'
           title: Mahalanobis2
+        fixes_outside:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Fixes Outside
+          description: 'The tuned filter: the share of the session''s fixes outside their stated 95 %
+            ellipse around the truth, estimated from how far its latest ones (up to 12) erred from the
+            track; 0.05 while the bundle''s stated errors hold. Null before 6 fixes.'
+        misfit:
+          anyOf:
+          - type: boolean
+          - type: 'null'
+          title: Misfit
+          description: 'More than half of those fixes fell outside their ellipses: the bundle''s stated
+            errors do not hold on these frames (another site, or CSI unlike its training), so its positions
+            may be far off while stating centimetres; the filter weighs the fixes by how far they err
+            rather than by what they state. Null before 6 fixes.'
         model_id:
           type: string
           title: Model Id
@@ -1249,6 +1266,23 @@ components:
           - type: number
           - type: 'null'
           title: Mahalanobis2
+        fixes_outside:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Fixes Outside
+          description: 'The tuned filter: the share of the session''s fixes outside their stated 95 %
+            ellipse around the truth, estimated from how far its latest ones (up to 12) erred from the
+            track; 0.05 while the bundle''s stated errors hold. Null before 6 fixes.'
+        misfit:
+          anyOf:
+          - type: boolean
+          - type: 'null'
+          title: Misfit
+          description: 'More than half of those fixes fell outside their ellipses: the bundle''s stated
+            errors do not hold on these frames (another site, or CSI unlike its training), so its positions
+            may be far off while stating centimetres; the filter weighs the fixes by how far they err
+            rather than by what they state. Null before 6 fixes.'
       type: object
       required:
       - timestamp
@@ -1532,6 +1566,19 @@ components:
           - type: 'null'
           title: Covariance
           description: 2 x 2 position covariance, m^2.
+        fixes_outside:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Fixes Outside
+          description: The share of the latest fixes outside their stated 95 % ellipse, as in the frames'
+            answers (null before 6 fixes, and without the tuned filter).
+        misfit:
+          anyOf:
+          - type: boolean
+          - type: 'null'
+          title: Misfit
+          description: 'More than half of them: the bundle does not fit the frames.'
       type: object
       required:
       - session_id

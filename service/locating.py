@@ -21,6 +21,7 @@ from service.api.payloads import Frame, PayloadError
 from service.inference.model import Model
 from service.store.records import TRAIL_FLAGS, SessionNotFound, SessionRecord
 from service.tracking.errors import OutOfOrderError
+from service.tracking.fixes import misfitting
 from service.tracking.session import apply_frames
 from service.tracking.state import Odometry, StepResult
 
@@ -86,6 +87,8 @@ def _result(
         "reinitialised": False,
         "reverted": False,
         "mahalanobis2": None,
+        "fixes_outside": None,
+        "misfit": None,
     }
     if step is not None:
         out["filtered"] = filtered_dict(step)
@@ -94,6 +97,8 @@ def _result(
         out["reinitialised"] = step.reinitialised
         out["reverted"] = step.reverted
         out["mahalanobis2"] = step.mahalanobis2
+        out["fixes_outside"] = step.fixes_outside
+        out["misfit"] = misfitting(step.fixes_outside)
     return out
 
 
@@ -194,6 +199,9 @@ async def locate_frames(
     rejected = sum(1 for s in steps if s is not None and not s.accepted)
     if rejected:
         state.metrics.child(state.metrics.rejected, model.model_id).inc(rejected)
+    misfits = sum(1 for s in steps if s is not None and misfitting(s.fixes_outside))
+    if misfits:
+        state.metrics.child(state.metrics.misfits, model.model_id).inc(misfits)
     return model, [
         _result(t, z, step, s, c)
         for t, z, step, s, c in zip(times, raw_m, steps, stds, corrs, strict=True)

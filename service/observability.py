@@ -68,6 +68,14 @@ class Metrics:
             ["model"],
             registry=r,
         )
+        self.misfits = Counter(
+            "hynn_misfit_frames",
+            "Session frames answered with misfit true: by how far they err from the track, "
+            "most of the session's fixes fall outside their stated 95 % ellipses (the bundle "
+            "does not fit these frames).",
+            ["model"],
+            registry=r,
+        )
         self.sessions = Gauge("hynn_sessions_live", "Live robot sessions.", registry=r)
         self.refusals = Counter(
             "hynn_refusals",

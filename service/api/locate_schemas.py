@@ -131,6 +131,21 @@ class LocateResult(BaseModel):
         "re-localisation.",
     )
     mahalanobis2: float | None = None
+    fixes_outside: float | None = Field(
+        default=None,
+        description="The tuned filter: the share of the session's fixes outside their stated "
+        "95 % ellipse around the truth, estimated from how far its latest ones (up to 12) "
+        "erred from the track; 0.05 while the bundle's stated errors hold. Null before 6 "
+        "fixes.",
+    )
+    misfit: bool | None = Field(
+        default=None,
+        description="More than half of those fixes fell outside their ellipses: the bundle's "
+        "stated errors do not hold on these frames (another site, or CSI unlike its "
+        "training), so its positions may be far off while stating centimetres; the filter "
+        "weighs the fixes by how far they err rather than by what they state. Null before 6 "
+        "fixes.",
+    )
 
 
 class OdometryUpdate(Odometry):

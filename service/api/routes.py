@@ -39,6 +39,7 @@ from service.store.records import (
     StoreUnavailable,
 )
 from service.tracking.errors import NotInitialisedError, OutOfOrderError
+from service.tracking.fixes import misfitting, outside_share
 from service.tracking.session import apply_odometry, new_session, reset
 from service.tracking.state import FilterState
 from wire import IDEMPOTENCY_KEY_HEADER, JSON, MSGPACK, OCTET
@@ -112,6 +113,8 @@ def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
     model = state.models.get(record.model_id)
     f = record.filter
     x = f.position_velocity() if record.kalman_enabled else None
+    tuned = record.kalman_enabled and record.kalman.mode == "tuned"
+    share = outside_share(f.fit) if tuned else None
     return SessionInfo(
         session_id=record.session_id,
         model_id=record.model_id,
@@ -124,6 +127,8 @@ def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
         rejected=record.rejected,
         state=_filtered_state(x, f) if x else None,
         covariance=[row[:2] for row in f.P[:2]] if x and f.P else None,
+        fixes_outside=share,
+        misfit=misfitting(share),
     )
 
 

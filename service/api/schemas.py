@@ -255,6 +255,14 @@ class SessionInfo(BaseModel):
     rejected: int
     state: FilteredState | None
     covariance: Matrix | None = Field(description="2 x 2 position covariance, m^2.")
+    fixes_outside: float | None = Field(
+        default=None,
+        description="The share of the latest fixes outside their stated 95 % ellipse, as in "
+        "the frames' answers (null before 6 fixes, and without the tuned filter).",
+    )
+    misfit: bool | None = Field(
+        default=None, description="More than half of them: the bundle does not fit the frames."
+    )
 
 
 # --- models and errors ---------------------------------------------------------------------

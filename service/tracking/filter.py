@@ -34,7 +34,14 @@ from service.tracking import heading_bank, motion, unicycle
 from service.tracking.area import Area
 from service.tracking.config import FilterTuning, KalmanConfig
 from service.tracking.errors import NotInitialisedError, check_order
-from service.tracking.fixes import KEPT_FIXES, fix_misfit, misfit, scaled
+from service.tracking.fixes import (
+    FIT_FIXES,
+    KEPT_FIXES,
+    fix_misfit,
+    misfit,
+    outside_share,
+    scaled,
+)
 from service.tracking.kidnap import (
     follow_left_track,
     kidnapped,
@@ -92,7 +99,9 @@ class TrackFilter:
         [x, y, vx, vy], with an optional ``heading`` in rad) at time ``t`` (default: the last
         frame's), or at the next fix when ``pose`` is None."""
         self.state = FilterState(
-            t=self.state.t if t is None else t, wheel_scale=self.state.wheel_scale
+            t=self.state.t if t is None else t,
+            wheel_scale=self.state.wheel_scale,
+            fit=self.state.fit,
         )
         if pose is not None:
             self._initialise([float(v) for v in pose], exact=True, heading=heading)
@@ -204,6 +213,7 @@ class TrackFilter:
             scale = self.tuning.odometry_fix_covariance_scale
         Ru = scaled(max(scale, k), R)
         fix = [z[0] - x[0], z[1] - x[1], *R, fix_misfit(d2, P, R)]
+        self.state.fit = [*self.state.fit, fix[5]][-FIT_FIXES:]
         window = max(KEPT_FIXES, 4 * self.config.reinit_after)
         self.state.recent_fixes = [*kept, fix][-window:]
         self.state.fixes += 1
@@ -362,4 +372,5 @@ class TrackFilter:
             heading=self.state.x[2] if unicycle_model else None,
             wheel_scale=self.state.x[motion.SCALE] if unicycle_model else None,
             reverted=reverted,
+            fixes_outside=None if self.paper else outside_share(self.state.fit),
         )

@@ -16,6 +16,15 @@ from service.tracking.motion import Mat, Vec
 KEPT_FIXES = 12
 #: Median of a chi-square with 2 degrees of freedom.
 CHI2_MEDIAN = 2 * math.log(2)
+#: The chi-square's 95 % quantile at 2 degrees of freedom: a fix lies inside its stated 95 %
+#: ellipse around the truth while its squared distance in stated sigmas is below this.
+CHI2_95 = -2.0 * math.log(0.05)
+#: The latest fixes a session's fit counts, and how many it needs before it tells anything.
+FIT_FIXES = KEPT_FIXES
+FIT_MIN_FIXES = KEPT_FIXES // 2
+#: More than this share of the fixes outside their 95 % ellipses (fewer than half inside: the
+#: test ``hynn site-check`` applies to a bundle on a survey) is a misfit.
+MISFIT_SHARE = 0.5
 #: Degrees of freedom of the Student-t likelihood that weighs a track by a fix: fixes err with
 #: heavier tails than a Gaussian's, and one outlier must not rule a track out.
 WEIGHT_DOF = 4.0
@@ -47,6 +56,28 @@ def fix_misfit(d2: float, P: Mat, R: motion.Sym2) -> float:
 def misfit(fixes: list[list[float]]) -> float:
     """How many times its stated covariance a fix's error covariance is (at least 1): the
     median of the kept fixes' own estimates, robust to outliers."""
-    k = sorted(f[5] for f in fixes)
+    return median_misfit([f[5] for f in fixes])
+
+
+def median_misfit(estimates: list[float]) -> float:
+    """The median of fixes' own misfit estimates (:func:`fix_misfit`), at least 1."""
+    k = sorted(estimates)
     n = len(k)
     return max(1.0, k[n // 2] if n % 2 else 0.5 * (k[n // 2 - 1] + k[n // 2]))
+
+
+def outside_share(fit: list[float]) -> float | None:
+    """The share of a session's fixes outside their stated 95 % ellipse around the truth,
+    from how far its latest ones erred from the track (``fit``: each one's
+    :func:`fix_misfit`): fixes whose errors' covariance is ``k R`` fall outside with
+    probability ``exp(-CHI2_95 / 2k)``, 0.05 for fixes as good as they state. None before
+    :data:`FIT_MIN_FIXES` fixes."""
+    if len(fit) < FIT_MIN_FIXES:
+        return None
+    k = median_misfit(fit)
+    return math.exp(-CHI2_95 / (2.0 * k))
+
+
+def misfitting(share: float | None) -> bool | None:
+    """Do the fixes err beyond what they state (:data:`MISFIT_SHARE`)? None: too few yet."""
+    return None if share is None else share > MISFIT_SHARE

@@ -76,6 +76,12 @@ class FilterState:
     hypotheses: list[tuple[float, list[float], list[list[float]]]] = field(default_factory=list)
     #: The odometry track the latest re-localisation left, while the fixes judge it.
     left_track: LeftTrack | None = None
+    #: How many times its stated covariance each of the latest fixes looked to err
+    #: (:func:`~service.tracking.fixes.fix_misfit`, at most
+    #: :data:`~service.tracking.fixes.FIT_FIXES`): whether the bundle's stated errors hold on
+    #: these frames. Kept through re-localisations and resets, since a model that does not fit
+    #: the site keeps not fitting it.
+    fit: list[float] = field(default_factory=list)
 
     @property
     def initialised(self) -> bool:
@@ -130,3 +136,6 @@ class StepResult:
     wheel_scale: float | None = None
     #: the filter went back to the track its latest re-localisation left (:class:`LeftTrack`)
     reverted: bool = False
+    #: the share of the session's fixes outside their stated 95 % ellipse, from how far its
+    #: latest ones erred (None: too few; :func:`~service.tracking.fixes.outside_share`)
+    fixes_outside: float | None = None

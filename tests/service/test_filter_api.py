@@ -227,3 +227,26 @@ def test_a_relocalisation_at_two_agreeing_outliers_is_taken_back(client: httpx.C
     col = {f: i for i, f in enumerate(TRAIL_FIELDS)}
     flagged = [r[col["seq"]] for r in mine["rows"] if r[col["flags"]] & TRAIL_FLAGS["reverted"]]
     assert flagged == [reverted[0] + 1]
+
+
+def test_answers_tell_whether_the_fixes_fit_and_metrics_count_the_misfits(
+    client: httpx.Client,
+) -> None:
+    smooth, scattered = _session(client), _session(client)
+    rng = np.random.default_rng(5)
+    # frames 0.6 m apart at random, as if from a model 10 times worse than it states
+    jumps = np.array([-1000.0, 3500.0]) + rng.uniform(-600.0, 600.0, (14, 2))
+    answers: dict[str, list[dict[str, object]]] = {smooth: [], scattered: []}
+    for sid, frames in ((smooth, _frames(14)), (scattered, frames_at(jumps, 16, seed=4))):
+        for i, frame in enumerate(frames):
+            body = {"session_id": sid, "timestamp": 0.2 * (i + 1), "csi": csi_json(frame)}
+            answers[sid].append(client.post("/locate", json=body).json())
+    assert answers[smooth][0]["fixes_outside"] is None and answers[smooth][0]["misfit"] is None
+    assert answers[smooth][-1]["misfit"] is False
+    assert answers[scattered][-1]["misfit"] is True
+    assert float(answers[scattered][-1]["fixes_outside"]) > 0.5  # type: ignore[arg-type]
+    info = client.get(f"/sessions/{scattered}").json()
+    assert info["misfit"] is True and info["fixes_outside"] > 0.5
+    metrics = client.get("/metrics").text
+    line = next(ln for ln in metrics.splitlines() if ln.startswith("hynn_misfit_frames_total{"))
+    assert float(line.split()[-1]) >= 1
