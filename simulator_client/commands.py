@@ -177,6 +177,12 @@ def replay_command(args: argparse.Namespace) -> int:
     if record.filtered:
         est = record.errors_mm()
         print(f"filtered error: mean {est.mean():.1f} mm, p90 {np.percentile(est, 90):.1f} mm")
+    if record.misfit is not None and (told := record.misfit[record.misfit >= 0]).size:
+        verdict = "misfit" if told[-1] else "fit"
+        print(
+            f"fixes' fit:     misfit in {int(told.sum())} of {told.size} answers with a verdict, "
+            f"the last: {verdict}"
+        )
     lat = record.server_latency_ms
     print(
         f"server latency: p50 {np.percentile(lat, 50):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms"

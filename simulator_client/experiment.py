@@ -187,6 +187,7 @@ class _Answers:
         self.filt = np.full((n, 2), np.nan)
         self.accepted = np.full(n, -1, dtype=np.int8)
         self.reinit = np.zeros(n, dtype=bool)
+        self.misfit = np.full(n, -1, dtype=np.int8)
         self.server = np.empty(n)
         self.rtt = np.empty(n)
 
@@ -207,6 +208,8 @@ class _Answers:
         if est.accepted is not None:
             self.accepted[i] = int(est.accepted)
         self.reinit[i] = est.reinitialised
+        if est.misfit is not None:
+            self.misfit[i] = int(est.misfit)
         self.server[i], self.rtt[i] = est.server_latency_ms, est.round_trip_ms
 
     def record(
@@ -232,6 +235,7 @@ class _Answers:
             covariance_m2=self.cov,
             heading_rad=self.heading,
             wheel_scale=self.scale,
+            misfit=self.misfit,
             twists=odometry,
         )
 

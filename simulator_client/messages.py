@@ -68,6 +68,7 @@ class Estimate:
     raw_corr: float | None = None  # the correlation of its x and y errors, when the bundle has it
     heading: float | None = None  # rad, once the session has odometry
     wheel_scale: float | None = None  # the filter's true/assumed wheel radius, with odometry
+    misfit: bool | None = None  # the session's fixes err beyond what they state (None: no verdict)
 
     @classmethod
     def of(cls, data: dict[str, Any], round_trip_ms: float) -> Estimate:
@@ -92,6 +93,7 @@ class Estimate:
             wheel_scale=(
                 None if filt is None or "wheel_scale" not in filt else float(filt["wheel_scale"])
             ),
+            misfit=data.get("misfit"),
         )
 
 

@@ -47,6 +47,7 @@ class RunRecord:
     covariance_m2: np.ndarray | None = None  # [F, 2, 2], the filter's, NaN without one
     heading_rad: np.ndarray | None = None  # [F], the filter's, NaN before it has odometry
     wheel_scale: np.ndarray | None = None  # [F], the filter's estimate, NaN without odometry
+    misfit: np.ndarray | None = None  # [F] int8: 1 the fixes misfit, 0 they fit, -1 no verdict
     true_yaw_rad: np.ndarray | None = None  # [F]
     twists: OdometryTrack | None = None  # the wheel odometry the robot posted, one per step
 

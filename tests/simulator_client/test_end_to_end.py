@@ -115,7 +115,9 @@ def test_route_then_replay(
         str(replayed),
     ]
     assert main(argv) == 0
-    assert "raw error:" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "raw error:" in out
+    assert "fixes' fit:     misfit in " in out  # the session's own verdict (24 fixes: one)
     (record,) = read_frames_csv(replayed)
     assert len(record.t_s) == 24
     np.testing.assert_allclose(record.t_s, np.arange(24.0))
