@@ -10,21 +10,54 @@ from pathlib import Path
 
 _HELP = argparse.ArgumentDefaultsHelpFormatter
 
+#: ``hynn serve``'s flags that set a setting: the flag's dest -> its field of
+#: :class:`service.settings.Settings`, whose ``HYNN_*`` variable, default and description are
+#: the one home of each (a flag left out falls back to the variable, then to the default).
+_SETTING_FLAGS = {
+    "models": "models",
+    "session_store": "session_store",
+    "variant": "variant",
+    "max_batch": "max_batch",
+    "max_wait_ms": "max_wait_ms",
+    "threads": "intra_op_threads",
+    "api_keys_file": "api_keys_file",
+    "log_level": "log_level",
+}
+#: Switches: the flag's dest -> (the field, the value the switch gives it).
+_SWITCHES = {"no_batching": ("batching", False), "access_log": ("access_log", True)}
+
+
+class _SettingsHelp(argparse.ArgumentDefaultsHelpFormatter):
+    """A setting flag's help ends with its variable and default, read from ``Settings`` when
+    the help is shown (so that building the parser imports no pydantic)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        field = _SETTING_FLAGS.get(action.dest) or _SWITCHES.get(action.dest, ("",))[0]
+        if not field:
+            return super()._get_help_string(action)
+        from service.settings import ENV_PREFIX, Settings
+
+        info = Settings.model_fields[field]
+        default = info.get_default(call_default_factory=True)
+        shown = (
+            "none"
+            if default is None
+            else str(default).lower()
+            if isinstance(default, bool)
+            else default
+        )
+        return f"{action.help} ({ENV_PREFIX}{field.upper()}; default {shown})"
+
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     serve = subparsers.add_parser(
         "serve",
         help="run the localisation service (FastAPI on uvicorn, ONNX Runtime)",
-        description="Serve /locate over HTTP. Flags override HYNN_* environment variables.",
-        formatter_class=_HELP,
+        description="Serve /locate over HTTP. Flags override HYNN_* environment variables; "
+        "every setting has one (docs/deployment.md).",
+        formatter_class=_SettingsHelp,
     )
-    # Options left out fall back to HYNN_* variables, then to service.settings' defaults.
-    serve.add_argument(
-        "--models",
-        type=Path,
-        default=None,
-        help="directory of model bundles, or one bundle (HYNN_MODELS; else ./models)",
-    )
+    serve.add_argument("--models", type=Path, help="directory of model bundles, or one bundle")
     serve.add_argument("--host", default="127.0.0.1", help="address to bind")
     serve.add_argument("--port", type=int, default=8000, help="TCP port")
     serve.add_argument(
@@ -32,34 +65,20 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     serve.add_argument(
         "--session-store",
-        default=None,
-        help="'memory' or a redis:// URL shared by workers and replicas (HYNN_SESSION_STORE; "
-        "else memory)",
+        help="'memory' or a redis:// URL shared by workers and replicas",
     )
-    serve.add_argument(
-        "--variant", choices=("fp32", "int8"), default=None, help="ONNX variant (else fp32)"
-    )
+    serve.add_argument("--variant", choices=("fp32", "int8"), help="ONNX variant")
     serve.add_argument(
         "--no-batching", action="store_true", help="run every request alone (no micro-batching)"
     )
-    serve.add_argument(
-        "--max-batch", type=int, default=None, help="largest micro-batch, frames (else 32)"
-    )
-    serve.add_argument(
-        "--max-wait-ms",
-        type=float,
-        default=None,
-        help="longest wait to fill a micro-batch, ms (else 2)",
-    )
-    serve.add_argument(
-        "--threads", type=int, default=None, help="ONNX Runtime intra-op threads (else 2)"
-    )
+    serve.add_argument("--max-batch", type=int, help="largest micro-batch, frames")
+    serve.add_argument("--max-wait-ms", type=float, help="longest wait to fill a micro-batch, ms")
+    serve.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads")
     serve.add_argument(
         "--api-keys-file",
         type=Path,
-        default=None,
         help="file of accepted X-API-Key values, one 'ID:KEY' (or 'KEY') a line, '#' comments "
-        "(HYNN_API_KEYS_FILE; HYNN_API_KEYS: a JSON list; neither: no auth)",
+        "(or HYNN_API_KEYS: a JSON list; neither: no auth)",
     )
     # Keys on the command line are visible to every local user (ps, /proc): refused, and named
     # exactly so that argparse does not take it for an abbreviation of --api-keys-file.
@@ -67,8 +86,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     serve.add_argument(
         "--log-level",
         choices=("debug", "info", "warning", "error"),
-        default=None,
-        help="level of the JSON-lines logs (else info)",
+        help="level of the JSON-lines logs",
     )
     serve.add_argument("--access-log", action="store_true", help="log every request (JSON)")
     serve.set_defaults(func=serve_command)
@@ -96,8 +114,13 @@ def _fail(message: str) -> int:
 
 
 def serve_command(args: argparse.Namespace) -> int:
-    store = args.session_store or os.environ.get("HYNN_SESSION_STORE", "memory")
-    models = args.models or Path(os.environ.get("HYNN_MODELS", "models"))
+    from service.settings import ENV_PREFIX
+
+    def env(field: str, default: str) -> str:
+        return os.environ.get(f"{ENV_PREFIX}{field.upper()}", default)
+
+    store = args.session_store or env("session_store", "memory")
+    models = args.models or Path(env("models", "models"))
     if args.workers < 1:
         return _fail("--workers must be at least 1")
     if args.workers > 1 and not store.startswith(("redis://", "rediss://", "unix://")):
@@ -113,20 +136,19 @@ def serve_command(args: argparse.Namespace) -> int:
             "--api-key is gone: keys on the command line are visible to every local user; "
             "list them in a file (--api-keys-file, HYNN_API_KEYS_FILE) or in HYNN_API_KEYS"
         )
-    flags = {
-        "HYNN_MODELS": str(models.resolve()),
-        "HYNN_SESSION_STORE": store,
-        "HYNN_VARIANT": args.variant,
-        "HYNN_BATCHING": "false" if args.no_batching else None,
-        "HYNN_MAX_BATCH": args.max_batch,
-        "HYNN_MAX_WAIT_MS": args.max_wait_ms,
-        "HYNN_INTRA_OP_THREADS": args.threads,
-        "HYNN_LOG_LEVEL": args.log_level,
-        "HYNN_ACCESS_LOG": "true" if args.access_log else None,
-        "HYNN_API_KEYS_FILE": str(args.api_keys_file.resolve()) if args.api_keys_file else None,
-    }
+    values = {field: getattr(args, dest) for dest, field in _SETTING_FLAGS.items()}
+    values.update({f: v for dest, (f, v) in _SWITCHES.items() if getattr(args, dest)})
+    values.update(models=models.resolve(), session_store=store)
+    if args.api_keys_file is not None:
+        values["api_keys_file"] = args.api_keys_file.resolve()
     # worker processes build their Settings from the environment
-    os.environ.update({k: str(v) for k, v in flags.items() if v is not None})
+    os.environ.update(
+        {
+            f"{ENV_PREFIX}{field.upper()}": str(v).lower() if isinstance(v, bool) else str(v)
+            for field, v in values.items()
+            if v is not None
+        }
+    )
 
     import uvicorn
     from pydantic import ValidationError
