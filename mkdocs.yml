@@ -17,6 +17,7 @@ nav:
   - Your own site: real-site.md
   - Benchmarks: benchmarks.md
   - Measurements: measurements.md
+  - Result tables: results.md
   - Decisions:
       - decisions/001-per-key-limits.md
       - decisions/002-filter-tuning.md

@@ -17,13 +17,11 @@ import asyncio
 import json
 import multiprocessing as mp
 import os
-import subprocess
 import sys
 import threading
 import time
 from collections import Counter
 from contextlib import suppress
-from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -39,6 +37,7 @@ from csi.bundle import BundleError, BundleManifest  # noqa: E402
 from csi.geometry import N_ANTENNAS, N_SUBCARRIERS  # noqa: E402
 from loadtest.http import build_request, run_load  # noqa: E402
 from loadtest.measure import cpu_seconds, frame_bodies  # noqa: E402
+from loadtest.provenance import provenance  # noqa: E402
 from loadtest.sockets import LoadError, Target  # noqa: E402
 from simulator_client.local_server import local_service  # noqa: E402
 from simulator_client.stream import stream_message  # noqa: E402
@@ -62,25 +61,6 @@ def check_models(models: Path) -> None:
         f"noisy_neighbour: no 8-antenna bundle in {models}: run `hynn train --antennas 8` "
         "(it writes models/ula-8) or point --models at a directory that holds one"
     )
-
-
-def provenance(argv: list[str]) -> dict[str, Any]:
-    """What ran, when, from which commit, on which machine."""
-
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True).stdout
-
-    cpuinfo = Path("/proc/cpuinfo").read_text().splitlines()
-    model = next((ln.split(":", 1)[1].strip() for ln in cpuinfo if ln.startswith("model name")), "")
-    meminfo = Path("/proc/meminfo").read_text().splitlines()
-    mem_kb = next(int(ln.split()[1]) for ln in meminfo if ln.startswith("MemTotal"))
-    return {
-        "command": [sys.executable, *argv],
-        "date_utc": datetime.now(UTC).isoformat(timespec="seconds"),
-        "git_commit": git("rev-parse", "HEAD").strip(),
-        "git_dirty": bool(git("status", "--porcelain").strip()),
-        "machine": {"nproc": os.cpu_count(), "cpu": model, "mem_gib": round(mem_kb / 2**20, 1)},
-    }
 
 
 def rss_mib(pid: int) -> float:

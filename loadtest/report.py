@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-import time
+import sys
 from pathlib import Path
 
 from csi.paper import RATES_HZ as PAPER_RATE
 from loadtest.measure import Point
+from loadtest.provenance import provenance
 
 
 def _median(points: list[Point], key: str) -> float:
@@ -142,8 +142,7 @@ def write_results(points: list[Point], generator: str, transports: bool, out: Pa
         json.dumps(
             {
                 "generator": generator,
-                "measured_at": time.strftime("%Y-%m-%d %H:%M:%S"),
-                "cpu_count": os.cpu_count(),
+                "provenance": provenance(sys.argv),
                 "points": [p.__dict__ for p in points],
                 "paper_predictions_per_s": PAPER_RATE,
             },
