@@ -199,6 +199,9 @@ async def locate_frames(
     rejected = sum(1 for s in steps if s is not None and not s.accepted)
     if rejected:
         state.metrics.child(state.metrics.rejected, model.model_id).inc(rejected)
+    if record.kalman_enabled and record.kalman.mode == "tuned":
+        nis = [s.mahalanobis2 for s in steps if s is not None and s.accepted]
+        state.metrics.observe_fixes(model.model_id, [v for v in nis if v is not None])
     misfits = sum(1 for s in steps if s is not None and misfitting(s.fixes_outside))
     if misfits:
         state.metrics.child(state.metrics.misfits, model.model_id).inc(misfits)

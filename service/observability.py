@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
+from collections.abc import Sequence
 from typing import Any
 
 import orjson
@@ -22,9 +24,16 @@ from prometheus_client.metrics import MetricWrapperBase
 from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.tracking.fixes import CHI2_95
+
 log = logging.getLogger("service.access")
 _LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
+#: The fixes' normalised innovation squared: about the chi-square(2) median (1.39), mean (2),
+#: 95 % and 99 % quantiles (5.99, 9.21), and far beyond for a model that does not fit.
+_NIS_BUCKETS = (0.1, 0.5, 1.0, 1.39, 2.0, 3.0, 4.6, 5.99, 9.21, 13.8, 25.0, 50.0, 100.0, 1000.0)
+#: The latest accepted fixes of a model that its calibration gauges cover (per worker).
+CALIBRATION_WINDOW = 1000
 
 
 class Metrics:
@@ -86,6 +95,24 @@ class Metrics:
             ["reason"],
             registry=r,
         )
+        self.fix_nis = Histogram(
+            "hynn_fix_nis",
+            "Normalised innovation squared of the fixes the tuned filter accepted, against "
+            "the fix's stated covariance plus the prediction's: about 2 on average while the "
+            "model's stated errors hold.",
+            ["model"],
+            buckets=_NIS_BUCKETS,
+            registry=r,
+        )
+        self.calibration = Gauge(
+            "hynn_model_calibration",
+            f"Over the latest {CALIBRATION_WINDOW} fixes of a model the tuned filter accepted: "
+            "mean_nis (about 2 while its stated errors hold) and inside_95 (the share of NIS "
+            "within the 95 % quantile: 0.95 then).",
+            ["model", "figure"],
+            registry=r,
+        )
+        self._windows: dict[str, _NisWindow] = {}
         self._children: dict[tuple[MetricWrapperBase, tuple[str, ...]], Any] = {}
 
     def child(self, metric: MetricWrapperBase, *labels: str) -> Any:
@@ -104,6 +131,42 @@ class Metrics:
     def observe_inference(self, model_id: str, batch: int, seconds: float) -> None:
         self.child(self.batch_size, model_id).observe(batch)
         self.child(self.inference, model_id).observe(seconds)
+
+    def observe_fixes(self, model_id: str, nis: Sequence[float]) -> None:
+        """The NIS of fixes the tuned filter accepted: the histogram and the model's windowed
+        calibration, a model's health as the filter sees it (docs/deployment.md)."""
+        if not nis:
+            return
+        histogram = self.child(self.fix_nis, model_id)
+        window = self._windows.get(model_id)
+        if window is None:
+            window = self._windows[model_id] = _NisWindow(CALIBRATION_WINDOW)
+        for v in nis:
+            histogram.observe(v)
+            window.add(v)
+        self.child(self.calibration, model_id, "mean_nis").set(window.total / len(window.values))
+        inside = window.inside / len(window.values)
+        self.child(self.calibration, model_id, "inside_95").set(inside)
+
+
+class _NisWindow:
+    """The latest NIS values with their running sum and count within the 95 % quantile."""
+
+    __slots__ = ("inside", "total", "values")
+
+    def __init__(self, size: int) -> None:
+        self.values: deque[float] = deque(maxlen=size)
+        self.total = 0.0
+        self.inside = 0
+
+    def add(self, v: float) -> None:
+        if len(self.values) == self.values.maxlen:
+            old = self.values[0]
+            self.total -= old
+            self.inside -= old <= CHI2_95
+        self.values.append(v)
+        self.total += v
+        self.inside += v <= CHI2_95
 
 
 _MODEL_KEY = "hynn_model_id"

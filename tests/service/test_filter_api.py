@@ -250,3 +250,8 @@ def test_answers_tell_whether_the_fixes_fit_and_metrics_count_the_misfits(
     metrics = client.get("/metrics").text
     line = next(ln for ln in metrics.splitlines() if ln.startswith("hynn_misfit_frames_total{"))
     assert float(line.split()[-1]) >= 1
+    # every accepted fix's NIS, and the model's calibration over its latest ones
+    assert any(
+        ln.startswith('hynn_fix_nis_count{model="ula-16-knn"}') for ln in metrics.split("\n")
+    )
+    assert 'hynn_model_calibration{figure="mean_nis",model="ula-16-knn"}' in metrics

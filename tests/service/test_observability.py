@@ -26,3 +26,22 @@ def test_children_of_different_metrics_with_the_same_labels_are_apart() -> None:
     text = generate_latest(metrics.registry).decode()
     assert 'hynn_frames_total{model="m"} 2.0' in text
     assert 'hynn_measurements_rejected_total{model="m"} 1.0' in text
+
+
+def test_a_models_calibration_covers_its_latest_accepted_fixes() -> None:
+    from service.observability import CALIBRATION_WINDOW
+
+    m = Metrics()
+    get = m.registry.get_sample_value
+    m.observe_fixes("ula-8", [])  # nothing accepted: nothing to say yet
+    assert get("hynn_model_calibration", {"model": "ula-8", "figure": "mean_nis"}) is None
+    m.observe_fixes("ula-8", [1.0, 3.0, 8.0])  # 8.0 beyond the 95 % quantile (5.99)
+    assert get("hynn_model_calibration", {"model": "ula-8", "figure": "mean_nis"}) == 4.0
+    inside = get("hynn_model_calibration", {"model": "ula-8", "figure": "inside_95"})
+    assert inside == 2 / 3
+    assert get("hynn_fix_nis_count", {"model": "ula-8"}) == 3
+    assert get("hynn_fix_nis_bucket", {"model": "ula-8", "le": "5.99"}) == 2
+    m.observe_fixes("ula-8", [2.0] * CALIBRATION_WINDOW)  # the window forgets the first three
+    assert get("hynn_model_calibration", {"model": "ula-8", "figure": "mean_nis"}) == 2.0
+    assert get("hynn_model_calibration", {"model": "ula-8", "figure": "inside_95"}) == 1.0
+    assert get("hynn_fix_nis_count", {"model": "ula-8"}) == 3 + CALIBRATION_WINDOW  # all time
