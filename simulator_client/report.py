@@ -26,7 +26,7 @@ from simulator_client.scores import (
     summarise,
     tuned_vs_raw,
 )
-from simulator_client.world import load_case
+from simulator_client.world import load_arena, load_case
 
 _PAPER_KALMAN = {"off": False, "paper": True}  # which of the paper's rows each option matches
 
@@ -192,6 +192,7 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
 
 def _provenance(context: dict[str, Any]) -> list[str]:
     """What is synthetic and what was measured, and where the frames and models came from."""
+    robot, arena = epuck2(), load_arena()
     out = [
         "# HyNN-Locate: the paper's three experiments, re-run in our kinematic simulator",
         "",
@@ -200,10 +201,12 @@ def _provenance(context: dict[str, Any]) -> list[str]:
         f"- **CSI**: {context.get('csi', 'unknown source')}",
         f"- **Models**: {context.get('models', 'the bundles loaded by the service')}",
         "- **Robot and routes**: our kinematic e-puck2 simulator (exact unicycle integration, "
-        "0.086 s step, ray-cast IR sensors, the paper's avoidance rule at the paper's turn rate "
-        "but on an arc), not Webots: routes resemble the paper's but are not identical "
-        "(lengths below). Its wheel odometry: stepper counts (1,000 steps per turn), the "
-        "datasheet's 20.5 mm wheel radius against the world's 20 mm wheels, drifting slip.",
+        f"{arena.simulation_step_s:g} s step, ray-cast IR sensors, the paper's avoidance rule "
+        "at the paper's turn rate but on an arc), not Webots: routes resemble the paper's but "
+        "are not identical (lengths below). Its wheel odometry: stepper counts "
+        f"({robot.odometry.steps_per_turn:,} steps per turn), the datasheet's "
+        f"{robot.odometry.wheel_radius_m * 1000:g} mm wheel radius against the world's "
+        f"{robot.wheel_radius_m * 1000:g} mm wheels, drifting slip.",
         f"- **Measured here**: every estimate and latency below was measured by posting frames "
         f"to the live service at {context.get('url', '?')} ({context.get('encoding', '?')} "
         f"bodies), on {context.get('machine', 'this machine')}.",
