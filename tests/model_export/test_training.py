@@ -17,6 +17,7 @@ from model_export.bundle.export import export_onnx, ort_predict, ort_session, ve
 from model_export.defaults import PROFILE_NAMES
 from model_export.evaluate.evaluation import model_inputs
 from model_export.nets.gridnet import GRID_PROFILES, GridNet, GridProfile, RowDropout
+from model_export.nets.hynn import PROFILES
 from model_export.nets.profiles import get_profile
 from model_export.pipeline import reexport_bundle, train_bundle
 from model_export.train.augment import POOL_BATCHES, DrawPool, NoiseAugmenter, modulus_range
@@ -31,9 +32,12 @@ def prep(tiny_store: CsiStore) -> Prepared:
     return prepare(tiny_store, 8, split="spatial")
 
 
-def test_every_profile_name_builds() -> None:
+def test_every_profile_name_builds_and_the_names_index_both_registries() -> None:
     for name in PROFILE_NAMES:
         assert get_profile(name).name == name
+    # PROFILE_NAMES is the torch-free index the command line offers: exactly the two registries
+    assert not set(GRID_PROFILES) & set(PROFILES)
+    assert sorted(PROFILE_NAMES) == sorted({*GRID_PROFILES, *PROFILES})
 
 
 def test_the_angle_taps_image_needs_delay_taps() -> None:
