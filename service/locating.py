@@ -196,13 +196,14 @@ async def locate_frames(
         raise HTTPException(409, str(exc)) from None
     except SessionNotFound:
         raise HTTPException(404, f"session {record.session_id!r} ended meanwhile") from None
-    rejected = sum(1 for s in steps if s is not None and not s.accepted)
+    new = [s for s in steps if s is not None and not s.replayed]  # a retry is no new fix
+    rejected = sum(1 for s in new if not s.accepted)
     if rejected:
         state.metrics.child(state.metrics.rejected, model.model_id).inc(rejected)
     if record.kalman_enabled and record.kalman.mode == "tuned":
-        nis = [s.mahalanobis2 for s in steps if s is not None and s.accepted]
-        state.metrics.observe_fixes(model.model_id, [v for v in nis if v is not None])
-    misfits = sum(1 for s in steps if s is not None and misfitting(s.fixes_outside))
+        nis = [s.mahalanobis2 for s in new if s.accepted and s.mahalanobis2 is not None]
+        state.metrics.observe_fixes(model.model_id, nis)
+    misfits = sum(1 for s in new if misfitting(s.fixes_outside))
     if misfits:
         state.metrics.child(state.metrics.misfits, model.model_id).inc(misfits)
     return model, [

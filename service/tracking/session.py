@@ -171,7 +171,7 @@ def _step_from_json(stored: dict[str, Any] | None) -> StepResult | None:
     values: dict[str, Any] = {
         k: np.asarray(v) if isinstance(v, list) else v for k, v in stored.items()
     }
-    return StepResult(**values)
+    return StepResult(**{**values, "replayed": True})
 
 
 def apply_odometry(

@@ -139,3 +139,5 @@ class StepResult:
     #: the share of the session's fixes outside their stated 95 % ellipse, from how far its
     #: latest ones erred (None: too few; :func:`~service.tracking.fixes.outside_share`)
     fixes_outside: float | None = None
+    #: the answer of a frame sent again (a retry), not a new step: counted in no statistic
+    replayed: bool = False

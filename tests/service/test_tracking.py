@@ -92,10 +92,12 @@ def test_a_frame_sent_again_gets_the_stored_answer_and_changes_nothing() -> None
     assert again[0] is not None and first[-1] is not None
     assert np.array_equal(again[0].x, first[-1].x) and np.array_equal(again[0].P, first[-1].P)
     assert again[0].accepted == first[-1].accepted
+    assert again[0].replayed and not first[-1].replayed  # the metrics count it once
     assert record == before  # no second filter step, no count
     # A batch that starts with the retried frame replays it and filters the rest.
     more = apply_frames(record, R, [times[-1], times[-1] + 0.2], np.vstack([z[-1], z[-1]]))
     assert more[0] is not None and np.array_equal(more[0].x, first[-1].x)
+    assert more[0].replayed and more[1] is not None and not more[1].replayed
     assert record.frames == 5
     with pytest.raises(OutOfOrderError):  # an older frame is still refused
         apply_frames(record, R, times[:1], z[:1])
