@@ -24,6 +24,7 @@ import numpy as np
 import orjson
 
 from csi.geometry import N_SUBCARRIERS
+from simulator_client.local_server import poll_ready
 from simulator_client.messages import (
     Estimate,
     ServiceError,
@@ -148,18 +149,19 @@ class LocateClient:
 
     def wait_ready(self, timeout_s: float = 60.0, poll_s: float = 0.2) -> None:
         """Block until ``/readyz`` answers 200 (models loaded and warmed up)."""
-        deadline = time.monotonic() + timeout_s
-        last = "no answer"
-        while time.monotonic() < deadline:
+
+        def probe() -> str | None:
             try:
                 response = self._http.get("/readyz")
-                if response.status_code == 200:
-                    return
-                last = f"HTTP {response.status_code}: {response.text[:200]}"
             except httpx.HTTPError as exc:
-                last = str(exc)
-            time.sleep(poll_s)
-        raise ServiceError(503, f"not ready after {timeout_s:.0f} s ({last})", "/readyz")
+                return str(exc)
+            if response.status_code == 200:
+                return None
+            return f"HTTP {response.status_code}: {response.text[:200]}"
+
+        last = poll_ready(probe, timeout_s, poll_s)
+        if last is not None:
+            raise ServiceError(503, f"not ready after {timeout_s:.0f} s ({last})", "/readyz")
 
     def models(self) -> list[dict[str, Any]]:
         data: list[dict[str, Any]] = self._request("GET", "/models").json()

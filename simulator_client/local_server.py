@@ -12,7 +12,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -27,20 +27,34 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def poll_ready(probe: Callable[[], str | None], timeout_s: float, poll_s: float) -> str | None:
+    """Call ``probe`` every ``poll_s`` until it answers None (``/readyz`` said 200) or
+    ``timeout_s`` has passed; None once ready, else the probe's last reason why not. The one
+    readiness loop of the package: this module's urllib probe and ``LocateClient``'s use it."""
+    deadline = time.monotonic() + timeout_s
+    last: str | None = "no answer"
+    while time.monotonic() < deadline:
+        last = probe()
+        if last is None:
+            return None
+        time.sleep(poll_s)
+    return last
+
+
 def wait_ready(url: str, process: subprocess.Popen[bytes], timeout_s: float = 180.0) -> None:
     """Poll ``/readyz`` until it answers 200 (every bundle loaded and warmed up)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+
+    def probe() -> str | None:
         if process.poll() is not None:
             raise ServerError(f"the service exited with code {process.returncode}")
         try:
             with urllib.request.urlopen(url + "/readyz", timeout=2) as response:
-                if response.status == 200:
-                    return
-        except (urllib.error.URLError, OSError):
-            pass
-        time.sleep(0.25)
-    raise ServerError(f"the service was not ready within {timeout_s:.0f} s")
+                return None if response.status == 200 else f"HTTP {response.status}"
+        except (urllib.error.URLError, OSError) as exc:
+            return str(exc)
+
+    if poll_ready(probe, timeout_s, 0.25) is not None:
+        raise ServerError(f"the service was not ready within {timeout_s:.0f} s")
 
 
 @contextmanager

@@ -1,9 +1,14 @@
-"""Fixtures shared by every part's tests: small synthetic stores made on the fly."""
+"""Fixtures and helpers shared by every part's tests: small synthetic stores made on the fly,
+skipping (or, in CI, failing) where material is missing, and the one way to wait for something
+(``eventually``)."""
 
 from __future__ import annotations
 
 import os
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import pytest
 
@@ -32,6 +37,40 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
+
+
+T = TypeVar("T")
+
+
+class NotInTime(AssertionError):
+    """What ``eventually`` waited for did not come in time."""
+
+
+def eventually(
+    check: Callable[[], T | None],
+    *,
+    timeout_s: float,
+    what: str,
+    interval_s: float = 0.05,
+    ignoring: tuple[type[Exception], ...] = (),
+) -> T:
+    """Call ``check`` until it returns something true, and return that; after ``timeout_s``
+    fail naming ``what`` and the last value or error. Errors of the types in ``ignoring``
+    (a server not listening yet) count as "not yet"; any other error fails at once, so a
+    process that died is reported without waiting out the deadline. Inside an event loop,
+    ``await asyncio.to_thread(eventually, ...)``: the loop's tasks run while it waits."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            value = check()
+            last = f"last value {value!r}"
+        except ignoring as exc:
+            value, last = None, f"last error {type(exc).__name__}: {exc}"
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            raise NotInTime(f"{what}: not within {timeout_s:g} s ({last})")
+        time.sleep(interval_s)
 
 
 REAL_DATA = SHARED / "data" / "kuleuven-ultra-dense"

@@ -16,7 +16,6 @@ import shutil
 import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,7 @@ import yaml
 
 from hynn.cli import build_parser
 from service.settings import Settings
-from tests.conftest import need
+from tests.conftest import eventually, need
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
@@ -240,17 +239,28 @@ def _start_redis(command: list[str], url: str) -> subprocess.Popen[bytes]:
     import redis
 
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 15
-    while True:
+
+    def refuses_anonymous() -> bool:
+        if process.poll() is not None:
+            raise AssertionError(f"the entrypoint's redis-server exited {process.returncode}")
         try:
             redis.Redis.from_url(url, socket_timeout=1).ping()
         except redis.AuthenticationError:
-            return process
-        except redis.ConnectionError:
-            if process.poll() is not None or time.monotonic() > deadline:
-                process.kill()
-                raise AssertionError("the entrypoint's redis-server did not start") from None
-            time.sleep(0.1)
+            return True
+        return False  # answered without a login: not the entrypoint's ACL (yet)
+
+    try:
+        eventually(
+            refuses_anonymous,
+            timeout_s=15,
+            what="the entrypoint's redis-server refusing a client without a login",
+            interval_s=0.1,
+            ignoring=(redis.ConnectionError,),
+        )
+    except BaseException:
+        process.kill()
+        raise
+    return process
 
 
 def test_the_redis_entrypoint_starts_redis_with_its_acl(tmp_path):

@@ -24,6 +24,7 @@ from csi.channel import ChannelModel
 from csi.features import to_features
 from csi.geometry import antenna_indices
 from simulator_client.client import KalmanSpec, LocateClient
+from tests.conftest import eventually
 
 pytestmark = pytest.mark.compose
 
@@ -296,10 +297,12 @@ def test_a_replica_whose_process_exits_is_restarted_by_its_policy(
         exit_now = lambda: docker("exec", victim, "sh", "-c", "kill -TERM 1")  # noqa: E731
         stream(client, session, frames[:30], during=(10, exit_now))
         assert client.session(session)["frames"] == 30
-    deadline = time.monotonic() + 60
-    while int(docker("inspect", "-f", "{{.RestartCount}}", victim)) == before:
-        assert time.monotonic() < deadline, "the replica was not restarted"
-        time.sleep(0.5)
+    eventually(
+        lambda: int(docker("inspect", "-f", "{{.RestartCount}}", victim)) != before,
+        timeout_s=60,
+        what="the replica restarted",
+        interval_s=0.5,
+    )
     assert victim in wait_healthy(2)  # the same container, healthy again
 
 

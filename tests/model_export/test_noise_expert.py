@@ -107,6 +107,7 @@ def test_each_row_is_answered_by_the_network_its_spread_picks(prep: Prepared) ->
     torch.testing.assert_close(positions(gated, x), got_pos)
 
 
+@pytest.mark.slow  # trains, or synthesises a store
 def test_a_default_bundle_has_the_expert_and_the_gate_in_its_graph(
     tiny_store: CsiStore, tmp_path: Path
 ) -> None:
@@ -133,6 +134,7 @@ def test_a_default_bundle_has_the_expert_and_the_gate_in_its_graph(
     np.testing.assert_allclose(got, expected, atol=0.1)  # the graph routes noisy rows too
 
 
+@pytest.mark.slow  # trains, or synthesises a store
 def test_add_noise_expert_to_a_one_network_bundle(tiny_store: CsiStore, tmp_path: Path) -> None:
     bundle = train_bundle(
         tiny_store, 8, tmp_path, profile="grid-tiny", epochs=1, progress=False,

@@ -27,7 +27,8 @@ def test_blur_stamp_matches_the_documented_weights() -> None:
     }
 
 
-@pytest.mark.parametrize("n_antennas", [8, 64])  # F = 1600 and 12800
+# F = 1600 and 12800; the 64-antenna layers, the same code at 8 x the features, are slow
+@pytest.mark.parametrize("n_antennas", [8, pytest.param(64, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("mode", ["scatter", "dense"])
 def test_layer_reproduces_tintolib_npy(
     tiny_store: CsiStore, tmp_path: Path, n_antennas: int, mode: str

@@ -215,6 +215,7 @@ def test_an_epochs_batches_read_stretches_of_one_pool(prep: Prepared) -> None:
     assert np.abs(a - b).mean() > 0.01  # the same rows, other noise
 
 
+@pytest.mark.slow  # trains, or synthesises a store
 def test_grid_bundle_exports_position_and_std(tiny_store: CsiStore, tmp_path: Path) -> None:
     bundle = train_bundle(
         tiny_store, 8, tmp_path, profile="grid-tiny", epochs=2, progress=False,

@@ -8,7 +8,6 @@ import shutil
 import socket
 import subprocess
 import sys
-import time
 from collections.abc import AsyncIterator, Callable, Iterator
 from contextlib import asynccontextmanager, contextmanager
 from dataclasses import dataclass
@@ -23,7 +22,7 @@ from fastapi.testclient import TestClient
 
 from csi.store import CsiStore
 from service.store.records import SessionStore
-from tests.conftest import need
+from tests.conftest import NotInTime, eventually, need
 from tests.service.bundles import write_knn_bundle
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -97,18 +96,26 @@ def start_server(
     with log.open("ab") as out:
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=full_env)
     server = Server(f"http://127.0.0.1:{port}", proc, log)
-    deadline = time.monotonic() + STARTUP_S
-    while time.monotonic() < deadline:
+
+    def ready() -> bool:
         if proc.poll() is not None:
             raise RuntimeError(f"server exited {proc.returncode}: {log.read_text()[-3000:]}")
-        try:
-            if httpx.get(f"{server.url}{probe}", timeout=2.0).status_code == 200:
-                return server
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
-    server.stop()
-    raise RuntimeError(f"server not ready in {STARTUP_S} s: {log.read_text()[-3000:]}")
+        return httpx.get(f"{server.url}{probe}", timeout=2.0).status_code == 200
+
+    try:
+        eventually(
+            ready,
+            timeout_s=STARTUP_S,
+            what=f"{probe} answering 200",
+            interval_s=0.2,
+            ignoring=(httpx.TransportError,),
+        )
+    except NotInTime:
+        server.stop()
+        raise RuntimeError(
+            f"server not ready in {STARTUP_S} s: {log.read_text()[-3000:]}"
+        ) from None
+    return server
 
 
 ServerFactory = Callable[..., Server]
@@ -191,17 +198,18 @@ def start_redis(tmp: Path, port: int | None = None, appendonly: bool = False) ->
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.5) as s:
-                s.sendall(b"PING\r\n")
-                if s.recv(16).startswith(b"+PONG"):
-                    return Redis(f"redis://127.0.0.1:{port}/0", proc)
-        except OSError:
-            time.sleep(0.05)
-    proc.kill()
-    raise RuntimeError("redis-server did not start")
+
+    def pong() -> bool:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.5) as s:
+            s.sendall(b"PING\r\n")
+            return s.recv(16).startswith(b"+PONG")
+
+    try:
+        eventually(pong, timeout_s=10, what="redis-server answering PING", ignoring=(OSError,))
+    except NotInTime:
+        proc.kill()
+        raise RuntimeError("redis-server did not start") from None
+    return Redis(f"redis://127.0.0.1:{port}/0", proc)
 
 
 @pytest.fixture
@@ -224,10 +232,12 @@ async def in_process(
     app = create_app(Settings(models=models, intra_op_threads=1, **settings), store)
     async with app.router.lifespan_context(app):
         state = app.state.hynn
-        for _ in range(600):
-            if state.ready or state.load_error:
-                break
-            await asyncio.sleep(0.05)
+        await asyncio.to_thread(
+            eventually,
+            lambda: state.ready or state.load_error,
+            timeout_s=30.0,
+            what="the models loaded",
+        )
         assert state.ready, state.load_error
         transport = httpx.ASGITransport(app=app, raise_app_exceptions=False)
         async with httpx.AsyncClient(transport=transport, base_url="http://app") as client:
@@ -238,9 +248,9 @@ async def in_process(
 def loaded_client(app: FastAPI, **kw: Any) -> Iterator[TestClient]:
     """A ``TestClient`` of ``app`` (its lifespan entered) once its models are loaded."""
     with TestClient(app, **kw) as client:
-        deadline = time.monotonic() + STARTUP_S
-        while not (app.state.hynn.ready or app.state.hynn.load_error):
-            assert time.monotonic() < deadline, "the models did not load in time"
-            time.sleep(0.05)
+        state = app.state.hynn
+        eventually(
+            lambda: state.ready or state.load_error, timeout_s=STARTUP_S, what="the models loaded"
+        )
         assert app.state.hynn.ready, app.state.hynn.load_error
         yield client

@@ -16,6 +16,7 @@ from websockets.sync.client import connect
 
 from csi.geometry import N_ANTENNAS
 from service.api.payloads import BYTES_PER_ANTENNA
+from tests.conftest import eventually
 from tests.service.conftest import Server, ServerFactory
 from tests.service.frames import features_bytes, frames_at
 from wire import STREAM_HEADER, pack_stream_header
@@ -233,12 +234,12 @@ def test_keep_alive_and_the_connection_limit_apply(
     assert _response(extra).startswith(b"HTTP/1.1 503 ")
     for sock in (*held, extra):
         sock.close()
-    deadline = time.monotonic() + 5.0
-    while time.monotonic() < deadline:  # the server notices the closes
+
+    def answered() -> bool:
         with _open(s) as again:
             again.sendall(HEAD)
-            if _response(again).startswith(b"HTTP/1.1 200 "):
-                break
-        time.sleep(0.1)
-    else:
-        pytest.fail("still refused after the other connections closed")
+            return _response(again).startswith(b"HTTP/1.1 200 ")
+
+    eventually(  # the server notices the closes
+        answered, timeout_s=5.0, what="an answer after the other connections closed", interval_s=0.1
+    )

@@ -6,13 +6,13 @@ import json
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
+from tests.conftest import NotInTime, eventually
 from tests.service.conftest import ROOT, Redis, ServerFactory, serve_cli
 from tests.service.frames import csi_json, frames_at, straight_route_mm
 
@@ -73,14 +73,17 @@ def test_two_workers_share_one_redis(
     s = server_factory(
         "--workers", "2", "--session-store", redis_server.url, "--access-log", models=one_bundle
     )
-    ok = 0
-    for _ in range(300):  # each worker loads its own models: wait until fresh connections agree
-        ok = ok + 1 if httpx.get(f"{s.url}/readyz").status_code == 200 else 0
-        if ok == 10:
-            break
-        time.sleep(0.05)
-    else:
-        pytest.fail(f"both workers not ready in 15 s: {s.log.read_text()[-3000:]}")
+    streak = 0
+
+    def ten_ready_in_a_row() -> bool:  # each worker loads its own models: fresh connections agree
+        nonlocal streak
+        streak = streak + 1 if httpx.get(f"{s.url}/readyz").status_code == 200 else 0
+        return streak == 10
+
+    try:
+        eventually(ten_ready_in_a_row, timeout_s=15.0, what="both workers ready")
+    except NotInTime as exc:
+        pytest.fail(f"{exc}: {s.log.read_text()[-3000:]}")
     frames = _frames(40)
     sid = httpx.post(f"{s.url}/sessions", json={"model": MODEL}).json()["session_id"]
     sent = 0
@@ -92,9 +95,12 @@ def test_two_workers_share_one_redis(
             break
     info = httpx.get(f"{s.url}/sessions/{sid}").json()
     assert info["frames"] == sent and info["last_timestamp"] == pytest.approx(0.1 * (sent - 1))
-    deadline = time.monotonic() + 5.0  # a request is logged just after its answer is sent
-    while len(pids := _locate_pids(s.log)) < sent and time.monotonic() < deadline:
-        time.sleep(0.05)
+
+    def every_answer_logged() -> list[int] | None:  # logged just after the answer is sent
+        pids = _locate_pids(s.log)
+        return pids if len(pids) >= sent else None
+
+    pids = eventually(every_answer_logged, timeout_s=5.0, what=f"{sent} answers in the log")
     assert len(pids) == sent and len(set(pids)) == 2, f"one worker served all {sent} frames"
 
 
@@ -139,11 +145,14 @@ def test_broken_bundle_keeps_service_alive_but_not_ready(
     shutil.copytree(one_bundle, broken)
     (broken / "model.onnx").write_bytes(b"not a model")
     s = server_factory(models=broken, probe="/healthz")
-    for _ in range(100):
+
+    def refused_for_its_digest() -> httpx.Response | None:
         r = httpx.get(f"{s.url}/readyz")
-        if "sha256" in r.text:
-            break
-        time.sleep(0.1)
+        return r if "sha256" in r.text else None
+
+    r = eventually(
+        refused_for_its_digest, timeout_s=10.0, what="/readyz naming the sha256", interval_s=0.1
+    )
     assert r.status_code == 503 and "sha256 does not match" in r.json()["detail"]
     h = frames_at(np.array([[-800.0, 1800.0]]), 16)[0]
     r = httpx.post(f"{s.url}/locate", json={"csi": csi_json(h)})

@@ -29,6 +29,7 @@ from service.api.live import feed
 from service.api.live_hub import LiveHub
 from service.settings import Settings
 from service.store.records import OwnerPoll, SessionRecord, SessionStore, StoreUnavailable
+from tests.conftest import eventually
 from tests.service.conftest import Server, ServerFactory, events
 from tests.service.frames import csi_json, features_bytes, frames_at, straight_route_mm
 
@@ -130,8 +131,15 @@ def test_one_owner_has_one_poll_whatever_its_feeds() -> None:
         await asyncio.sleep(0)
         assert hub.pollers() == 0  # the poller stops with the last feed
         settled = store.polls["b"]
-        await asyncio.sleep(0.3)
+        # owner a's poller at the same interval marks the time: by its second poll, one
+        # interval after its first, a poller of b's still running would have polled too
+        witness = feed(state, "a", 0.1, 50)
+        assert (await next_event(witness))[0] == "map"
+        await next_event(witness)  # a's first poll
+        store.write(other)
+        await next_event(witness)  # a's next poll: an interval later
         assert store.polls["b"] == settled
+        await witness.aclose()
 
     asyncio.run(go())
 
@@ -171,9 +179,13 @@ def test_a_slow_feed_catches_up_at_once_and_each_feed_keeps_to_its_limit() -> No
         await slow.aclose()
         # the poll's limit is 1 now: robot 1 was never read at it, and comes in unwritten
         polled = store.polls[None]
-        async with asyncio.timeout(5.0):  # a poll at the new limit, whenever it comes
-            while store.polls[None] < polled + 2:
-                await asyncio.sleep(0.01)
+        await asyncio.to_thread(  # a poll at the new limit, whenever it comes
+            eventually,
+            lambda: store.polls[None] >= polled + 2,
+            timeout_s=5.0,
+            what="a poll at the new limit",
+            interval_s=0.01,
+        )
         del store.records[ids[2]]
         _, update = await next_event(one)
         assert seqs(update, ids[1]) == [1] and update["ended"] == [ids[2]]
@@ -357,12 +369,13 @@ def test_forty_feeds_of_one_key_do_not_slow_another_keys_locate(
                 headers={"content-type": "application/octet-stream"},
             )
             assert r.status_code == 200, r.text
-            deadline = time.monotonic() + 5.0
-            while any(
-                theirs[0].encode() not in f.data[n:] for f, n in zip(feeds, seen, strict=True)
-            ):
-                assert time.monotonic() < deadline, "a feed missed key B's new frame"
-                time.sleep(0.05)
+            eventually(
+                lambda: all(
+                    theirs[0].encode() in f.data[n:] for f, n in zip(feeds, seen, strict=True)
+                ),
+                timeout_s=5.0,
+                what="key B's new frame on every feed",
+            )
         for f in feeds:
             f.close()
         # the feeds gone, the server is idle again (and takes new feeds: all slots are back)
@@ -392,16 +405,16 @@ def test_a_keys_fifth_feed_is_refused_and_a_closed_feed_gives_its_slot_back(
     other.wait_for(b"event: map")
     for f in feeds:
         f.close()
-    closed = time.monotonic()
-    while True:  # within about an interval the slots are back
+
+    def slots_back() -> bool:
         reopened = [RawFeed(server.url, BETA) for _ in range(4)]
-        ok = all(f.status == 200 for f in reopened)
         for f in reopened:
             f.close()
-        if ok:
-            break
-        assert time.monotonic() - closed < 2.0, "closed feeds kept their slots"
-        time.sleep(0.1)
+        return all(f.status == 200 for f in reopened)
+
+    eventually(  # within about an interval the slots are back
+        slots_back, timeout_s=2.0, what="the closed feeds' slots back", interval_s=0.1
+    )
     other.close()
     with server.client() as c:
         metrics = c.get("/metrics").text
@@ -419,10 +432,14 @@ def test_a_feed_ends_after_its_lifetime_and_the_next_one_starts_afresh(
         first = RawFeed(server.url, ALPHA, "interval=0.1")
         assert first.status == 200
         first.sock.settimeout(0.2)
-        while b"\r\n0\r\n\r\n" not in first.data:  # the chunked body's end: the feed is over
-            assert time.monotonic() - t0 < 10.0, "the feed did not end"
-            with contextlib.suppress(TimeoutError):
-                first.recv()
+
+        def ended() -> bool:  # the chunked body's end: the feed is over
+            if b"\r\n0\r\n\r\n" not in first.data:
+                with contextlib.suppress(TimeoutError):
+                    first.recv()
+            return b"\r\n0\r\n\r\n" in first.data
+
+        eventually(ended, timeout_s=10.0, what="the feed's end", interval_s=0.0)
         assert 1.4 < time.monotonic() - t0 < 5.0
         text = first.data.decode()
         assert text.index("event: map") < text.index("event: update") < text.index("event: end")

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 
 from service.cli import render_openapi
@@ -44,6 +45,7 @@ def test_schema_documents_every_route_and_body_format() -> None:
     assert "LocateBatchRequest" in schema["components"]["schemas"]
 
 
+@pytest.mark.slow  # starts a process: the openapi command, three times
 def test_check_command_detects_drift(tmp_path: Path) -> None:
     out = tmp_path / "openapi.yaml"
     cmd = [sys.executable, "-m", "service.cli", "openapi", "--out", str(out)]

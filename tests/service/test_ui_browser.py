@@ -10,7 +10,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
@@ -21,10 +21,11 @@ from simulator_client.csi_source import open_source, route_frames
 from simulator_client.experiment import arena_polygon
 from simulator_client.route import simulate
 from simulator_client.world import load_case
-from tests.conftest import need
+from tests.conftest import eventually, need
 from tests.service.conftest import Server, ServerFactory
 
 pytestmark = pytest.mark.slow
+T = TypeVar("T")
 
 #: The 16-antenna k-NN bundle: its fixes agree closely enough for the filter to re-localise
 #: after TC3's kidnapping (the 8-antenna one's scatter more than its R says: the gate only
@@ -82,15 +83,9 @@ def browser() -> Iterator[Any]:
         driver.quit()
 
 
-def wait_for(what: str, check: Callable[[], Any], timeout_s: float = 15.0) -> Any:
-    """Poll ``check`` until it returns something true; fail naming ``what``."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = check()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"the page did not show {what} within {timeout_s} s")
+def wait_for(what: str, check: Callable[[], T | None]) -> T:
+    """``eventually`` at the page's pace: it redraws every 0.1 s."""
+    return eventually(check, timeout_s=15.0, what=f"the page showing {what}", interval_s=0.1)
 
 
 def test_live_map_shows_a_robot_moving_and_its_kidnapping(

@@ -139,6 +139,7 @@ def test_config_validates_its_grid() -> None:
     assert config.total_frames() == 3 * (120 + 72)  # 5 and 3 frames/s over 24 s
 
 
+@pytest.mark.slow  # synthesises a route's frames (the slow client tests run `route` too)
 def test_route_writes_the_papers_tidy_table(tmp_path: Path) -> None:
     out = tmp_path / "r.csv"
     argv = ["route", "--case", "TC2", "--antennas", "16", "--rate", "0.5", "--out", str(out)]
