@@ -1081,6 +1081,27 @@ components:
       additionalProperties: false
       type: object
       title: KalmanOptions
+    LiveCalibration:
+      properties:
+        fixes:
+          type: integer
+          title: Fixes
+          description: Accepted fixes in the window (at most 1,000).
+        mean_nis:
+          type: number
+          title: Mean Nis
+          description: 'Their mean NIS: about 2 while the stated errors hold.'
+        inside_95:
+          type: number
+          title: Inside 95
+          description: 'The share of their NIS within the 95 % quantile: 0.95 then.'
+      type: object
+      required:
+      - fixes
+      - mean_nis
+      - inside_95
+      title: LiveCalibration
+      description: The model's latest accepted fixes as the tuned filter saw them (this worker).
     LocateBatchResponse:
       properties:
         model_id:
@@ -1328,6 +1349,12 @@ components:
           additionalProperties: true
           type: object
           title: Training
+        live_calibration:
+          anyOf:
+          - $ref: '#/components/schemas/LiveCalibration'
+          - type: 'null'
+          description: How the model's latest fixes in this worker fitted what it states, to compare with
+            its test figures (null before the tuned filter accepted any).
       type: object
       required:
       - model_id

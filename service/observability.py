@@ -148,6 +148,14 @@ class Metrics:
         inside = window.inside / len(window.values)
         self.child(self.calibration, model_id, "inside_95").set(inside)
 
+    def calibration_of(self, model_id: str) -> dict[str, float] | None:
+        """The model's windowed calibration (``/models``), None before any accepted fix."""
+        window = self._windows.get(model_id)
+        if window is None or not window.values:
+            return None
+        n = len(window.values)
+        return {"fixes": n, "mean_nis": window.total / n, "inside_95": window.inside / n}
+
 
 class _NisWindow:
     """The latest NIS values with their running sum and count within the 95 % quantile."""

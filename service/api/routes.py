@@ -340,7 +340,10 @@ async def locate_batch(request: Request, state: State, caller: Caller) -> Respon
 @router.get("/models", response_model=list[ModelInfo], responses=_ERRORS)
 async def list_models(state: State, caller: Caller) -> list[dict[str, Any]]:
     """The loaded bundles with their manifest figures (validation covariance, test metrics)."""
-    return [m.describe() for m in state.models.values()]
+    return [
+        {**m.describe(), "live_calibration": state.metrics.calibration_of(m.model_id)}
+        for m in state.models.values()
+    ]
 
 
 @router.get("/healthz")

@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from csi.geometry import N_ANTENNAS
 from csi.paper import ArrayName
+from service.observability import CALIBRATION_WINDOW
 from service.tracking import state as filter_state
 from service.tracking.area import MAX_VERTICES, Area
 from service.tracking.config import KalmanConfig, KalmanMode
@@ -268,6 +269,18 @@ class SessionInfo(BaseModel):
 # --- models and errors ---------------------------------------------------------------------
 
 
+class LiveCalibration(BaseModel):
+    """The model's latest accepted fixes as the tuned filter saw them (this worker)."""
+
+    fixes: int = Field(
+        description=f"Accepted fixes in the window (at most {CALIBRATION_WINDOW:,})."
+    )
+    mean_nis: float = Field(description="Their mean NIS: about 2 while the stated errors hold.")
+    inside_95: float = Field(
+        description="The share of their NIS within the 95 % quantile: 0.95 then."
+    )
+
+
 class ModelInfo(BaseModel):
     model_id: str
     array: str
@@ -278,6 +291,11 @@ class ModelInfo(BaseModel):
     validation_error_covariance_mm2: Matrix
     test_metrics: dict[str, object]
     training: dict[str, object]
+    live_calibration: LiveCalibration | None = Field(
+        default=None,
+        description="How the model's latest fixes in this worker fitted what it states, to "
+        "compare with its test figures (null before the tuned filter accepted any).",
+    )
 
 
 class Problem(BaseModel):

@@ -255,3 +255,5 @@ def test_answers_tell_whether_the_fixes_fit_and_metrics_count_the_misfits(
         ln.startswith('hynn_fix_nis_count{model="ula-16-knn"}') for ln in metrics.split("\n")
     )
     assert 'hynn_model_calibration{figure="mean_nis",model="ula-16-knn"}' in metrics
+    (knn,) = (m for m in client.get("/models").json() if m["model_id"] == "ula-16-knn")
+    assert knn["live_calibration"]["fixes"] >= 1 and knn["live_calibration"]["mean_nis"] > 0

@@ -45,3 +45,9 @@ def test_a_models_calibration_covers_its_latest_accepted_fixes() -> None:
     assert get("hynn_model_calibration", {"model": "ula-8", "figure": "mean_nis"}) == 2.0
     assert get("hynn_model_calibration", {"model": "ula-8", "figure": "inside_95"}) == 1.0
     assert get("hynn_fix_nis_count", {"model": "ula-8"}) == 3 + CALIBRATION_WINDOW  # all time
+    assert m.calibration_of("ula-8") == {
+        "fixes": CALIBRATION_WINDOW,
+        "mean_nis": 2.0,
+        "inside_95": 1.0,
+    }
+    assert m.calibration_of("ula-16") is None
