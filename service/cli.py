@@ -114,13 +114,15 @@ def _fail(message: str) -> int:
 
 
 def serve_command(args: argparse.Namespace) -> int:
-    from service.settings import ENV_PREFIX
+    from service.settings import ENV_PREFIX, Settings
 
-    def env(field: str, default: str) -> str:
-        return os.environ.get(f"{ENV_PREFIX}{field.upper()}", default)
+    def env(field: str) -> str:
+        """The setting's variable, else its default (checked here, before any worker starts)."""
+        default = Settings.model_fields[field].get_default(call_default_factory=True)
+        return os.environ.get(f"{ENV_PREFIX}{field.upper()}", str(default))
 
-    store = args.session_store or env("session_store", "memory")
-    models = args.models or Path(env("models", "models"))
+    store = args.session_store or env("session_store")
+    models = args.models or Path(env("models"))
     if args.workers < 1:
         return _fail("--workers must be at least 1")
     if args.workers > 1 and not store.startswith(("redis://", "rediss://", "unix://")):
@@ -156,7 +158,6 @@ def serve_command(args: argparse.Namespace) -> int:
     from service.api import connections, stream
     from service.api.deps import ApiKeys, ApiKeysError
     from service.observability import log_config
-    from service.settings import Settings
 
     try:
         settings = Settings()
