@@ -5,22 +5,28 @@ the 24 s straight route with the truth and the paper's own filter output. Frames
 timestamped evenly over the route (frame i at (i + 1) * 24 s / N, the start pose at 0 s). The
 fix covariance stands in for a bundle's validation covariance: the paper's Table 2 error of the
 antenna count as a circular Gaussian (a per-axis sigma has a mean Euclidean error of
-sigma * sqrt(pi / 2)). ``tests/service/test_filter_paper.py`` checks the same replay.
+sigma * sqrt(pi / 2)). ``tests/service/test_filter_paper.py`` runs this script and checks
+the rows of its ``--out`` file.
 
     .venv/bin/python benchmarks/paper_tc1.py [--recordings ../shared/data/paper-routes/TC1]
+        [--out results/paper_tc1.json]
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from csi import paper
+from loadtest.provenance import provenance
 from service.tracking.area import Area
 from service.tracking.config import KalmanConfig
 from service.tracking.filter import TrackFilter
@@ -85,34 +91,61 @@ def mean_error_mm(estimate: np.ndarray, real: np.ndarray) -> float:
     return float(1000.0 * np.linalg.norm(estimate - real, axis=1).mean())
 
 
+def row(rec: Recording, area: Area) -> dict[str, Any]:
+    """One recording's figures: the raw predictions' and the paper's filter's mean errors, how
+    far our ``paper`` mode lies from the paper's filter, and the tuned filter's mean error."""
+    raw = mean_error_mm(rec.predicted, rec.real)
+    recorded = mean_error_mm(rec.kalman, rec.real)
+    mad = 1000.0 * float(np.abs(replay(rec, KalmanConfig(mode="paper")) - rec.kalman).mean())
+    tuned = mean_error_mm(replay(rec, TUNED, area), rec.real)
+    return {
+        "recording": rec.name,
+        "noise": rec.noise,
+        "n_antennas": rec.n_antennas,
+        "raw_mm": raw,
+        "paper_filter_mm": recorded,
+        "paper_mode_mean_abs_diff_mm": mad,
+        "tuned_mm": tuned,
+        "tuned_wins": tuned <= min(raw, recorded),
+    }
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| recording | raw mm | paper's filter mm | our paper mode: mean abs. diff. mm "
+        "| tuned mm | tuned <= min(raw, paper) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['noise']} noise, {r['n_antennas']} antennas | {r['raw_mm']:.1f} "
+            f"| {r['paper_filter_mm']:.1f} | {r['paper_mode_mean_abs_diff_mm']:.1f} "
+            f"| {r['tuned_mm']:.1f} | {'yes' if r['tuned_wins'] else 'no'} |"
+        )
+    wins = sum(r["tuned_wins"] for r in rows)
+    lines.append(
+        f"\ntuned at or below min(raw, the paper's filter) in {wins} of {len(rows)} recordings"
+    )
+    return "\n".join(lines)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--recordings", type=Path, default=RECORDINGS, help="folder of the CSVs")
+    p.add_argument("--out", type=Path, help="also write the rows, with provenance, as JSON")
     args = p.parse_args()
     recs = recordings(args.recordings)
     if not recs:
         print(f"no recordings in {args.recordings}")
         return 1
     area = arena_area()
-    print(
-        "| recording | raw mm | paper's filter mm | our paper mode: mean abs. diff. mm "
-        "| tuned mm | tuned <= min(raw, paper) |"
-    )
-    print("|---|---|---|---|---|---|")
-    wins = 0
-    for rec in recs:
-        raw = mean_error_mm(rec.predicted, rec.real)
-        recorded = mean_error_mm(rec.kalman, rec.real)
-        mad = 1000.0 * float(np.abs(replay(rec, KalmanConfig(mode="paper")) - rec.kalman).mean())
-        tuned = mean_error_mm(replay(rec, TUNED, area), rec.real)
-        win = tuned <= min(raw, recorded)
-        wins += win
-        label = f"{rec.noise} noise, {rec.n_antennas} antennas"
-        print(
-            f"| {label} | {raw:.1f} | {recorded:.1f} | {mad:.1f} | {tuned:.1f} | "
-            f"{'yes' if win else 'no'} |"
-        )
-    print(f"\ntuned at or below min(raw, the paper's filter) in {wins} of {len(recs)} recordings")
+    rows = [row(rec, area) for rec in recs]
+    print(table(rows))
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        report = {"provenance": provenance(sys.argv), "rows": rows}
+        args.out.write_text(json.dumps(report, indent=2) + "\n")
+        print(f"wrote {args.out}")
     return 0
 
 

@@ -1,50 +1,57 @@
-"""The paper's recorded TC1 results (../shared) replayed through our filters
-(``benchmarks/paper_tc1.py``): ``paper`` mode must reproduce the recorded filter, and the tuned
-filter must do at least as well as both the raw predictions and the paper's filter in at least
-12 of the 16 files. Skipped when ../shared is absent (a failure under CI)."""
+"""The paper's recorded TC1 results (../shared) replayed through our filters by
+``benchmarks/paper_tc1.py``, run here as a command: ``paper`` mode must reproduce the recorded
+filter, and the tuned filter must do at least as well as both the raw predictions and the
+paper's filter in at least 12 of the 16 files. Skipped when ../shared is absent (a failure under
+CI)."""
 
 from __future__ import annotations
 
-import numpy as np
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
 import pytest
 
-from benchmarks.paper_tc1 import (
-    TUNED,
-    Recording,
-    arena_area,
-    mean_error_mm,
-    recordings,
-    replay,
-)
 from csi import paper
-from service.tracking.config import KalmanConfig
-from tests.conftest import need
+from tests.conftest import SHARED, need
 
-RECORDINGS = recordings()
-
-
-@pytest.fixture(autouse=True)
-def _recordings_present() -> None:
-    need(len(RECORDINGS) == 16, "the paper's 16 TC1 recordings (../shared/data/paper-routes)")
+ROOT = Path(__file__).resolve().parents[2]
+RECORDINGS = SHARED / "data" / "paper-routes" / "TC1"
 
 
-@pytest.mark.parametrize("rec", RECORDINGS, ids=[r.name for r in RECORDINGS])
-def test_paper_mode_reproduces_the_recorded_filter(rec: Recording) -> None:
-    ours = replay(rec, KalmanConfig(mode="paper"))
-    mad_mm = 1000.0 * float(np.abs(ours - rec.kalman).mean())
-    assert mad_mm <= 15.0, f"{rec.name}: {mad_mm:.1f} mm from the recorded KalmanX/Y"
+@pytest.fixture(scope="module")
+def rows(tmp_path_factory: pytest.TempPathFactory) -> list[dict[str, Any]]:
+    """The benchmark's rows, one per recording."""
+    need(RECORDINGS.is_dir(), f"the paper's TC1 recordings ({RECORDINGS})")
+    out = tmp_path_factory.mktemp("paper_tc1") / "paper_tc1.json"
+    script = ROOT / "benchmarks" / "paper_tc1.py"
+    command = [sys.executable, str(script), "--recordings", str(RECORDINGS), "--out", str(out)]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    found: list[dict[str, Any]] = json.loads(out.read_text())["rows"]
+    assert len(found) == 16, [r["recording"] for r in found]
+    return found
+
+
+def test_paper_mode_reproduces_the_recorded_filter(rows: list[dict[str, Any]]) -> None:
+    far = [
+        f"{r['recording']}: {r['paper_mode_mean_abs_diff_mm']:.1f} mm from the recorded KalmanX/Y"
+        for r in rows
+        if r["paper_mode_mean_abs_diff_mm"] > 15.0
+    ]
+    assert not far, "\n".join(far)
     # and the recorded figures are the paper's Table 3
-    table = paper.paper_mean_error("TC1", rec.noise, True, rec.n_antennas)
-    assert mean_error_mm(rec.kalman, rec.real) == pytest.approx(table, abs=0.01)
+    for r in rows:
+        table = paper.paper_mean_error("TC1", r["noise"], True, r["n_antennas"])
+        assert r["paper_filter_mm"] == pytest.approx(table, abs=0.01), r["recording"]
 
 
-def test_tuned_filter_at_or_below_raw_and_paper_in_12_of_16() -> None:
-    area = arena_area()
-    wins, lines = 0, []
-    for rec in RECORDINGS:
-        tuned = mean_error_mm(replay(rec, TUNED, area), rec.real)
-        raw = mean_error_mm(rec.predicted, rec.real)
-        recorded = mean_error_mm(rec.kalman, rec.real)
-        wins += tuned <= min(raw, recorded)
-        lines.append(f"{rec.name}: tuned {tuned:.1f}, raw {raw:.1f}, paper {recorded:.1f}")
-    assert wins >= 12, "\n".join(lines)
+def test_tuned_filter_at_or_below_raw_and_paper_in_12_of_16(rows: list[dict[str, Any]]) -> None:
+    lines = [
+        f"{r['recording']}: tuned {r['tuned_mm']:.1f}, raw {r['raw_mm']:.1f}, "
+        f"paper {r['paper_filter_mm']:.1f}"
+        for r in rows
+    ]
+    assert sum(r["tuned_wins"] for r in rows) >= 12, "\n".join(lines)
