@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from csi.bundle import BundleError, BundleManifest  # noqa: E402
 from csi.geometry import N_ANTENNAS, N_SUBCARRIERS  # noqa: E402
+from csi.options import add_choices  # noqa: E402
 from loadtest.http import build_request, run_load  # noqa: E402
 from loadtest.measure import cpu_seconds, frame_bodies  # noqa: E402
 from loadtest.provenance import provenance  # noqa: E402
@@ -363,7 +364,7 @@ def main() -> int:
     p.add_argument("--models", type=Path, default=Path("models"), help="bundles directory")
     p.add_argument("--duration", type=float, default=8.0, help="seconds per flood")
     p.add_argument("--rate", type=float, default=20.0, help="A's stateless frames per second")
-    p.add_argument("--floods", nargs="+", choices=FLOODS, default=list(FLOODS))
+    add_choices(p, "--floods", FLOODS, help="floods to run, in this order")
     p.add_argument("--out", type=Path, default=Path("results/noisy_neighbour.json"))
     args = p.parse_args()
     if not 0 < args.duration <= 120 or not 0 < args.rate <= 200:

@@ -4,6 +4,8 @@ every command module imports this at ``hynn --help``)."""
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from csi.paper import ANTENNA_COUNTS, ARRAY_NAMES
 
@@ -17,18 +19,31 @@ def add_antennas(
     """``--antennas``: the paper's antenna counts; ``several`` takes a list (all of them by
     default), else one count (8 by default)."""
     if several:
-        parser.add_argument(
-            "--antennas",
-            nargs="+",
-            type=int,
-            choices=ANTENNA_COUNTS,
-            default=list(ANTENNA_COUNTS),
-            help=help,
-        )
+        add_choices(parser, "--antennas", ANTENNA_COUNTS, convert=int, help=help)
     else:
         parser.add_argument(
             "--antennas", type=int, choices=ANTENNA_COUNTS, default=ANTENNA_COUNTS[0], help=help
         )
+
+
+def add_choices(
+    parser: argparse.ArgumentParser,
+    flag: str,
+    choices: Sequence[Any],
+    *,
+    help: str,
+    default: Sequence[Any] | None = None,
+    convert: Callable[[str], Any] = str,
+) -> None:
+    """``flag``: one or more of ``choices`` (each read by ``convert``), by default all of them."""
+    parser.add_argument(
+        flag,
+        nargs="+",
+        type=convert,
+        choices=choices,
+        default=list(choices if default is None else default),
+        help=help,
+    )
 
 
 #: ``--array`` of the commands that read a survey (``hynn data calibrate``, ``hynn site-check``).

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from csi.options import add_antennas
+from csi.options import add_antennas, add_choices
 from wire import bundle_name
 
 STAGES = ("prepare", "evaluate", "simulate", "loadtest", "report")
@@ -64,13 +64,7 @@ def register(subparsers: Any) -> None:
         default=4.0,
         help="seconds per load-test point",
     )
-    p.add_argument(
-        "--stages",
-        nargs="+",
-        choices=STAGES,
-        default=list(STAGES),
-        help="stages to run, in this order",
-    )
+    add_choices(p, "--stages", STAGES, help="stages to run, in this order")
     p.set_defaults(func=run_demo)
 
 

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from csi.options import add_antennas
+from csi.options import add_antennas, add_choices
 from loadtest.measure import CONFIGS
 
 _FMT = argparse.ArgumentDefaultsHelpFormatter
@@ -61,25 +61,13 @@ def _target_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="with --url: the server's process id, to report its CPU share",
     )
-    p.add_argument(
-        "--configs",
-        nargs="+",
-        choices=CONFIGS,
-        default=list(CONFIGS),
-        help="server configurations with --spawn",
-    )
+    add_choices(p, "--configs", CONFIGS, help="server configurations with --spawn")
 
 
 def _load_arguments(p: argparse.ArgumentParser) -> None:
     """What is sent and how hard: antenna counts, bodies, closed- and open-loop load."""
     add_antennas(p, help="antenna counts (one bundle each)")
-    p.add_argument(
-        "--encodings",
-        nargs="+",
-        choices=["binary", "json"],
-        default=["binary", "json"],
-        help="request bodies",
-    )
+    add_choices(p, "--encodings", ("binary", "json"), help="request bodies")
     p.add_argument(
         "--concurrency",
         nargs="+",

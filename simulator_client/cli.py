@@ -7,7 +7,7 @@ import argparse
 import os
 from pathlib import Path
 
-from csi.options import add_antennas, add_array
+from csi.options import add_antennas, add_array, add_choices
 from csi.paper import CASES, NOISE_LEVELS
 from simulator_client.commands import replay_command, route_command, simulate_command
 
@@ -115,22 +115,19 @@ def _register_simulate(subparsers: argparse._SubParsersAction[argparse.ArgumentP
 
 def _grid_arguments(sim: argparse.ArgumentParser) -> None:
     """The experiment grid: cases x noise x antennas x Kalman option (x odometry), and rate."""
-    sim.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES), help="cases")
-    sim.add_argument(
-        "--noise", nargs="+", choices=_NOISE, default=list(_NOISE), help="noise levels"
-    )
+    add_choices(sim, "--cases", CASES, help="cases")
+    add_choices(sim, "--noise", _NOISE, help="noise levels")
     add_antennas(sim, help="antenna counts (one bundle each on the service)")
-    sim.add_argument(
+    add_choices(
+        sim,
         "--kalman",
-        nargs="+",
-        choices=_KALMAN,
-        default=list(_KALMAN),
+        _KALMAN,
         help="Kalman options: off (raw), the paper's filter, our tuned filter",
     )
-    sim.add_argument(
+    add_choices(
+        sim,
         "--odometry",
-        nargs="+",
-        choices=("on", "off"),
+        ("on", "off"),
         default=["off"],
         help="run the tuned filter without the robot's wheel odometry (off), with it, posted at "
         "every simulator step (on), or both (on off: adds the 'tuned + odometry' rows)",
