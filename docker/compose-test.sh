@@ -52,7 +52,11 @@ base_image HYNN_PYTHON_IMAGE python:3.11-slim-bookworm hynn-standin/python:3.11 
 base_image HYNN_REDIS_IMAGE redis:7-bookworm hynn-standin/redis:7-data redis-server,redis-tools \
     --customize-hook='mkdir -p "$1/data" && chown 999:999 "$1/data"'
 base_image HYNN_NGINX_IMAGE nginx:1.27-alpine hynn-standin/nginx:1.27 nginx-light
-log "base images: $HYNN_PYTHON_IMAGE, $HYNN_REDIS_IMAGE, $HYNN_NGINX_IMAGE"
+# The official image is pinned to Debian's version (2.42), whose promtool tests the rules in
+# `make test`. The TSDB in /prometheus, owned by nobody, as in the official image.
+base_image HYNN_PROMETHEUS_IMAGE prom/prometheus:v2.42.0 hynn-standin/prometheus:2.42 prometheus \
+    --customize-hook='mkdir -p "$1/prometheus" && chown 65534:65534 "$1/prometheus"'
+log "base images: $HYNN_PYTHON_IMAGE, $HYNN_REDIS_IMAGE, $HYNN_NGINX_IMAGE, $HYNN_PROMETHEUS_IMAGE"
 
 # --- images -------------------------------------------------------------------------------
 # A CPU build of torch for the train image: PyTorch's CPU index, or (where it cannot be

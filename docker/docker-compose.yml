@@ -4,6 +4,7 @@
 #   redis     the session store shared by every locator worker and replica (ACL users, AOF)
 #   locator   the service, 2 replicas x 2 uvicorn workers, sessions in Redis, API keys on
 #   proxy     nginx in front of the replicas: the only published port (loopback)
+#   prometheus scrapes every replica, records per-model figures and evaluates the alert rules
 #   simulator runs the experiment grid against the proxy, writes ./results/report.md
 # HYNN_SECRETS_DIR holds one file per secret below, never committed (docker/compose-test.sh
 # makes them in a temporary directory):
@@ -15,7 +16,7 @@
 # inspect` shows none. Every container runs unprivileged (no capabilities, no setuid gains) on
 # a read-only root file system with tmpfs where it writes, within memory and process limits.
 # Base images can be swapped for local stand-ins (docker/compose-test.sh does so where Docker Hub
-# cannot be reached): HYNN_PYTHON_IMAGE, HYNN_REDIS_IMAGE, HYNN_NGINX_IMAGE.
+# cannot be reached): HYNN_PYTHON_IMAGE, HYNN_REDIS_IMAGE, HYNN_NGINX_IMAGE, HYNN_PROMETHEUS_IMAGE.
 x-train-image: &train-image
   build:
     context: ..
@@ -166,6 +167,36 @@ services:
     mem_limit: 256m
     pids_limit: 64
 
+  prometheus:
+    image: ${HYNN_PROMETHEUS_IMAGE:-prom/prometheus:v2.42.0}
+    # Scrapes every locator replica (found in Docker's DNS) and evaluates the rules in
+    # docker/prometheus/rules (docs/deployment.md, "Monitoring"). No host port: reach its UI
+    # and API from inside the network (docker compose exec), or publish 127.0.0.1:9090.
+    user: "65534:65534"
+    entrypoint: ["prometheus"]
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --storage.tsdb.retention.time=15d
+      - --storage.tsdb.retention.size=1GB
+      - --web.listen-address=:9090
+    volumes:
+      - ./prometheus:/etc/prometheus:ro
+      - prometheus:/prometheus
+    expose:
+      - "9090"
+    depends_on:
+      locator:
+        condition: service_started
+    restart: unless-stopped
+    read_only: true
+    tmpfs:
+      - /tmp:size=16m
+    cap_drop: [ALL]
+    security_opt: ["no-new-privileges:true"]
+    mem_limit: 1g
+    pids_limit: 256
+
   simulator:
     <<: *train-image
     # The API key is read from its secret file (never on a command line).
@@ -212,3 +243,4 @@ volumes:
   data:
   models:
   redis:
+  prometheus:

@@ -36,7 +36,7 @@ SERVICES = COMPOSE["services"]
 NGINX = re.sub(r"(?m)(^|\s)#.*$", "", (DOCKER / "nginx.conf").read_text())  # no comments
 REDIS_ENTRYPOINT = DOCKER / "redis-entrypoint.sh"
 COMPOSE_TEST = (DOCKER / "compose-test.sh").read_text()
-LONG_RUNNING = ("redis", "locator", "proxy")
+LONG_RUNNING = ("redis", "locator", "proxy", "prometheus")
 ONE_SHOT = ("trainer", "simulator")
 SECRETS = ("hynn_api_keys", "simulator_api_key", "redis_password", "redis_admin_password")
 
@@ -337,7 +337,7 @@ def test_api_keys_are_on_and_every_secret_is_a_generated_file():
 def test_no_secret_is_in_a_command_url_or_environment():
     """`docker inspect` shows commands, entrypoints, environment and health checks: none holds
     a password or key, or a variable that could put one there."""
-    images = {"HYNN_PYTHON_IMAGE", "HYNN_REDIS_IMAGE", "HYNN_NGINX_IMAGE"}
+    images = {"HYNN_PYTHON_IMAGE", "HYNN_REDIS_IMAGE", "HYNN_NGINX_IMAGE", "HYNN_PROMETHEUS_IMAGE"}
     for services in (SERVICES, TEST_OVERRIDE["services"]):
         for name, service in services.items():
             for key in ("command", "entrypoint", "environment", "healthcheck", "build"):
@@ -365,6 +365,23 @@ def test_every_container_is_unprivileged_read_only_and_limited(name):
         assert "USER 10001" in DOCKERFILE.split(f"AS {target}", 1)[1].split("\nFROM ", 1)[0]
     else:
         assert user.split(":")[0] not in ("0", "root")
+
+
+def test_prometheus_scrapes_inside_the_network_only():
+    """Its configuration and rules mounted read-only, its TSDB on a volume, no host port
+    (tests/test_prometheus_rules.py checks the configuration itself)."""
+    prometheus = SERVICES["prometheus"]
+    assert prometheus["image"].startswith("${HYNN_PROMETHEUS_IMAGE:-prom/prometheus:v")
+    assert "base_image HYNN_PROMETHEUS_IMAGE " in COMPOSE_TEST  # a stand-in where Hub is away
+    assert "ports" not in prometheus
+    assert "./prometheus:/etc/prometheus:ro" in prometheus["volumes"]
+    assert (DOCKER / "prometheus" / "prometheus.yml").is_file()
+    command = prometheus["command"]
+    assert "--config.file=/etc/prometheus/prometheus.yml" in command
+    tsdb = next(a for a in command if a.startswith("--storage.tsdb.path="))
+    assert f"prometheus:{tsdb.split('=', 1)[1]}" in prometheus["volumes"]
+    assert any(a.startswith("--storage.tsdb.retention.size=") for a in command)
+    assert prometheus["depends_on"] == {"locator": {"condition": "service_started"}}
 
 
 def test_the_proxy_hides_operator_routes():

@@ -9,12 +9,14 @@ is reached from inside the containers. Every drill leaves two healthy replicas b
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -49,6 +51,13 @@ SESSION = {"array": "ULA", "n_antennas": 8}
 SCRAPE = (
     "import urllib.request as u; "
     "print(u.urlopen('http://127.0.0.1:8000/metrics', timeout=5).read().decode())"
+)
+
+
+#: Run inside a locator container: a GET of Prometheus's HTTP API (it has no host port).
+PROMETHEUS_API = (
+    "import sys, urllib.request as u; "
+    "print(u.urlopen('http://prometheus:9090/api/v1/' + sys.argv[1], timeout=5).read().decode())"
 )
 
 
@@ -123,7 +132,7 @@ def topology() -> Iterator[None]:
     compose("down", "-v", "--remove-orphans")
     try:
         start = time.monotonic()
-        compose("up", "-d", "--no-build", "proxy", timeout=1200)
+        compose("up", "-d", "--no-build", "proxy", "prometheus", timeout=1200)
         wait_healthy(2)
         with LocateClient(URL, api_key=api_keys()["fleet-a"]) as client:
             client.wait_ready(timeout_s=120)
@@ -178,6 +187,55 @@ def stream(
         trips.append(time.monotonic() - start)
         time.sleep(0.02)
     return trips
+
+
+def prometheus_api(path: str) -> Any:
+    """The ``data`` of a Prometheus API answer, asked from inside the network."""
+    answer = json.loads(docker("exec", locators()[0], "python", "-c", PROMETHEUS_API, path))
+    assert answer["status"] == "success", answer
+    return answer["data"]
+
+
+def test_prometheus_scrapes_both_replicas_and_records_per_model_figures(
+    topology: None, frames: list[np.ndarray]
+) -> None:
+    """Its targets API shows both replicas up (found in Docker's DNS), and after a tuned
+    session's frames the per-model recording rules have values."""
+    start = time.monotonic()
+    replicas = {f"{address(c)}:8000" for c in wait_healthy(2)}
+
+    def replicas_up() -> set[str]:
+        targets = prometheus_api("targets?state=active")["activeTargets"]
+        up = {
+            t["labels"]["instance"]
+            for t in targets
+            if t["labels"]["job"] == "hynn-locator" and t["health"] == "up"
+        }
+        return up if up == replicas else set()
+
+    up = eventually(replicas_up, timeout_s=90, what="both replicas up in Prometheus", interval_s=2)
+    print(f"Prometheus: {sorted(up)} up after {time.monotonic() - start:.0f} s")
+    with LocateClient(URL, api_key=api_keys()["fleet-b"]) as client:
+        session = client.create_session(8, KalmanSpec.named("tuned"))
+        stream(client, session, frames)
+
+    def recorded(rule: str) -> dict[str, float]:
+        result = prometheus_api(f"query?query={rule}")["result"]
+        return {r["metric"]["model"]: float(r["value"][1]) for r in result}
+
+    def per_model() -> dict[str, dict[str, float]] | None:
+        figures = {
+            rule: recorded(rule)
+            for rule in ("model:hynn_frames:rate1m", "model:hynn_fix_nis:mean5m")
+        }
+        # The 8-antenna model, whichever version serves it.
+        ula8 = [[x for m, x in v.items() if m.split("@")[0] == "ula-8"] for v in figures.values()]
+        return figures if all(x and min(x) > 0 for x in ula8) else None
+
+    figures = eventually(per_model, timeout_s=90, what="per-model recording rules", interval_s=2)
+    p99 = recorded("model:hynn_locate_latency_seconds:p99_5m")
+    alerts = [(a["labels"]["alertname"], a["state"]) for a in prometheus_api("alerts")["alerts"]]
+    print(f"recorded after {time.monotonic() - start:.0f} s: {figures}, p99 {p99}; alerts {alerts}")
 
 
 def test_the_simulator_container_writes_the_report(topology: None) -> None:
