@@ -23,6 +23,7 @@ nav:
       - decisions/002-filter-tuning.md
       - decisions/003-training-defaults.md
       - decisions/004-load-generator.md
+      - decisions/005-model-versions.md
   - Reference:
       - Overview: reference/index.md
       - The wire protocol: reference/wire.md

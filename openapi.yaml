@@ -58,14 +58,16 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
+          description: 'Unknown session, model or version; POST /sessions: no model for the array and
+            antennas.'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
           description: Out-of-order frame, a different frame at the timestamp of one already applied,
-            odometry before any position, or several models fit the request (name one).
+            odometry before any position, several models fit the request (name one), or the session's
+            model version is no longer served (reset the session).
           content:
             application/json:
               schema:
@@ -152,14 +154,16 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
+          description: 'Unknown session, model or version; POST /sessions: no model for the array and
+            antennas.'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
           description: Out-of-order frame, a different frame at the timestamp of one already applied,
-            odometry before any position, or several models fit the request (name one).
+            odometry before any position, several models fit the request (name one), or the session's
+            model version is no longer served (reset the session).
           content:
             application/json:
               schema:
@@ -235,14 +239,16 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
+          description: 'Unknown session, model or version; POST /sessions: no model for the array and
+            antennas.'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
           description: Out-of-order frame, a different frame at the timestamp of one already applied,
-            odometry before any position, or several models fit the request (name one).
+            odometry before any position, several models fit the request (name one), or the session's
+            model version is no longer served (reset the session).
           content:
             application/json:
               schema:
@@ -294,7 +300,9 @@ paths:
       summary: Reset Session
       description: 'Re-initialise the filter at a pose, or at the next frame (like robot_localization''s
 
-        set_pose).'
+        set_pose). The session keeps its model''s version unless the body names a model; a session
+
+        whose version is no longer served moves to its model''s current one.'
       operationId: reset_session_sessions__session_id__reset_post
       security:
       - {}
@@ -334,14 +342,16 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
+          description: 'Unknown session, model or version; POST /sessions: no model for the array and
+            antennas.'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
           description: Out-of-order frame, a different frame at the timestamp of one already applied,
-            odometry before any position, or several models fit the request (name one).
+            odometry before any position, several models fit the request (name one), or the session's
+            model version is no longer served (reset the session).
           content:
             application/json:
               schema:
@@ -439,14 +449,16 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
+          description: 'Unknown session, model or version; POST /sessions: no model for the array and
+            antennas.'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
           description: Out-of-order frame, a different frame at the timestamp of one already applied,
-            odometry before any position, or several models fit the request (name one).
+            odometry before any position, several models fit the request (name one), or the session's
+            model version is no longer served (reset the session).
           content:
             application/json:
               schema:
@@ -547,14 +559,16 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
+          description: 'Unknown session, model or version; POST /sessions: no model for the array and
+            antennas.'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
           description: Out-of-order frame, a different frame at the timestamp of one already applied,
-            odometry before any position, or several models fit the request (name one).
+            odometry before any position, several models fit the request (name one), or the session's
+            model version is no longer served (reset the session).
           content:
             application/json:
               schema:
@@ -647,14 +661,16 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
+          description: 'Unknown session, model or version; POST /sessions: no model for the array and
+            antennas.'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
           description: Out-of-order frame, a different frame at the timestamp of one already applied,
-            odometry before any position, or several models fit the request (name one).
+            odometry before any position, several models fit the request (name one), or the session's
+            model version is no longer served (reset the session).
           content:
             application/json:
               schema:
@@ -707,7 +723,9 @@ paths:
   /models:
     get:
       summary: List Models
-      description: The loaded bundles with their manifest figures (validation covariance, test metrics).
+      description: 'Every loaded version of every bundle with its manifest figures (validation covariance,
+
+        test metrics), and whether it is the version its model id names (``current``).'
       operationId: list_models_models_get
       responses:
         '200':
@@ -732,14 +750,16 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '404':
-          description: 'Unknown session or model; POST /sessions: no model for the array and antennas.'
+          description: 'Unknown session, model or version; POST /sessions: no model for the array and
+            antennas.'
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '409':
           description: Out-of-order frame, a different frame at the timestamp of one already applied,
-            odometry before any position, or several models fit the request (name one).
+            odometry before any position, several models fit the request (name one), or the session's
+            model version is no longer served (reset the session).
           content:
             application/json:
               schema:
@@ -834,6 +854,44 @@ paths:
       responses:
         '200':
           description: Successful Response
+  /admin/models/reload:
+    post:
+      summary: Reload Models
+      description: 'Rescan the models folder and serve its new or changed bundles without a restart, each
+
+        verified first (checksums, a probe frame through each graph) and then made current in one
+
+        step; sessions keep the version they started with.'
+      operationId: reload_models_admin_models_reload_post
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ReloadAnswer'
+        '401':
+          description: No admin key, or a wrong one.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '403':
+          description: 'The server has no admin keys: the route is off.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'A bundle failed (its checksums, its probe frame, a second bundle of its model
+            id): it changed nothing; the others were applied.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ReloadAnswer'
+      security:
+      - {}
+      - APIKeyHeader: []
   /ui:
     get:
       summary: The live map (an HTML page)
@@ -983,6 +1041,48 @@ components:
         (its vertices enclose a surface, none repeated, no two edges crossing or touching but at
 
         their shared corner), m; filtered positions stay inside.'
+    BundleReload:
+      properties:
+        bundle:
+          type: string
+          title: Bundle
+          description: The folder's name.
+        model_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Model Id
+          description: 'Its model id (null: its manifest is unreadable).'
+        version:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Version
+        outcome:
+          type: string
+          enum:
+          - loaded
+          - current
+          - unchanged
+          - failed
+          title: Outcome
+          description: '''loaded'': verified and now current; ''current'': a version still loaded made
+            current again (a rollback); ''unchanged'': already current; ''failed'': refused, nothing changed
+            for it (see detail).'
+        detail:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Detail
+          description: Why it failed.
+      type: object
+      required:
+      - bundle
+      - model_id
+      - version
+      - outcome
+      title: BundleReload
+      description: What a reload did with one bundle folder of the models folder.
     FilteredState:
       properties:
         x:
@@ -1107,6 +1207,10 @@ components:
         model_id:
           type: string
           title: Model Id
+        model_version:
+          type: string
+          title: Model Version
+          description: The version that located the frames.
         session_id:
           anyOf:
           - type: string
@@ -1123,6 +1227,7 @@ components:
       type: object
       required:
       - model_id
+      - model_version
       - session_id
       - results
       - latency_ms
@@ -1207,6 +1312,10 @@ components:
         model_id:
           type: string
           title: Model Id
+        model_version:
+          type: string
+          title: Model Version
+          description: The version that located the frame.
         session_id:
           anyOf:
           - type: string
@@ -1224,6 +1333,7 @@ components:
       - covariance
       - accepted
       - model_id
+      - model_version
       - session_id
       - latency_ms
       title: LocateResponse
@@ -1317,6 +1427,15 @@ components:
         model_id:
           type: string
           title: Model Id
+        version:
+          type: string
+          title: Version
+          description: The manifest's declared version, else the first 12 hex digits of the sha256 of
+            its manifest.json; name it as 'model_id@version'.
+        current:
+          type: boolean
+          title: Current
+          description: Is this the version the model id names?
         array:
           type: string
           title: Array
@@ -1354,10 +1473,12 @@ components:
           - $ref: '#/components/schemas/LiveCalibration'
           - type: 'null'
           description: How the model's latest fixes in this worker fitted what it states, to compare with
-            its test figures (null before the tuned filter accepted any).
+            its test figures (null before the tuned filter accepted any; all its versions together).
       type: object
       required:
       - model_id
+      - version
+      - current
       - array
       - n_antennas
       - feature_layout
@@ -1505,6 +1626,29 @@ components:
       - detail
       title: Problem
       description: 'Every error: what is wrong and what to fix.'
+    ReloadAnswer:
+      properties:
+        detail:
+          type: string
+          title: Detail
+          description: 'A summary (on a 422: what failed).'
+        bundles:
+          items:
+            $ref: '#/components/schemas/BundleReload'
+          type: array
+          title: Bundles
+        current:
+          items:
+            type: string
+          type: array
+          title: Current
+          description: Each model's current 'id@version', afterwards.
+      type: object
+      required:
+      - detail
+      - bundles
+      - current
+      title: ReloadAnswer
     SessionCreate:
       properties:
         model:
@@ -1513,7 +1657,8 @@ components:
             maxLength: 200
           - type: 'null'
           title: Model
-          description: Model id (see GET /models).
+          description: A model id (its current version) or 'id@version' (that version, while it is loaded;
+            see GET /models). The session keeps the version it starts with.
         array:
           anyOf:
           - type: string
@@ -1555,6 +1700,13 @@ components:
         model_id:
           type: string
           title: Model Id
+        model_version:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Model Version
+          description: 'The version the session is pinned to (null: a session stored before versions,
+            served by the current one and pinned at its next frame).'
         n_antennas:
           type: integer
           title: N Antennas
@@ -1610,6 +1762,7 @@ components:
       required:
       - session_id
       - model_id
+      - model_version
       - n_antennas
       - kalman
       - created_at
@@ -1627,6 +1780,15 @@ components:
           - $ref: '#/components/schemas/Pose'
           - type: 'null'
           description: 'Re-initialise here; none: at the next frame.'
+        model:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          title: Model
+          description: 'A model id (its current version) or ''id@version'' (that version, while it is
+            loaded; see GET /models). Move the session to it; none: the session keeps its version, or
+            moves to its model''s current one when its version is no longer served.'
       additionalProperties: false
       type: object
       title: SessionReset
@@ -1685,7 +1847,7 @@ components:
             type: string
           - type: 'null'
           default: null
-          description: Model id (stateless calls).
+          description: Model id or 'id@version' (stateless calls; a session's frames go to its own version).
           title: Model
         array:
           anyOf:
@@ -1783,7 +1945,7 @@ components:
             type: string
           - type: 'null'
           default: null
-          description: Model id (stateless calls).
+          description: Model id or 'id@version' (stateless calls; a session's frames go to its own version).
           title: Model
         array:
           anyOf:

@@ -194,7 +194,7 @@ def asgi_costs(models: Path, antennas: list[int]) -> None:
             for name, *_ in calls:
                 print(f"  {name:28s} {await _best_call_s(app, calls, name, 5, 300) * 1e6:8.1f} us")
             # The Python of a /locate alone: each model answers with its first answer again.
-            for batcher in app.state.hynn.batchers.values():
+            for batcher in (s.batcher for s in app.state.hynn.models.loaded()):
                 batcher.predict = _first_answer_again(batcher.predict)  # type: ignore[method-assign]
             print("in-process /locate, the model's answer cached (best of 7 x 1000):")
             for name, *_ in calls[2:]:

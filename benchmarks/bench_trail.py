@@ -52,7 +52,7 @@ def locate_costs(models: Path, model_id: str, n_antennas: int, rounds: int, n: i
                 if state.load_error:
                     raise SystemExit(state.load_error)
                 await asyncio.sleep(0.1)
-            model = state.models[model_id]
+            model = state.models.find(model_id).model
             record = new_session(model_id, model.r_m2)
             await state.store.create(record)
             body = bodies(model_id, n_antennas)["binary"]

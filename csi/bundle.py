@@ -98,6 +98,9 @@ class BundleManifest:
     correlation_output: str | None = None
     units: str = UNITS
     frame: str = FRAME
+    #: The bundle's declared version, served as ``model_id@version``; None: the service names
+    #: it by its manifest's checksum instead.
+    version: str | None = None
 
     @property
     def n_antennas(self) -> int:

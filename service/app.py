@@ -1,8 +1,10 @@
 """The FastAPI application: ``create_app(settings)`` builds it, its lifespan loads the bundles.
 
-Loading and warming the models happens in the background after start-up, so ``/healthz`` answers
-at once and ``/readyz`` turns 200 only when every bundle is loaded and warmed up. Everything a
-route needs comes through dependencies (:func:`get_state`, :func:`get_caller`), never globals.
+Loading, verifying and warming the models happens in the background after start-up, so
+``/healthz`` answers at once and ``/readyz`` turns 200 only when every bundle is loaded and warmed
+up (``POST /admin/models/reload`` loads new versions later, :mod:`service.inference.loading`).
+Everything a route needs comes through dependencies (:func:`get_state`, :func:`get_caller`),
+never globals.
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from starlette.requests import ClientDisconnect
 
-from csi.bundle import BundleError
+from service.api.admin import publish_versions
+from service.api.admin import router as admin_router
 from service.api.admission import AdmissionGate, BodyLimitMiddleware
 from service.api.deps import AppState
 from service.api.direct_route import DirectDispatch, DirectRoute
@@ -28,8 +31,6 @@ from service.api.payloads import PayloadError
 from service.api.routes import router
 from service.api.stream import router as stream_router
 from service.api.ui import router as ui_router
-from service.inference.batcher import MicroBatcher
-from service.inference.model import Model, discover_bundles
 from service.observability import MetricsMiddleware
 from service.quotas import Refused
 from service.settings import Settings
@@ -40,37 +41,11 @@ log = logging.getLogger("service.app")
 
 
 async def _load_models(state: AppState) -> None:
-    """Load, warm up and start a batcher for every bundle (in a thread: ORT loading blocks)."""
-    s = state.settings
+    """Load, verify and warm up every bundle, each behind a batcher of its own."""
     try:
-        paths = discover_bundles(s.models)
-        if not paths:
-            raise BundleError(f"no model bundles under {s.models}")
-        for path in paths:
-            model = await asyncio.to_thread(
-                Model.load, path, s.variant, s.intra_op_threads, s.intra_op_spinning
-            )
-            if model.model_id in state.models:
-                raise BundleError(f"two bundles have the model id {model.model_id!r}")
-            await asyncio.get_running_loop().run_in_executor(model.executor, model.warm_up)
-            batcher = MicroBatcher(
-                model,
-                max_batch=s.max_batch,
-                max_wait_s=s.max_wait_ms / 1000.0,
-                enabled=s.batching,
-                observer=state.metrics.observe_inference,
-                in_flight=lambda: state.in_flight,
-                max_queued_frames=s.max_queued_frames,
-                deadline_s=s.queue_deadline_ms / 1000.0,
-            )
-            batcher.start()
-            state.models[model.model_id] = model
-            state.batchers[model.model_id] = batcher
-            log.info(
-                "model loaded",
-                extra={"model": model.model_id, "variant": model.variant, "path": str(path)},
-            )
+        await state.loader.load_all()
         state.ready = True
+        publish_versions(state)
     except Exception as exc:  # a broken bundle keeps the service alive but not ready
         state.load_error = f"{type(exc).__name__}: {exc}"
         log.error("model loading failed", extra={"error": state.load_error})
@@ -88,10 +63,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
             yield
         finally:
             loader.cancel()
-            for batcher in state.batchers.values():
-                await batcher.stop()
-            for model in state.models.values():
-                model.executor.shutdown(wait=False)
+            await state.loader.close()
             await state.live.close()  # its pollers read the store
             await state.store.close()
 
@@ -115,6 +87,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.state.hynn = state
     app.openapi = lambda: openapi_schema(app)  # type: ignore[method-assign]
     app.include_router(router)
+    app.include_router(admin_router)  # POST /admin/models/reload, behind the admin keys
     app.include_router(stream_router)  # WebSocket /stream: not in OpenAPI, see the description
     app.include_router(ui_router)  # the live map
     if settings.direct_routes:  # the innermost middleware: /locate without per-request layers

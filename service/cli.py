@@ -21,6 +21,7 @@ _SETTING_FLAGS = {
     "max_wait_ms": "max_wait_ms",
     "threads": "intra_op_threads",
     "api_keys_file": "api_keys_file",
+    "admin_keys_file": "admin_keys_file",
     "log_level": "log_level",
 }
 #: Switches: the flag's dest -> (the field, the value the switch gives it).
@@ -79,6 +80,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         type=Path,
         help="file of accepted X-API-Key values, one 'ID:KEY' (or 'KEY') a line, '#' comments "
         "(or HYNN_API_KEYS: a JSON list; neither: no auth)",
+    )
+    serve.add_argument(
+        "--admin-keys-file",
+        type=Path,
+        help="file of operators' X-API-Key values for POST /admin/models/reload, lines as in "
+        "--api-keys-file (or HYNN_ADMIN_KEYS; neither: the admin routes answer 403)",
     )
     # Keys on the command line are visible to every local user (ps, /proc): refused, and named
     # exactly so that argparse does not take it for an abbreviation of --api-keys-file.
@@ -141,8 +148,9 @@ def serve_command(args: argparse.Namespace) -> int:
     values = {field: getattr(args, dest) for dest, field in _SETTING_FLAGS.items()}
     values.update({f: v for dest, (f, v) in _SWITCHES.items() if getattr(args, dest)})
     values.update(models=models.resolve(), session_store=store)
-    if args.api_keys_file is not None:
-        values["api_keys_file"] = args.api_keys_file.resolve()
+    for dest in ("api_keys_file", "admin_keys_file"):
+        if getattr(args, dest) is not None:
+            values[dest] = getattr(args, dest).resolve()
     # worker processes build their Settings from the environment
     os.environ.update(
         {
@@ -162,6 +170,7 @@ def serve_command(args: argparse.Namespace) -> int:
     try:
         settings = Settings()
         ApiKeys.from_settings(settings)  # a bad keys file stops here, not in every worker
+        ApiKeys.admin_from_settings(settings)
     except (ValidationError, ApiKeysError) as exc:
         return _fail(str(exc))
     uvicorn.run(

@@ -18,7 +18,7 @@ from csi.bundle import BundleManifest, stated_covariance
 from service.api.deps import AppState
 from service.api.locate_schemas import LocateMeta
 from service.api.payloads import Frame, PayloadError
-from service.inference.model import Model
+from service.inference.registry import RetiredVersion, Served, UnknownModel, split_name
 from service.store.records import TRAIL_FLAGS, SessionNotFound, SessionRecord
 from service.tracking.errors import OutOfOrderError
 from service.tracking.fixes import misfitting
@@ -26,37 +26,65 @@ from service.tracking.session import apply_frames
 from service.tracking.state import Odometry, StepResult
 
 
-def resolve_model(
-    state: AppState,
-    model_id: str | None,
-    array: str | None,
-    n_antennas: int | None,
-    unserved: int = 404,
-) -> Model:
-    """The named model, or the one model for the array and antenna count: several -> 409; none
-    -> ``unserved`` (404 when the request named them, 422 when a frame's shape implied them)."""
+def _check_ready(state: AppState) -> None:
     if not state.ready:
         detail = state.load_error or "models are still loading; retry shortly"
         raise HTTPException(503, detail, headers={"Retry-After": "1"})
-    if model_id is not None:
-        model = state.models.get(model_id)
-        if model is None:
-            raise HTTPException(404, f"unknown model {model_id!r}; known: {sorted(state.models)}")
-        return model
+
+
+def resolve_model(
+    state: AppState,
+    name: str | None,
+    array: str | None,
+    n_antennas: int | None,
+    unserved: int = 404,
+) -> Served:
+    """The named model (``id``: its current version; ``id@version``), or the current version of
+    the one model for the array and antenna count: several -> 409; none -> ``unserved`` (404
+    when the request named them, 422 when a frame's shape implied them)."""
+    _check_ready(state)
+    if name is not None:
+        try:
+            return state.models.find(name)
+        except UnknownModel as exc:
+            raise HTTPException(404, str(exc)) from None
     found = [
-        m
-        for m in state.models.values()
-        if (array is None or m.manifest.array == array)
-        and (n_antennas is None or m.manifest.n_antennas == n_antennas)
+        s
+        for s in state.models.current()
+        if (array is None or s.model.manifest.array == array)
+        and (n_antennas is None or s.model.manifest.n_antennas == n_antennas)
     ]
     if len(found) != 1:
         what = f"array={array}, antennas={n_antennas}"
         known = [
-            (m.model_id, m.manifest.array, m.manifest.n_antennas) for m in state.models.values()
+            (s.model_id, s.model.manifest.array, s.model.manifest.n_antennas)
+            for s in state.models.current()
         ]
         status, reason = (unserved, "no model") if not found else (409, "several models")
         raise HTTPException(status, f"{reason} for {what}; name one with 'model' (known: {known})")
     return found[0]
+
+
+def session_model(state: AppState, record: SessionRecord) -> Served:
+    """The version a session is pinned to (a record without one: the current version); 409
+    when it retired, telling the client to reset the session onto the current one."""
+    _check_ready(state)
+    try:
+        return state.models.pinned(record.model_id, record.model_version)
+    except RetiredVersion as exc:
+        raise HTTPException(
+            409,
+            f"{exc}: reset the session (POST /sessions/{record.session_id}/reset) to move it "
+            f"to {exc.current}",
+        ) from None
+    except UnknownModel as exc:
+        raise HTTPException(404, str(exc)) from None
+
+
+def _names(name: str, served: Served) -> bool:
+    """Does a request's model name (an id, or ``id@version``) name this version?"""
+    model_id, version = split_name(name)
+    return model_id == served.model_id and version in (None, served.version)
 
 
 async def session_of(state: AppState, session_id: str, caller: str | None) -> SessionRecord:
@@ -141,26 +169,29 @@ async def locate_frames(
     meta: LocateMeta,
     frames: list[Frame],
     on_model: Callable[[str], None] | None = None,
-) -> tuple[Model, list[dict[str, Any]]]:
+) -> tuple[Served, list[dict[str, Any]]]:
     """Infer all frames in one batch, then run them through the session's filter, in order.
 
     ``on_model`` hears which model serves the frames as soon as it is known (the metrics
-    label), before any check that may refuse them."""
+    label), before any check that may refuse them. A session's frames go to the version it is
+    pinned to; a record stored before versions is pinned to the one that serves its first frame.
+    """
     record = None
     if meta.session_id is not None:
         record = await session_of(state, meta.session_id, caller)
-        if meta.model is not None and meta.model != record.model_id:
-            raise PayloadError(f"session uses model {record.model_id!r}, not {meta.model!r}")
-        model = resolve_model(state, record.model_id, None, None)
+        served = session_model(state, record)
+        if meta.model is not None and not _names(meta.model, served):
+            raise PayloadError(f"session uses model {served.name!r}, not {meta.model!r}")
     else:
-        model = resolve_model(state, meta.model, meta.array, frames[0].n_antennas, unserved=422)
+        served = resolve_model(state, meta.model, meta.array, frames[0].n_antennas, unserved=422)
+    model = served.model
     if on_model is not None:
         on_model(model.model_id)
     m = model.manifest
     times = _checked_times(frames, m, session=record is not None)
     feats = np.stack([f.to_features(m.feature_layout) for f in frames])  # float32
     started = time.perf_counter()
-    out = (await state.batchers[model.model_id].predict(feats)).astype(float)
+    out = (await served.batcher.predict(feats)).astype(float)
     inference_ms = (time.perf_counter() - started) * 1000.0
     out_m = out[:, :4] / 1000.0  # the position and its stds; a correlation has no unit
     raw_m, std_m = out_m[:, :2], (out_m[:, 2:4] if out.shape[1] >= 4 else None)
@@ -176,7 +207,7 @@ async def locate_frames(
     if out.shape[1] >= 5:
         corrs = [float(c) for c in out[:, 4]]
     if record is None:
-        return model, [
+        return served, [
             _result(t, z, None, s, c) for t, z, s, c in zip(times, raw_m, stds, corrs, strict=True)
         ]
     # The bundle's own per-frame uncertainty is the fix's R; else its validation covariance.
@@ -186,12 +217,14 @@ async def locate_frames(
     try:
         odometry = [f.odometry for f in frames]
         digests = [f.digest() for f in frames]
-        steps = await state.store.update(
-            record.session_id,
-            lambda rec: _filter_and_remember(
+
+        def change(rec: SessionRecord) -> list[StepResult | None]:
+            rec.model_version = rec.model_version or model.version
+            return _filter_and_remember(
                 rec, model.r_m2, times, raw_m, odometry, fix_r, stds, inference_ms, digests
-            ),
-        )
+            )
+
+        steps = await state.store.update(record.session_id, change)
     except OutOfOrderError as exc:
         raise HTTPException(409, str(exc)) from None
     except SessionNotFound:
@@ -206,7 +239,7 @@ async def locate_frames(
     misfits = sum(1 for s in new if misfitting(s.fixes_outside))
     if misfits:
         state.metrics.child(state.metrics.misfits, model.model_id).inc(misfits)
-    return model, [
+    return served, [
         _result(t, z, step, s, c)
         for t, z, step, s, c in zip(times, raw_m, steps, stds, corrs, strict=True)
     ]

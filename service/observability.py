@@ -112,6 +112,7 @@ class Metrics:
             ["model", "figure"],
             registry=r,
         )
+        self.versions = _versions_gauge(r)
         self._windows: dict[str, _NisWindow] = {}
         self._children: dict[tuple[MetricWrapperBase, tuple[str, ...]], Any] = {}
 
@@ -148,6 +149,13 @@ class Metrics:
         inside = window.inside / len(window.values)
         self.child(self.calibration, model_id, "inside_95").set(inside)
 
+    def model_versions(self, loaded: Sequence[tuple[str, str, bool]]) -> None:
+        """Set ``hynn_model_version`` to the (model id, version, current) of every loaded
+        version, dropping the retired ones."""
+        self.versions.clear()
+        for model_id, version, current in loaded:
+            self.versions.labels(model_id, version).set(1 if current else 0)
+
     def calibration_of(self, model_id: str) -> dict[str, float] | None:
         """The model's windowed calibration (``/models``), None before any accepted fix."""
         window = self._windows.get(model_id)
@@ -155,6 +163,16 @@ class Metrics:
             return None
         n = len(window.values)
         return {"fixes": n, "mean_nis": window.total / n, "inside_95": window.inside / n}
+
+
+def _versions_gauge(registry: CollectorRegistry) -> Gauge:
+    return Gauge(
+        "hynn_model_version",
+        "The loaded versions of each model: 1 for the version the model id names, 0 for the "
+        "older ones still serving the sessions pinned to them.",
+        ["model", "version"],
+        registry=registry,
+    )
 
 
 class _NisWindow:

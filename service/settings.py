@@ -31,6 +31,12 @@ class Settings(BaseSettings):
         default=Path("models"), description="Directory of bundles (or one bundle)."
     )
     variant: Literal["fp32", "int8"] = Field(default="fp32", description="ONNX variant to serve.")
+    model_versions_kept: int = Field(
+        default=2,
+        ge=1,
+        description="Versions of each model kept loaded, the current one included: a session "
+        "pinned to an older one gets 409 and is moved to the current one by a reset.",
+    )
     intra_op_threads: int = Field(default=2, ge=1, description="ONNX Runtime intra-op threads.")
     intra_op_spinning: Spinning = Field(
         default="during-runs",
@@ -164,6 +170,14 @@ class Settings(BaseSettings):
     )
     api_keys_file: Path | None = Field(
         default=None, description="A file of API keys, one 'ID:KEY' (or 'KEY') a line."
+    )
+    admin_keys: list[str] = Field(
+        default_factory=list,
+        description="Operators' X-API-Key values for the admin routes (POST "
+        "/admin/models/reload), each 'KEY' or 'ID:KEY'; none with no file = the routes are off.",
+    )
+    admin_keys_file: Path | None = Field(
+        default=None, description="A file of admin keys, one 'ID:KEY' (or 'KEY') a line."
     )
     direct_routes: bool = Field(
         default=True,

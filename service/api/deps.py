@@ -5,14 +5,15 @@ from __future__ import annotations
 import hashlib
 import secrets
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import APIKeyHeader
 
 from service.api.live_hub import LiveHub
-from service.inference.batcher import MicroBatcher
-from service.inference.model import Model
+from service.inference.loading import Loader
+from service.inference.registry import ModelRegistry
 from service.observability import Metrics
 from service.quotas import ANONYMOUS, HeldRefusals, RateBudget, Slots, Turns
 from service.settings import Settings
@@ -40,13 +41,26 @@ class ApiKeys:
     @classmethod
     def from_settings(cls, settings: Settings) -> ApiKeys:
         """``HYNN_API_KEYS`` and the lines of ``HYNN_API_KEYS_FILE`` (read now: at start-up)."""
-        entries = [(e, "HYNN_API_KEYS") for e in settings.api_keys]
-        path = settings.api_keys_file
+        return cls.read(settings.api_keys, settings.api_keys_file, "HYNN_API_KEYS", "API keys")
+
+    @classmethod
+    def admin_from_settings(cls, settings: Settings) -> ApiKeys:
+        """The operators' keys (``POST /admin/...``): ``HYNN_ADMIN_KEYS`` and the lines of
+        ``HYNN_ADMIN_KEYS_FILE``, entries of the same form."""
+        return cls.read(
+            settings.admin_keys, settings.admin_keys_file, "HYNN_ADMIN_KEYS", "admin keys"
+        )
+
+    @classmethod
+    def read(cls, listed: list[str], path: Path | None, variable: str, kind: str) -> ApiKeys:
+        """The ``listed`` entries (from ``variable``) and the lines of the file of ``kind``
+        (``API keys``) at ``path``."""
+        entries = [(e, variable) for e in listed]
         if path is not None:
             try:
                 text = path.read_text(encoding="utf-8")
             except (OSError, UnicodeDecodeError) as exc:
-                raise ApiKeysError(f"cannot read the API keys file {path}: {exc}") from None
+                raise ApiKeysError(f"cannot read the {kind} file {path}: {exc}") from None
             for n, line in enumerate(text.splitlines(), start=1):
                 line = line.strip()
                 if line and not line.startswith("#"):
@@ -112,8 +126,10 @@ class AppState:
     settings: Settings
     store: SessionStore
     metrics: Metrics = field(default_factory=Metrics)
-    models: dict[str, Model] = field(default_factory=dict)
-    batchers: dict[str, MicroBatcher] = field(default_factory=dict)
+    #: The loaded versions of every model, and which one each model id names.
+    models: ModelRegistry = field(init=False)
+    #: Loads bundles into ``models`` (start-up, ``POST /admin/models/reload``).
+    loader: Loader = field(init=False)
     ready: bool = False
     in_flight: int = 0  # /locate requests being served (a hint for the micro-batchers)
     load_error: str | None = None
@@ -126,13 +142,18 @@ class AppState:
     held_refusals: HeldRefusals = field(init=False)
     feeds: Slots = field(init=False)
     streams: Slots = field(init=False)
-    #: The accepted API keys and their owners (read once, at start-up).
+    #: The accepted API keys and their owners, and the operators' (read once, at start-up).
     api_keys: ApiKeys = field(init=False)
+    admin_keys: ApiKeys = field(init=False)
     #: The live feeds' pollers of the session store: one per owner, whatever its feeds.
     live: LiveHub = field(init=False)
 
     def __post_init__(self) -> None:
         s = self.settings
+        self.models = ModelRegistry(s.model_versions_kept)
+        self.loader = Loader(
+            self.models, s, self.metrics.observe_inference, in_flight=lambda: self.in_flight
+        )
         self.frame_budget = RateBudget(s.frames_per_s_per_key, s.frame_burst_per_key)
         self.creation_budget = RateBudget(
             s.sessions_per_s_per_key, s.session_burst_per_key, "session creations", "session_rate"
@@ -147,6 +168,7 @@ class AppState:
         self.feeds = Slots("feeds", s.max_feeds_per_key, s.max_feeds)
         self.streams = Slots("streams", s.max_streams_per_key, s.max_streams)
         self.api_keys = ApiKeys.from_settings(s)
+        self.admin_keys = ApiKeys.admin_from_settings(s)
         self.live = LiveHub(self.store, s.live_min_interval_s, s.live_max_limit)
 
 
@@ -173,6 +195,24 @@ async def get_caller(state: State, key: Annotated[str | None, Depends(_api_key)]
 
 
 Caller = Annotated[str | None, Depends(get_caller)]
+
+
+async def get_admin(state: State, key: Annotated[str | None, Depends(_api_key)]) -> str:
+    """The operator calling an admin route (its admin key's owner): 403 on a server without
+    admin keys (the admin routes are never open), 401 without a valid admin key."""
+    if not state.admin_keys.entries:
+        raise HTTPException(
+            403,
+            "this server has no admin keys, so its admin routes are off: list some in "
+            "HYNN_ADMIN_KEYS or HYNN_ADMIN_KEYS_FILE (hynn serve --admin-keys-file)",
+        )
+    owner = state.admin_keys.lookup(key)
+    if owner is None:
+        raise HTTPException(401, f"an admin key in the {API_KEY_HEADER} header is required")
+    return owner
+
+
+Admin = Annotated[str, Depends(get_admin)]
 
 
 async def charge_creation(state: State, caller: Caller) -> None:

@@ -42,10 +42,10 @@ def map_of(state: AppState) -> dict[str, Any]:
     positions were recorded over: bundles record no extent of their own) and, per model, the
     base-station antennas it listens to. Metres, the dataset frame."""
     models = {}
-    for model in state.models.values():
-        m = model.manifest
+    for served in state.models.current():
+        m = served.model.manifest
         xy = array_geometry(m.array).positions_mm[m.antenna_indices, :2] / 1000.0
-        models[model.model_id] = {
+        models[served.model_id] = {
             "array": m.array,
             "n_antennas": m.n_antennas,
             "antennas": xy.round(4).tolist(),

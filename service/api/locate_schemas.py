@@ -57,7 +57,11 @@ class LocateMeta(Strict):
     session_id: Identifier | None = Field(
         default=None, description="Session (omit for a stateless raw estimate)."
     )
-    model: Identifier | None = Field(default=None, description="Model id (stateless calls).")
+    model: Identifier | None = Field(
+        default=None,
+        description="Model id or 'id@version' (stateless calls; a session's frames go to its "
+        "own version).",
+    )
     array: ArrayName | None = Field(default=None, description="Array (stateless).")
 
 
@@ -165,12 +169,14 @@ class OdometryResult(BaseModel):
 
 class LocateResponse(LocateResult):
     model_id: str
+    model_version: str = Field(description="The version that located the frame.")
     session_id: str | None
     latency_ms: float = Field(description="Server-side time for this request.")
 
 
 class LocateBatchResponse(BaseModel):
     model_id: str
+    model_version: str = Field(description="The version that located the frames.")
     session_id: str | None
     results: list[LocateResult]
     latency_ms: float

@@ -30,7 +30,7 @@ from service.api.schemas import (
     SessionInfo,
     SessionReset,
 )
-from service.locating import filtered_dict, locate_frames, resolve_model, session_of
+from service.locating import filtered_dict, locate_frames, resolve_model, session_model, session_of
 from service.observability import label_model
 from service.store.records import (
     IdempotencyConflict,
@@ -51,9 +51,11 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
     for code, text in {
         401: "Missing or wrong API key (a server started with API keys).",
         403: "The session belongs to another API key.",
-        404: "Unknown session or model; POST /sessions: no model for the array and antennas.",
+        404: "Unknown session, model or version; POST /sessions: no model for the array and "
+        "antennas.",
         409: "Out-of-order frame, a different frame at the timestamp of one already applied, "
-        "odometry before any position, or several models fit the request (name one).",
+        "odometry before any position, several models fit the request (name one), or the "
+        "session's model version is no longer served (reset the session).",
         413: "Body over the limit.",
         415: "Unsupported Content-Type.",
         422: "Invalid request: the message says what to fix.",
@@ -110,7 +112,9 @@ _FRAMES = {
 
 
 def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
-    model = state.models.get(record.model_id)
+    served = state.models.get(record.model_id, record.model_version) or state.models.get(
+        record.model_id
+    )
     f = record.filter
     x = f.position_velocity() if record.kalman_enabled else None
     tuned = record.kalman_enabled and record.kalman.mode == "tuned"
@@ -118,7 +122,8 @@ def _session_info(record: SessionRecord, state: AppState) -> SessionInfo:
     return SessionInfo(
         session_id=record.session_id,
         model_id=record.model_id,
-        n_antennas=model.manifest.n_antennas if model else 0,
+        model_version=record.model_version,
+        n_antennas=served.model.manifest.n_antennas if served else 0,
         kalman=KalmanOptions.of(record.kalman, enabled=record.kalman_enabled),
         created_at=record.created_at,
         last_timestamp=f.t,
@@ -185,7 +190,8 @@ async def create_session(
     ] = None,
 ) -> SessionInfo:
     """Start a robot session: which model, how to filter, optionally where it starts."""
-    model = resolve_model(state, body.model, body.array, body.n_antennas)
+    served = resolve_model(state, body.model, body.array, body.n_antennas)
+    model = served.model
     record = new_session(
         model.model_id,
         model.r_m2,
@@ -196,6 +202,7 @@ async def create_session(
         heading=body.initial_pose.yaw if body.initial_pose is not None else None,
         area=body.area.to_area() if body.area is not None else None,
     )
+    record.model_version = model.version
     fingerprint = hashlib.sha256(body.model_dump_json().encode()).hexdigest()
     try:
         stored = await state.store.create(record, idempotency_key, fingerprint)
@@ -227,16 +234,24 @@ async def reset_session(
     session_id: str, state: State, caller: Caller, body: SessionReset | None = None
 ) -> SessionInfo:
     """Re-initialise the filter at a pose, or at the next frame (like robot_localization's
-    set_pose)."""
+    set_pose). The session keeps its model's version unless the body names a model; a session
+    whose version is no longer served moves to its model's current one."""
     record = await session_of(state, session_id, caller)
-    model = resolve_model(state, record.model_id, None, None)
+    named = body.model if body is not None else None
+    served = resolve_model(state, named or record.model_id, None, None)
+    if named is None:
+        served = state.models.get(record.model_id, record.model_version) or served
+    model = served.model
     given = body.pose if body is not None else None
     pose = given.as_list() if given is not None else None
     heading = given.yaw if given is not None else None
+
+    def change(rec: SessionRecord) -> SessionRecord:
+        rec.model_id, rec.model_version = model.model_id, model.version
+        return reset(rec, model.r_m2, pose, heading)
+
     try:
-        record = await state.store.update(
-            session_id, lambda rec: reset(rec, model.r_m2, pose, heading)
-        )
+        record = await state.store.update(session_id, change)
         return _session_info(record, state)
     except SessionNotFound:
         raise HTTPException(404, f"session {session_id!r} ended meanwhile") from None
@@ -255,7 +270,7 @@ async def session_odometry(
     applies the odometry (a robot's first one switches its session to the unicycle model)."""
     state.frame_budget.charge(caller, 1)  # an update costs the filter what a frame does
     record = await session_of(state, session_id, caller)
-    model = resolve_model(state, record.model_id, None, None)
+    model = session_model(state, record).model
     twist = body.to_filter()
     try:
         step = await state.store.update(
@@ -293,12 +308,13 @@ async def locate(request: Request, state: State, caller: Caller) -> Response:
         ctype = media_type(request.headers.get("content-type"))
         meta, frame = parse_locate(await request.body(), ctype, request.query_params)
         state.frame_budget.charge(caller, 1)
-        model, results = await locate_frames(
+        served, results = await locate_frames(
             state, caller, meta, [frame], partial(label_model, request)
         )
     out = results[0]
     out.update(
-        model_id=model.model_id,
+        model_id=served.model_id,
+        model_version=served.version,
         session_id=meta.session_id,
         latency_ms=(time.perf_counter() - start) * 1000.0,
     )
@@ -321,12 +337,13 @@ async def locate_batch(request: Request, state: State, caller: Caller) -> Respon
             await request.body(), ctype, request.query_params, state.settings.max_batch_frames
         )
         state.frame_budget.charge(caller, len(frames))
-        model, results = await locate_frames(
+        served, results = await locate_frames(
             state, caller, meta, frames, partial(label_model, request)
         )
     return _json(
         {
-            "model_id": model.model_id,
+            "model_id": served.model_id,
+            "model_version": served.version,
             "session_id": meta.session_id,
             "results": results,
             "latency_ms": (time.perf_counter() - start) * 1000.0,
@@ -339,10 +356,15 @@ async def locate_batch(request: Request, state: State, caller: Caller) -> Respon
 
 @router.get("/models", response_model=list[ModelInfo], responses=_ERRORS)
 async def list_models(state: State, caller: Caller) -> list[dict[str, Any]]:
-    """The loaded bundles with their manifest figures (validation covariance, test metrics)."""
+    """Every loaded version of every bundle with its manifest figures (validation covariance,
+    test metrics), and whether it is the version its model id names (``current``)."""
     return [
-        {**m.describe(), "live_calibration": state.metrics.calibration_of(m.model_id)}
-        for m in state.models.values()
+        {
+            **s.model.describe(),
+            "current": state.models.is_current(s),
+            "live_calibration": state.metrics.calibration_of(s.model_id),
+        }
+        for s in state.models.loaded()
     ]
 
 
@@ -366,7 +388,7 @@ async def readyz(state: State) -> Response:
         await state.store.ping()
     except StoreUnavailable:
         store = "unavailable"
-    return JSONResponse({"status": "ready", "models": sorted(state.models), "session_store": store})
+    return JSONResponse({"status": "ready", "models": state.models.ids(), "session_store": store})
 
 
 @router.get("/metrics", response_class=Response)

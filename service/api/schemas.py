@@ -205,9 +205,18 @@ class AreaSpec(Strict):
         return Area(tuple(self.polygon))
 
 
+#: How a request names a model.
+MODEL_NAME = (
+    "A model id (its current version) or 'id@version' (that version, while it is loaded; "
+    "see GET /models)."
+)
+
+
 class SessionCreate(Strict):
     model: str | None = Field(
-        default=None, max_length=200, description="Model id (see GET /models)."
+        default=None,
+        max_length=200,
+        description=f"{MODEL_NAME} The session keeps the version it starts with.",
     )
     array: ArrayName | None = Field(default=None, description="Array configuration.")
     n_antennas: int | None = Field(
@@ -225,6 +234,12 @@ class SessionCreate(Strict):
 class SessionReset(Strict):
     pose: Pose | None = Field(
         default=None, description="Re-initialise here; none: at the next frame."
+    )
+    model: str | None = Field(
+        default=None,
+        max_length=200,
+        description=f"{MODEL_NAME} Move the session to it; none: the session keeps its "
+        "version, or moves to its model's current one when its version is no longer served.",
     )
 
 
@@ -247,6 +262,10 @@ class FilteredState(BaseModel):
 class SessionInfo(BaseModel):
     session_id: str
     model_id: str
+    model_version: str | None = Field(
+        description="The version the session is pinned to (null: a session stored before "
+        "versions, served by the current one and pinned at its next frame)."
+    )
     n_antennas: int
     kalman: KalmanOptions
     created_at: float = Field(description="Unix time, s.")
@@ -283,6 +302,11 @@ class LiveCalibration(BaseModel):
 
 class ModelInfo(BaseModel):
     model_id: str
+    version: str = Field(
+        description="The manifest's declared version, else the first 12 hex digits of the "
+        "sha256 of its manifest.json; name it as 'model_id@version'."
+    )
+    current: bool = Field(description="Is this the version the model id names?")
     array: str
     n_antennas: int
     feature_layout: str
@@ -294,7 +318,8 @@ class ModelInfo(BaseModel):
     live_calibration: LiveCalibration | None = Field(
         default=None,
         description="How the model's latest fixes in this worker fitted what it states, to "
-        "compare with its test figures (null before the tuned filter accepted any).",
+        "compare with its test figures (null before the tuned filter accepted any; all its "
+        "versions together).",
     )
 
 

@@ -171,7 +171,7 @@ class _Connection:
         try:
             self.state.in_flight += 1  # a hint for the micro-batchers, as an HTTP request is
             try:
-                model, results = await locate_frames(
+                served, results = await locate_frames(
                     self.state, self.caller, self.meta, list(frames.values())
                 )
             finally:
@@ -189,7 +189,12 @@ class _Connection:
                 out.update(await self._locate({seq: frame}))
             return out
         for seq, result in zip(frames, results, strict=True):
-            result.update(model_id=model.model_id, session_id=self.meta.session_id, seq=seq)
+            result.update(
+                model_id=served.model_id,
+                model_version=served.version,
+                session_id=self.meta.session_id,
+                seq=seq,
+            )
         return dict(zip(frames, results, strict=True))
 
     async def receive(self) -> None:

@@ -49,6 +49,10 @@ class SessionRecord(BaseModel):
 
     session_id: str = Field(default_factory=lambda: secrets.token_urlsafe(24))
     model_id: str
+    #: The version of the model the session is pinned to (``model_id@model_version``). None:
+    #: a record stored before versions, served by the current version and pinned to the one
+    #: that serves its next frame or reset.
+    model_version: str | None = None
     owner: str | None = None  # a digest of the API key that created it
     kalman_enabled: bool = True
     kalman: KalmanConfig = Field(default_factory=KalmanConfig)

@@ -8,6 +8,7 @@ with a validation covariance measured on fresh noisy frames.
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -95,3 +96,16 @@ def write_knn_bundle(
     )
     manifest.write(out_dir)
     return out_dir
+
+
+def replace_bundle(store: CsiStore, target: Path, staging: Path, seed: int) -> None:
+    """A new version of the 8-antenna k-NN bundle in ``target`` (another ``seed``: another
+    validation covariance, so another manifest): written aside, then put in its place."""
+    write_knn_bundle(store, 8, staging, model_id=target.name, seed=seed)
+    put_in_place(staging, target)
+
+
+def put_in_place(bundle: Path, target: Path) -> None:
+    """Copy ``bundle`` over the bundle folder ``target``."""
+    shutil.rmtree(target)
+    shutil.copytree(bundle, target)

@@ -178,7 +178,7 @@ def test_an_unexpected_error_is_the_same_500_on_both_paths(models_dir: Path) -> 
             async def broken(features: np.ndarray) -> np.ndarray:
                 raise RuntimeError("the model broke")
 
-            app.state.hynn.batchers[KNN16].predict = broken
+            app.state.hynn.models.find(KNN16).batcher.predict = broken
             h = frames_at(HERE, 16)[0]
             r = await client.post("/locate", json={"model": KNN16, "csi": csi_json(h)})
             return r.status_code, r.json()

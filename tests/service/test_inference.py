@@ -17,6 +17,7 @@ from service.inference.batcher import MicroBatcher
 from service.inference.model import Model, discover_bundles
 from service.quotas import Refused
 from service.settings import Spinning
+from tests.conftest import eventually
 from tests.service.conftest import in_process
 from tests.service.frames import csi_json, frames_at
 
@@ -283,7 +284,8 @@ def test_a_flood_of_locate_gets_503_with_retry_after_and_healthz_stays_fast(
             app,
             client,
         ):
-            model = app.state.hynn.models["ula-8-knn"]
+            served = app.state.hynn.models.find("ula-8-knn")
+            model = served.model
             log: list[str] = []
             real_run = model.run
 
@@ -294,9 +296,10 @@ def test_a_flood_of_locate_gets_503_with_retry_after_and_healthz_stays_fast(
 
             model.run = slow_run
             flood = asyncio.gather(*(client.post("/locate", json=body) for _ in range(40)))
-            async with asyncio.timeout(30.0):  # until the bound is full
-                while app.state.hynn.batchers["ula-8-knn"].pending < 4:
-                    await asyncio.sleep(0.01)
+            batcher = served.batcher
+            await asyncio.to_thread(
+                eventually, lambda: batcher.pending >= 4, timeout_s=30.0, what="a full bound"
+            )
             health = await client.get("/healthz")
             log.append("healthz")
             responses = await asyncio.wait_for(flood, timeout=60.0)

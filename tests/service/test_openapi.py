@@ -35,6 +35,7 @@ def test_schema_documents_every_route_and_body_format() -> None:
         "/metrics",
         "/ui",
         "/live",
+        "/admin/models/reload",
     }
     body = schema["paths"]["/locate"]["post"]["requestBody"]["content"]
     assert set(body) == {"application/json", "application/msgpack", "application/octet-stream"}
