@@ -393,6 +393,10 @@ async def readyz(state: State) -> Response:
 
 @router.get("/metrics", response_class=Response)
 async def metrics(state: State) -> Response:
-    """Prometheus exposition."""
-    state.metrics.sessions.set(await state.store.count())
+    """Prometheus exposition; an unreachable session store is counted, not a failed scrape
+    (the store's alert fires from that count while the store is away)."""
+    try:
+        state.metrics.sessions.set(await state.store.count())
+    except StoreUnavailable:
+        state.metrics.refused("store_unavailable")
     return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)

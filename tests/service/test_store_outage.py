@@ -47,6 +47,9 @@ def test_an_unreachable_store_is_a_503_with_retry_after_on_every_session_route(
             assert ready.status_code == 200 and ready.json()["session_store"] == "unavailable"
             stateless = await client.post("/locate", json={"model": "ula-8", "csi": csi_json(h)})
             assert stateless.status_code == 200, stateless.text
+            scrape = await client.get("/metrics")  # scraped, the store's absence counted
+            assert scrape.status_code == 200, scrape.text
+            assert 'hynn_refusals_total{reason="store_unavailable"} 1.0' in scrape.text
             for method, path, body in (
                 ("POST", "/sessions", {"model": "ula-8"}),
                 ("GET", "/sessions/abc", None),

@@ -10,7 +10,7 @@ groups:
           severity: page
         annotations:
           summary: "locator replica {{ $labels.instance }} does not answer /metrics"
-          description: "Its scrapes have failed for 2 minutes: hung, overloaded, or erring (a 503 while the session store is unreachable)."
+          description: "Its scrapes have failed for 2 minutes: hung, overloaded, or stopped."
 
       # Fewer replicas answering than the compose file runs (deploy.replicas: 2). Docker's DNS
       # drops a stopped container, so a dead replica leaves no target behind it.

@@ -106,7 +106,7 @@ tests:
               instance: 10.0.0.2:8000
             exp_annotations:
               summary: "locator replica 10.0.0.2:8000 does not answer /metrics"
-              description: "Its scrapes have failed for 2 minutes: hung, overloaded, or erring (a 503 while the session store is unreachable)."
+              description: "Its scrapes have failed for 2 minutes: hung, overloaded, or stopped."
       - eval_time: 2m
         alertname: HynnReplicasMissing
         exp_alerts: []
