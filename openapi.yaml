@@ -849,7 +849,8 @@ paths:
   /metrics:
     get:
       summary: Metrics
-      description: Prometheus exposition.
+      description: Prometheus exposition; an unreachable store is counted (its alert), never a failed
+        scrape.
       operationId: metrics_metrics_get
       responses:
         '200':

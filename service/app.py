@@ -26,6 +26,7 @@ from service.api.admin import router as admin_router
 from service.api.admission import AdmissionGate, BodyLimitMiddleware
 from service.api.deps import AppState
 from service.api.direct_route import DirectDispatch, DirectRoute
+from service.api.health import router as health_router
 from service.api.openapi import openapi_schema
 from service.api.payloads import PayloadError
 from service.api.routes import router
@@ -87,6 +88,7 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     app.state.hynn = state
     app.openapi = lambda: openapi_schema(app)  # type: ignore[method-assign]
     app.include_router(router)
+    app.include_router(health_router)  # /healthz, /readyz, /metrics
     app.include_router(admin_router)  # POST /admin/models/reload, behind the admin keys
     app.include_router(stream_router)  # WebSocket /stream: not in OpenAPI, see the description
     app.include_router(ui_router)  # the live map
@@ -194,7 +196,7 @@ def _install_error_handlers(app: FastAPI) -> None:
     """Every error as ``{"detail": ...}`` (FastAPI's own handler already does HTTPException).
 
     Starlette picks a handler by the exception's class hierarchy, on every route alike."""
-    api_routes = [r for r in router.routes if isinstance(r, APIRoute)]
+    api_routes = [r for r in router.routes + health_router.routes if isinstance(r, APIRoute)]
     handlers: dict[type[Exception] | int, Any] = {
         405: _method_not_allowed(api_routes),
         RequestValidationError: _validation_error,

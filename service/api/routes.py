@@ -9,8 +9,6 @@ from typing import Annotated, Any
 
 import orjson
 from fastapi import APIRouter, Header, HTTPException, Request, Response
-from fastapi.responses import JSONResponse
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from csi.geometry import N_ANTENNAS
 from service.api.deps import AppState, Caller, CreationAllowed, State
@@ -36,7 +34,6 @@ from service.store.records import (
     IdempotencyConflict,
     SessionNotFound,
     SessionRecord,
-    StoreUnavailable,
 )
 from service.tracking.errors import NotInitialisedError, OutOfOrderError
 from service.tracking.fixes import misfitting, outside_share
@@ -366,37 +363,3 @@ async def list_models(state: State, caller: Caller) -> list[dict[str, Any]]:
         }
         for s in state.models.loaded()
     ]
-
-
-@router.get("/healthz")
-async def healthz() -> dict[str, str]:
-    """Liveness: the process answers."""
-    return {"status": "ok"}
-
-
-@router.get("/readyz", responses={503: {"model": Problem, "description": "Not ready yet."}})
-async def readyz(state: State) -> Response:
-    """Readiness: every bundle loaded and warmed up. The session store's state is in the body
-    (``session_store``: ``ok`` or ``unavailable``) but does not make it 503: stateless /locate
-    still serves while the store is down, and session routes answer 503 themselves."""
-    if not state.ready:
-        return JSONResponse(
-            {"detail": state.load_error or "models are still loading"}, status_code=503
-        )
-    store = "ok"
-    try:
-        await state.store.ping()
-    except StoreUnavailable:
-        store = "unavailable"
-    return JSONResponse({"status": "ready", "models": state.models.ids(), "session_store": store})
-
-
-@router.get("/metrics", response_class=Response)
-async def metrics(state: State) -> Response:
-    """Prometheus exposition; an unreachable session store is counted, not a failed scrape
-    (the store's alert fires from that count while the store is away)."""
-    try:
-        state.metrics.sessions.set(await state.store.count())
-    except StoreUnavailable:
-        state.metrics.refused("store_unavailable")
-    return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
