@@ -31,6 +31,7 @@ from csi.geometry import (
     ArrayName,
     array_geometry,
     grid_positions_mm,
+    in_area,
     subcarrier_frequencies_hz,
 )
 from csi.store import CsiStore, StoreWriter
@@ -313,6 +314,7 @@ def synthesise_store(
     out: Path | str,
     *,
     pitch_mm: float = 20.0,
+    area_mm: tuple[float, float, float, float] | None = None,
     positions_mm: np.ndarray | None = None,
     array: ArrayName = "ULA",
     params: ChannelParams | None = None,
@@ -323,13 +325,22 @@ def synthesise_store(
 ) -> CsiStore:
     """Synthesise the CSI of a grid over the four squares into a store (resumable, chunked).
 
-    ``positions_mm`` replaces the grid by any set of positions. Memory is bounded by ``chunk``
+    ``area_mm`` (x min, x max, y min, y max) keeps the grid's positions inside that box: the part
+    of the site the robots drive, so a network for it learns no other square. ``positions_mm``
+    replaces the grid by any set of positions. Memory is bounded by ``chunk``
     rows, never by the grid; the result depends only on the parameters and ``seed``, not on
     ``chunk``.
     """
     params = params or ChannelParams()
     model = ChannelModel(array, params)
-    positions = grid_positions_mm(pitch_mm) if positions_mm is None else positions_mm
+    if positions_mm is None:
+        positions = grid_positions_mm(pitch_mm)
+        if area_mm is not None:
+            positions = positions[in_area(positions, area_mm)]
+            if not len(positions):
+                raise ValueError(f"no grid position lies inside the area {area_mm} mm")
+    else:
+        positions = positions_mm
     chunk = max(NOISE_BLOCK, chunk // NOISE_BLOCK * NOISE_BLOCK)
     writer = StoreWriter(
         out,
@@ -338,7 +349,10 @@ def synthesise_store(
         antennas=range(64),
         source="synthetic",
         extra={
-            "grid": {"pitch_mm": pitch_mm if positions_mm is None else None},
+            "grid": {
+                "pitch_mm": pitch_mm if positions_mm is None else None,
+                **({"area_mm": list(area_mm)} if area_mm and positions_mm is None else {}),
+            },
             "seed": seed,
             "generator": params.to_dict(),
         },

@@ -48,6 +48,15 @@ def _add_synth(sub: Any) -> None:
         default=20.0,
         help="grid pitch in mm (5 reproduces the dataset's 252,004 positions)",
     )
+    p.add_argument(
+        "--area",
+        type=float,
+        nargs=4,
+        default=None,
+        metavar=("X_MIN", "X_MAX", "Y_MIN", "Y_MAX"),
+        help="keep the grid positions inside this box (mm): the part of the site the robots "
+        "drive (default: all four squares)",
+    )
     add_array(p, help="array layout")
     p.add_argument("--seed", type=int, default=0, help="seed of the measurement noise")
     p.add_argument("--snr-db", type=float, default=25.0, help="SNR of the AWGN (mean power)")
@@ -185,11 +194,12 @@ def _bar(total: int, unit: str = "pos", desc: str = "") -> Any:
 
 def _synth(args: argparse.Namespace) -> int:
     from csi.channel import ChannelParams, synthesise_store
-    from csi.geometry import grid_positions_mm
+    from csi.geometry import grid_positions_mm, in_area
     from csi.store import StoreError
 
     try:
-        n = len(grid_positions_mm(args.grid_mm))
+        grid = grid_positions_mm(args.grid_mm)
+        n = len(grid) if args.area is None else int(in_area(grid, tuple(args.area)).sum())
         params = ChannelParams()
         if args.channel is not None:
             from csi.calibration import read_channel
@@ -200,6 +210,7 @@ def _synth(args: argparse.Namespace) -> int:
             store = synthesise_store(
                 args.out,
                 pitch_mm=args.grid_mm,
+                area_mm=None if args.area is None else tuple(args.area),
                 array=args.array,
                 params=params,
                 seed=args.seed,
@@ -248,7 +259,26 @@ def _calibrate(args: argparse.Namespace) -> int:
     print(format_report(cal.report))
     cal.write(args.out)
     print(f"wrote the calibrated channel to {args.out} (hynn data synth --channel {args.out})")
+    print(_area_hint(survey.positions_mm[:, :2], args.out))
     return 0
+
+
+def _area_hint(xy_mm: Any, channel: Path) -> str:
+    """Which of the dataset's squares holds the survey: the ``--area`` of the site's store."""
+    from csi.geometry import SQUARES_MM, in_area
+
+    for (x0, x1), (y0, y1) in SQUARES_MM:
+        if in_area(xy_mm, (x0, x1, y0, y1)).all():
+            return (
+                f"the survey lies in the dataset's square x {x0:g}..{x1:g}, y {y0:g}..{y1:g} mm: "
+                f"hynn data synth --channel {channel} --area {x0:g} {x1:g} {y0:g} {y1:g} "
+                "makes a store of it (if the robots drive there)"
+            )
+    lo, hi = xy_mm.min(axis=0), xy_mm.max(axis=0)
+    return (
+        f"the survey spans x {lo[0]:.0f}..{hi[0]:.0f}, y {lo[1]:.0f}..{hi[1]:.0f} mm; "
+        "hynn data synth --area X_MIN X_MAX Y_MIN Y_MAX keeps a store to where the robots drive"
+    )
 
 
 def _stats(args: argparse.Namespace) -> int:

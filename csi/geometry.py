@@ -183,6 +183,15 @@ def grid_positions_mm(pitch_mm: float = 10.0) -> np.ndarray:
     return np.concatenate(blocks, axis=0)
 
 
+def in_area(positions_mm: np.ndarray, area_mm: tuple[float, float, float, float]) -> np.ndarray:
+    """Boolean mask: which (x, y) positions lie in the box (x min, x max, y min, y max), mm."""
+    x0, x1, y0, y1 = area_mm
+    if not (x0 < x1 and y0 < y1):
+        raise ValueError(f"area {area_mm} is not (x min, x max, y min, y max) with min < max")
+    p = np.asarray(positions_mm, dtype=float)
+    return (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
+
+
 def in_squares(positions_mm: np.ndarray, margin_mm: float = 0.0) -> np.ndarray:
     """Boolean mask: which (x, y) positions lie inside one of the four squares (grown by margin)."""
     p = np.asarray(positions_mm, dtype=float)

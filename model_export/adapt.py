@@ -9,11 +9,22 @@ bundle states the error it has where it can be measured), the noise expert and t
 kept, and the bundle is written as ``hynn train`` writes one, with ``training.adapted`` saying
 how. Whether it now fits the site is for :mod:`model_export.evaluate.site_check` on survey
 points the adaptation did not see.
+
+The refitted std head states the error the network has on synthetic rows, which on a real site
+is several times too small. With ``site_folds`` the survey is cut into contiguous blocks along
+the route; for each block a copy of the network is fine-tuned on the other blocks and its
+error on the held-out block measured against its own stated ellipses, and the std head's scale
+is multiplied by the one factor that makes those ellipses hold their share (the same rule as
+the validation calibration). The bundle then states the error it has on the site's unseen
+points, which is what the session filter weighs the fixes by; the blocks' errors are also the
+adaptation's cross-validated error, recorded in the manifest.
 """
 
 from __future__ import annotations
 
+import copy
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,20 +33,22 @@ import torch
 from torch import nn
 
 from csi.bundle import BundleError, BundleManifest
-from csi.calibration import Survey
+from csi.calibration import Survey, contiguous_folds
 from csi.store import CsiStore
 from model_export.bundle.checkpoint import CHECKPOINT_FILE, load_checkpoint
 from model_export.bundle.provenance import git_commit
 from model_export.evaluate.site_check import bundle_features
 from model_export.nets.localiser import LocaliserNet, NoiseGatedLocaliser
 from model_export.pipeline import _write_bundle
-from model_export.train.prepare import prepare
-from model_export.train.uncertainty import fit_std_head
+from model_export.train.prepare import Prepared, prepare
+from model_export.train.uncertainty import calibration_factor, fit_std_head, mahalanobis
 
 DEFAULT_STEPS = 300
 DEFAULT_LEARNING_RATE = 2e-4
 #: The survey's share of each step's loss (the rest: a batch of the synthetic store).
 DEFAULT_SURVEY_WEIGHT = 0.5
+#: Contiguous blocks of the survey that calibrate the stated error on the site (0: none).
+DEFAULT_SITE_FOLDS = 2
 STORE_BATCH = 128
 
 
@@ -49,15 +62,13 @@ def adapt_bundle(
     learning_rate: float = DEFAULT_LEARNING_RATE,
     survey_weight: float = DEFAULT_SURVEY_WEIGHT,
     seed: int = 0,
+    site_folds: int = DEFAULT_SITE_FOLDS,
     int8: bool = True,
 ) -> Path:
     """Fine-tune ``bundle``'s clean network on ``survey`` with ``store`` as the regulariser and
     write the result to ``out_dir/<bundle name>/``; ``store`` is the one it was trained on."""
     bundle = Path(bundle)
-    if not 0.0 < survey_weight <= 1.0:
-        raise ValueError(f"survey_weight must be in (0, 1], got {survey_weight}")
-    if steps < 1:
-        raise ValueError(f"steps must be at least 1, got {steps}")
+    _check_arguments(steps, survey_weight, site_folds, len(survey.positions_mm))
     manifest = BundleManifest.load(bundle)
     trained = manifest.training
     if trained.get("store", {}).get("manifest") != store.manifest:
@@ -75,16 +86,11 @@ def adapt_bundle(
         seed=int(trained["seed"]),
         layout=manifest.feature_layout,
     )
-    x_survey = bundle_features(manifest, survey)
-    y_survey = prep.target_scaler.transform(survey.positions_mm[:, :2]).astype(np.float32)
-    before = _survey_error_mm(clean, x_survey, survey.positions_mm[:, :2])
-    losses = _fine_tune(
-        clean, prep.x, prep.y, prep.split.train, x_survey, y_survey,
-        steps=steps, learning_rate=learning_rate, survey_weight=survey_weight, seed=seed,
-    )  # fmt: skip
-    val = prep.split.val
-    uncertainty = fit_std_head(clean, prep.x[val], prep.y[val], prep.target_span_mm, seed)
-    after = _survey_error_mm(clean, x_survey, survey.positions_mm[:, :2])
+    x_survey, xy = bundle_features(manifest, survey), survey.positions_mm[:, :2]
+    before = _survey_error_mm(clean, x_survey, xy)
+    tune = _Tuning(steps, learning_rate, survey_weight, seed)
+    losses, uncertainty, site = _adapt(clean, prep, x_survey, xy, tune, site_folds)
+    after = _survey_error_mm(clean, x_survey, xy)
     training: dict[str, Any] = dict(trained)
     training["uncertainty"] = uncertainty
     training["adapted"] = {
@@ -96,12 +102,12 @@ def adapt_bundle(
         "seed": seed,
         "survey_error_mm_before": before,
         "survey_error_mm_after": after,
+        "site_cross_validation": site,
         "final_loss": losses[-1],
         "seconds": time.perf_counter() - t0,
         "code": git_commit(),
     }
-    timings = dict(trained.get("timings_s", {}))
-    training["timings_s"] = timings
+    training["timings_s"] = timings = dict(trained.get("timings_s", {}))
     out = Path(out_dir) / bundle.name
     out.mkdir(parents=True, exist_ok=True)
     return _write_bundle(
@@ -116,6 +122,91 @@ def adapt_bundle(
     )
 
 
+@dataclass(frozen=True)
+class _Tuning:
+    steps: int
+    learning_rate: float
+    survey_weight: float
+    seed: int
+
+
+def _adapt(
+    clean: LocaliserNet,
+    prep: Prepared,
+    x_survey: np.ndarray,
+    xy_mm: np.ndarray,
+    tune: _Tuning,
+    site_folds: int,
+) -> tuple[list[float], dict[str, Any], dict[str, Any] | None]:
+    """Fine-tune ``clean`` on the whole survey and refit its std head, scaled to the site when
+    ``site_folds``: the losses, the uncertainty record and the site's cross-validation."""
+    site = None
+    if site_folds:
+        site = _site_calibration(clean, prep, x_survey, xy_mm, site_folds, tune)
+    losses = _fine_tune(clean, prep, x_survey, xy_mm, tune)
+    val = prep.split.val
+    uncertainty = fit_std_head(clean, prep.x[val], prep.y[val], prep.target_span_mm, tune.seed)
+    if site is not None and clean.std_head is not None:
+        clean.std_head.scale.mul_(site["std_factor"])
+        uncertainty["site_std_factor"] = site["std_factor"]
+    return losses, uncertainty, site
+
+
+def _check_arguments(steps: int, survey_weight: float, site_folds: int, frames: int) -> None:
+    if not 0.0 < survey_weight <= 1.0:
+        raise ValueError(f"survey_weight must be in (0, 1], got {survey_weight}")
+    if steps < 1:
+        raise ValueError(f"steps must be at least 1, got {steps}")
+    if site_folds and not 2 <= site_folds <= frames // 2:
+        raise ValueError(
+            f"site_folds must be 0 or 2..{frames // 2} (blocks of at least two survey frames), "
+            f"got {site_folds}"
+        )
+
+
+def _site_calibration(
+    clean: LocaliserNet,
+    prep: Prepared,
+    x_survey: np.ndarray,
+    xy_mm: np.ndarray,
+    folds: int,
+    tune: _Tuning,
+) -> dict[str, Any]:
+    """Contiguous cross-validation of the adaptation along the survey: each block's error
+    when adapted on the others, and the factor on the std that makes the blocks' errors fit
+    their stated ellipses."""
+    val = prep.split.val
+    distances, errors = [], []
+    for block in contiguous_folds(len(x_survey), folds):
+        rest = np.setdiff1d(np.arange(len(x_survey)), block)
+        model = copy.deepcopy(clean)
+        _fine_tune(model, prep, x_survey[rest], xy_mm[rest], tune)
+        fit_std_head(model, prep.x[val], prep.y[val], prep.target_span_mm, tune.seed)
+        pred, std, corr = _predict_with_std(model, x_survey[block])
+        distances.append(mahalanobis(pred, std, xy_mm[block], corr))
+        errors.append(float(np.linalg.norm(pred - xy_mm[block], axis=1).mean()))
+    return {
+        "folds": folds,
+        "block_error_mm": errors,
+        "mean_error_mm": float(np.mean(errors)),
+        "std_factor": calibration_factor(np.concatenate(distances)),
+    }
+
+
+@torch.no_grad()
+def _predict_with_std(
+    model: LocaliserNet, x: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Positions, stated per-axis stds (mm) and x-y correlations of ``model`` on ``x``."""
+    model.eval()
+    out = model(torch.from_numpy(np.ascontiguousarray(x)))
+    if not isinstance(out, tuple):
+        raise BundleError("the bundle's network has no std head to calibrate on the site")
+    arrays = [o.numpy().astype(np.float64) for o in out]
+    corr = arrays[2][:, 0] if len(arrays) > 2 else None
+    return arrays[0], arrays[1], corr
+
+
 @torch.no_grad()
 def _survey_error_mm(model: LocaliserNet, x: np.ndarray, xy_mm: np.ndarray) -> float:
     model.eval()
@@ -125,19 +216,16 @@ def _survey_error_mm(model: LocaliserNet, x: np.ndarray, xy_mm: np.ndarray) -> f
 
 
 def _fine_tune(
-    model: LocaliserNet,
-    x_store: np.ndarray,
-    y_store: np.ndarray,
-    store_rows: np.ndarray,
-    x_survey: np.ndarray,
-    y_survey: np.ndarray,
-    *,
-    steps: int,
-    learning_rate: float,
-    survey_weight: float,
-    seed: int,
+    model: LocaliserNet, prep: Prepared, x_survey: np.ndarray, xy_mm: np.ndarray, tune: _Tuning
 ) -> list[float]:
-    """AdamW on the network's weights: each step the survey's loss and a store batch's."""
+    """AdamW on the network's weights: each step the survey's loss and a batch of the store's
+    training rows."""
+    steps, learning_rate, survey_weight, seed = (
+        tune.steps, tune.learning_rate, tune.survey_weight, tune.seed,
+    )  # fmt: skip
+    x_store, store_rows = prep.x, prep.split.train
+    y_store = prep.y
+    y_survey = prep.target_scaler.transform(xy_mm).astype(np.float32)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     params = [p for n, p in model.net.named_parameters()]

@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from csi.options import SURVEY_ARRAY_HELP, add_antennas, add_array
+from csi.options import SURVEY_ARRAY_HELP, add_antennas, add_array, add_choices
 from csi.paper import NOISE_LEVELS
 from model_export import commands
 from model_export.defaults import (
@@ -206,21 +206,19 @@ def _add_evaluate(subparsers: Any) -> None:
     _training_options(p)
     p.add_argument("--models", type=Path, default=Path("models"), help="bundles to reuse")
     p.add_argument("--out", type=Path, default=Path("results"), help="directory for the results")
-    p.add_argument(
-        "--splits", nargs="+", choices=_SPLITS, default=list(_SPLITS), help="split kinds"
-    )
-    p.add_argument(
+    add_choices(p, "--splits", _SPLITS, help="split kinds")
+    add_choices(
+        p,
         "--methods",
-        nargs="+",
-        choices=_METHODS,
-        default=list(_DEFAULT_METHODS),
+        _METHODS,
+        default=_DEFAULT_METHODS,
         help="methods to run ('likelihood': the Bayes estimate under the paper's noise model, "
         "told each test set's level; only when named)",
     )
-    p.add_argument(
+    add_choices(
+        p,
         "--noise",
-        nargs="+",
-        choices=list(NOISE_LEVELS),
+        list(NOISE_LEVELS),
         default=["none"],
         help="test noise levels (the paper's model, csi.noise), each scored separately",
     )
@@ -273,6 +271,14 @@ def _add_adapt(subparsers: Any) -> None:
         type=float,
         default=0.5,
         help="the survey's share of each step's loss (the rest: a batch of the store)",
+    )
+    p.add_argument(
+        "--site-folds",
+        type=int,
+        default=2,
+        help="contiguous blocks of the survey that cross-validate the adaptation and scale the "
+        "bundle's stated error to the error it has on unseen survey points (0: keep the "
+        "synthetic rows' calibration)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the store batches")
     p.add_argument("--no-int8", action="store_true", help="skip the int8 variant")

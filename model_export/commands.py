@@ -209,6 +209,7 @@ def adapt(args: argparse.Namespace) -> int:
             learning_rate=args.lr,
             survey_weight=args.survey_weight,
             seed=args.seed,
+            site_folds=args.site_folds,
             int8=not args.no_int8,
         )
     except (StoreError, BundleError, FileNotFoundError, ValueError) as exc:
@@ -219,6 +220,13 @@ def adapt(args: argparse.Namespace) -> int:
         f"{adapted['survey_error_mm_before']:.0f} mm before, "
         f"{adapted['survey_error_mm_after']:.0f} mm after {adapted['steps']} steps"
     )
+    if site := adapted.get("site_cross_validation"):
+        blocks = ", ".join(f"{e:.0f}" for e in site["block_error_mm"])
+        print(
+            f"cross-validated along the survey ({site['folds']} contiguous blocks): "
+            f"{site['mean_error_mm']:.0f} mm ({blocks}); stated error scaled "
+            f"{site['std_factor']:.2f} x to fit it"
+        )
     _print_bundle(out)
     return 0
 

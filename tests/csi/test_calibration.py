@@ -127,6 +127,7 @@ def test_calibrate_and_synth_from_the_command_line(tmp_path: Path, capsys):
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "per element" in out and "held-out blocks" in out
+    assert "--area -1437 -187 2779 4029" in out  # TC1 runs in the back-left square
     array, params = read_channel(channel)
     assert array == "ULA" and len(params.element_gains) == 8
     store_dir = tmp_path / "site-store"

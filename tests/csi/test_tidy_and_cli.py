@@ -102,3 +102,23 @@ def test_store_features_match_the_feature_module(small_store):
     np.testing.assert_array_equal(
         small_store.features([0, 5], 16), to_features(small_store.csi[[0, 5]][:, 24:40])
     )
+
+
+def test_synth_keeps_the_area_asked_for(small_store, tmp_path, capsys):
+    """--area keeps the grid's positions inside the box, the same CSI there as the whole grid's
+    store, and says so in the store's manifest; a box with no position is a clear error."""
+    area = [-1437.0, -187.0, 2779.0, 4029.0]  # the dataset's back-left square
+    out = tmp_path / "square"
+    args = ["data", "synth", "--grid-mm", "100", "--out", str(out), "--area", *map(str, area)]
+    assert main(args) == 0
+    square = CsiStore.open(out)
+    xy = small_store.xy_mm
+    inside = (xy[:, 0] >= area[0]) & (xy[:, 0] <= area[1]) & (xy[:, 1] >= area[2])
+    inside &= xy[:, 1] <= area[3]
+    assert 0 < len(square) == inside.sum() < len(small_store)
+    np.testing.assert_array_equal(square.xy_mm, xy[inside])
+    assert square.manifest["grid"]["area_mm"] == area
+    empty = ["data", "synth", "--grid-mm", "100", "--out", str(tmp_path / "none")]
+    assert main([*empty, "--area", "5000", "6000", "0", "100"]) == 2
+    assert "no grid position lies inside" in capsys.readouterr().err
+    assert main([*empty, "--area", "0", "-1", "0", "100"]) == 2

@@ -45,6 +45,39 @@ def test_adapting_lowers_the_surveys_error_and_writes_a_whole_bundle(
     assert "uncertainty" in manifest.test_metrics
 
 
+def test_site_folds_scale_the_stated_error_to_the_error_on_unseen_survey_points(
+    tiny_bundle: Path, tiny_store: CsiStore, tmp_path: Path
+):
+    """With contiguous blocks of another site's survey held out in turn, the bundle states a
+    larger error than the synthetic rows' calibration, by the recorded factor, and no other
+    output changes (the same fine-tune of the whole survey follows)."""
+    from model_export.adapt import adapt_bundle
+    from model_export.evaluate.site_check import check_site
+
+    survey = _other_site_survey(tiny_store)
+    kwargs = {"steps": 40, "learning_rate": 2e-3, "survey_weight": 0.9, "int8": False}
+    plain = adapt_bundle(
+        tiny_bundle, survey, tiny_store, tmp_path / "plain", site_folds=0, **kwargs
+    )
+    sited = adapt_bundle(tiny_bundle, survey, tiny_store, tmp_path / "sited", **kwargs)
+    assert "site_cross_validation" not in BundleManifest.load(plain).training["adapted"] or (
+        BundleManifest.load(plain).training["adapted"]["site_cross_validation"] is None
+    )
+    site = BundleManifest.load(sited).training["adapted"]["site_cross_validation"]
+    assert site["folds"] == 2 and len(site["block_error_mm"]) == 2
+    assert site["mean_error_mm"] == pytest.approx(np.mean(site["block_error_mm"]))
+    assert site["std_factor"] > 1.1  # another site: the synthetic calibration states too little
+    a, b = check_site(plain, survey), check_site(sited, survey)
+    assert a["mean_error_mm"] == pytest.approx(b["mean_error_mm"], rel=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(b["median_stated_std_mm"]) / a["median_stated_std_mm"],
+        site["std_factor"],
+        rtol=1e-4,
+    )
+    with pytest.raises(ValueError, match="site_folds"):
+        adapt_bundle(tiny_bundle, survey, tiny_store, tmp_path, site_folds=13, **kwargs)
+
+
 def test_a_store_the_bundle_was_not_trained_on_is_refused(
     tiny_bundle: Path, tiny_store: CsiStore, tmp_path: Path, capsys
 ):
