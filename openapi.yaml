@@ -1131,6 +1131,7 @@ components:
           enum:
           - tuned
           - paper
+          - mcl
           title: Mode
           description: '''tuned'' (gated) or ''paper'' (the paper''s).'
           default: tuned

@@ -1,5 +1,6 @@
 """How a session's filter is configured: what its user chooses (:class:`KalmanConfig`, the API's
-``kalman`` options) and the tuned filter's fixed choices (:class:`FilterTuning`)."""
+``kalman`` options), the tuned filter's fixed choices (:class:`FilterTuning`) and the particle
+filter's (:class:`ParticleTuning`)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-KalmanMode = Literal["tuned", "paper"]
+KalmanMode = Literal["tuned", "paper", "mcl"]
 
 
 @dataclass(frozen=True)
@@ -86,3 +87,33 @@ class FilterTuning:
     #: twist as independent and would trust the dead-reckoned track too long
     #: (docs/decisions/002-filter-tuning.md).
     odometry_variance_scale: float = 4.0
+
+
+@dataclass(frozen=True)
+class ParticleTuning:
+    """The ``mcl`` mode's fixed choices (:mod:`service.tracking.mcl`). It also takes the fix
+    covariance multiples, the odometry's variance multiple, the wheel scale's prior and walk and
+    the resolved heading's variance from :class:`FilterTuning`."""
+
+    #: Particles in the cloud: one fix must cost at most 500 us on one core
+    #: (``benchmarks/bench_mcl.py``).
+    particles: int = 500
+    #: The generator's seed of a cloud drawn for the first time; its state then travels with
+    #: the session, so the same frames give the same answers.
+    seed: int = 0
+    #: A fix's likelihood is a Gaussian under its (scaled) covariance plus this floor, relative
+    #: to the Gaussian's peak: the density at a squared distance of 18.42 (chi-square 2 dof,
+    #: 99.99 %), so a fix farther than that from every particle leaves the weights alone.
+    outlier_chi2: float = 18.42
+    #: Augmented MCL's smoothing rates of the mean likelihood: the short and the long average.
+    short_rate: float = 0.5
+    long_rate: float = 0.05
+    #: Particles are injected around the fix once the short average falls below this share of
+    #: the long one (a lone outlier halves it at most, a kidnapping keeps it falling), the share
+    #: of the cloud injected growing from 0 there to at most ``max_injected``.
+    inject_below: float = 0.5
+    max_injected: float = 0.5
+    #: Resample (low-variance) when the effective sample size falls below this share of it.
+    resample_ess: float = 0.5
+    #: Points of the cloud the answer carries for the live map.
+    cloud_points: int = 64

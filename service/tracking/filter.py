@@ -1,6 +1,6 @@
 """Per-robot tracking filter over the HyNN fixes, with or without wheel odometry.
 
-Two modes (:class:`~service.tracking.config.KalmanConfig`):
+Three modes (:class:`~service.tracking.config.KalmanConfig`):
 
 - ``tuned`` (ours): without odometry a constant-velocity filter, state ``[x, y, vx, vy]``; from
   the first frame that carries odometry on, a unicycle EKF, state
@@ -19,6 +19,7 @@ Two modes (:class:`~service.tracking.config.KalmanConfig`):
   back to it when they favour it. With an :class:`~service.tracking.area.Area` the filtered
   position never leaves it.
 - ``paper``: the filter of Ballesteros-Jerez et al. reproduced (:mod:`service.tracking.paper`).
+- ``mcl``: Monte Carlo localisation, a particle filter (:mod:`service.tracking.mcl`).
 
 The filter is rebuilt from a plain :class:`~service.tracking.state.FilterState` on every frame,
 so a session can live in any store (in-process or Redis) and several workers can share it.
@@ -32,7 +33,7 @@ import numpy as np
 
 from service.tracking import heading_bank, motion, unicycle
 from service.tracking.area import Area
-from service.tracking.config import FilterTuning, KalmanConfig
+from service.tracking.config import FilterTuning, KalmanConfig, ParticleTuning
 from service.tracking.errors import NotInitialisedError, check_order
 from service.tracking.fixes import (
     FIT_FIXES,
@@ -48,6 +49,7 @@ from service.tracking.kidnap import (
     relocalisation,
     weigh_left_track,
 )
+from service.tracking.mcl import ParticleFilter
 from service.tracking.motion import Mat, Vec
 from service.tracking.paper import PAPER_P0, PAPER_R, paper_step
 from service.tracking.state import (
@@ -55,6 +57,7 @@ from service.tracking.state import (
     LeftTrack,
     MotionModel,
     Odometry,
+    ParticleState,
     StepResult,
     current_fixes,
     upgrade,
@@ -79,6 +82,7 @@ class TrackFilter:
     state: FilterState = field(default_factory=FilterState)
     area: Area | None = None
     tuning: FilterTuning = field(default_factory=FilterTuning)
+    particle: ParticleTuning = field(default_factory=ParticleTuning)
 
     def __post_init__(self) -> None:
         self.R = PAPER_R if self.paper else np.asarray(self.R, dtype=float)
@@ -98,12 +102,16 @@ class TrackFilter:
         """Re-initialise (robot_localization's set_pose): at ``pose`` ([x, y] or
         [x, y, vx, vy], with an optional ``heading`` in rad) at time ``t`` (default: the last
         frame's), or at the next fix when ``pose`` is None."""
+        cloud = self.state.cloud  # the generator goes on, the particles do not
         self.state = FilterState(
             t=self.state.t if t is None else t,
             wheel_scale=self.state.wheel_scale,
             fit=self.state.fit,
+            cloud=None if cloud is None else ParticleState(rng=cloud.rng),
         )
-        if pose is not None:
+        if pose is not None and self.config.mode == "mcl":
+            self._particles().set_pose([float(v) for v in pose], heading)
+        elif pose is not None:
             self._initialise([float(v) for v in pose], exact=True, heading=heading)
 
     def _initialise(
@@ -139,6 +147,11 @@ class TrackFilter:
         if model == "unicycle":
             self.state.wheel_scale = [x[motion.SCALE], P[motion.SCALE][motion.SCALE]]
 
+    def _particles(self) -> ParticleFilter:
+        return ParticleFilter(
+            self.config, self.R, self.state, self.area, self.tuning, self.particle
+        )
+
     def _scale(self) -> tuple[float, float]:
         """The wheel scale (mean, variance) a new unicycle track starts with."""
         known = self.state.wheel_scale
@@ -158,6 +171,8 @@ class TrackFilter:
         ``z`` None is an odometry-only update; ``R`` (m^2) overrides the session's fix
         covariance for this frame.
         """
+        if self.config.mode == "mcl":
+            return self._particles().step(z, t, odometry, R)
         last = self.state.t
         check_order(last, t)
         zv = None

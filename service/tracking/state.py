@@ -52,6 +52,26 @@ class LeftTrack:
 
 
 @dataclass
+class ParticleState:
+    """The ``mcl`` mode's cloud between frames (:mod:`service.tracking.mcl_cloud`), compact:
+    float32 arrays as base64 text, which both stores keep as one JSON string."""
+
+    #: ``[5, N]`` float32, column by column: x, y (m), heading (rad), speed along it (m/s),
+    #: wheel scale.
+    particles: str = ""
+    weights: str = ""  # ``[N]`` float32, summing to 1
+    #: The generator's state (PCG64's ``state:inc:has_uint32:uinteger``, hex integers).
+    rng: str = ""
+    #: Augmented MCL's short and long averages of the fixes' mean likelihood (0: none yet).
+    short: float = 0.0
+    long: float = 0.0
+    #: The latest twist ``[v, omega, v_var, omega_var]``: the cloud moves by it until the next.
+    twist: list[float] | None = None
+    #: How many particles, at the end of the arrays, the last fix injected.
+    injected: int = 0
+
+
+@dataclass
 class FilterState:
     """Everything needed to resume a filter: plain lists, so it serialises to JSON."""
 
@@ -82,6 +102,9 @@ class FilterState:
     #: these frames. Kept through re-localisations and resets, since a model that does not fit
     #: the site keeps not fitting it.
     fit: list[float] = field(default_factory=list)
+    #: The ``mcl`` mode's particles; ``x`` and ``P`` then hold the cloud's moments
+    #: ``[x, y, vx, vy]`` (constant-velocity layout, whatever moves the cloud).
+    cloud: ParticleState | None = None
 
     @property
     def initialised(self) -> bool:
@@ -141,3 +164,5 @@ class StepResult:
     fixes_outside: float | None = None
     #: the answer of a frame sent again (a retry), not a new step: counted in no statistic
     replayed: bool = False
+    #: ``[K, 2]`` points of the particle cloud for the live map (``mcl`` mode only), m
+    cloud: np.ndarray | None = None
