@@ -16,6 +16,7 @@ from typing import Any
 
 from csi.options import add_antennas, add_choices
 from loadtest.measure import CONFIGS
+from wire import FILTER_MODES
 
 _FMT = argparse.ArgumentDefaultsHelpFormatter
 
@@ -115,6 +116,14 @@ def _transport_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--rounds", type=int, default=3, help="with --transports: alternating rounds per transport"
     )
+    add_choices(
+        p,
+        "--session-modes",
+        FILTER_MODES,
+        default=["tuned"],
+        help="with --transports: the sessions' filter modes, each measured in every round "
+        "(its rows labelled 'CONFIG MODE' beside tuned's)",
+    )
 
 
 def _command(args: argparse.Namespace) -> int:
@@ -141,6 +150,7 @@ def _command(args: argparse.Namespace) -> int:
             "loadtest.http and loadtest.stream (raw HTTP/1.1 and WebSocket sockets, one process)"
         )
         per_config = len(args.antennas) * len(args.robots) * args.rounds * len(legs(args))
+        per_config *= len(args.session_modes)
         run = measure_transports
     configs = args.configs if args.spawn else ["as-running"]
     points: list[Point] = []

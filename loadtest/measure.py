@@ -191,13 +191,17 @@ def measure_transports(
     for n in args.antennas:
         model = _model_for(models, n)
         _, _, bodies = frame_bodies(model["model_id"], n, model["feature_layout"], "binary")
-        tuned = KalmanSpec.named("tuned")
-        for robots, round_, (transport, depth) in (
-            (r, i, leg) for r in args.robots for i in range(args.rounds) for leg in legs(args)
+        for robots, round_, (transport, depth), mode in (
+            (r, i, leg, m)
+            for r in args.robots
+            for i in range(args.rounds)
+            for leg in legs(args)
+            for m in args.session_modes
         ):
+            spec = KalmanSpec.named(mode)
             with LocateClient(url) as client:
                 sessions = [
-                    client.create_session(n, tuned, model=model["model_id"]) for _ in range(robots)
+                    client.create_session(n, spec, model=model["model_id"]) for _ in range(robots)
                 ]
                 cpu0 = cpu_seconds(server_pid) if server_pid else None
                 result = _drive_sessions(
@@ -209,6 +213,7 @@ def measure_transports(
                 for sid in sessions:
                     client.delete_session(sid)
             summary = {**result.summary(), "round": round_}
-            points.append(Point(config, n, transport, summary, share))
+            label = config if mode == "tuned" else f"{config} {mode}"
+            points.append(Point(label, n, transport, summary, share))
             progress.update(1)
     return points

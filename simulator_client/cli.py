@@ -10,10 +10,11 @@ from pathlib import Path
 from csi.options import add_antennas, add_array, add_choices
 from csi.paper import CASES, NOISE_LEVELS
 from simulator_client.commands import replay_command, route_command, simulate_command
+from wire import FILTER_MODES
 
 _HELP = argparse.ArgumentDefaultsHelpFormatter
 _NOISE = tuple(NOISE_LEVELS)
-_KALMAN = ("off", "paper", "tuned")
+_KALMAN = ("off", *FILTER_MODES)
 
 
 def _rate(value: str) -> str | float:
@@ -122,7 +123,9 @@ def _grid_arguments(sim: argparse.ArgumentParser) -> None:
         sim,
         "--kalman",
         _KALMAN,
-        help="Kalman options: off (raw), the paper's filter, our tuned filter",
+        default=[k for k in _KALMAN if k != "mcl"],
+        help="Kalman options: off (raw), the paper's filter, our tuned filter, Monte Carlo "
+        "localisation (mcl: not in the default grid)",
     )
     add_choices(
         sim,

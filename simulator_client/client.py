@@ -33,13 +33,14 @@ from simulator_client.messages import (
     frame_features,
 )
 from simulator_client.stream import FrameStream
-from wire import API_KEY_HEADER, JSON, OCTET
+from wire import API_KEY_HEADER, FILTER_MODES, JSON, OCTET
 
 Encoding = Literal["binary", "json"]
 #: How frames travel: one HTTP request each, or one WebSocket per session (``/stream``).
 Protocol = Literal["http", "ws"]
 PROTOCOLS: tuple[str, ...] = ("http", "ws")
-KALMAN_CHOICES: tuple[str, ...] = ("off", "paper", "tuned")
+#: What a session's filter can be: off, or one of the service's modes.
+KALMAN_CHOICES: tuple[str, ...] = ("off", *FILTER_MODES)
 #: Longest wait between two tries, s (a server's Retry-After is capped to it).
 MAX_RETRY_WAIT_S = 2.0
 
@@ -57,7 +58,8 @@ class KalmanSpec:
 
     @classmethod
     def named(cls, name: str) -> KalmanSpec:
-        """``off`` (raw estimates only), ``paper`` (the paper's filter) or ``tuned``."""
+        """``off`` (raw estimates only), or a filter mode: ``tuned``, ``paper`` (the paper's
+        filter) or ``mcl`` (Monte Carlo localisation)."""
         if name not in KALMAN_CHOICES:
             raise ValueError(f"unknown Kalman choice {name!r}; expected one of {KALMAN_CHOICES}")
         return cls(enabled=False) if name == "off" else cls(enabled=True, mode=name)

@@ -32,7 +32,9 @@ from simulator_client.route import OdometryTrack, Route, simulate, wheel_odometr
 from simulator_client.world import Case, load_case
 
 #: The options odometry changes (the raw estimate and the paper's filter ignore it).
-ODOMETRY_OPTIONS = ("tuned",)
+ODOMETRY_OPTIONS = ("tuned", "mcl")
+#: The filter options of the experiment grid by default: ``mcl`` only when asked for.
+GRID_KALMAN = tuple(k for k in KALMAN_CHOICES if k != "mcl")
 
 #: Builds the noise model of one (antennas, level), e.g. fitted on the training store.
 NoiseFactory = Callable[[int, str], PolarNoise | None]
@@ -43,7 +45,7 @@ class ExperimentConfig:
     cases: Sequence[str] = CASES
     noise_levels: Sequence[str] = tuple(NOISE_LEVELS)
     antennas: Sequence[int] = ANTENNA_COUNTS
-    kalman: Sequence[str] = KALMAN_CHOICES
+    kalman: Sequence[str] = GRID_KALMAN
     #: ``"paper"`` (5/4/4/3 frames/s), ``"every"`` step, or frames/s.
     rate: str | float = "paper"
     seed: int = 0

@@ -22,6 +22,8 @@ _COLOURS = {
     "paper": "tab:orange",
     "tuned": "tab:green",
     "tuned+odometry": "tab:purple",
+    "mcl": "tab:olive",
+    "mcl+odometry": "tab:brown",
     "true": "tab:blue",
 }
 

@@ -27,6 +27,8 @@ KALMAN_LABEL = {
     "paper": "paper",
     "tuned": "tuned",
     "tuned+odometry": "tuned + odometry",
+    "mcl": "mcl",
+    "mcl+odometry": "mcl + odometry",
 }
 
 
@@ -91,7 +93,8 @@ def by_key(records: Sequence[RunRecord]) -> dict[RunKey, RunRecord]:
 def grid_axes(records: Sequence[RunRecord]) -> tuple[list[str], list[str], list[int], list[str]]:
     """The grid's cases, noise levels, antenna counts and Kalman options, in reading order."""
     order = {"none": 0, "low": 1, "medium": 2, "high": 3}
-    order.update({"off": 0, "paper": 1, "tuned": 2, "tuned+odometry": 3})
+    order.update({"off": 0, "paper": 1, "tuned": 2, "tuned+odometry": 3, "mcl": 4})
+    order["mcl+odometry"] = 5
     keys = [r.key for r in records]
     cases = sorted({k.case for k in keys})
     noises = sorted({k.noise for k in keys}, key=lambda n: order.get(n, 9))

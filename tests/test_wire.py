@@ -48,3 +48,13 @@ def test_both_sides_name_the_odometry_fields_as_the_protocol_does() -> None:
     assert tuple(Odometry.model_fields) == ODOMETRY_FIELDS
     assert tuple(f.name for f in dataclasses.fields(Twist)) == ODOMETRY_FIELDS
     assert list(Twist(1.0, 2.0, 3.0, 4.0).to_query()) == list(ODOMETRY_QUERY)
+
+
+def test_the_filter_modes_are_the_services() -> None:
+    """Clients name the modes the service's sessions accept, no more and no fewer."""
+    from typing import get_args
+
+    from service.tracking.config import KalmanMode
+    from wire import FILTER_MODES
+
+    assert set(FILTER_MODES) == set(get_args(KalmanMode))

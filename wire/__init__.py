@@ -22,6 +22,10 @@ MSGPACK = ("application/msgpack", "application/x-msgpack")
 #: Raw bodies: little-endian float32 features.
 OCTET = "application/octet-stream"
 
+#: A session's filter modes (``kalman.mode`` of ``POST /sessions``): the paper's filter, the
+#: tuned EKF, Monte Carlo localisation; ``off`` (no filter) is ``kalman.enabled`` false.
+FILTER_MODES = ("paper", "tuned", "mcl")
+
 #: A frame's wheel odometry (a twist and its variances: m/s, rad/s, (m/s)^2, (rad/s)^2), in
 #: JSON bodies by these names.
 ODOMETRY_FIELDS = ("v", "omega", "v_var", "omega_var")

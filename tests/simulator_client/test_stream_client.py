@@ -136,3 +136,17 @@ def test_loadtest_compares_the_transports_round_by_round(service_url: str, tmp_p
     table = (tmp_path / "loadtest.md").read_text()
     assert "| WS / HTTP |" in table
     assert "\n| 8 | 2 | 1 |" in table and "\n| 8 | 2 | 3 |" in table
+
+
+def test_loadtest_measures_each_session_mode_in_every_round(
+    service_url: str, tmp_path: Path
+) -> None:
+    import json
+
+    argv = ["loadtest", "--url", service_url, "--antennas", "8", "--transports", "http"]
+    argv += ["--robots", "2", "--rounds", "2", "--duration", "0.5", "--session-modes", "tuned"]
+    assert main([*argv, "mcl", "--out", str(tmp_path)]) == 0
+    points = json.loads((tmp_path / "loadtest.json").read_text())["points"]
+    labels = [(p["config"], p["summary"]["round"]) for p in points]
+    assert labels == [(c, r) for r in (0, 1) for c in ("as-running", "as-running mcl")], labels
+    assert all(p["summary"]["errors"] == 0 and p["summary"]["completed"] > 0 for p in points)
