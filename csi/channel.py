@@ -17,13 +17,14 @@ phasor powers, which is what keeps synthesising a store fast
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
+from csi.blockage import Blocker, los_factor
 from csi.geometry import (
     N_SUBCARRIERS,
     SPEED_OF_LIGHT_M_S,
@@ -76,18 +77,26 @@ class ChannelParams:
     #: Measured per-element gains, (element, gain dB, phase rad) each, replacing those elements'
     #: seed-drawn offsets: a site's calibration (csi.calibration). Empty: all drawn from the seed.
     element_gains: tuple[tuple[int, float, float], ...] = ()
+    #: Blockers standing in the room for good (a cabinet), (x m, y m, width m, height m) each
+    #: (:class:`csi.blockage.Blocker`): they block the line of sight of whoever is behind them.
+    blockers: tuple[tuple[float, float, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         for entry in self.element_gains:
             if len(entry) != 3 or not 0 <= int(entry[0]) < 64:
                 raise ValueError(f"element gain {entry!r} is not (element 0..63, dB, rad)")
+        for blocker in self.blockers:
+            if len(blocker) != 4:
+                raise ValueError(f"blocker {blocker!r} is not (x m, y m, width m, height m)")
+            Blocker(*blocker)
 
     def to_dict(self) -> dict[str, object]:
-        """JSON-ready fields; ``element_gains`` only when set, so the manifests of stores made
-        with the seed's gains are those of before the field existed."""
+        """JSON-ready fields; ``element_gains`` and ``blockers`` only when set, so a store made
+        without them has the manifest it would have had without the fields."""
         values = dict(vars(self))
-        if not self.element_gains:
-            del values["element_gains"]
+        for optional in ("element_gains", "blockers"):
+            if not values[optional]:
+                del values[optional]
         return values
 
     @classmethod
@@ -145,8 +154,15 @@ class ChannelModel:
         q = self.params.pattern_exponent
         return np.maximum(np.clip(cos, 0.0, 1.0) ** q, self.params.back_gain)
 
-    def _paths(self, users_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Complex amplitudes and delays (s) of every path: [N, 64, P] each."""
+    @cached_property
+    def blockers(self) -> tuple[Blocker, ...]:  # the site's own (ChannelParams.blockers)
+        return tuple(Blocker(*b) for b in self.params.blockers)
+
+    def _paths(
+        self, users_m: np.ndarray, blockers: Sequence[Blocker] = ()
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Complex amplitudes and delays (s) of every path: [N, 64, P] each; ``blockers`` block
+        the line of sight (path 0)."""
         scale, offset, coef = self._images  # images: u' = u * scale + offset
         sources = users_m[:, None, :] * scale[None] + offset[None]  # [N, I, 3]
         vec = sources[:, None, :, :] - self._antennas_m[None, :, None, :]  # [N, 64, I, 3]
@@ -156,12 +172,14 @@ class ChannelModel:
         dist_sc = d_user[:, None, :] + self._leg_m[None]  # [N, 64, S]
         amp_sc = self._scatterer_gain[None, None, :] * self._leg_pattern[None] / dist_sc
         amp = np.concatenate([amp_img.astype(np.complex128), amp_sc], axis=-1)
+        if blockers:
+            amp[..., 0] *= los_factor(users_m, self._antennas_m, blockers)
         delay = np.concatenate([dist, dist_sc], axis=-1) / SPEED_OF_LIGHT_M_S
         return amp, delay
 
-    def _response(self, users_m: np.ndarray) -> np.ndarray:
+    def _response(self, users_m: np.ndarray, blockers: Sequence[Blocker] = ()) -> np.ndarray:
         """Noise-free, unscaled frequency response [N, 64, 100] (complex64)."""
-        h = self._propagation(users_m)
+        h = self._propagation(users_m, blockers)
         h *= (self._element_gain[None, :, None] * self._per_subcarrier[None, None, :]).astype(
             np.complex64
         )
@@ -177,12 +195,12 @@ class ChannelModel:
         taper, the common delay and the scale: what a site calibration fits those to."""
         users = self._users_m(positions_mm)
         return np.concatenate(
-            [self._propagation(users[i : i + 64]) for i in range(0, len(users), 64)]
+            [self._propagation(users[i : i + 64], self.blockers) for i in range(0, len(users), 64)]
         )
 
-    def _propagation(self, users_m: np.ndarray) -> np.ndarray:
+    def _propagation(self, users_m: np.ndarray, blockers: Sequence[Blocker] = ()) -> np.ndarray:
         """The paths' sum [N, 64, 100] (complex64), before the element and subcarrier factors."""
-        amp, delay = self._paths(users_m)
+        amp, delay = self._paths(users_m, blockers)
         f0 = subcarrier_frequencies_hz()[0]
         # Carrier phase in float64 (hundreds of cycles), reduced to one cycle before float32.
         carrier = (2 * np.pi * np.mod(f0 * delay, 1.0)).astype(np.float32)
@@ -196,7 +214,8 @@ class ChannelModel:
 
     @cached_property
     def _reference_modulus(self) -> np.ndarray:
-        """Unscaled noise-free modulus over a 100 mm grid of the four squares."""
+        """Unscaled noise-free modulus over a 100 mm grid of the four squares (no blocker: the
+        scale is the room's, and a blocker takes power away from it)."""
         users = self._users_m(grid_positions_mm(100.0))
         return np.abs(
             np.concatenate([self._response(users[i : i + 64]) for i in range(0, len(users), 64)])
@@ -226,17 +245,24 @@ class ChannelModel:
         users[:, 2] = pos[:, 2] / 1000.0 if pos.shape[1] == 3 else self.params.user_height_m
         return users
 
-    def csi(self, positions_mm: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+    def csi(
+        self,
+        positions_mm: np.ndarray,
+        rng: np.random.Generator | None = None,
+        blockers: Sequence[Blocker] = (),
+    ) -> np.ndarray:
         """CSI [N, 64, 100] complex64 at (x, y[, z]) positions in mm.
 
         With ``rng`` the frame carries the measurement's AWGN and quantisation; without it, the
-        noise-free (and unquantised) channel.
+        noise-free (and unquantised) channel. ``blockers`` stand in the room for these frames
+        (a person walking by) beside the site's own.
         """
         users = self._users_m(positions_mm)
+        blockers = (*self.blockers, *blockers)
         out = np.empty((len(users), 64, N_SUBCARRIERS), dtype=np.complex64)
         step = 64  # rows per evaluation: bounds the [rows, 64, P, 10] phasor tables
         for start in range(0, len(users), step):
-            out[start : start + step] = self._response(users[start : start + step])
+            out[start : start + step] = self._response(users[start : start + step], blockers)
         out *= np.float32(self.amplitude_scale)
         if rng is not None:
             self._measure(out, rng)
