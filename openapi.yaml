@@ -900,7 +900,9 @@ paths:
 
         covariance ellipse, rejected fixes, re-localisations) with a table of model, frames, rate
 
-        and latency, updating live. The page asks for the API key when the server wants one.'
+        and latency, and each model''s health (``GET /models``: its live calibration beside its
+
+        test figures), updating live. The page asks for the API key when the server wants one.'
       operationId: ui_ui_get
       responses:
         '200':
@@ -1084,6 +1086,42 @@ components:
       - outcome
       title: BundleReload
       description: What a reload did with one bundle folder of the models folder.
+    DriftLimits:
+      properties:
+        expected_mean_nis:
+          type: number
+          title: Expected Mean Nis
+          description: A calibrated model's mean NIS (2).
+        expected_inside_95:
+          type: number
+          title: Expected Inside 95
+          description: A calibrated model's share inside (0.95).
+        mean_nis_range:
+          prefixItems:
+          - type: number
+          - type: number
+          type: array
+          maxItems: 2
+          minItems: 2
+          title: Mean Nis Range
+          description: A mean NIS outside drifts.
+        min_inside_95:
+          type: number
+          title: Min Inside 95
+          description: A share inside under this drifts.
+        min_fixes:
+          type: integer
+          title: Min Fixes
+          description: Fewer fixes in the window tell nothing yet.
+      type: object
+      required:
+      - expected_mean_nis
+      - expected_inside_95
+      - mean_nis_range
+      - min_inside_95
+      - min_fixes
+      title: DriftLimits
+      description: 'What a model''s window is judged by: the same figures as the NIS-drift alert''s.'
     FilteredState:
       properties:
         x:
@@ -1197,11 +1235,24 @@ components:
           type: number
           title: Inside 95
           description: 'The share of their NIS within the 95 % quantile: 0.95 then.'
+        verdict:
+          type: string
+          enum:
+          - fits
+          - drifting
+          - too_few_fixes
+          title: Verdict
+          description: 'drifting: the mean NIS outside `limits.mean_nis_range` or the share inside under
+            `limits.min_inside_95`; too_few_fixes under 50.'
+        limits:
+          $ref: '#/components/schemas/DriftLimits'
       type: object
       required:
       - fixes
       - mean_nis
       - inside_95
+      - verdict
+      - limits
       title: LiveCalibration
       description: The model's latest accepted fixes as the tuned filter saw them (this worker).
     LocateBatchResponse:

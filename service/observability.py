@@ -7,6 +7,7 @@ uvicorn workers each worker exposes its own counters (scrape them per worker or 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -24,7 +25,7 @@ from prometheus_client.metrics import MetricWrapperBase
 from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.tracking.fixes import CHI2_95
+from service.tracking.fixes import CHI2_95, MISFIT_SHARE
 
 log = logging.getLogger("service.access")
 _LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
@@ -34,6 +35,14 @@ _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 _NIS_BUCKETS = (0.1, 0.5, 1.0, 1.39, 2.0, 3.0, 4.6, 5.99, 9.21, 13.8, 25.0, 50.0, 100.0, 1000.0)
 #: The latest accepted fixes of a model that its calibration gauges cover (per worker).
 CALIBRATION_WINDOW = 1000
+#: What a calibrated model's window shows: the chi-square(2) mean, and 95 % inside.
+EXPECTED_MEAN_NIS, EXPECTED_INSIDE_95 = 2.0, 1.0 - math.exp(-CHI2_95 / 2.0)
+#: A window drifts when its mean NIS leaves this range or fewer than this share of its fixes
+#: lie inside their 95 % ellipse (a session's misfit); with fewer fixes it tells nothing yet.
+#: The range and the count are the HynnModelNisDrift alert's (docker/prometheus/rules).
+NIS_DRIFT_RANGE = (1.0, 4.0)
+DRIFT_MIN_INSIDE_95 = 1.0 - MISFIT_SHARE
+DRIFT_MIN_FIXES = 50
 
 
 class Metrics:
@@ -156,13 +165,40 @@ class Metrics:
         for model_id, version, current in loaded:
             self.versions.labels(model_id, version).set(1 if current else 0)
 
-    def calibration_of(self, model_id: str) -> dict[str, float] | None:
+    def calibration_of(self, model_id: str) -> dict[str, object] | None:
         """The model's windowed calibration (``/models``), None before any accepted fix."""
         window = self._windows.get(model_id)
         if window is None or not window.values:
             return None
         n = len(window.values)
-        return {"fixes": n, "mean_nis": window.total / n, "inside_95": window.inside / n}
+        mean, inside = window.total / n, window.inside / n
+        return {
+            "fixes": n,
+            "mean_nis": mean,
+            "inside_95": inside,
+            "verdict": verdict(n, mean, inside),
+        }
+
+
+def verdict(fixes: int, mean_nis: float, inside_95: float) -> str:
+    """``fits``, ``drifting`` or ``too_few_fixes``: a window against the drift limits."""
+    if fixes < DRIFT_MIN_FIXES:
+        return "too_few_fixes"
+    low, high = NIS_DRIFT_RANGE
+    drifting = not low <= mean_nis <= high or inside_95 < DRIFT_MIN_INSIDE_95
+    return "drifting" if drifting else "fits"
+
+
+def drift_limits() -> dict[str, object]:
+    """The figures a window is judged by (``/models``: the live map and ``hynn models
+    health`` show them, never their own copies)."""
+    return {
+        "expected_mean_nis": EXPECTED_MEAN_NIS,
+        "expected_inside_95": EXPECTED_INSIDE_95,
+        "mean_nis_range": list(NIS_DRIFT_RANGE),
+        "min_inside_95": DRIFT_MIN_INSIDE_95,
+        "min_fixes": DRIFT_MIN_FIXES,
+    }
 
 
 def _versions_gauge(registry: CollectorRegistry) -> Gauge:

@@ -1,5 +1,6 @@
-"""``hynn simulate``, ``hynn replay`` and ``hynn route``: their options (argparse only at import
-time; what each does is in :mod:`simulator_client.commands`)."""
+"""``hynn simulate``, ``hynn replay``, ``hynn route`` and ``hynn models health``: their options
+(argparse only at import time; what each does is in :mod:`simulator_client.commands` and
+:mod:`simulator_client.health`)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from pathlib import Path
 from csi.options import add_antennas, add_array, add_choices
 from csi.paper import CASES, NOISE_LEVELS
 from simulator_client.commands import replay_command, route_command, simulate_command
+from simulator_client.health import models_health_command
 from wire import FILTER_MODES
 
 _HELP = argparse.ArgumentDefaultsHelpFormatter
@@ -31,7 +33,8 @@ def _rate(value: str) -> str | float:
     return rate
 
 
-def _service_arguments(p: argparse.ArgumentParser) -> None:
+def _connection_arguments(p: argparse.ArgumentParser) -> None:
+    """Where the service is, the API key it may want, and how long to wait for it."""
     p.add_argument("--url", default="http://127.0.0.1:8000", help="base URL of the service")
     key = p.add_mutually_exclusive_group()
     key.add_argument(
@@ -43,6 +46,11 @@ def _service_arguments(p: argparse.ArgumentParser) -> None:
     key.add_argument(
         "--api-key-file", type=Path, default=None, help="read the X-API-Key from this file"
     )
+    p.add_argument("--timeout", type=float, default=30.0, help="HTTP timeout per request, s")
+
+
+def _service_arguments(p: argparse.ArgumentParser) -> None:
+    _connection_arguments(p)
     p.add_argument(
         "--encoding",
         choices=("binary", "json"),
@@ -56,7 +64,6 @@ def _service_arguments(p: argparse.ArgumentParser) -> None:
         help="frames as one HTTP /locate request each, or over one WebSocket (/stream) per "
         "session (binary features either way with ws)",
     )
-    p.add_argument("--timeout", type=float, default=30.0, help="HTTP timeout per request, s")
     add_array(p)
     p.add_argument(
         "--mcap",
@@ -89,6 +96,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     _register_simulate(subparsers)
     _register_replay(subparsers)
     _register_route(subparsers)
+    _register_models(subparsers)
 
 
 def _register_simulate(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -209,3 +217,23 @@ def _register_route(subparsers: argparse._SubParsersAction[argparse.ArgumentPars
     add_array(route)
     route.add_argument("--out", type=Path, required=True, help="CSV file to write")
     route.set_defaults(func=route_command)
+
+
+def _register_models(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    models = subparsers.add_parser(
+        "models",
+        help="ask the service about its models: how their live fixes fit what they state",
+        formatter_class=_HELP,
+    )
+    sub = models.add_subparsers(dest="models_command", metavar="ACTION", required=True)
+    health = sub.add_parser(
+        "health",
+        help="each model version's live calibration beside its test figures, and a verdict",
+        description="Per model version served (GET /models): the accepted fixes in the "
+        "service's window, their mean NIS and share inside the 95 % ellipse, the bundle's "
+        "test figures, and the service's verdict. Exit status 0 when no version drifts, 1 "
+        "when one does, 2 when the service cannot be asked.",
+        formatter_class=_HELP,
+    )
+    _connection_arguments(health)
+    health.set_defaults(func=models_health_command)

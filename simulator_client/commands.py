@@ -21,18 +21,22 @@ def _fail(command: str, message: str, code: int = 2) -> int:
     return code
 
 
+def api_key_of(args: argparse.Namespace) -> str | None:
+    """The X-API-Key of ``--api-key`` (or HYNN_API_KEY) or ``--api-key-file``."""
+    if args.api_key_file is None:
+        return args.api_key
+    try:
+        return str(args.api_key_file.read_text().strip())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SystemExit(f"hynn: error: cannot read --api-key-file: {exc}") from None
+
+
 def _client(args: argparse.Namespace) -> LocateClient:
     from simulator_client.client import LocateClient
 
-    api_key = args.api_key
-    if args.api_key_file is not None:
-        try:
-            api_key = args.api_key_file.read_text().strip()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise SystemExit(f"hynn: error: cannot read --api-key-file: {exc}") from None
     return LocateClient(
         args.url,
-        api_key=api_key,
+        api_key=api_key_of(args),
         timeout_s=args.timeout,
         encoding=args.encoding,
         protocol=args.transport,

@@ -21,6 +21,7 @@ COMMANDS = [
     "simulate",
     "replay",
     "route",
+    "models",
     "loadtest",
     "demo",
 ]

@@ -29,7 +29,7 @@ from service.api.schemas import (
     SessionReset,
 )
 from service.locating import filtered_dict, locate_frames, resolve_model, session_model, session_of
-from service.observability import label_model
+from service.observability import drift_limits, label_model
 from service.store.records import (
     IdempotencyConflict,
     SessionNotFound,
@@ -355,11 +355,14 @@ async def locate_batch(request: Request, state: State, caller: Caller) -> Respon
 async def list_models(state: State, caller: Caller) -> list[dict[str, Any]]:
     """Every loaded version of every bundle with its manifest figures (validation covariance,
     test metrics), and whether it is the version its model id names (``current``)."""
-    return [
-        {
-            **s.model.describe(),
-            "current": state.models.is_current(s),
-            "live_calibration": state.metrics.calibration_of(s.model_id),
-        }
-        for s in state.models.loaded()
-    ]
+    out = []
+    for s in state.models.loaded():
+        live = state.metrics.calibration_of(s.model_id)
+        out.append(
+            {
+                **s.model.describe(),
+                "current": state.models.is_current(s),
+                "live_calibration": live and {**live, "limits": drift_limits()},
+            }
+        )
+    return out

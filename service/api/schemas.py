@@ -11,13 +11,13 @@ schema.
 from __future__ import annotations
 
 from dataclasses import asdict
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from csi.geometry import N_ANTENNAS
 from csi.paper import ArrayName
-from service.observability import CALIBRATION_WINDOW
+from service.observability import CALIBRATION_WINDOW, DRIFT_MIN_FIXES
 from service.tracking import state as filter_state
 from service.tracking.area import MAX_VERTICES, Area
 from service.tracking.config import KalmanConfig, KalmanMode
@@ -288,6 +288,16 @@ class SessionInfo(BaseModel):
 # --- models and errors ---------------------------------------------------------------------
 
 
+class DriftLimits(BaseModel):
+    """What a model's window is judged by: the same figures as the NIS-drift alert's."""
+
+    expected_mean_nis: float = Field(description="A calibrated model's mean NIS (2).")
+    expected_inside_95: float = Field(description="A calibrated model's share inside (0.95).")
+    mean_nis_range: tuple[float, float] = Field(description="A mean NIS outside drifts.")
+    min_inside_95: float = Field(description="A share inside under this drifts.")
+    min_fixes: int = Field(description="Fewer fixes in the window tell nothing yet.")
+
+
 class LiveCalibration(BaseModel):
     """The model's latest accepted fixes as the tuned filter saw them (this worker)."""
 
@@ -298,6 +308,11 @@ class LiveCalibration(BaseModel):
     inside_95: float = Field(
         description="The share of their NIS within the 95 % quantile: 0.95 then."
     )
+    verdict: Literal["fits", "drifting", "too_few_fixes"] = Field(
+        description="drifting: the mean NIS outside `limits.mean_nis_range` or the share "
+        f"inside under `limits.min_inside_95`; too_few_fixes under {DRIFT_MIN_FIXES}."
+    )
+    limits: DriftLimits
 
 
 class ModelInfo(BaseModel):

@@ -23,14 +23,15 @@ router = APIRouter()
 
 STATIC = Path(__file__).with_name("static")
 #: The page's files beside index.html, with their media types (nothing else is served).
-ASSETS = {"map.js": "text/javascript", "map.css": "text/css"}
+ASSETS = {"map.js": "text/javascript", "health.js": "text/javascript", "map.css": "text/css"}
 
 
 @router.get("/ui", response_class=HTMLResponse, summary="The live map (an HTML page)")
 async def ui() -> HTMLResponse:
     """The dataset's area and every active session of the caller (raw fixes, filtered track,
     covariance ellipse, rejected fixes, re-localisations) with a table of model, frames, rate
-    and latency, updating live. The page asks for the API key when the server wants one."""
+    and latency, and each model's health (``GET /models``: its live calibration beside its
+    test figures), updating live. The page asks for the API key when the server wants one."""
     return HTMLResponse((STATIC / "index.html").read_text())
 
 

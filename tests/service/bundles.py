@@ -16,7 +16,7 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from csi.bundle import BundleManifest
-from csi.channel import ChannelModel
+from csi.channel import ChannelModel, ChannelParams
 from csi.features import FeatureLayout, to_features
 from csi.geometry import SQUARES_MM, antenna_indices
 from csi.store import CsiStore
@@ -70,8 +70,14 @@ def write_knn_bundle(
     layout: FeatureLayout = "cartesian",
     model_id: str | None = None,
     seed: int = 0,
+    params: ChannelParams | None = None,
+    calibrated: bool = False,
 ) -> Path:
-    """Fit (memorise) the store, measure the validation covariance, write a bundle."""
+    """Fit (memorise) the store, measure the validation covariance (on frames of the channel
+    ``params``: the store's site), write a bundle. ``calibrated``: the covariance scaled as a
+    HyNN bundle's std is, so that the validation rows' 1- and 2-sigma ellipse shares are a
+    Gaussian's (the errors are heavy-tailed: the plain covariance overstates the bulk's), those
+    shares recorded as its ``test_metrics.uncertainty``."""
     import onnxruntime as ort
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -80,18 +86,32 @@ def write_knn_bundle(
     rng = np.random.default_rng(seed)
     val = random_positions_mm(200, rng)
     cols = store.columns_for(n_antennas)
-    frames = ChannelModel(array=store.array).csi(val, rng=rng)[:, cols]
+    frames = ChannelModel(store.array, params or ChannelParams()).csi(val, rng=rng)[:, cols]
     sess = ort.InferenceSession(str(out_dir / "model.onnx"), providers=["CPUExecutionProvider"])
     pred = sess.run(None, {"features": to_features(frames, layout)})[0]
     err = pred - val
+    cov = np.cov(err.T)
+    metrics: dict[str, object] = {"mean_error_mm": float(np.linalg.norm(err, axis=1).mean())}
+    if calibrated:
+        from model_export.train.uncertainty import (
+            calibration_factor,
+            ellipse_coverage,
+            mahalanobis,
+        )
+
+        std = np.tile(np.sqrt(np.diag(cov)), (len(err), 1))
+        corr = np.full(len(err), cov[0, 1] / (std[0, 0] * std[0, 1]))
+        c = calibration_factor(mahalanobis(pred, std, val, corr))
+        cov *= c * c
+        metrics["uncertainty"] = ellipse_coverage(pred, c * std, val, corr)
     manifest = BundleManifest(
         model_id=model_id or f"{store.array.lower()}-{n_antennas}-knn",
         array=store.array,
         antenna_indices=list(antenna_indices(store.array, n_antennas)),
         feature_layout=layout,
-        validation_error_covariance_mm2=np.cov(err.T).tolist(),
+        validation_error_covariance_mm2=cov.tolist(),
         variants={"fp32": "model.onnx"},
-        test_metrics={"mean_error_mm": float(np.linalg.norm(err, axis=1).mean())},
+        test_metrics=metrics,
         training={"kind": "k-nearest-neighbour fingerprints (service test fixture)", "k": 4},
     )
     manifest.write(out_dir)

@@ -49,5 +49,6 @@ def test_a_models_calibration_covers_its_latest_accepted_fixes() -> None:
         "fixes": CALIBRATION_WINDOW,
         "mean_nis": 2.0,
         "inside_95": 1.0,
+        "verdict": "fits",
     }
     assert m.calibration_of("ula-16") is None

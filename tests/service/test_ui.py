@@ -51,6 +51,7 @@ def test_page_and_its_files_are_served_and_need_nothing_online(server: Server) -
         page = c.get("/ui")
         assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
         assert '<canvas id="map"' in page.text and 'src="ui/map.js"' in page.text
+        assert 'src="ui/health.js"' in page.text and '<table id="models"' in page.text
         for name, media in ASSETS.items():
             r = c.get(f"/ui/{name}")
             assert r.status_code == 200 and r.headers["content-type"].startswith(media)

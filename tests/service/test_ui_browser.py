@@ -38,6 +38,12 @@ return [...document.querySelectorAll("#sessions tbody tr")].map((tr) => ({
   ...tr.dataset, cells: [...tr.cells].map((td) => td.textContent),
 }));
 """
+MODELS = """
+return [...document.querySelectorAll("#models tbody tr")].map((tr) => ({
+  ...tr.dataset, cells: [...tr.cells].map((td) => td.textContent),
+  colour: getComputedStyle(tr.cells[0]).color,
+}));
+"""
 COUNT_COLOUR = """
 const [r, g, b] = arguments[0];
 const c = document.getElementById("map");
@@ -152,12 +158,29 @@ def test_live_map_shows_a_robot_moving_and_its_kidnapping(
         assert int(cells[5]) >= 1  # the service's own count of re-localisations
         assert float(cells[6]) > 0 and float(cells[7]) > 0  # rate and latency
         assert browser.execute_script(COUNT_COLOUR, FIRST_COLOUR) > ink_before  # it grew
+        health = wait_for("the model's health", lambda: _health_row(browser, KNN16))
+        (served,) = (m for m in client.models() if m["model_id"] == KNN16 and m["current"])
+        assert health["model"] == f"{KNN16}@{served['version']}"
+        assert int(health["fixes"]) > 0 and float(health["meanNis"]) > 0
+        assert 0 < float(health["inside"]) <= 1
+        # the service's verdict, marked in red when it drifts
+        verdict = served["live_calibration"]["verdict"]
+        assert health["verdict"] == verdict
+        assert (health["colour"] == "rgb(170, 51, 51)") == (verdict == "drifting")
         if os.environ.get("HYNN_UI_SCREENSHOT"):
             browser.save_screenshot(os.environ["HYNN_UI_SCREENSHOT"])
 
         client.delete_session(session)
         wait_for("the session ended", lambda: row().get("state") == "ended")
         assert number(counters(), "sessions") == 0
+
+
+def _health_row(browser: Any, model_id: str, live: bool = True) -> dict[str, Any] | None:
+    """The model health table's row of ``model_id`` (``live``: once it has live figures)."""
+    for row in browser.execute_script(MODELS):
+        if str(row.get("model", "")).startswith(f"{model_id}@") and (row.get("fixes") or not live):
+            return dict(row)
+    return None
 
 
 def test_the_page_asks_for_a_key_and_shows_only_that_keys_sessions(
@@ -196,3 +219,5 @@ def test_the_page_asks_for_a_key_and_shows_only_that_keys_sessions(
     # a poll that came after beta's session existed still shows alpha's alone
     rows = wait_for("alpha's second frame", after_alphas_second_frame)
     assert [r.get("sessionId") for r in rows] == [sessions["alpha"]]
+    # GET /models with the key the page was given: the model in view has its health row
+    wait_for("the model's health", lambda: _health_row(browser, KNN16, live=False))
