@@ -93,6 +93,8 @@ simulator_key=$(token)
 printf '%s\n' "simulator:$simulator_key" "fleet-a:$(token)" "fleet-b:$(token)" \
     >"$HYNN_SECRETS_DIR/hynn_api_keys"
 printf '%s\n' "$simulator_key" >"$HYNN_SECRETS_DIR/simulator_api_key"
+# An operator's key for the replicas' POST /admin/models/reload (the rolling-upgrade drill).
+printf '%s\n' "ops:$(token)" >"$HYNN_SECRETS_DIR/hynn_admin_keys"
 token >"$HYNN_SECRETS_DIR/redis_password"
 token >"$HYNN_SECRETS_DIR/redis_admin_password"
 chmod 0444 "$HYNN_SECRETS_DIR"/*

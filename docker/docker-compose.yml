@@ -9,6 +9,7 @@
 # HYNN_SECRETS_DIR holds one file per secret below, never committed (docker/compose-test.sh
 # makes them in a temporary directory):
 #   hynn_api_keys         the service's API keys, one ID:KEY a line (the ID owns the sessions)
+#   hynn_admin_keys       operators' keys for POST /admin/models/reload, one ID:KEY a line
 #   simulator_api_key     the KEY the simulator sends (one of the keys above)
 #   redis_password        Redis user `hynn`, the service's
 #   redis_admin_password  Redis user `admin`, for operators (docker compose exec redis ...)
@@ -117,13 +118,15 @@ services:
       HYNN_SESSION_STORE: redis://hynn@redis:6379/0
       HYNN_REDIS_PASSWORD_FILE: /run/secrets/redis_password
       HYNN_API_KEYS_FILE: /run/secrets/hynn_api_keys
+      HYNN_ADMIN_KEYS_FILE: /run/secrets/hynn_admin_keys
       HYNN_MAX_BATCH: "32"
       HYNN_MAX_WAIT_MS: "2"
     secrets:
       - hynn_api_keys
+      - hynn_admin_keys
       - redis_password
     volumes:
-      - models:/models:ro
+      - models:/models:ro  # a new version is written by another container (a rolling upgrade)
     expose:
       - "8000"
     deploy:
@@ -232,6 +235,8 @@ services:
 secrets:
   hynn_api_keys:
     file: ${HYNN_SECRETS_DIR:?set HYNN_SECRETS_DIR (the secret files, see the top of this file)}/hynn_api_keys
+  hynn_admin_keys:
+    file: ${HYNN_SECRETS_DIR:?set HYNN_SECRETS_DIR (the secret files, see the top of this file)}/hynn_admin_keys
   simulator_api_key:
     file: ${HYNN_SECRETS_DIR:?set HYNN_SECRETS_DIR (the secret files, see the top of this file)}/simulator_api_key
   redis_password:

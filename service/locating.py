@@ -15,6 +15,7 @@ import numpy as np
 from fastapi import HTTPException
 
 from csi.bundle import BundleManifest, stated_covariance
+from service.api.admin import publish_versions
 from service.api.deps import AppState
 from service.api.locate_schemas import LocateMeta
 from service.api.payloads import Frame, PayloadError
@@ -63,6 +64,34 @@ def resolve_model(
         status, reason = (unserved, "no model") if not found else (409, "several models")
         raise HTTPException(status, f"{reason} for {what}; name one with 'model' (known: {known})")
     return found[0]
+
+
+async def load_on_miss(state: AppState, model_id: str, version: str | None) -> None:
+    """Load a version this server lacks from its models folder, when the folder holds it (a
+    session started on a replica that reloaded before this one): it serves, not current."""
+    if version is None or not state.ready or state.models.get(model_id, version) is not None:
+        return
+    if await state.loader.fetch(model_id, version) is not None:
+        publish_versions(state)
+
+
+async def named_model(
+    state: AppState,
+    name: str | None,
+    array: str | None,
+    n_antennas: int | None,
+    unserved: int = 404,
+) -> Served:
+    """:func:`resolve_model`, a named version this server lacks loaded first if it can be."""
+    if name is not None:
+        await load_on_miss(state, *split_name(name))
+    return resolve_model(state, name, array, n_antennas, unserved)
+
+
+async def pinned_model(state: AppState, record: SessionRecord) -> Served:
+    """:func:`session_model`, the session's version loaded first if this server lacks it."""
+    await load_on_miss(state, record.model_id, record.model_version)
+    return session_model(state, record)
 
 
 def session_model(state: AppState, record: SessionRecord) -> Served:
@@ -174,16 +203,16 @@ async def locate_frames(
 
     ``on_model`` hears which model serves the frames as soon as it is known (the metrics
     label), before any check that may refuse them. A session's frames go to the version it is
-    pinned to; a record stored before versions is pinned to the one that serves its first frame.
+    pinned to (loaded on a miss); a record stored before versions is pinned to the first one.
     """
     record = None
     if meta.session_id is not None:
         record = await session_of(state, meta.session_id, caller)
-        served = session_model(state, record)
+        served = await pinned_model(state, record)
         if meta.model is not None and not _names(meta.model, served):
             raise PayloadError(f"session uses model {served.name!r}, not {meta.model!r}")
     else:
-        served = resolve_model(state, meta.model, meta.array, frames[0].n_antennas, unserved=422)
+        served = await named_model(state, meta.model, meta.array, frames[0].n_antennas, 422)
     model = served.model
     if on_model is not None:
         on_model(model.model_id)

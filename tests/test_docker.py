@@ -38,7 +38,13 @@ REDIS_ENTRYPOINT = DOCKER / "redis-entrypoint.sh"
 COMPOSE_TEST = (DOCKER / "compose-test.sh").read_text()
 LONG_RUNNING = ("redis", "locator", "proxy", "prometheus")
 ONE_SHOT = ("trainer", "simulator")
-SECRETS = ("hynn_api_keys", "simulator_api_key", "redis_password", "redis_admin_password")
+SECRETS = (
+    "hynn_api_keys",
+    "hynn_admin_keys",
+    "simulator_api_key",
+    "redis_password",
+    "redis_admin_password",
+)
 
 
 def _require_tool(name: str) -> str:
@@ -318,8 +324,10 @@ def test_api_keys_are_on_and_every_secret_is_a_generated_file():
     environment = locator["environment"]
     assert environment["HYNN_API_KEYS_FILE"] == "/run/secrets/hynn_api_keys"
     assert environment["HYNN_REDIS_PASSWORD_FILE"] == "/run/secrets/redis_password"
+    assert environment["HYNN_ADMIN_KEYS_FILE"] == "/run/secrets/hynn_admin_keys"
     assert "HYNN_API_KEYS" not in environment and "--api-key" not in locator["command"]
-    assert set(locator["secrets"]) == {"hynn_api_keys", "redis_password"}
+    assert "HYNN_ADMIN_KEYS" not in environment and "--admin-keys" not in locator["command"]
+    assert set(locator["secrets"]) == {"hynn_api_keys", "hynn_admin_keys", "redis_password"}
     assert set(SERVICES["redis"]["secrets"]) == {"redis_password", "redis_admin_password"}
     simulator = SERVICES["simulator"]
     assert simulator["secrets"] == ["simulator_api_key"]
@@ -392,7 +400,14 @@ def test_the_proxy_hides_operator_routes():
     ]
     assert len(hidden) == 1
     pattern = re.compile(hidden[0])
-    for route in ("/metrics", "/docs", "/redoc", "/openapi.json", "/docs/oauth2-redirect"):
+    for route in (
+        "/metrics",
+        "/admin/models/reload",
+        "/docs",
+        "/redoc",
+        "/openapi.json",
+        "/docs/oauth2-redirect",
+    ):
         assert pattern.search(route), route
     for route in ("/locate", "/locate/batch", "/sessions", "/readyz", "/ui", "/live", "/models"):
         assert not pattern.search(route), route

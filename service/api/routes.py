@@ -28,7 +28,14 @@ from service.api.schemas import (
     SessionInfo,
     SessionReset,
 )
-from service.locating import filtered_dict, locate_frames, resolve_model, session_model, session_of
+from service.locating import (
+    filtered_dict,
+    load_on_miss,
+    locate_frames,
+    named_model,
+    pinned_model,
+    session_of,
+)
 from service.observability import drift_limits, label_model
 from service.store.records import (
     IdempotencyConflict,
@@ -187,7 +194,7 @@ async def create_session(
     ] = None,
 ) -> SessionInfo:
     """Start a robot session: which model, how to filter, optionally where it starts."""
-    served = resolve_model(state, body.model, body.array, body.n_antennas)
+    served = await named_model(state, body.model, body.array, body.n_antennas)
     model = served.model
     record = new_session(
         model.model_id,
@@ -235,7 +242,9 @@ async def reset_session(
     whose version is no longer served moves to its model's current one."""
     record = await session_of(state, session_id, caller)
     named = body.model if body is not None else None
-    served = resolve_model(state, named or record.model_id, None, None)
+    if named is None:
+        await load_on_miss(state, record.model_id, record.model_version)
+    served = await named_model(state, named or record.model_id, None, None)
     if named is None:
         served = state.models.get(record.model_id, record.model_version) or served
     model = served.model
@@ -267,7 +276,7 @@ async def session_odometry(
     applies the odometry (a robot's first one switches its session to the unicycle model)."""
     state.frame_budget.charge(caller, 1)  # an update costs the filter what a frame does
     record = await session_of(state, session_id, caller)
-    model = session_model(state, record).model
+    model = (await pinned_model(state, record)).model
     twist = body.to_filter()
     try:
         step = await state.store.update(

@@ -7,6 +7,13 @@ bundle in it: a version already current is left as it is, a loaded one is made c
 in one assignment (:meth:`ModelRegistry.install`). A bundle that fails changes nothing, and a
 model whose folder is gone stays served (a restart drops it). The folder holds one bundle per
 model id; a second one of the same id is refused, as at start-up.
+
+A request for a version this server has not loaded (a session started on a replica that has
+reloaded, sent to one that has not yet) is a miss: when the folder holds that version it is
+loaded and verified the same way, under the same lock, and held as the model's spare (served,
+not current: this server's own reload makes it current). Concurrent misses for one version wait
+for one load, and misses read the folder at most once a second (:attr:`Loader.rescan_interval_s`)
+and look in that reading meanwhile, so requests naming a version that is nowhere cost no scans.
 """
 
 from __future__ import annotations
@@ -28,6 +35,8 @@ from service.settings import Settings
 log = logging.getLogger("service.inference.loading")
 
 Outcome = Literal["loaded", "current", "unchanged", "failed"]
+#: A bundle folder as a scan reads it: its path, model id, version and why it cannot serve.
+_Row = tuple[Path, str | None, str | None, str | None]
 
 
 @dataclass(frozen=True)
@@ -47,6 +56,9 @@ class BundleResult:
 class Loader:
     """Loads bundles into ``registry`` with the settings' variant, threads and batching."""
 
+    #: The least time between two readings of the folder on misses, s.
+    rescan_interval_s = 1.0
+
     def __init__(
         self,
         registry: ModelRegistry,
@@ -58,7 +70,9 @@ class Loader:
         self.settings = settings
         self.observer = observer
         self.in_flight = in_flight
-        self.lock = asyncio.Lock()  # one reload at a time
+        self.lock = asyncio.Lock()  # one load at a time: start-up, a reload, a miss
+        self._misses: dict[tuple[str, str], asyncio.Task[Served | None]] = {}
+        self._read: tuple[float, asyncio.Future[list[_Row]]] | None = None  # misses' reading
 
     async def load(self, path: Path) -> Served:
         """Load and verify one bundle (in threads: ONNX Runtime blocks) and start its batcher;
@@ -119,6 +133,12 @@ class Loader:
         current = self.registry.get(model_id)
         if current is not None and current.version == version:
             return BundleResult(path.name, model_id, version, "unchanged")
+        spare = self.registry.spare(model_id)
+        if spare is not None and spare.version == version:  # verified when a request loaded it
+            for old in self.registry.install(spare):
+                await self.retire(old)
+            log.info("model version loaded and current", extra=_fields(spare))
+            return BundleResult(path.name, model_id, version, "loaded")
         if self.registry.get(model_id, version) is not None:
             self.registry.point(model_id, version)
             log.info("model version current again", extra={"model": model_id, "version": version})
@@ -137,6 +157,54 @@ class Loader:
             await self.retire(old)
         log.info("model version loaded and current", extra=_fields(served))
         return BundleResult(path.name, model_id, served.version, "loaded")
+
+    async def fetch(self, model_id: str, version: str) -> Served | None:
+        """That version, loaded from the folder on a miss (see the module's docstring); None
+        when the folder, as last read, does not hold it or it fails its checks."""
+        found = self.registry.get(model_id, version)
+        if found is not None:
+            return found
+        key = (model_id, version)
+        miss = self._misses.get(key)
+        if miss is None:
+            rows = await self._folder()
+            path = next((p for p, *row in rows if row == [model_id, version, None]), None)
+            if path is None:
+                return None
+            miss = self._misses.get(key)  # another request's, started while the folder was read
+            if miss is None:
+                miss = asyncio.create_task(self._load_missing(path, model_id, version))
+                self._misses[key] = miss
+                miss.add_done_callback(lambda _: self._misses.pop(key, None))
+        return await asyncio.shield(miss)  # a request that gives up leaves the load running
+
+    async def _folder(self) -> list[_Row]:
+        """The folder's bundles as read at most :attr:`rescan_interval_s` ago (the requests of
+        that time share one reading)."""
+        now = time.monotonic()
+        if self._read is None or now - self._read[0] >= self.rescan_interval_s:
+            reading = asyncio.ensure_future(asyncio.to_thread(_scan, self.settings.models))
+            self._read = (now, reading)
+        return await asyncio.shield(self._read[1])
+
+    async def _load_missing(self, path: Path, model_id: str, version: str) -> Served | None:
+        async with self.lock:
+            found = self.registry.get(model_id, version)
+            if found is not None:  # a reload loaded it meanwhile
+                return found
+            try:
+                served = await self.load(path)
+            except Exception as exc:  # as in a reload: the bundle's checks, or ONNX Runtime
+                log.warning("bundle refused", extra={"path": str(path), "error": str(exc)})
+                return None
+            if served.model_id != model_id or served.version != version:
+                await self.retire(served)  # the folder changed since it was read
+                return None
+            replaced = self.registry.add(served)
+            log.info("model version loaded on a request, not current", extra=_fields(served))
+            if replaced is not None:
+                await self.retire(replaced)
+            return served
 
     async def retire(self, served: Served) -> None:
         """Stop a version the registry no longer hands out, once the frames it admitted before
@@ -159,10 +227,10 @@ def _fields(served: Served) -> dict[str, str]:
     return {"model": m.model_id, "version": m.version, "variant": m.variant, "path": str(m.path)}
 
 
-def _scan(models: Path) -> list[tuple[Path, str | None, str | None, str | None]]:
+def _scan(models: Path) -> list[_Row]:
     """Each bundle folder with its model id, its version and why it cannot serve (or None);
     reads the manifests only (loading verifies the files)."""
-    rows: list[tuple[Path, str | None, str | None, str | None]] = []
+    rows: list[_Row] = []
     try:
         paths = discover_bundles(models)
     except BundleError as exc:

@@ -3,9 +3,11 @@ the swap that points the alias at another version (docs/decisions/005-model-vers
 
 A model is named ``ula-8`` (an alias of its current version) or ``ula-8@<version>`` (that version,
 while it is loaded). The registry keeps the last ``keep`` versions of each model to have been
-current: a further one retires the oldest of them. Every change is one assignment of a new
-table, made on the event loop, and a lookup reads the table once, so a request sees the registry
-before a swap or after it, never half of one.
+current: a further one retires the oldest of them. Besides those, each model may hold one spare:
+a version loaded because a request named it (a session started on a replica that has it), not
+current until a reload makes it so; a further spare replaces it. Every change is one assignment
+of a new table, made on the event loop, and a lookup reads the table once, so a request sees the
+registry before a swap or after it, never half of one.
 """
 
 from __future__ import annotations
@@ -62,6 +64,7 @@ class _Table:
     current: dict[str, Served] = field(default_factory=dict)  # model id -> its current version
     #: model id -> version -> served, the least recently current first.
     versions: dict[str, dict[str, Served]] = field(default_factory=dict)
+    spare: dict[str, Served] = field(default_factory=dict)  # model id -> loaded, never current
 
 
 def split_name(name: str) -> tuple[str, str | None]:
@@ -91,9 +94,14 @@ class ModelRegistry:
         return [table.current[k] for k in sorted(table.current)]
 
     def loaded(self) -> list[Served]:
-        """Every loaded version, by model id, the least recently current first."""
-        table = self._table
-        return [s for k in sorted(table.versions) for s in table.versions[k].values()]
+        """Every loaded version, by model id, the least recently current first (a spare
+        last)."""
+        table, out = self._table, list[Served]()
+        for k in sorted(table.versions.keys() | table.spare.keys()):
+            out += table.versions.get(k, {}).values()
+            if k in table.spare:
+                out.append(table.spare[k])
+        return out
 
     def is_current(self, served: Served) -> bool:
         return self._table.current.get(served.model_id) is served
@@ -103,7 +111,14 @@ class ModelRegistry:
         table = self._table
         if version is None:
             return table.current.get(model_id)
-        return table.versions.get(model_id, {}).get(version)
+        found = table.versions.get(model_id, {}).get(version)
+        if found is None and (spare := table.spare.get(model_id)) and spare.version == version:
+            return spare
+        return found
+
+    def spare(self, model_id: str) -> Served | None:
+        """The model's version loaded on a request and not yet current, if any."""
+        return self._table.spare.get(model_id)
 
     def find(self, name: str) -> Served:
         """The model a request names: ``id`` (its current version) or ``id@version``."""
@@ -138,10 +153,21 @@ class ModelRegistry:
         retired = list(versions.values())[: max(0, len(versions) - self.keep)]
         for old in retired:
             del versions[old.version]
+        spare = {k: v for k, v in table.spare.items() if not (k == model_id and v is served)}
         self._table = _Table(
-            {**table.current, model_id: served}, {**table.versions, model_id: versions}
+            {**table.current, model_id: served}, {**table.versions, model_id: versions}, spare
         )
         return retired
+
+    def add(self, served: Served) -> Served | None:
+        """Hold a newly loaded version as its model's spare, without making it current (one
+        assignment); returns the spare it replaces, for the caller to stop."""
+        table = self._table
+        before = table.spare.get(served.model_id)
+        self._table = _Table(
+            table.current, table.versions, {**table.spare, served.model_id: served}
+        )
+        return before
 
     def point(self, model_id: str, version: str) -> Served:
         """Make a loaded version current again (a rollback: nothing to load)."""

@@ -54,6 +54,35 @@ SCRAPE = (
 )
 
 
+#: Run inside a locator container: METHOD ROUTE SECRET, a request to that replica itself with the
+#: first key of /run/secrets/SECRET (read there: no key on a command line); prints the status,
+#: then the body.
+ON_REPLICA = """
+import sys, urllib.request as u
+method, route, secret = sys.argv[1:4]
+key = open("/run/secrets/" + secret).read().split()[0].split(":", 1)[-1]
+request = u.Request("http://127.0.0.1:8000" + route, method=method, headers={"X-API-Key": key})
+try:
+    answer = u.urlopen(request, timeout=120)
+except u.HTTPError as refused:
+    answer = refused
+print(answer.status)
+print(answer.read().decode())
+"""
+#: Run in the trainer's image with the models volume: MODELS NAME VERSION, a new version of a
+#: bundle (its manifest declaring ``version``), written aside in a hidden folder, then swapped in.
+NEW_VERSION = """
+import dataclasses, os, shutil, sys
+from csi.bundle import BundleManifest
+models, name, version = sys.argv[1:4]
+live, new, old = (os.path.join(models, p) for p in (name, f".{name}.new", f".{name}.old"))
+shutil.rmtree(new, ignore_errors=True)
+shutil.copytree(live, new)
+dataclasses.replace(BundleManifest.load(new), version=version).write(new)
+os.rename(live, old)
+os.rename(new, live)
+shutil.rmtree(old)
+"""
 #: Run inside a locator container: a GET of Prometheus's HTTP API (it has no host port).
 PROMETHEUS_API = (
     "import sys, urllib.request as u; "
@@ -154,13 +183,18 @@ def frames() -> list[np.ndarray]:
 
 
 def post_frame(
-    frame: np.ndarray, timestamp: float, key: str, session: str | None = None
+    frame: np.ndarray,
+    timestamp: float,
+    key: str,
+    session: str | None = None,
+    client: httpx.Client | None = None,
 ) -> httpx.Response:
-    """One binary /locate through the proxy, not retried (the drills read the first answer)."""
+    """One binary /locate through the proxy, not retried (the drills read the first answer);
+    on ``client``'s connections when given."""
     params: dict[str, str | float] = {"timestamp": timestamp, "layout": "polar"}
     if session is not None:
         params["session_id"] = session
-    return httpx.post(
+    return (client or httpx).post(
         f"{URL}/locate",
         params=params,
         content=frame.astype("<f4").tobytes(),
@@ -217,7 +251,11 @@ def test_prometheus_scrapes_both_replicas_and_records_per_model_figures(
     print(f"Prometheus: {sorted(up)} up after {time.monotonic() - start:.0f} s")
     with LocateClient(URL, api_key=api_keys()["fleet-b"]) as client:
         session = client.create_session(8, KalmanSpec.named("tuned"))
-        stream(client, session, frames)
+        # In two parts, two scrapes apart: a series' first sample is where its rate starts (a
+        # fresh topology's first frames make the series), so growth must come after it.
+        stream(client, session, frames[:20])
+        time.sleep(9.0)
+        stream(client, session, frames[20:], t0=20 * FRAME_INTERVAL_S)
 
     def recorded(rule: str) -> dict[str, float]:
         result = prometheus_api(f"query?query={rule}")["result"]
@@ -315,9 +353,11 @@ def test_a_redis_restart_costs_no_session(topology: None, frames: list[np.ndarra
 
 
 def test_operator_routes_are_not_public_and_keys_are_required(topology: None) -> None:
-    for route in ("/metrics", "/docs", "/redoc", "/openapi.json"):
+    for route in ("/metrics", "/docs", "/redoc", "/openapi.json", "/admin/models/reload"):
         public = httpx.get(f"{URL}{route}", timeout=10.0)
         assert public.status_code == 404, (route, public.status_code)
+    reload = httpx.post(f"{URL}/admin/models/reload", timeout=10.0)
+    assert reload.status_code == 404, reload.text  # not proxied: reload on each replica itself
     # From inside the network the exposition is there.
     scraped = docker("exec", locators()[0], "python", "-c", SCRAPE)
     assert "# TYPE hynn_" in scraped
@@ -411,3 +451,150 @@ def test_a_full_redis_refuses_session_writes_and_keeps_every_session(
         assert fleet_b.create_session(8, KalmanSpec.named("tuned"))
     assert info_a["frames"] == info_b["frames"] == 20
     assert info_a["accepted"] + info_a["rejected"] == 20
+
+
+def on_replica(container: str, method: str, route: str, secret: str) -> tuple[int, Any]:
+    """A request to one replica itself, from inside its container (not through nginx)."""
+    out = docker("exec", container, "python", "-c", ON_REPLICA, method, route, secret)
+    status, body = out.split("\n", 1)
+    return int(status), json.loads(body)
+
+
+#: Requests per replica in the drill's reload and its check: each is a new connection, which one
+#: of the replica's uvicorn workers accepts (each worker has its own registry).
+PER_WORKER_TRIES = 6
+
+
+def current_versions(model: str) -> dict[str, set[str]]:
+    """Replica -> the versions ``model`` names there (``GET /models``, several times: every
+    worker should answer one of them)."""
+    found: dict[str, set[str]] = {}
+    for c in locators():
+        for _ in range(PER_WORKER_TRIES):
+            status, listed = on_replica(c, "GET", "/models", "hynn_api_keys")
+            assert status == 200, listed
+            (version,) = [m["version"] for m in listed if m["model_id"] == model and m["current"]]
+            found.setdefault(c, set()).add(version)
+    return found
+
+
+def reload_replica(container: str) -> list[str]:
+    """``POST /admin/models/reload`` on one replica, once per try (see PER_WORKER_TRIES);
+    the outcomes of the model bundles' answers, in order."""
+    outcomes = []
+    for _ in range(PER_WORKER_TRIES):
+        status, answer = on_replica(container, "POST", "/admin/models/reload", "hynn_admin_keys")
+        assert status == 200, answer
+        outcomes.append(",".join(sorted({b["outcome"] for b in answer["bundles"]})))
+    return outcomes
+
+
+class Load(threading.Thread):
+    """Frames through nginx, round robin over the sessions (more may join), until stopped;
+    each frame is sent once (not retried) and a frame that is not answered 200 failed."""
+
+    def __init__(self, key: str, frames: list[np.ndarray]) -> None:
+        super().__init__(daemon=True)
+        self.key, self.frames = key, frames
+        self.sessions: dict[str, list[str]] = {}  # session -> its answers' versions
+        self.sent, self.failed = 0, list[str]()
+        self.done = threading.Event()
+
+    def join_session(self, session: str) -> None:
+        self.sessions = {**self.sessions, session: []}
+
+    def run(self) -> None:
+        with httpx.Client() as client:  # keep-alive to nginx; it picks a replica per request
+            while not self.done.is_set():
+                self._round(client)
+                time.sleep(0.01)
+
+    def _round(self, client: httpx.Client) -> None:
+        for session, versions in self.sessions.items():
+            n = len(versions)
+            frame = self.frames[n % len(self.frames)]
+            self.sent += 1
+            try:
+                r = post_frame(frame, n * FRAME_INTERVAL_S, self.key, session, client)
+            except httpx.HTTPError as exc:
+                self.failed.append(f"{session}: {type(exc).__name__}: {exc}")
+                continue
+            if r.status_code != 200:
+                self.failed.append(f"{session}: {r.status_code} {r.text}")
+            else:
+                versions.append(r.json()["model_version"])
+
+
+def new_session(key: str) -> tuple[str, str]:
+    """A session made through nginx (on whichever replica): its id and model version."""
+    r = httpx.post(f"{URL}/sessions", json=SESSION, headers={"X-API-Key": key}, timeout=10.0)
+    assert r.status_code == 201, r.text
+    return r.json()["session_id"], r.json()["model_version"]
+
+
+def test_a_rolling_upgrade_under_load_fails_no_frame(
+    topology: None, frames: list[np.ndarray]
+) -> None:
+    """A new version of ula-8 put into the models volume while frames flow through nginx, then
+    each replica reloaded in turn: between the reloads, sessions made on the upgraded replica
+    are served by the other (it loads their version on the miss); at the end every replica
+    serves the new version, the sessions from before kept theirs, the new ones have the new."""
+    key, model = api_keys()["fleet-a"], "ula-8"
+    replicas = wait_healthy(2)
+    logs_before = {c: len(logs(c)) for c in replicas}
+    (old,) = set.union(*current_versions(model).values())
+    new = f"drill-{int(time.time())}"
+    load = Load(key, frames)
+    before = [new_session(key) for _ in range(4)]
+    assert {v for _, v in before} == {old}
+    for session, _ in before:
+        load.join_session(session)
+    start = time.monotonic()
+    load.start()
+    try:
+        time.sleep(2.0)
+        # The locators mount the models read-only: the trainer's image writes the new version.
+        script = ["python", "-c", NEW_VERSION, "/models", model, new]
+        compose("run", "--rm", "--no-deps", "-T", "trainer", *script)
+        between: list[tuple[str, str]] = []
+        reloads = []
+        for i, replica in enumerate(replicas):
+            reloads.append(reload_replica(replica))
+            if i == 0:  # one replica has it, the other not yet
+                between = [new_session(key) for _ in range(10)]
+                for session, _ in between:
+                    load.join_session(session)
+                time.sleep(3.0)
+        after = [new_session(key) for _ in range(2)]
+        for session, _ in after:
+            load.join_session(session)
+        time.sleep(4.0)
+    finally:
+        load.done.set()
+        load.join(30)
+    elapsed = time.monotonic() - start
+    versions = current_versions(model)
+    mid = {v for _, v in between}
+    misses = sum(
+        "loaded on a request" in line for c in replicas for line in logs(c)[logs_before[c] :]
+    )
+    print(
+        f"rolling upgrade {old} -> {new}: {load.sent} frames in {elapsed:.1f} s "
+        f"({load.sent / elapsed:.0f}/s), "
+        f"{len(load.failed)} failed; sessions made between the reloads: {len(between)} "
+        f"({sum(v == new for _, v in between)} on the new version); loads on a miss: {misses}; "
+        f"replicas now {versions}; reloads {reloads}"
+    )
+    assert not load.failed, load.failed[:5]
+    assert versions == {c: {new} for c in replicas}
+    for sessions, version in ((before, old), (after, new)):
+        for session, made in sessions:
+            assert made == version and set(load.sessions[session]) == {version}, session
+            assert len(load.sessions[session]) > 3, session
+    for session, made in between:
+        assert set(load.sessions[session]) == {made}, session
+    assert mid == {old, new}  # sessions of both versions ran while the replicas disagreed
+    assert misses > 0  # and the replica behind served the new sessions' version
+    # nginx keeps /admin inside the network.
+    public = httpx.post(f"{URL}/admin/models/reload", headers={"X-API-Key": key}, timeout=10.0)
+    assert public.status_code == 404, public.text

@@ -83,6 +83,23 @@ def test_the_oldest_version_beyond_keep_retires_and_its_sessions_hear_it() -> No
     assert registry.install(_served("ula-8", "v4")) == [v3]
 
 
+def test_a_spare_serves_by_name_without_being_current_until_installed() -> None:
+    registry = ModelRegistry(keep=2)
+    v1, v2, v3 = (_served("ula-8", v) for v in ("v1", "v2", "v3"))
+    registry.install(v1)
+    assert registry.add(v2) is None
+    assert registry.find("ula-8") is v1 and registry.find("ula-8@v2") is v2
+    assert registry.pinned("ula-8", "v2") is v2 and not registry.is_current(v2)
+    assert [s.name for s in registry.loaded()] == ["ula-8@v1", "ula-8@v2"]
+    assert registry.add(v3) is v2  # one spare a model: the caller stops the one it replaces
+    assert registry.spare("ula-8") is v3 and registry.get("ula-8", "v2") is None
+    assert registry.install(v3) == [] and registry.spare("ula-8") is None
+    assert registry.find("ula-8") is v3 and [s.name for s in registry.loaded()] == [
+        "ula-8@v1",
+        "ula-8@v3",
+    ]
+
+
 def test_a_version_is_the_declared_one_or_the_manifests_digest(tmp_path: Path) -> None:
     (tmp_path / "manifest.json").write_text('{"model_id": "ula-8"}')
     digest = bundle_version(tmp_path)
