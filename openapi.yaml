@@ -1150,6 +1150,17 @@ components:
           description: 'Once the session has odometry: the filter''s estimate of the true wheel radius
             over the one the odometry assumes (1.02: the robot covers 2 % more than its odometry says),
             learnt from the CSI fixes.'
+        cloud:
+          anyOf:
+          - items:
+              items:
+                type: number
+              type: array
+            type: array
+          - type: 'null'
+          title: Cloud
+          description: '''mcl'' sessions: 64 points [[x, y], ...] (m) drawn from the particle cloud by
+            weight, for a map.'
       type: object
       required:
       - x
@@ -1171,7 +1182,8 @@ components:
           - paper
           - mcl
           title: Mode
-          description: '''tuned'' (gated) or ''paper'' (the paper''s).'
+          description: '''tuned'' (gated), ''paper'' (the paper''s) or ''mcl'' (a particle filter: Monte
+            Carlo localisation; gate_chi2, reinit_after and jump_chi2 do not apply).'
           default: tuned
         process_noise:
           type: number

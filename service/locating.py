@@ -159,14 +159,16 @@ def _result(
     return out
 
 
-def filtered_dict(step: StepResult) -> dict[str, float]:
+def filtered_dict(step: StepResult) -> dict[str, Any]:
     """The filtered state; ``heading`` and ``wheel_scale`` only once the session has them
-    (odometry)."""
-    out = dict(zip(("x", "y", "vx", "vy"), map(float, step.x), strict=True))
+    (odometry), ``cloud`` only in the ``mcl`` mode."""
+    out: dict[str, Any] = dict(zip(("x", "y", "vx", "vy"), map(float, step.x), strict=True))
     if step.heading is not None:
         out["heading"] = step.heading
     if step.wheel_scale is not None:
         out["wheel_scale"] = step.wheel_scale
+    if step.cloud is not None:
+        out["cloud"] = step.cloud.tolist()
     return out
 
 

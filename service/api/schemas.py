@@ -72,7 +72,9 @@ class KalmanOptions(Strict):
         default=True, description="Filter the estimates (false: raw estimates only)."
     )
     mode: KalmanMode = Field(
-        default=_KALMAN.mode, description="'tuned' (gated) or 'paper' (the paper's)."
+        default=_KALMAN.mode,
+        description="'tuned' (gated), 'paper' (the paper's) or 'mcl' (a particle filter: "
+        "Monte Carlo localisation; gate_chi2, reinit_after and jump_chi2 do not apply).",
     )
     process_noise: FiniteFloat = Field(
         default=_KALMAN.process_noise,
@@ -256,6 +258,11 @@ class FilteredState(BaseModel):
         description="Once the session has odometry: the filter's estimate of the true wheel "
         "radius over the one the odometry assumes (1.02: the robot covers 2 % more than its "
         "odometry says), learnt from the CSI fixes.",
+    )
+    cloud: list[list[float]] | None = Field(
+        default=None,
+        description="'mcl' sessions: 64 points [[x, y], ...] (m) drawn from the particle cloud "
+        "by weight, for a map.",
     )
 
 

@@ -257,3 +257,27 @@ def test_answers_tell_whether_the_fixes_fit_and_metrics_count_the_misfits(
     assert 'hynn_model_calibration{figure="mean_nis",model="ula-16-knn"}' in metrics
     (knn,) = (m for m in client.get("/models").json() if m["model_id"] == "ula-16-knn")
     assert knn["live_calibration"]["fixes"] >= 1 and knn["live_calibration"]["mean_nis"] > 0
+
+
+def test_an_mcl_session_answers_with_its_cloud_and_a_tuned_one_without(
+    client: httpx.Client,
+) -> None:
+    """The mode reaches the session through the API: an ``mcl`` answer carries 64 points of
+    its particle cloud near the filtered position, a retried frame the same answer, and a
+    ``tuned`` answer no cloud."""
+    h = _frames(6)
+    mcl = _session(client, kalman={"mode": "mcl"})
+    tuned = _session(client)
+    for i, frame in enumerate(h):
+        body = {"timestamp": 0.2 * (i + 1), "csi": csi_json(frame)}
+        a = client.post("/locate", json={"session_id": mcl, **body})
+        b = client.post("/locate", json={"session_id": tuned, **body})
+        assert a.status_code == b.status_code == 200, (a.text, b.text)
+    again = client.post("/locate", json={"session_id": mcl, **body})
+    assert again.json()["filtered"] == a.json()["filtered"]
+    filtered = a.json()["filtered"]
+    cloud = np.asarray(filtered["cloud"])
+    assert cloud.shape == (64, 2)
+    assert np.linalg.norm(cloud.mean(axis=0) - [filtered["x"], filtered["y"]]) < 0.2
+    assert "cloud" not in b.json()["filtered"]
+    assert client.get(f"/sessions/{mcl}").json()["kalman"]["mode"] == "mcl"
