@@ -128,16 +128,19 @@ def loadtest(runs: list[Run]) -> list[str]:
     each group (``old-1.json``, ``new-1.json``, ...), and each group's against the first's."""
     groups = _group(runs)
     labels = list(groups)
-    rounds = sorted({n for g in groups.values() for n in g})
     cells: dict[tuple[str, str, int, int], dict[str, dict[int, tuple[float, float]]]] = {}
     for label, by_round in groups.items():
         for n, report in by_round.items():
+            inner = 1 + max((p["summary"].get("round", 0) for p in report["points"]), default=0)
             for p in report["points"]:
                 s = p["summary"]
                 if s["mode"] == "closed":
                     key = (p["config"], p["encoding"], p["n_antennas"], s["concurrency"])
                     cell = cells.setdefault(key, {}).setdefault(label, {})
-                    cell[n] = (s["frames_per_s"], p["server_cpu_share"])
+                    # a file's own rounds (hynn loadtest --transports --rounds) count as rounds
+                    at = (n - 1) * inner + s.get("round", 0) + 1 if inner > 1 else n
+                    cell[at] = (s["frames_per_s"], p["server_cpu_share"])
+    rounds = sorted({n for by_label in cells.values() for c in by_label.values() for n in c})
     provs = {label: [r["provenance"] for r in g.values()] for label, g in groups.items()}
     span = f"rounds {rounds[0]}-{rounds[-1]}" if len(rounds) > 1 else f"round {rounds[0]}"
     head = ["config, encoding, antennas, connections"]
