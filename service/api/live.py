@@ -76,6 +76,8 @@ def session_update(seen: Seen, after_seq: int) -> dict[str, Any]:
         "relocalisations": record.relocalisations,
         "reverts": record.reverts,
         "area": record.area,
+        # an mcl session's latest cloud points (m), the map draws them
+        "cloud": (record.last_step or {}).get("cloud"),
         "rows": rows,
         "skipped": max(0, first - after_seq - 1) if rows else 0,
     }

@@ -175,6 +175,37 @@ def test_live_map_shows_a_robot_moving_and_its_kidnapping(
         assert number(counters(), "sessions") == 0
 
 
+def test_live_map_draws_an_mcl_sessions_cloud(
+    server: Server, browser: Any, tiny_store: CsiStore
+) -> None:
+    """A particle filter's session: the page holds the 64 points of its latest cloud and draws
+    them (more of the session's colour on the canvas than its track alone)."""
+    from selenium.webdriver.common.by import By
+
+    case = load_case("TC1")
+    setup = open_source("channel", tiny_store.path)
+    frames = route_frames(simulate(case), setup.source, 16, None, 5.0, np.random.default_rng(1))
+    browser.get(f"{server.url}/ui?interval=0.1")
+    wait_for(
+        "the feed connected",
+        lambda: browser.find_element(By.ID, "status").get_attribute("data-state") == "live",
+    )
+    with LocateClient(server.url) as client:
+        session = client.create_session(16, KalmanSpec.named("mcl"), model=KNN16)
+        for i in range(12):
+            client.locate(frames.features[i], float(frames.t_s[i]), session)
+
+        def rows() -> list[dict[str, Any]]:
+            return [r for r in browser.execute_script(TABLE) if r.get("sessionId") == session]
+
+        wait_for(
+            "every fix and the cloud's points",
+            lambda: rows() and rows()[0].get("points") == "12" and rows()[0].get("cloud") == "64",
+        )
+        assert browser.execute_script(COUNT_COLOUR, FIRST_COLOUR) > 0
+        client.delete_session(session)
+
+
 def _health_row(browser: Any, model_id: str, live: bool = True) -> dict[str, Any] | None:
     """The model health table's row of ``model_id`` (``live``: once it has live figures)."""
     for row in browser.execute_script(MODELS):

@@ -201,7 +201,7 @@ function renderTable() {
     Object.assign(tr.dataset, {
       sessionId: entry.id, state: entry.endedAt ? "ended" : "live", points: entry.points.length,
       rejected: entry.rejections, relocalised: entry.relocalisations, reverted: entry.reverts,
-      maxStep: entry.maxStep.toFixed(3), frames: s.frames,
+      maxStep: entry.maxStep.toFixed(3), frames: s.frames, cloud: (s.cloud || []).length,
     });
     const cells = [
       "", entry.id.slice(0, 8), s.model_id, s.frames, s.rejected, s.relocalisations,
@@ -369,6 +369,11 @@ function drawSession(P, entry) {
     ctx.lineWidth = 1.5;
     ctx.beginPath(); ctx.moveTo(x, y - 8); ctx.lineTo(x + 6, y); ctx.lineTo(x, y + 8); ctx.lineTo(x - 6, y); ctx.closePath();
     ctx.fill(); ctx.stroke();
+  }
+  if (entry.info.cloud && !entry.endedAt) { // an mcl session: points of its particle cloud
+    ctx.fillStyle = colour; ctx.globalAlpha = 0.3;
+    for (const [x, y] of entry.info.cloud) ctx.fillRect(P.px(x) - 1, P.py(y) - 1, 2, 2);
+    ctx.globalAlpha = 1;
   }
   const last = lastFiltered(entry);
   if (last) {
