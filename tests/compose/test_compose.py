@@ -139,15 +139,21 @@ def address(container: str) -> str:
 
 
 def wait_healthy(n: int, timeout_s: float = 180.0) -> list[str]:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    """The ids of the ``n`` locators once every one is healthy (the last states on a failure)."""
+
+    def healthy() -> list[str]:
         ids = locators()
         states = [docker("inspect", "-f", "{{.State.Health.Status}}", c).strip() for c in ids]
-        if len(ids) == n and all(s == "healthy" for s in states):
-            return ids
-        time.sleep(1.0)
-    raise AssertionError(
-        f"{n} healthy locators expected; have {list(zip(ids, states, strict=True))}"
+        if len(ids) != n or any(s != "healthy" for s in states):
+            raise AssertionError(f"have {list(zip(ids, states, strict=True))}")
+        return ids
+
+    return eventually(
+        healthy,
+        timeout_s=timeout_s,
+        what=f"{n} healthy locators",
+        interval_s=1.0,
+        ignoring=(AssertionError,),
     )
 
 
