@@ -111,7 +111,8 @@ def noisy_neighbour(runs: list[Run]) -> list[str]:
 
 
 def _group(runs: list[Run]) -> dict[str, dict[int, dict[str, Any]]]:
-    """Runs named ``LABEL-ROUND`` by label (``old`` first, then ``new``, then the others sorted)
+    """Runs named ``LABEL-ROUND`` by label (``baseline`` first, then ``candidate``, then the others
+    sorted)
     and round."""
     groups: dict[str, dict[int, dict[str, Any]]] = {}
     for name, report in runs:
@@ -119,13 +120,14 @@ def _group(runs: list[Run]) -> dict[str, dict[int, dict[str, Any]]]:
         if not label or not number.isdigit():
             raise SystemExit(f"tables: loadtest result {name}.json: name it LABEL-ROUND.json")
         groups.setdefault(label, {})[int(number)] = report
-    order = sorted(groups, key=lambda label: (label != "old", label != "new", label))
+    order = sorted(groups, key=lambda label: (label != "baseline", label != "candidate", label))
     return {label: dict(sorted(groups[label].items())) for label in order}
 
 
 def loadtest(runs: list[Run]) -> list[str]:
     """Closed-loop frames/s of ``hynn loadtest`` per antennas and connections, each round of
-    each group (``old-1.json``, ``new-1.json``, ...), and each group's against the first's."""
+    each group (``baseline-1.json``, ``candidate-1.json``, ...), and each group's against the
+    first's."""
     groups = _group(runs)
     labels = list(groups)
     cells: dict[tuple[str, str, int, int], dict[str, dict[int, tuple[float, float]]]] = {}

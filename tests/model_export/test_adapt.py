@@ -60,9 +60,7 @@ def test_site_folds_scale_the_stated_error_to_the_error_on_unseen_survey_points(
         tiny_bundle, survey, tiny_store, tmp_path / "plain", site_folds=0, **kwargs
     )
     sited = adapt_bundle(tiny_bundle, survey, tiny_store, tmp_path / "sited", **kwargs)
-    assert "site_cross_validation" not in BundleManifest.load(plain).training["adapted"] or (
-        BundleManifest.load(plain).training["adapted"]["site_cross_validation"] is None
-    )
+    assert BundleManifest.load(plain).training["adapted"].get("site_cross_validation") is None
     site = BundleManifest.load(sited).training["adapted"]["site_cross_validation"]
     assert site["folds"] == 2 and len(site["block_error_mm"]) == 2
     assert site["mean_error_mm"] == pytest.approx(np.mean(site["block_error_mm"]))
