@@ -6,6 +6,8 @@ version (loaded there on the miss, verified, not made current), not refused with
 from __future__ import annotations
 
 import asyncio
+import contextlib
+from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +50,20 @@ async def _session(client: httpx.AsyncClient) -> dict[str, Any]:
     return dict(r.json())
 
 
+@contextlib.asynccontextmanager
+async def _replicas(
+    models: Path,
+) -> AsyncIterator[tuple[httpx.AsyncClient, Any, httpx.AsyncClient]]:
+    """Two replicas (in process) sharing ``models`` and one session store, with an admin key:
+    replica a's client, replica b's app and client."""
+    settings: dict[str, Any] = {"store": MemorySessionStore(), "admin_keys": ["ops:secret"]}
+    async with (
+        in_process(models, **settings) as (_, a),
+        in_process(models, **settings) as (app_b, b),
+    ):
+        yield a, app_b, b
+
+
 def _listed(models: list[dict[str, Any]]) -> set[tuple[str, bool]]:
     return {(m["version"], m["current"]) for m in models}
 
@@ -56,12 +72,7 @@ def test_a_session_from_the_upgraded_replica_is_served_by_one_that_has_not_reloa
     models: Path, tiny_store: CsiStore, tmp_path: Path
 ) -> None:
     async def run() -> None:
-        store = MemorySessionStore()
-        settings = {"store": store, "admin_keys": ["ops:secret"]}
-        async with (
-            in_process(models, **settings) as (_, a),
-            in_process(models, **settings) as (app_b, b),
-        ):
+        async with _replicas(models) as (a, app_b, b):
             old = (await _session(a))["model_version"]
             replace_bundle(tiny_store, models / KNN, tmp_path / "v2", seed=1)
             assert (await a.post("/admin/models/reload", headers=ADMIN)).status_code == 200
@@ -94,12 +105,7 @@ def test_concurrent_misses_wait_for_one_load(
     models: Path, tiny_store: CsiStore, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     async def run() -> None:
-        store = MemorySessionStore()
-        settings = {"store": store, "admin_keys": ["ops:secret"]}
-        async with (
-            in_process(models, **settings) as (_, a),
-            in_process(models, **settings) as (_, b),
-        ):
+        async with _replicas(models) as (a, app_b, b):
             replace_bundle(tiny_store, models / KNN, tmp_path / "v2", seed=1)
             assert (await a.post("/admin/models/reload", headers=ADMIN)).status_code == 200
             sessions = [(await _session(a))["session_id"] for _ in range(6)]
@@ -151,12 +157,7 @@ def test_a_version_that_fails_its_checks_on_the_miss_is_not_served(
     models: Path, tiny_store: CsiStore, tmp_path: Path
 ) -> None:
     async def run() -> None:
-        store = MemorySessionStore()
-        settings = {"store": store, "admin_keys": ["ops:secret"]}
-        async with (
-            in_process(models, **settings) as (_, a),
-            in_process(models, **settings) as (app_b, b),
-        ):
+        async with _replicas(models) as (a, app_b, b):
             replace_bundle(tiny_store, models / KNN, tmp_path / "v2", seed=1)
             assert (await a.post("/admin/models/reload", headers=ADMIN)).status_code == 200
             fresh = await _session(a)
