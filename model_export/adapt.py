@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
+from tqdm.auto import tqdm
 
 from csi.bundle import BundleError, BundleManifest
 from csi.calibration import Survey, contiguous_folds
@@ -128,6 +129,8 @@ class _Tuning:
     learning_rate: float
     survey_weight: float
     seed: int
+    #: A progress bar every fine-tuning step advances (None: none).
+    bar: Any = None
 
 
 def _adapt(
@@ -141,9 +144,11 @@ def _adapt(
     """Fine-tune ``clean`` on the whole survey and refit its std head, scaled to the site when
     ``site_folds``: the losses, the uncertainty record and the site's cross-validation."""
     site = None
-    if site_folds:
-        site = _site_calibration(clean, prep, x_survey, xy_mm, site_folds, tune)
-    losses = _fine_tune(clean, prep, x_survey, xy_mm, tune)
+    with tqdm(total=tune.steps * (1 + site_folds), desc="adapting", unit="step") as bar:
+        tune = replace(tune, bar=bar)
+        if site_folds:
+            site = _site_calibration(clean, prep, x_survey, xy_mm, site_folds, tune)
+        losses = _fine_tune(clean, prep, x_survey, xy_mm, tune)
     val = prep.split.val
     uncertainty = fit_std_head(clean, prep.x[val], prep.y[val], prep.target_span_mm, tune.seed)
     if site is not None and clean.std_head is not None:
@@ -249,5 +254,7 @@ def _fine_tune(
         loss.backward()
         optimiser.step()
         losses.append(loss.item())
+        if tune.bar is not None:
+            tune.bar.update(1)
     model.eval()
     return losses
