@@ -24,6 +24,15 @@ nav:
       - decisions/003-training-defaults.md
       - decisions/004-load-generator.md
       - decisions/005-model-versions.md
+      - decisions/007-model-network.md
+      - decisions/008-noise-expert.md
+      - decisions/009-fix-uncertainty.md
+      - decisions/010-tracking-filter.md
+      - decisions/011-locate-request-path.md
+      - decisions/012-websocket-stream.md
+      - decisions/013-live-map-trail.md
+      - decisions/014-synthetic-channel.md
+      - decisions/015-scale-out.md
   - Reference:
       - Overview: reference/index.md
       - The wire protocol: reference/wire.md

@@ -1,6 +1,6 @@
 """Speed of the synthetic channel: positions/s for the 64 x 100 ULA frames, in one process.
 
-    .venv/bin/python benchmarks/bench_channel.py [--positions 10000]
+    .venv/bin/python benchmarks/bench_channel.py [--positions 10000] [--out FILE.json]
 
 Prints wall and CPU seconds per 10,000 positions (the issue's budget: 20 s on 2 cores) and the
 peak memory of one generation chunk, so a regression shows without the CLI or the disk.
@@ -12,16 +12,19 @@ import argparse
 import os
 import resource
 import time
+from pathlib import Path
 
 import numpy as np
 
 from csi.channel import ChannelModel
 from csi.geometry import grid_positions_mm
+from loadtest.provenance import write_result
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--positions", type=int, default=10_000, help="positions to generate")
+    parser.add_argument("--out", type=Path, help="also write the row, with provenance, as JSON")
     args = parser.parse_args()
     model = ChannelModel()
     t0 = time.perf_counter()
@@ -41,6 +44,15 @@ def main() -> None:
     print(f"wall {wall * per10k:.1f} s per 10k positions ({args.positions / wall:.0f} positions/s)")
     print(f"CPU  {cpu * per10k:.1f} s per 10k positions (all threads)")
     print(f"peak RSS {peak_mb:.0f} MB (bounded by the 1,024-position chunk)")
+    row = {
+        "positions": args.positions,
+        "calibration_s": round(calibration, 3),
+        "wall_s_per_10k": round(wall * per10k, 2),
+        "positions_per_s": round(args.positions / wall, 1),
+        "cpu_s_per_10k": round(cpu * per10k, 2),
+        "peak_rss_mb": round(peak_mb, 1),
+    }
+    write_result(args.out, {"rows": [row]})
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ run.
 
     .venv/bin/python benchmarks/bench_kalman.py
     .venv/bin/python benchmarks/bench_kalman.py --tree /work/main   # and main's filter
+    .venv/bin/python benchmarks/bench_kalman.py --out FILE.json     # and the table as JSON
 """
 
 from __future__ import annotations
@@ -122,11 +123,16 @@ def main() -> int:
     p.add_argument("--frames", type=int, default=400, help="frames per timed run")
     p.add_argument("--repeats", type=int, default=5, help="runs; the best one counts")
     p.add_argument("--tree", type=Path, default=None, help="another checkout to time as well")
+    p.add_argument("--out", type=Path, help="also write the table, with provenance, as JSON")
     p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # child mode
     args = p.parse_args()
     if args.json:
         print(json.dumps(_measure(args.frames, args.repeats)))
         return 0
+    # Imported by the parent only (a --tree checkout may lack it), before it measures: the load
+    # average at the start.
+    from loadtest.provenance import write_result
+
     trees = {"this tree": Path(__file__).resolve().parents[1]}
     if args.tree is not None:
         trees[str(args.tree)] = args.tree.resolve()
@@ -151,6 +157,8 @@ def main() -> int:
     for case in CASES:
         cells = [f"{r[case]:.1f}" if case in r else "—" for r in results.values()]
         print(f"| {case} | {' | '.join(cells)} |")
+    body = {"frames": args.frames, "repeats": args.repeats, "cases": list(CASES), "trees": results}
+    write_result(args.out, body)
     return 0
 
 

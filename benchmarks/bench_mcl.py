@@ -7,7 +7,8 @@ with the frame's odometry, and an odometry-only update, at several particle coun
 size of a session record's JSON and the cost of its round trip (what a store adds per frame).
 The threads of numpy's BLAS are pinned to one before numpy loads.
 
-    .venv/bin/python benchmarks/bench_mcl.py [--counts 250 500 1000 2000] [--frames 400]
+    .venv/bin/python benchmarks/bench_mcl.py [--counts 250 500 1000 2000] [--frames 400] \
+        [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -21,9 +22,11 @@ for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 import platform  # noqa: E402
 import time  # noqa: E402
 from datetime import UTC, datetime  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from loadtest.provenance import write_result  # noqa: E402
 from service.store.records import SessionRecord  # noqa: E402
 from service.tracking.config import KalmanConfig, ParticleTuning  # noqa: E402
 from service.tracking.filter import TrackFilter  # noqa: E402
@@ -78,6 +81,7 @@ def main() -> int:
     p.add_argument("--counts", type=int, nargs="+", default=[250, 500, 1000, 2000])
     p.add_argument("--frames", type=int, default=400)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", type=Path, help="also write the rows, with provenance, as JSON")
     args = p.parse_args()
     default = ParticleTuning().particles
     print(
@@ -88,10 +92,15 @@ def main() -> int:
         "| particles | " + " | ".join(f"{c} us" for c in CASES) + " | record JSON B | JSON rt us |"
     )
     print("|---" * (len(CASES) + 3) + "|")
+    rows = []
     for count in args.counts:
         cost = [_time(case, count, args.frames, args.repeats) for case in CASES]
         size, rt = _record_cost(count)
         print(f"| {count} | " + " | ".join(f"{c:.0f}" for c in cost) + f" | {size} | {rt:.0f} |")
+        us = {case: round(c, 1) for case, c in zip(CASES, cost, strict=True)}
+        rows.append({"particles": count, "us": us, "record_bytes": size, "rt_us": round(rt, 1)})
+    settings = {"frames": args.frames, "repeats": args.repeats, "numpy": np.__version__}
+    write_result(args.out, {"default_particles": default, "settings": settings, "rows": rows})
     return 0
 
 

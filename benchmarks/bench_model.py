@@ -5,6 +5,7 @@
     .venv/bin/python benchmarks/bench_model.py --train-step --skip-tinto --skip-onnx
     .venv/bin/python benchmarks/bench_model.py --train-jobs --train-profiles angle-taps \
         --skip-tinto --skip-onnx
+    .venv/bin/python benchmarks/bench_model.py --out FILE.json     # and the figures as JSON
 
 ``--train-jobs`` compares the cached step's rate in one process on every core with that of one
 process per core, one thread each, side by side (``hynn train --jobs``).
@@ -30,6 +31,7 @@ import time
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -38,6 +40,7 @@ import torch
 from csi.channel import ChannelModel
 from csi.features import to_features
 from csi.geometry import antenna_indices, grid_positions_mm
+from loadtest.provenance import write_result
 from model_export.bundle.export import export_onnx, ort_session, quantise_int8
 from model_export.nets.gridnet import GridProfile
 from model_export.nets.localiser import LocaliserNet
@@ -66,7 +69,7 @@ def sample_features(n_antennas: int, rows: int, seed: int = 0) -> np.ndarray:
     return to_features(h, "polar")
 
 
-def bench_tinto(n_antennas: int, n_images: int) -> None:
+def bench_tinto(n_antennas: int, n_images: int) -> dict[str, Any]:
     x = sample_features(n_antennas, 300).astype(np.float64)
     fitted = fit_tintolib(x)
     tmap = TintoMap.from_tintolib(fitted)
@@ -104,6 +107,13 @@ def bench_tinto(n_antennas: int, n_images: int) -> None:
             f"  {name:<32}  {per * 1e3:9.4f} ms/image   "
             f"x{routine / per:,.0f} vs routine, x{with_files / per:,.0f} vs transform"
         )
+    return {
+        "antennas": n_antennas,
+        "features": x.shape[1],
+        "transform_ms": with_files * 1e3,
+        "routine_ms": routine * 1e3,
+        "layer_ms": {name: per * 1e3 for name, per in rows},
+    }
 
 
 def untrained_model(n_antennas: int, profile: str) -> LocaliserNet:
@@ -124,7 +134,9 @@ def untrained_graph(n_antennas: int, profile: str, out: Path) -> Path:
     return path
 
 
-def bench_onnx(bundle: Path, n_antennas: int, threads: int, batches: list[int]) -> None:
+def bench_onnx(
+    bundle: Path, n_antennas: int, threads: int, batches: list[int]
+) -> list[dict[str, Any]]:
     x = sample_features(n_antennas, max(batches))
     fp32 = ort_session(bundle / "model.onnx", threads)
     int8 = (
@@ -136,14 +148,27 @@ def bench_onnx(bundle: Path, n_antennas: int, threads: int, batches: list[int]) 
     print(
         f"\nONNX Runtime, {n_antennas} antennas ({bundle}, fp32 {size:.1f} MB), {threads} threads"
     )
+    rows = []
     for b in batches:
         feed = {"features": x[:b]}
         t32 = best_seconds(lambda feed=feed: fp32.run(None, feed), repeat=max(60, 2000 // b))
         line = f"  batch {b:4d}: fp32 {t32 * 1e3:8.3f} ms  {b / t32:9,.0f} rows/s"
+        t8 = None
         if int8 is not None:
             t8 = best_seconds(lambda feed=feed: int8.run(None, feed), repeat=max(60, 2000 // b))
             line += f" | int8 {t8 * 1e3:8.3f} ms  {b / t8:9,.0f} rows/s  speed-up x{t32 / t8:.2f}"
         print(line)
+        rows.append(
+            {
+                "antennas": n_antennas,
+                "threads": threads,
+                "fp32_mb": size,
+                "batch": b,
+                "fp32_ms": t32 * 1e3,
+                "int8_ms": None if t8 is None else t8 * 1e3,
+            }
+        )
+    return rows
 
 
 def training_step(
@@ -160,7 +185,9 @@ def training_step(
     return step
 
 
-def bench_train_step(profiles: list[str], antennas: list[int], batch: int = 128) -> None:
+def bench_train_step(
+    profiles: list[str], antennas: list[int], batch: int = 128
+) -> list[dict[str, Any]]:
     """ms per row of a training step, 1 thread vs every core, from raw rows (what training
     with noise augmentation does) and from their cached weight-free transforms (training
     without), and the profile of one run from raw rows."""
@@ -171,6 +198,7 @@ def bench_train_step(profiles: list[str], antennas: list[int], batch: int = 128)
         f"\nTraining step (batch {batch}, AdamW, MSE), ms per row; 1 vs {cores} threads; "
         "from raw rows | from cached transforms"
     )
+    rows = []
     for name in profiles:
         for a in antennas:
             model = untrained_model(a, name).train()
@@ -209,6 +237,19 @@ def bench_train_step(profiles: list[str], antennas: list[int], batch: int = 128)
                 f"  {'':<12} {a:2d} ant: cached, {cores} threads, AdamW default / fused "
                 f"{cached[cores] * 1e3:7.3f} / {fused_s * 1e3:7.3f}  x{cached[cores] / fused_s:.2f}"
             )
+            rows.append(
+                {
+                    "profile": name,
+                    "antennas": a,
+                    "batch": batch,
+                    "threads": cores,
+                    "raw_ms": {str(k): v * 1e3 for k, v in per.items()},
+                    "cached_ms": {str(k): v * 1e3 for k, v in cached.items()},
+                    "fused_ms": fused_s * 1e3,
+                    "top_ops": top,
+                }
+            )
+    return rows
 
 
 def cached_step_seconds(n_antennas: int, profile: str, threads: int, steps: int = 60) -> float:
@@ -228,7 +269,7 @@ def cached_step_seconds(n_antennas: int, profile: str, threads: int, steps: int 
     return (time.perf_counter() - t) / steps
 
 
-def bench_train_jobs(profile: str, antennas: list[int]) -> None:
+def bench_train_jobs(profile: str, antennas: list[int]) -> list[dict[str, Any]]:
     """Training steps per second of one process on every core against one process per core
     with one thread each, side by side (what ``hynn train --jobs`` runs)."""
     from concurrent.futures import ProcessPoolExecutor
@@ -238,6 +279,7 @@ def bench_train_jobs(profile: str, antennas: list[int]) -> None:
 
     cores = usable_cores()
     print(f"\nCached training steps of {profile} (batch 128, fused AdamW), steps per second")
+    rows = []
     for a in antennas:
         together = cached_step_seconds(a, profile, cores)
         alone = cached_step_seconds(a, profile, 1)
@@ -251,12 +293,24 @@ def bench_train_jobs(profile: str, antennas: list[int]) -> None:
             f"{rate:6.1f} ({', '.join(f'{s * 1e3:.1f}' for s in side)} ms)  "
             f"x{rate * together:.2f}"
         )
+        rows.append(
+            {
+                "profile": profile,
+                "antennas": a,
+                "cores": cores,
+                "together_ms": together * 1e3,
+                "alone_ms": alone * 1e3,
+                "side_by_side_ms": [s * 1e3 for s in side],
+            }
+        )
+    return rows
 
 
-def bench_augment(antennas: list[int], batch: int = 128) -> None:
+def bench_augment(antennas: list[int], batch: int = 128) -> list[dict[str, Any]]:
     """ms per batch of the noise experts' augmentation (the paper's low, medium and high noise
     drawn per row): fresh draws, and an epoch's pool read at a random offset."""
     print(f"\nNoise augmentation of a batch of {batch} (low / medium / high per row), ms")
+    rows = []
     for a in antennas:
         x = sample_features(a, batch)
         moduli = x[:, 0::2]
@@ -270,6 +324,10 @@ def bench_augment(antennas: list[int], batch: int = 128) -> None:
             f"  {a:2d} ant: fresh draws {fresh * 1e3:6.2f}  epoch pool {pooled * 1e3:6.2f}  "
             f"x{fresh / pooled:.2f}"
         )
+        rows.append(
+            {"antennas": a, "batch": batch, "fresh_ms": fresh * 1e3, "pool_ms": pooled * 1e3}
+        )
+    return rows
 
 
 def main() -> None:
@@ -293,27 +351,32 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads")
     p.add_argument("--tinto-images", type=int, default=10, help="images TINTOlib writes")
     p.add_argument("--skip-tinto", action="store_true")
+    p.add_argument("--out", type=Path, help="also write the figures, with provenance, as JSON")
     args = p.parse_args()
+    sections: dict[str, Any] = {}
     if args.train_step:
-        bench_train_step(args.train_profiles, args.antennas)
-        bench_augment(args.antennas)
+        sections["train_step"] = bench_train_step(args.train_profiles, args.antennas)
+        sections["augment"] = bench_augment(args.antennas)
     if args.train_jobs:
-        for name in args.train_profiles:
-            bench_train_jobs(name, args.antennas)
+        sections["train_jobs"] = [
+            row for name in args.train_profiles for row in bench_train_jobs(name, args.antennas)
+        ]
     torch.set_num_threads(args.threads)
     if not args.skip_tinto:
-        for a in (8, 64):
-            bench_tinto(a, args.tinto_images)
-    if args.skip_onnx:
-        return
-    with tempfile.TemporaryDirectory() as tmp:
-        for a in args.antennas:
-            bundle = (
-                args.models / f"ula-{a}"
-                if args.models
-                else untrained_graph(a, args.profile, Path(tmp))
-            )
-            bench_onnx(bundle, a, args.threads, args.batches)
+        sections["tinto"] = [bench_tinto(a, args.tinto_images) for a in (8, 64)]
+    if not args.skip_onnx:
+        sections["onnx"] = []
+        with tempfile.TemporaryDirectory() as tmp:
+            for a in args.antennas:
+                bundle = (
+                    args.models / f"ula-{a}"
+                    if args.models
+                    else untrained_graph(a, args.profile, Path(tmp))
+                )
+                sections["onnx"] += bench_onnx(bundle, a, args.threads, args.batches)
+    if "onnx" in sections:
+        sections["graphs"] = str(args.models) if args.models else f"untrained {args.profile}"
+    write_result(args.out, sections)
 
 
 if __name__ == "__main__":

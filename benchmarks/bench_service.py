@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/bench_service.py --models models/      # bundles of hynn train
     .venv/bin/python benchmarks/bench_service.py --parse-only
     .venv/bin/python benchmarks/bench_service.py --models models/ --in-process
+    .venv/bin/python benchmarks/bench_service.py --in-process --out FILE.json   # and as JSON
 
 First the server-side cost of turning one JSON, msgpack or raw float32 body into features
 (``service.api.payloads``, no HTTP), and the cost of whole calls into the ASGI app in process (the
@@ -12,7 +13,8 @@ every antenna count, body and server configuration (fp32/int8, micro-batching on
 closed-loop and open-loop frames/s with p50/p99 latency and the client's and server's CPU share.
 Speed does not depend on the weights, so without --models the graphs are freshly initialised
 networks of the chosen profile (the paper's widths by default). Client and server share this
-machine's CPU: read the ratios.
+machine's CPU: read the ratios. ``--out`` writes the in-process figures with their provenance;
+the HTTP part writes its own result files (``hynn loadtest --out``, here ``--loadtest-out``).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import tempfile
 import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import orjson
@@ -33,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from csi.bundle import BundleManifest  # noqa: E402
 from csi.geometry import antenna_indices  # noqa: E402
 from csi.paper import ANTENNA_COUNTS  # noqa: E402
+from loadtest.provenance import write_result  # noqa: E402
 
 
 def paper_bundles(antennas: list[int], profile: str, out: Path) -> Path:
@@ -80,7 +84,7 @@ def bodies(model_id: str, n_antennas: int) -> dict[str, bytes]:
     }
 
 
-def parse_costs(antennas: list[int]) -> list[dict]:
+def parse_costs(antennas: list[int]) -> list[dict[str, Any]]:
     """Server-side cost of turning each body format into features (in process, no HTTP)."""
     from service.api.payloads import parse_locate
     from wire import JSON, MSGPACK, OCTET
@@ -160,7 +164,7 @@ def _first_answer_again(predict: Callable[[np.ndarray], Awaitable[np.ndarray]]) 
     return cached
 
 
-def asgi_costs(models: Path, antennas: list[int]) -> None:
+def asgi_costs(models: Path, antennas: list[int]) -> list[dict[str, Any]]:
     """Framework cost per call, in process and one at a time: routes without a model, and
     /locate (including one batch-1 ONNX Runtime run in its thread)."""
     import asyncio
@@ -168,7 +172,7 @@ def asgi_costs(models: Path, antennas: list[int]) -> None:
     from service.app import create_app
     from service.settings import Settings
 
-    async def run() -> None:
+    async def run() -> list[dict[str, Any]]:
         app = create_app(Settings(models=models, log_level="warning"))
         async with app.router.lifespan_context(app):
             while not app.state.hynn.ready:
@@ -191,16 +195,22 @@ def asgi_costs(models: Path, antennas: list[int]) -> None:
                     )
                 )
             print("\nin-process ASGI calls, one at a time (best of 5 x 300):")
+            rows: list[dict[str, Any]] = []
             for name, *_ in calls:
-                print(f"  {name:28s} {await _best_call_s(app, calls, name, 5, 300) * 1e6:8.1f} us")
+                us = await _best_call_s(app, calls, name, 5, 300) * 1e6
+                rows.append({"call": name, "model": "run", "us": us})
+                print(f"  {name:28s} {us:8.1f} us")
             # The Python of a /locate alone: each model answers with its first answer again.
             for batcher in (s.batcher for s in app.state.hynn.models.loaded()):
                 batcher.predict = _first_answer_again(batcher.predict)  # type: ignore[method-assign]
             print("in-process /locate, the model's answer cached (best of 7 x 1000):")
             for name, *_ in calls[2:]:
-                print(f"  {name:28s} {await _best_call_s(app, calls, name, 7, 1000) * 1e6:8.1f} us")
+                us = await _best_call_s(app, calls, name, 7, 1000) * 1e6
+                rows.append({"call": name, "model": "answer cached", "us": us})
+                print(f"  {name:28s} {us:8.1f} us")
+            return rows
 
-    asyncio.run(run())
+    return asyncio.run(run())
 
 
 def main() -> int:
@@ -211,17 +221,24 @@ def main() -> int:
     p.add_argument("--profile", default="paper", help="profile of the untrained graphs")
     p.add_argument("--antennas", type=int, nargs="+", default=list(ANTENNA_COUNTS))
     p.add_argument("--duration", type=float, default=5.0, help="seconds per load-test point")
-    p.add_argument("--out", type=Path, default=Path("results/bench_service"), help="results")
+    p.add_argument(
+        "--loadtest-out", type=Path, default=Path("results/bench_service"), help="hynn loadtest's"
+    )
+    p.add_argument("--out", type=Path, help="also write the in-process figures as JSON")
     p.add_argument("--parse-only", action="store_true", help="only the in-process parse costs")
     p.add_argument("--in-process", action="store_true", help="parse and ASGI costs, no HTTP")
     args = p.parse_args()
 
-    parse_costs(args.antennas)
+    parse = parse_costs(args.antennas)
+    graphs = str(args.models) if args.models else f"untrained {args.profile}"
     if args.parse_only:
+        write_result(args.out, {"graphs": graphs, "parse": parse})
         return 0
     with tempfile.TemporaryDirectory() as tmp:
         models = args.models or paper_bundles(args.antennas, args.profile, Path(tmp) / "m")
-        asgi_costs(models, args.antennas)
+        write_result(
+            args.out, {"graphs": graphs, "parse": parse, "asgi": asgi_costs(models, args.antennas)}
+        )
         if args.in_process:
             return 0
         antennas = [str(a) for a in args.antennas]
@@ -237,7 +254,7 @@ def main() -> int:
             "--duration",
             str(args.duration),
             "--out",
-            str(args.out),
+            str(args.loadtest_out),
         ]
         return subprocess.run(command).returncode
 

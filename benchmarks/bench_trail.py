@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_trail.py                    # an untrained 8-antenna graph
     .venv/bin/python benchmarks/bench_trail.py --models models/   # bundles of hynn train
+    .venv/bin/python benchmarks/bench_trail.py --out FILE.json    # and the figures as JSON
 
 Every session record keeps its last ``TRAIL_LENGTH`` results (``service.store.records``), so each
 frame pays for building its row and for carrying the longer record through the store. Measured
@@ -29,22 +30,27 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_service import _asgi_call, bodies, paper_bundles  # noqa: E402
 
 import service.locating as locating  # noqa: E402
+from loadtest.provenance import write_result  # noqa: E402
 from service.store.records import TRAIL_LENGTH, SessionRecord  # noqa: E402
 from service.tracking.session import apply_frames, new_session  # noqa: E402
 
 
 def _without_trail(record: SessionRecord, r_m2: np.ndarray, times: Any, raw_m: Any,
-                   odometry: Any, fix_r: Any, stds: Any, inference_ms: float) -> Any:  # fmt: skip
-    """The filter step as it was before the trail (and the record without one)."""
+                   odometry: Any, fix_r: Any, stds: Any, inference_ms: float,
+                   digests: Any) -> Any:  # fmt: skip
+    """The filter step without the trail's row (and the record without a trail)."""
     record.trail.clear()
-    return apply_frames(record, r_m2, times, raw_m, odometry, fix_r)
+    return apply_frames(record, r_m2, times, raw_m, odometry, fix_r, digests)
 
 
-def locate_costs(models: Path, model_id: str, n_antennas: int, rounds: int, n: int) -> None:
+def locate_costs(
+    models: Path, model_id: str, n_antennas: int, rounds: int, n: int
+) -> dict[str, list[float]]:
+    """Microseconds per /locate frame of each round, with the trail and without."""
     from service.app import create_app
     from service.settings import Settings
 
-    async def run() -> None:
+    async def run() -> dict[str, list[float]]:
         app = create_app(Settings(models=models, log_level="warning", batching=False))
         async with app.router.lifespan_context(app):
             state = app.state.hynn
@@ -79,11 +85,12 @@ def locate_costs(models: Path, model_id: str, n_antennas: int, rounds: int, n: i
             extra = np.median(times["with the trail"]) - np.median(times["without"])
             print(f"  the trail adds {extra:+.1f} us per frame (median of rounds)")
             print(f"  (the session's trail now holds {len(stored.trail)} rows)")
+            return times
 
-    asyncio.run(run())
+    return asyncio.run(run())
 
 
-def store_costs(model_id: str) -> None:
+def store_costs(model_id: str) -> list[dict[str, Any]]:
     """The record a store writes on every frame, with an empty and with a full trail."""
     record = SessionRecord(model_id=model_id)
     record.filter.x, record.filter.P = [0.1, 2.0, 0.0, 0.0], np.eye(4).tolist()
@@ -92,6 +99,7 @@ def store_costs(model_id: str) -> None:
     full = record.model_copy(deep=True)
     full.remember([list(row) for _ in range(TRAIL_LENGTH)])
     print(f"\nthe session record per frame ({TRAIL_LENGTH}-row trail), best of 5 x 2000:")
+    rows = []
     for name, rec in (("empty trail", record), ("full trail", full)):
         raw = rec.model_dump_json()
         copy = _best(lambda r=rec: r.model_copy(deep=True))
@@ -100,15 +108,18 @@ def store_costs(model_id: str) -> None:
             f"  {name:12s} {len(raw):6d} bytes in Redis   memory store copy {copy:6.1f} us   "
             f"Redis JSON round trip {redis:6.1f} us"
         )
+        rows.append({"record": name, "bytes": len(raw), "copy_us": copy, "redis_rt_us": redis})
+    return rows
 
 
-def step_costs() -> None:
+def step_costs() -> dict[str, float]:
     """One frame's filter step on a session record, with its trail row and without."""
     r_m2 = np.diag([0.01, 0.04])
     raw = np.array([[0.5, 3.0]])
     stds: list[Any] = [np.array([0.05, 0.1])]
     cov: list[Any] = [np.diag([0.0025, 0.01])]
     print("\none frame's filter step on a record (best of 5 x 2000):")
+    costs = {}
     for name, step in (
         ("without", _without_trail),
         ("with the row", locating._filter_and_remember),
@@ -117,9 +128,12 @@ def step_costs() -> None:
         clock = iter(range(1, 10**9))
 
         def one(record: SessionRecord = record, step: Any = step, clock: Any = clock) -> None:
-            step(record, r_m2, [next(clock) * 0.2], raw, [None], cov, stds, 0.5)
+            t = next(clock)
+            step(record, r_m2, [t * 0.2], raw, [None], cov, stds, 0.5, [f"frame-{t}"])
 
-        print(f"  {name:13s} {_best(one):6.1f} us")
+        costs[name] = _best(one)
+        print(f"  {name:13s} {costs[name]:6.1f} us")
+    return costs
 
 
 def _best(fn: Any, n: int = 2000) -> float:
@@ -140,13 +154,18 @@ def main() -> int:
     p.add_argument("--antennas", type=int, default=8, help="the bundle ula-N to call")
     p.add_argument("--rounds", type=int, default=10, help="rounds per variant")
     p.add_argument("--frames", type=int, default=300, help="frames per round")
+    p.add_argument("--out", type=Path, help="also write the figures, with provenance, as JSON")
     args = p.parse_args()
     model_id = f"ula-{args.antennas}"
-    store_costs(model_id)
-    step_costs()
+    store = store_costs(model_id)
+    step = step_costs()
     with tempfile.TemporaryDirectory() as tmp:
         models = args.models or paper_bundles([args.antennas], "paper", Path(tmp) / "m")
-        locate_costs(models, model_id, args.antennas, args.rounds, args.frames)
+        locate = locate_costs(models, model_id, args.antennas, args.rounds, args.frames)
+    settings = {"model": model_id, "trained": args.models is not None, "rounds": args.rounds}
+    settings["frames"] = args.frames
+    body = {"trail_length": TRAIL_LENGTH, "settings": settings, "store": store, "step_us": step}
+    write_result(args.out, {**body, "locate_us": locate})
     return 0
 
 

@@ -17,7 +17,7 @@ import json
 import shlex
 import statistics
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -60,15 +60,27 @@ def _machine(p: dict[str, Any]) -> str:
     return f"{m['nproc']} cores, {m['cpu']}, {m['mem_gib']:.1f} GiB"
 
 
+def _load(p: dict[str, Any]) -> str:
+    if "load_average" not in p:
+        return "not recorded"
+    start, end = (" / ".join(f"{v:.2f}" for v in p["load_average"][k]) for k in ("start", "end"))
+    return f"{start} -> {end}"
+
+
 def provenance_lines(groups: dict[str, list[dict[str, Any]]]) -> list[str]:
-    """What ran, when, from which commit, on which machine, for groups of runs: a value all
-    groups share is written once, otherwise each group's after its name."""
+    """What ran, when, from which commit, on which machine and how loaded it was (when the
+    files say), for groups of runs: a value all groups share is written once, otherwise each
+    group's after its name."""
     fields: dict[str, Callable[[list[dict[str, Any]]], str]] = {
         "command": lambda ps: " or ".join(sorted({f"`{shlex.join(p['command'])}`" for p in ps})),
         "date": lambda ps: _date([p["date_utc"] for p in ps]),
         "commit": lambda ps: " or ".join(sorted({_commit(p) for p in ps})),
         "machine": lambda ps: " or ".join(sorted({_machine(p) for p in ps})),
     }
+    if any("load_average" in p for ps in groups.values() for p in ps):
+        fields["load average (1 / 5 / 15 min), start -> end"] = lambda ps: " or ".join(
+            sorted({_load(p) for p in ps})
+        )
     lines = []
     for name, show in fields.items():
         values = {label: show(ps) for label, ps in groups.items()}
@@ -79,24 +91,34 @@ def provenance_lines(groups: dict[str, list[dict[str, Any]]]) -> list[str]:
     return lines
 
 
-def noisy_neighbour(runs: list[Run]) -> list[str]:
-    """One table per run of ``benchmarks/noisy_neighbour.py``: A's latency while B floods."""
+def _table(head: list[str], rows: Sequence[Sequence[object]]) -> list[str]:
+    """A Markdown table, then a blank line."""
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    out += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in rows]
+    return [*out, ""]
+
+
+def _each(runs: list[Run], body: Callable[[dict[str, Any]], list[str]]) -> list[str]:
+    """Per result file: its name as a heading, its provenance, then ``body`` of its contents."""
     out = []
     for name, report in runs:
-        out += [f"#### {name}", ""]
-        out += provenance_lines({name: [report["provenance"]]})
-        out += [
-            f"- settings: {report['duration_s']:g} s a flood, A at {report['rate']:g} frames/s",
-            "",
-            "| key B's flood | A's p50, ms (x idle) | A's p99, ms (x idle) "
-            "| A's lost sessions / failed frames | server RSS, MiB (before -> after) "
-            "| server CPU during / 2 s after, cores | B's answers |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for r in report["rows"]:
-            a = r["a"]
-            answers = ", ".join(f"{k}: {v:,}" for k, v in sorted(r["b_statuses"].items()))
-            cells = [
+        out += [f"#### {name}", "", *provenance_lines({name: [report["provenance"]]})]
+        out += body(report)
+    return out
+
+
+def _ms(value: float | None, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _noisy_neighbour_run(report: dict[str, Any]) -> list[str]:
+    out = [f"- settings: {report['duration_s']:g} s a flood, A at {report['rate']:g} frames/s", ""]
+    rows = []
+    for r in report["rows"]:
+        a = r["a"]
+        answers = ", ".join(f"{k}: {v:,}" for k, v in sorted(r["b_statuses"].items()))
+        rows.append(
+            [
                 "none (idle)" if r["flood"] == "idle" else r["flood"],
                 f"{a['p50_ms']:.2f} ({r['a_p50_ratio']:.2f})",
                 f"{a['p99_ms']:.2f} ({r['a_p99_ratio']:.2f})",
@@ -105,9 +127,234 @@ def noisy_neighbour(runs: list[Run]) -> list[str]:
                 f"{r['cpu_share_during']:.2f} / {r['cpu_share_2s_after']:.3f}",
                 answers or "-",
             ]
-            out.append("| " + " | ".join(_cell(c) for c in cells) + " |")
-        out.append("")
+        )
+    head = ["key B's flood", "A's p50, ms (x idle)", "A's p99, ms (x idle)"]
+    head += ["A's lost sessions / failed frames", "server RSS, MiB (before -> after)"]
+    head += ["server CPU during / 2 s after, cores", "B's answers"]
+    return out + _table(head, rows)
+
+
+def noisy_neighbour(runs: list[Run]) -> list[str]:
+    """One table per run of ``benchmarks/noisy_neighbour.py``: A's latency while B floods."""
+    return _each(runs, _noisy_neighbour_run)
+
+
+def _channel_run(report: dict[str, Any]) -> list[str]:
+    head = ["positions", "wall s per 10k positions", "positions/s", "CPU s per 10k positions"]
+    head += ["peak RSS, MB", "calibration, s (once per model)"]
+    rows: list[list[object]] = [
+        [
+            f"{r['positions']:,}",
+            f"{r['wall_s_per_10k']:.1f}",
+            f"{r['positions_per_s']:,.0f}",
+            f"{r['cpu_s_per_10k']:.1f}",
+            f"{r['peak_rss_mb']:.0f}",
+            f"{r['calibration_s']:.2f}",
+        ]
+        for r in report["rows"]
+    ]
+    return ["", "64 antennas x 100 subcarriers a position:", "", *_table(head, rows)]
+
+
+def bench_channel(runs: list[Run]) -> list[str]:
+    """The synthetic channel's speed (``benchmarks/bench_channel.py``)."""
+    return _each(runs, _channel_run)
+
+
+def _kalman_run(report: dict[str, Any]) -> list[str]:
+    trees = report["trees"]
+    rows: list[list[object]] = [
+        [case, *(_ms(t.get(case), 1) for t in trees.values())] for case in report["cases"]
+    ]
+    intro = (
+        f"- settings: best of {report['repeats']} x {report['frames']} frames, the state "
+        "through JSON between frames"
+    )
+    head = ["case", *(f"{t}: CPU us a frame" for t in trees)]
+    return [intro, "", *_table(head, rows)]
+
+
+def bench_kalman(runs: list[Run]) -> list[str]:
+    """``TrackFilter(config, R, state).step`` per frame (``benchmarks/bench_kalman.py``)."""
+    return _each(runs, _kalman_run)
+
+
+def _mcl_run(report: dict[str, Any]) -> list[str]:
+    st = report["settings"]
+    cases = list(report["rows"][0]["us"]) if report["rows"] else []
+    intro = (
+        f"- settings: best of {st['repeats']} x {st['frames']} frames, one thread, numpy "
+        f"{st['numpy']}; the default count is {report['default_particles']}"
+    )
+    head = ["particles", *(f"{c}, us a frame" for c in cases)]
+    head += ["session record JSON, bytes", "its JSON round trip, us"]
+    rows: list[list[object]] = [
+        [r["particles"], *(f"{r['us'][c]:.0f}" for c in cases), r["record_bytes"]]
+        + [f"{r['rt_us']:.0f}"]
+        for r in report["rows"]
+    ]
+    return [intro, "", *_table(head, rows)]
+
+
+def bench_mcl(runs: list[Run]) -> list[str]:
+    """The particle filter's cost per frame (``benchmarks/bench_mcl.py``)."""
+    return _each(runs, _mcl_run)
+
+
+def _trail_run(report: dict[str, Any]) -> list[str]:
+    st, n = report["settings"], report["trail_length"]
+    graphs = "trained bundle" if st["trained"] else "untrained `paper` graph"
+    out = ["", f"The session record a store writes each frame ({n}-row trail), best of 5 x 2000:"]
+    store = [
+        [r["record"], f"{r['bytes']:,}", f"{r['copy_us']:.1f}", f"{r['redis_rt_us']:.1f}"]
+        for r in report["store"]
+    ]
+    out += ["", *_table(["record", "bytes", "memory store copy, us", "JSON round trip, us"], store)]
+    out += ["One frame's filter step on a record, best of 5 x 2000:", ""]
+    out += _table(["step", "us"], [[k, f"{v:.1f}"] for k, v in report["step_us"].items()])
+    out += [
+        f"`/locate` of one session in process ({st['model']}, {graphs}, memory store, no "
+        f"batching; {st['rounds']} alternating rounds of {st['frames']} frames), us a frame:",
+        "",
+    ]
+    locate = [
+        [k, f"{statistics.median(v):.1f}", f"{min(v):.1f}"] for k, v in report["locate_us"].items()
+    ]
+    return out + _table(["variant", "median of rounds", "best round"], locate)
+
+
+def bench_trail(runs: list[Run]) -> list[str]:
+    """What the live map's trail costs a frame (``benchmarks/bench_trail.py``)."""
+    return _each(runs, _trail_run)
+
+
+def _model_run(report: dict[str, Any]) -> list[str]:
+    out = [f"- ONNX graphs: {report['graphs']}", ""] if "onnx" in report else [""]
+    if rows := report.get("train_step"):
+        n = rows[0]["threads"]
+        head = ["profile", "antennas", "raw rows, 1 thread", f"raw rows, {n} threads"]
+        head += ["cached, 1 thread", f"cached, {n} threads", f"cached, fused AdamW, {n} threads"]
+        head.append("1 thread, raw rows: top operators")
+        out += [f"Training step (batch {rows[0]['batch']}, AdamW, MSE), ms a row:", ""]
+        out += _table(
+            head,
+            [
+                [r["profile"], r["antennas"], *(_ms(r["raw_ms"][k]) for k in ("1", str(n)))]
+                + [*(_ms(r["cached_ms"][k]) for k in ("1", str(n))), _ms(r["fused_ms"])]
+                + [r["top_ops"]]
+                for r in rows
+            ],
+        )
+    if rows := report.get("augment"):
+        out += [f"Noise augmentation of a batch of {rows[0]['batch']}, ms:", ""]
+        aug = [[r["antennas"], _ms(r["fresh_ms"], 2), _ms(r["pool_ms"], 2)] for r in rows]
+        out += _table(["antennas", "fresh draws", "an epoch's pool"], aug)
+    if rows := report.get("train_jobs"):
+        n = rows[0]["cores"]
+        out += ["Cached training steps (batch 128, fused AdamW), steps per second:", ""]
+        head = ["profile", "antennas", f"one process, {n} threads", "one process, 1 thread"]
+        head += [f"{n} processes of 1 thread side by side", "side by side / one process"]
+        jobs = []
+        for r in rows:
+            side = sum(1e3 / ms for ms in r["side_by_side_ms"])
+            together = 1e3 / r["together_ms"]
+            jobs.append([r["profile"], r["antennas"], f"{together:.1f}"])
+            jobs[-1] += [f"{1e3 / r['alone_ms']:.1f}", f"{side:.1f}", f"{side / together:.2f}"]
+        out += _table(head, jobs)
+    if rows := report.get("tinto"):
+        out += ["TINTO, ms an image:", ""]
+        modes = list(rows[0]["layer_ms"])
+        head = ["antennas (features)", "TINTOlib transform (npy files)", "TINTOlib routine"]
+        tinto = [
+            [f"{r['antennas']} ({r['features']})", _ms(r["transform_ms"]), _ms(r["routine_ms"])]
+            + [_ms(r["layer_ms"][m], 4) for m in modes]
+            for r in rows
+        ]
+        out += _table(head + modes, tinto)
+    if rows := report.get("onnx"):
+        out += [f"ONNX Runtime, {rows[0]['threads']} threads, ms a batch:", ""]
+        head = ["antennas", "fp32 graph, MB", "batch", "fp32", "int8", "int8 speed-up"]
+        onnx = [
+            [r["antennas"], f"{r['fp32_mb']:.1f}", r["batch"], _ms(r["fp32_ms"]), _ms(r["int8_ms"])]
+            + ["-" if r["int8_ms"] is None else f"{r['fp32_ms'] / r['int8_ms']:.2f}"]
+            for r in rows
+        ]
+        out += _table(head, onnx)
     return out
+
+
+def bench_model(runs: list[Run]) -> list[str]:
+    """Training steps, TINTO and ONNX Runtime (``benchmarks/bench_model.py``)."""
+    return _each(runs, _model_run)
+
+
+def _service_run(report: dict[str, Any]) -> list[str]:
+    out = [f"- graphs: {report['graphs']}", "", "Parsing one `/locate` body (best of 5 x 50):", ""]
+    parse = [
+        [r["antennas"], r["body"], f"{r['bytes'] / 1e3:.1f}", _ms(r["parse_ms"])]
+        for r in report["parse"]
+    ]
+    out += _table(["antennas", "body", "kB", "ms"], parse)
+    if rows := report.get("asgi"):
+        out += ["Whole calls into the ASGI app in process, one at a time:", ""]
+        asgi = [[r["call"], r["model"], f"{r['us']:.1f}"] for r in rows]
+        out += _table(["call", "the model", "us"], asgi)
+    return out
+
+
+def bench_service(runs: list[Run]) -> list[str]:
+    """Body parsing and in-process calls (``benchmarks/bench_service.py --out``)."""
+    return _each(runs, _service_run)
+
+
+def _paper_tc1_run(report: dict[str, Any]) -> list[str]:
+    first = report["rows"][0] if report["rows"] else {}
+    modes = ["tuned", *(k[:-5] for k in first if k.endswith("_wins") and k != "tuned_wins")]
+    rows: list[list[object]] = [
+        [r["recording"], f"{r['noise']}, {r['n_antennas']}", f"{r['raw_mm']:.1f}"]
+        + [f"{r['paper_filter_mm']:.1f}", f"{r['paper_mode_mean_abs_diff_mm']:.1f}"]
+        + [c for m in modes for c in (f"{r[m + '_mm']:.1f}", "yes" if r[m + "_wins"] else "no")]
+        for r in report["rows"]
+    ]
+    head = ["recording", "noise, antennas", "raw, mm", "paper's filter, mm"]
+    head.append("our `paper` mode: mean abs. diff., mm")
+    head += [h for m in modes for h in (f"{m}, mm", f"{m} <= min(raw, paper)")]
+    wins = [
+        f"- {m} at or below min(raw, the paper's filter) in "
+        f"{sum(r[m + '_wins'] for r in report['rows'])} of {len(report['rows'])} recordings"
+        for m in modes
+    ]
+    return ["", *_table(head, rows), *wins, ""]
+
+
+def paper_tc1(runs: list[Run]) -> list[str]:
+    """The paper's TC1 recordings through the filters (``benchmarks/paper_tc1.py``)."""
+    return _each(runs, _paper_tc1_run)
+
+
+def _replay_grid_run(report: dict[str, Any]) -> list[str]:
+    tuning = " ".join(f"`{t}`" for t in report.get("tuning", [])) or "the defaults"
+    out = [f"- tuning: {tuning}", ""]
+    for which in ("tune", "test"):
+        if not (options := report.get(which)):
+            continue
+        seeds = " ".join(str(n) for n in report[f"{which}_seeds"])
+        out += [f"The {which} seeds ({seeds}):", ""]
+        head = ["filter", "cells at or below the bar", "the bar", "TC3 recovered within 2 s"]
+        head += ["TC3 re-localised within 2 s", "mean ratio to raw"]
+        rows: list[list[object]] = [
+            [option, f"{f['at_or_below_bar']} of {f['cells']}", f["bar"]]
+            + [f"{f['tc3_recovered_2s']} of {f['tc3_runs']}"]
+            + [f"{f['tc3_relocalised_2s']} of {f['tc3_runs']}", f"{f['mean_ratio_to_raw']:.3f}"]
+            for option, f in options.items()
+        ]
+        out += _table(head, rows)
+    return out
+
+
+def replay_grid(runs: list[Run]) -> list[str]:
+    """The experiment grid's filters replayed offline (``benchmarks/replay_grid.py``)."""
+    return _each(runs, _replay_grid_run)
 
 
 def _group(runs: list[Run]) -> dict[str, dict[int, dict[str, Any]]]:
@@ -172,8 +419,16 @@ def loadtest(runs: list[Run]) -> list[str]:
 #: Each benchmark's directory under ``benchmarks/results/``: its section title and its renderer
 #: (a set's runs, sorted by name, to Markdown lines).
 BENCHMARKS: dict[str, tuple[str, Callable[[list[Run]], list[str]]]] = {
+    "bench_channel": ("The synthetic channel (`benchmarks/bench_channel.py`)", bench_channel),
+    "bench_kalman": ("The tracking filter a frame (`benchmarks/bench_kalman.py`)", bench_kalman),
+    "bench_mcl": ("The particle filter a frame (`benchmarks/bench_mcl.py`)", bench_mcl),
+    "bench_model": ("The model half (`benchmarks/bench_model.py`)", bench_model),
+    "bench_service": ("The service in process (`benchmarks/bench_service.py`)", bench_service),
+    "bench_trail": ("The live map's trail (`benchmarks/bench_trail.py`)", bench_trail),
     "noisy_neighbour": ("Noisy neighbour (`benchmarks/noisy_neighbour.py`)", noisy_neighbour),
     "loadtest": ("`/locate` throughput (`hynn loadtest`)", loadtest),
+    "paper_tc1": ("The paper's TC1 recordings (`benchmarks/paper_tc1.py`)", paper_tc1),
+    "replay_grid": ("The experiment grid replayed (`benchmarks/replay_grid.py`)", replay_grid),
 }
 
 
