@@ -11,7 +11,7 @@ quantisation. The default parameters were fitted to the statistics of the real f
 The frequency response of P paths over K = 100 subcarriers is evaluated without K * P complex
 exponentials per element: with K = 10 k1 + k0 it is a batch of (10 x P) @ (P x 10) products of
 phasor powers, which is what keeps synthesising a store fast
-(``benchmarks/bench_channel.py``, docs/measurements.md).
+(``benchmarks/bench_channel.py``, docs/decisions/014-synthetic-channel.md).
 """
 
 from __future__ import annotations

@@ -60,7 +60,7 @@ def register(subparsers: Any) -> None:
         type=float,
         # 32 points (4 antenna counts x 2 encodings x 4 loads), each short enough that a cached
         # demo, the odometry runs included, stays within its target (docs/measurements.md, the
-        # demo's timings)
+        # default bundles' section: the demo's timings)
         default=4.0,
         help="seconds per load-test point",
     )

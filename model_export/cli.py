@@ -128,7 +128,7 @@ def _fit_options(p: argparse.ArgumentParser) -> None:
         default=DEFAULT_THREADS,
         help="CPU threads for training (0 = every core; hynn train shares them among its --jobs); "
         "on a CPU shared with other work, 1 can be several times faster "
-        "(docs/measurements.md, 'Training cost')",
+        "(docs/decisions/003-training-defaults.md, 'Training cost')",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 

@@ -6,7 +6,8 @@ validation residuals; one scale factor then makes the 1- and 2-sigma ellipses ho
 of validation points (39.3 % and 86.5 % for a 2-D Gaussian). The test split checks the result
 (:func:`ellipse_coverage`). The correlation matters: a ULA places a source by its angle far
 better than by its range, so away from the array's axis the errors are diagonal in x, y, and
-axis-aligned ellipses hold too many points at 1 sigma and too few at 2 (docs/measurements.md).
+axis-aligned ellipses hold too many points at 1 sigma and too few at 2
+(docs/decisions/009-fix-uncertainty.md).
 """
 
 from __future__ import annotations
