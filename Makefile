@@ -36,7 +36,7 @@ test: lint typecheck docs  ## install, lint, type-check, build the docs and run 
 test-fast: $(STAMP)  ## the edit loop's tier: the tests that start no process and train nothing
 	$(BIN)/python -m pytest -m "not slow and not compose" -q
 
-compose-test: $(STAMP)  ## build the images, run the docker-compose topology and its fault drills
+compose-test: $(STAMP)  ## build the images, run the compose topology's fault drills and the swarm stack's
 	bash docker/compose-test.sh
 
 format: $(STAMP)  ## apply ruff's formatting and safe fixes

@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # `make compose-test`: build both images and run the docker-compose topology with its fault drills
-# (tests/compose/). Installs the engine when absent, and makes local stand-ins for the official
-# base images only when they cannot be pulled (Docker Hub unreachable): Debian bookworm root
-# file systems from Debian's packages, imported as images.
+# (tests/compose/test_compose.py), then the same topology as a Docker Swarm stack on a one-node
+# swarm with its rolling upgrades (tests/compose/test_swarm.py: it joins and leaves the swarm).
+# Installs the engine when absent, and makes local stand-ins for the official base images only
+# when they cannot be pulled (Docker Hub unreachable): Debian bookworm root file systems from
+# Debian's packages, imported as images.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-.venv/bin/python}
@@ -99,6 +101,6 @@ token >"$HYNN_SECRETS_DIR/redis_password"
 token >"$HYNN_SECRETS_DIR/redis_admin_password"
 chmod 0444 "$HYNN_SECRETS_DIR"/*
 
-# --- the topology and its drills ----------------------------------------------------------
+# --- the topology and its drills, in compose and as a swarm stack --------------------------
 export HYNN_COMPOSE_TEST=1
 "$PYTHON" -m pytest -m compose tests/compose "$@"

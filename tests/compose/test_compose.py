@@ -22,15 +22,25 @@ import httpx
 import numpy as np
 import pytest
 
-from csi.channel import ChannelModel
-from csi.features import to_features
-from csi.geometry import antenna_indices
 from simulator_client.client import KalmanSpec, LocateClient
+from tests.compose.drills import (
+    FRAME_INTERVAL_S,
+    ROOT,
+    SESSION,
+    URL,
+    Load,
+    api_keys,
+    docker,
+    logs,
+    new_session,
+    post_frame,
+    require_environment,
+    route_frames,
+)
 from tests.conftest import eventually
 
 pytestmark = pytest.mark.compose
 
-ROOT = Path(__file__).resolve().parents[2]
 PROJECT = "hynn-compose-test"
 COMPOSE = [
     "docker-compose",
@@ -41,12 +51,7 @@ COMPOSE = [
     "-f",
     str(ROOT / "docker" / "compose.test.yml"),
 ]
-DOCKER = os.environ.get("DOCKER", "docker")
-URL = "http://127.0.0.1:8080"
 RESULTS = ROOT / "results" / "compose-test"
-FRAME_INTERVAL_S = 0.2
-#: A new session's body (POST /sessions).
-SESSION = {"array": "ULA", "n_antennas": 8}
 #: Run inside a locator container: its own /metrics (nginx answers 404 for it).
 SCRAPE = (
     "import urllib.request as u; "
@@ -99,25 +104,6 @@ def compose(*args: str, timeout: float = 600.0) -> str:
     return done.stdout
 
 
-def docker(*args: str) -> str:
-    done = subprocess.run([DOCKER, *args], capture_output=True, text=True, timeout=120)
-    if done.returncode != 0:
-        raise AssertionError(f"docker {' '.join(args)} failed:\n{done.stderr[-2000:]}")
-    return done.stdout
-
-
-def logs(container: str) -> list[str]:
-    """A container's log lines (the service logs JSON lines to stderr)."""
-    done = subprocess.run([DOCKER, "logs", container], capture_output=True, text=True, timeout=60)
-    return (done.stdout + done.stderr).splitlines()
-
-
-def api_keys() -> dict[str, str]:
-    """ID -> KEY, from the key file docker/compose-test.sh wrote (the locators' secret)."""
-    path = Path(os.environ["HYNN_SECRETS_DIR"]) / "hynn_api_keys"
-    return dict(line.split(":", 1) for line in path.read_text().split())
-
-
 def redis_admin(*args: str) -> str:
     """A redis-cli command as Redis's ``admin`` user, inside the redis container (the password
     read there from its secret: it is on no command line)."""
@@ -159,9 +145,7 @@ def wait_healthy(n: int, timeout_s: float = 180.0) -> list[str]:
 
 @pytest.fixture(scope="module")
 def topology() -> Iterator[None]:
-    for variable in ("HYNN_SECRETS_DIR", "HYNN_PYTHON_IMAGE", "HYNN_REDIS_IMAGE"):
-        if not os.environ.get(variable):
-            pytest.fail(f"{variable} is unset: run this module through docker/compose-test.sh")
+    require_environment("HYNN_PYTHON_IMAGE", "HYNN_REDIS_IMAGE")
     RESULTS.mkdir(parents=True, exist_ok=True)
     os.chown(RESULTS, 10001, 10001)  # the images run as uid 10001
     compose("down", "-v", "--remove-orphans")
@@ -182,31 +166,7 @@ def topology() -> Iterator[None]:
 
 @pytest.fixture(scope="module")
 def frames() -> list[np.ndarray]:
-    """A straight 8-antenna route across a square, 60 frames."""
-    xy = np.stack([np.linspace(-1300.0, -400.0, 60), np.full(60, 1800.0)], axis=1)
-    csi = ChannelModel().csi(xy, np.random.default_rng(0))[:, list(antenna_indices("ULA", 8))]
-    return [to_features(h) for h in csi]
-
-
-def post_frame(
-    frame: np.ndarray,
-    timestamp: float,
-    key: str,
-    session: str | None = None,
-    client: httpx.Client | None = None,
-) -> httpx.Response:
-    """One binary /locate through the proxy, not retried (the drills read the first answer);
-    on ``client``'s connections when given."""
-    params: dict[str, str | float] = {"timestamp": timestamp, "layout": "polar"}
-    if session is not None:
-        params["session_id"] = session
-    return (client or httpx).post(
-        f"{URL}/locate",
-        params=params,
-        content=frame.astype("<f4").tobytes(),
-        headers={"Content-Type": "application/octet-stream", "X-API-Key": key},
-        timeout=10.0,
-    )
+    return route_frames()
 
 
 def stream(
@@ -493,49 +453,6 @@ def reload_replica(container: str) -> list[str]:
         assert status == 200, answer
         outcomes.append(",".join(sorted({b["outcome"] for b in answer["bundles"]})))
     return outcomes
-
-
-class Load(threading.Thread):
-    """Frames through nginx, round robin over the sessions (more may join), until stopped;
-    each frame is sent once (not retried) and a frame that is not answered 200 failed."""
-
-    def __init__(self, key: str, frames: list[np.ndarray]) -> None:
-        super().__init__(daemon=True)
-        self.key, self.frames = key, frames
-        self.sessions: dict[str, list[str]] = {}  # session -> its answers' versions
-        self.sent, self.failed = 0, list[str]()
-        self.done = threading.Event()
-
-    def join_session(self, session: str) -> None:
-        self.sessions = {**self.sessions, session: []}
-
-    def run(self) -> None:
-        with httpx.Client() as client:  # keep-alive to nginx; it picks a replica per request
-            while not self.done.is_set():
-                self._round(client)
-                time.sleep(0.01)
-
-    def _round(self, client: httpx.Client) -> None:
-        for session, versions in self.sessions.items():
-            n = len(versions)
-            frame = self.frames[n % len(self.frames)]
-            self.sent += 1
-            try:
-                r = post_frame(frame, n * FRAME_INTERVAL_S, self.key, session, client)
-            except httpx.HTTPError as exc:
-                self.failed.append(f"{session}: {type(exc).__name__}: {exc}")
-                continue
-            if r.status_code != 200:
-                self.failed.append(f"{session}: {r.status_code} {r.text}")
-            else:
-                versions.append(r.json()["model_version"])
-
-
-def new_session(key: str) -> tuple[str, str]:
-    """A session made through nginx (on whichever replica): its id and model version."""
-    r = httpx.post(f"{URL}/sessions", json=SESSION, headers={"X-API-Key": key}, timeout=10.0)
-    assert r.status_code == 201, r.text
-    return r.json()["session_id"], r.json()["model_version"]
 
 
 def test_a_rolling_upgrade_under_load_fails_no_frame(
