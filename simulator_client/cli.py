@@ -11,12 +11,12 @@ from pathlib import Path
 from csi.options import add_antennas, add_array, add_choices
 from csi.paper import CASES, NOISE_LEVELS
 from simulator_client.commands import replay_command, route_command, simulate_command
+from simulator_client.grid_options import BLOCKAGES, GRID_KALMAN, KALMAN_CHOICES
 from simulator_client.health import models_health_command
-from wire import FILTER_MODES
 
 _HELP = argparse.ArgumentDefaultsHelpFormatter
 _NOISE = tuple(NOISE_LEVELS)
-_KALMAN = ("off", *FILTER_MODES)
+_KALMAN = KALMAN_CHOICES
 
 
 def _rate(value: str) -> str | float:
@@ -123,17 +123,27 @@ def _register_simulate(subparsers: argparse._SubParsersAction[argparse.ArgumentP
 
 
 def _grid_arguments(sim: argparse.ArgumentParser) -> None:
-    """The experiment grid: cases x noise x antennas x Kalman option (x odometry), and rate."""
+    """The experiment grid: cases x blockage x noise x antennas x Kalman option (x odometry),
+    and rate."""
     add_choices(sim, "--cases", CASES, help="cases")
+    add_choices(
+        sim,
+        "--blockage",
+        BLOCKAGES,
+        default=["none"],
+        help="line-of-sight blockage events (--csi channel only): none, a person crossing "
+        "between robot and array (every case), a cabinet outside the arena (TC2 only); each "
+        "case runs those its world has",
+    )
     add_choices(sim, "--noise", _NOISE, help="noise levels")
     add_antennas(sim, help="antenna counts (one bundle each on the service)")
     add_choices(
         sim,
         "--kalman",
         _KALMAN,
-        default=[k for k in _KALMAN if k != "mcl"],
+        default=list(GRID_KALMAN),
         help="Kalman options: off (raw), the paper's filter, our tuned filter, Monte Carlo "
-        "localisation (mcl: not in the default grid)",
+        "localisation, the adaptive EKF (mcl and adaptive: not in the default grid)",
     )
     add_choices(
         sim,

@@ -24,6 +24,7 @@ import numpy as np
 import orjson
 
 from csi.geometry import N_SUBCARRIERS
+from simulator_client.grid_options import KALMAN_CHOICES
 from simulator_client.local_server import poll_ready
 from simulator_client.messages import (
     Estimate,
@@ -33,14 +34,12 @@ from simulator_client.messages import (
     frame_features,
 )
 from simulator_client.stream import FrameStream
-from wire import API_KEY_HEADER, FILTER_MODES, JSON, OCTET
+from wire import API_KEY_HEADER, JSON, OCTET
 
 Encoding = Literal["binary", "json"]
 #: How frames travel: one HTTP request each, or one WebSocket per session (``/stream``).
 Protocol = Literal["http", "ws"]
 PROTOCOLS: tuple[str, ...] = ("http", "ws")
-#: What a session's filter can be: off, or one of the service's modes.
-KALMAN_CHOICES: tuple[str, ...] = ("off", *FILTER_MODES)
 #: Longest wait between two tries, s (a server's Retry-After is capped to it).
 MAX_RETRY_WAIT_S = 2.0
 

@@ -95,7 +95,10 @@ def simulate_command(args: argparse.Namespace) -> int:
             kalman_overrides=overrides,
             odometry=tuple(sorted({choice == "on" for choice in args.odometry})),
             pace=args.pace,
+            blockage=args.blockage,
         )
+        if args.csi == "dataset" and set(args.blockage) != {"none"}:
+            raise ValueError("--blockage needs --csi channel: measured frames cannot be blocked")
     except (ValueError, OSError, StoreError) as exc:
         return _fail("simulate", str(exc))
     try:

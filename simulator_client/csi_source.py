@@ -11,17 +11,20 @@ Two sources:
   meaningful for models trained on that same synthetic channel).
 
 Then :func:`route_frames` subsamples to a prediction rate and adds the paper's polar noise.
+Blockage events (:mod:`simulator_client.blockage`) can only be synthesised by the channel:
+measured frames carry whatever stood in the room when they were taken.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+from csi.blockage import Blocker
 from csi.channel import ChannelModel
 from csi.features import to_features
 from csi.geometry import ArrayName, antenna_indices, grid_positions_mm
@@ -30,16 +33,24 @@ from csi.paper import ANTENNA_COUNTS
 from csi.paper import RATES_HZ as PAPER_RATES_HZ
 from csi.store import CsiStore
 from csi.tidy import header
+from simulator_client.blockage import BlockerSets, is_blocked, los_power, runs_of_equal
 from simulator_client.route import Route
 
 
 class CsiSource(Protocol):
-    """Anything that gives complex CSI [N, A, 100] at positions [N, 2] (mm)."""
+    """Anything that gives complex CSI [N, A, 100] at positions [N, 2] (mm), with the blockers
+    standing in the room at each frame when it can synthesise them."""
 
     @property
     def array(self) -> ArrayName: ...
 
-    def csi(self, xy_mm: np.ndarray, n_antennas: int, rng: np.random.Generator) -> np.ndarray: ...
+    def csi(
+        self,
+        xy_mm: np.ndarray,
+        n_antennas: int,
+        rng: np.random.Generator,
+        blockers: BlockerSets | None = None,
+    ) -> np.ndarray: ...
 
 
 class DatasetCsi:
@@ -72,8 +83,19 @@ class DatasetCsi:
             out.append(np.flatnonzero(d <= self.radius_mm(d) + 1e-9))
         return out
 
-    def csi(self, xy_mm: np.ndarray, n_antennas: int, rng: np.random.Generator) -> np.ndarray:
+    def csi(
+        self,
+        xy_mm: np.ndarray,
+        n_antennas: int,
+        rng: np.random.Generator,
+        blockers: BlockerSets | None = None,
+    ) -> np.ndarray:
         """Complex mean over each position's neighbours (``rng`` unused: the data is measured)."""
+        if blockers is not None and any(blockers):
+            raise ValueError(
+                "blockage cannot be synthesised from measured frames (--csi dataset): the store "
+                "holds what the array received, with nobody in the way; use --csi channel"
+            )
         rows = self.neighbours(xy_mm)
         return np.stack([self.store.frames(r, n_antennas).mean(axis=0) for r in rows]).astype(
             np.complex64
@@ -90,9 +112,26 @@ class ChannelCsi:
     def array(self) -> ArrayName:
         return self.model.array
 
-    def csi(self, xy_mm: np.ndarray, n_antennas: int, rng: np.random.Generator) -> np.ndarray:
+    def csi(
+        self,
+        xy_mm: np.ndarray,
+        n_antennas: int,
+        rng: np.random.Generator,
+        blockers: BlockerSets | None = None,
+    ) -> np.ndarray:
+        """The frames at ``xy_mm``, each with its ``blockers``: consecutive frames with the same
+        ones in one evaluation, in frame order, so that ``rng`` draws each frame's noise as it
+        would without them (frames with nobody in the way are then the unblocked ones)."""
         columns = list(antenna_indices(self.model.array, n_antennas))
-        return self.model.csi(np.asarray(xy_mm, dtype=np.float64), rng)[:, columns]
+        xy = np.asarray(xy_mm, dtype=np.float64)
+        sets: Sequence[tuple[Blocker, ...]] = [()] * len(xy) if blockers is None else blockers
+        if len(sets) != len(xy):
+            raise ValueError(f"{len(sets)} blocker sets for {len(xy)} frames")
+        parts = [
+            self.model.csi(xy[a:b], rng, blockers=sets[a])[:, columns]
+            for a, b in runs_of_equal(sets)
+        ]
+        return np.concatenate(parts) if parts else self.model.csi(xy, rng)[:, columns]
 
 
 def frame_steps(route: Route, rate_hz: float | None) -> np.ndarray:
@@ -155,6 +194,13 @@ class RouteFrames:
     xy_m: np.ndarray  # [F, 2] true positions
     features: np.ndarray  # [F, A * 200] float32 polar features, noisy
     n_antennas: int
+    #: [F] line-of-sight power relative to the unblocked one (mean over the antennas used).
+    los_power: np.ndarray | None = None
+
+    @property
+    def blocked(self) -> np.ndarray | None:
+        """[F] bool: the frames the blockage blocked (None: no blockage in this run)."""
+        return None if self.los_power is None else is_blocked(self.los_power)
 
     def __len__(self) -> int:
         return len(self.steps)
@@ -168,17 +214,20 @@ def route_frames(
     rate_hz: float | None,
     rng: np.random.Generator,
     noise_rng: np.random.Generator | None = None,
+    blockers: BlockerSets | None = None,
 ) -> RouteFrames:
     """Subsample the route, take each frame's CSI from ``source`` and add the polar noise.
 
     ``rng`` draws the CSI's own measurement noise (channel mode), ``noise_rng`` (default: the
     same generator) the polar noise: separate generators keep the clean frames identical
-    across noise levels.
+    across noise levels. ``blockers``: those standing in the room at each of the route's steps
+    (None: no blockage, and no line-of-sight power in the frames).
     """
     if n_antennas not in ANTENNA_COUNTS:
         raise ValueError(f"antenna count must be one of {ANTENNA_COUNTS}, got {n_antennas}")
     steps = frame_steps(route, rate_hz)
-    features = to_features(source.csi(route.xy_mm[steps], n_antennas, rng), "polar")
+    sets = None if blockers is None else [blockers[k] for k in steps]
+    features = to_features(source.csi(route.xy_mm[steps], n_antennas, rng, sets), "polar")
     if noise is not None:
         features = noise(features, rng if noise_rng is None else noise_rng)
     return RouteFrames(
@@ -187,6 +236,9 @@ def route_frames(
         xy_m=route.xy_m[steps],
         features=features,
         n_antennas=n_antennas,
+        los_power=None
+        if sets is None
+        else los_power(route.xy_m[steps], sets, source.array, n_antennas),
     )
 
 

@@ -1,11 +1,14 @@
-"""The experiment grid: test case x noise level x antenna count x Kalman option, over HTTP.
+"""The experiment grid: test case x blockage x noise level x antenna count x Kalman option.
 
 For each (case, antennas) the clean frames are made once and each noise level draws its own
 noise from a generator seeded by (seed, case, antennas, noise), so every Kalman option sees the
 very same frames (common random numbers: the filters are compared on equal terms). With
 odometry the tuned filter runs once more (option ``tuned+odometry``) on the same frames, the
 robot posting its wheel odometry at every simulator step: with each frame, and as an
-odometry-only update between frames. Every frame is recorded (:mod:`simulator_client.records`).
+odometry-only update between frames. A blockage (:mod:`simulator_client.blockage`) runs on the
+same seeds as none, so its frames differ from those only where something stands in the room;
+a case runs the blockages its world has. Every frame is recorded
+(:mod:`simulator_client.records`).
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ import numpy as np
 
 from csi.noise import NOISE_LEVELS, PolarNoise
 from csi.paper import ANTENNA_COUNTS, CASES
-from simulator_client.client import KALMAN_CHOICES, KalmanSpec, LocateClient
+from simulator_client.blockage import blocker_sets
+from simulator_client.client import KalmanSpec, LocateClient
 from simulator_client.csi_source import (
     CsiSource,
     RouteFrames,
@@ -26,6 +30,7 @@ from simulator_client.csi_source import (
     rate_for,
     route_frames,
 )
+from simulator_client.grid_options import BLOCKAGES, GRID_KALMAN
 from simulator_client.messages import Estimate, Twist
 from simulator_client.records import WITH_ODOMETRY, RunKey, RunRecord
 from simulator_client.route import OdometryTrack, Route, simulate, wheel_odometry
@@ -33,8 +38,6 @@ from simulator_client.world import Case, load_case
 
 #: The options odometry changes (the raw estimate and the paper's filter ignore it).
 ODOMETRY_OPTIONS = ("tuned", "mcl")
-#: The filter options of the experiment grid by default: ``mcl`` only when asked for.
-GRID_KALMAN = tuple(k for k in KALMAN_CHOICES if k != "mcl")
 
 #: Builds the noise model of one (antennas, level), e.g. fitted on the training store.
 NoiseFactory = Callable[[int, str], PolarNoise | None]
@@ -60,10 +63,18 @@ class ExperimentConfig:
     #: Stream each run at this multiple of real time (1: as the robot drove it), so that the
     #: live map shows the robots moving; None: as fast as the service answers.
     pace: float | None = None
+    #: Blockage options (:data:`simulator_client.blockage.BLOCKAGES`); each case runs those
+    #: its world has.
+    blockage: Sequence[str] = ("none",)
 
     def __post_init__(self) -> None:
         for name in self.cases:
             load_case(name)
+        for b in self.blockage:
+            if b not in BLOCKAGES:
+                raise ValueError(f"unknown blockage {b!r}; expected some of {list(BLOCKAGES)}")
+        if self.blockage and not self.run_keys():
+            raise ValueError(f"none of the cases {list(self.cases)} has {list(self.blockage)}")
         for level in self.noise_levels:
             if level not in NOISE_LEVELS:
                 raise ValueError(f"unknown noise level {level!r}; expected {list(NOISE_LEVELS)}")
@@ -85,8 +96,10 @@ class ExperimentConfig:
 
     def run_keys(self) -> list[RunKey]:
         return [
-            RunKey(load_case(c).name, noise, n, k)
+            RunKey(load_case(c).name, noise, n, k, b)
             for c in self.cases
+            for b in self.blockage
+            if b in load_case(c).blockages
             for n in self.antennas
             for noise in self.noise_levels
             for k in self.options()
@@ -112,10 +125,14 @@ def make_frames(
     n_antennas: int,
     noise: str,
     noise_factory: NoiseFactory,
+    blockage: str = "none",
 ) -> RouteFrames:
-    """The frames of one (case, antennas, noise): seeded so that they are reproducible."""
+    """The frames of one (case, antennas, noise[, blockage]): seeded so that they are
+    reproducible, the same seeds for every blockage."""
     case_index = CASES.index(route.case)
     noise_index = list(NOISE_LEVELS).index(noise)
+    events = load_case(route.case).blockage
+    sets = blocker_sets(events, blockage, route.t_s, route.xy_m, source.array)
     return route_frames(
         route,
         source,
@@ -124,6 +141,7 @@ def make_frames(
         rate_for(n_antennas, config.rate),
         rng=np.random.default_rng([config.seed, case_index, n_antennas]),
         noise_rng=np.random.default_rng([config.seed, case_index, n_antennas, 1 + noise_index]),
+        blockers=None if blockage == "none" else sets,
     )
 
 
@@ -239,6 +257,7 @@ class _Answers:
             wheel_scale=self.scale,
             misfit=self.misfit,
             twists=odometry,
+            blocked=frames.blocked,
         )
 
 
@@ -266,15 +285,15 @@ def run_experiment(
 ) -> list[RunRecord]:
     """Run the whole grid; ``progress(key, frames)`` is called after each run."""
     routes = {name: simulate(name) for name in {k.case for k in config.run_keys()}}
-    frames_cache: dict[tuple[str, int, str], RouteFrames] = {}
+    frames_cache: dict[tuple[str, str, int, str], RouteFrames] = {}
     records = []
     for key in config.run_keys():
         route, case = routes[key.case], load_case(key.case)
-        fk = (key.case, key.n_antennas, key.noise)
+        fk = (key.case, key.blockage, key.n_antennas, key.noise)
         if fk not in frames_cache:
             frames_cache.clear()  # grid order: all Kalman options of a cell run back to back
             frames_cache[fk] = make_frames(
-                route, source, config, key.n_antennas, key.noise, noise_factory
+                route, source, config, key.n_antennas, key.noise, noise_factory, key.blockage
             )
         frames = frames_cache[fk]
         start = (case.start.x, case.start.y) if config.initial_pose else None

@@ -113,9 +113,12 @@ def _stamped(
 
 
 def run_name(record: RunRecord) -> str:
-    """``tc3_none_a8_tuned_odometry``: the run as a ROS name token."""
+    """``tc3_none_a8_tuned_odometry`` (``tc1_person_none_a8_tuned`` when blocked): the run as
+    a ROS name token."""
     k = record.key
-    run = re.sub(r"[^a-z0-9]+", "_", f"{k.case}_{k.noise}_a{k.n_antennas}_{k.kalman}".lower())
+    blocked = "" if k.blockage == "none" else f"{k.blockage}_"
+    name = f"{k.case}_{blocked}{k.noise}_a{k.n_antennas}_{k.kalman}"
+    run = re.sub(r"[^a-z0-9]+", "_", name.lower())
     return run.strip("_")
 
 

@@ -25,6 +25,7 @@ class RunKey:
     noise: str
     n_antennas: int
     kalman: str
+    blockage: str = "none"  # simulator_client.blockage.BLOCKAGES
 
 
 @dataclass
@@ -50,6 +51,7 @@ class RunRecord:
     misfit: np.ndarray | None = None  # [F] int8: 1 the fixes misfit, 0 they fit, -1 no verdict
     true_yaw_rad: np.ndarray | None = None  # [F]
     twists: OdometryTrack | None = None  # the wheel odometry the robot posted, one per step
+    blocked: np.ndarray | None = None  # [F] bool, the blockage blocked the frame; None: no blockage
 
     @property
     def filtered(self) -> bool:
@@ -86,7 +88,11 @@ CSV_COLUMNS = (
     "server_latency_ms",
     "round_trip_ms",
     "kidnap_t_s",
+    "blockage",
+    "blocked",
 )
+#: Columns a frames CSV may lack (written before there were blockage events): their defaults.
+_OPTIONAL = {"blockage": "none", "blocked": ""}
 
 
 def write_frames_csv(records: Iterable[RunRecord], path: Path) -> None:
@@ -114,6 +120,8 @@ def write_frames_csv(records: Iterable[RunRecord], path: Path) -> None:
                         f"{r.server_latency_ms[i]:.4f}",
                         f"{r.round_trip_ms[i]:.4f}",
                         kidnap,
+                        k.blockage,
+                        "" if r.blocked is None else int(r.blocked[i]),
                     ]
                 )
 
@@ -123,11 +131,14 @@ def read_frames_csv(path: Path) -> list[RunRecord]:
     groups: dict[RunKey, list[dict[str, str]]] = {}
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
-        missing = set(CSV_COLUMNS) - set(reader.fieldnames or ())
+        missing = set(CSV_COLUMNS) - set(reader.fieldnames or ()) - set(_OPTIONAL)
         if missing:
             raise ValueError(f"{path} is not a frames CSV of hynn simulate: no {sorted(missing)}")
         for row in reader:
-            key = RunKey(row["case"], row["noise"], int(row["antennas"]), row["kalman"])
+            row = {**_OPTIONAL, **row}
+            key = RunKey(
+                row["case"], row["noise"], int(row["antennas"]), row["kalman"], row["blockage"]
+            )
             groups.setdefault(key, []).append(row)
 
     def col(rows: list[dict[str, str]], name: str) -> np.ndarray:
@@ -137,6 +148,7 @@ def read_frames_csv(path: Path) -> list[RunRecord]:
     for key, rows in groups.items():
         acc = col(rows, "accepted")
         kidnap = rows[0]["kidnap_t_s"]
+        blocked = col(rows, "blocked")
         records.append(
             RunRecord(
                 key=key,
@@ -149,6 +161,7 @@ def read_frames_csv(path: Path) -> list[RunRecord]:
                 server_latency_ms=col(rows, "server_latency_ms"),
                 round_trip_ms=col(rows, "round_trip_ms"),
                 kidnap_t_s=float(kidnap) if kidnap else None,
+                blocked=None if np.isnan(blocked).any() else blocked.astype(bool),
             )
         )
     return records

@@ -5,7 +5,7 @@ The metrics are :mod:`simulator_client.scores`', the figures :mod:`simulator_cli
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -13,6 +13,7 @@ import numpy as np
 
 from csi import paper
 from simulator_client.records import RunKey, RunRecord
+from simulator_client.report_blockage import blockage_section
 from simulator_client.report_plots import plot_cases, plot_errors, plot_latency, plot_routes
 from simulator_client.robot import epuck2
 from simulator_client.route import simulate
@@ -20,6 +21,7 @@ from simulator_client.scores import (
     KALMAN_LABEL,
     RECOVERY_FLOOR_MM,
     RECOVERY_HOLD,
+    blockages,
     by_key,
     grid_axes,
     recovered_within,
@@ -35,27 +37,46 @@ def _fmt(value: float | None, digits: int = 1) -> str:
     return "—" if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
 
 
+def _rows(records: Sequence[RunRecord], case: str) -> Iterator[tuple[list[str], str, str, str]]:
+    """A table's rows: (first cells, blockage, noise, Kalman option); a blockage column only
+    when the grid has blocked runs (rows "blocked" by a person or a cabinet)."""
+    _, noises, _, kalman = grid_axes(records)
+    present = {r.key.blockage for r in records if r.key.case == case}
+    several = blockages(records) != ["none"]
+    for b in (b for b in blockages(records) if b in present):
+        for noise in noises:
+            for k in kalman:
+                first = [noise, KALMAN_LABEL[k]]
+                yield ([_blocked_label(b), *first] if several else first), b, noise, k
+
+
+def _blocked_label(blockage: str) -> str:
+    return "none" if blockage == "none" else f"blocked: {blockage}"
+
+
+def _head(records: Sequence[RunRecord], *columns: str) -> list[str]:
+    several = blockages(records) != ["none"]
+    return ["blockage"] * several + ["noise", "Kalman", *columns]
+
+
 def mean_error_table(records: Sequence[RunRecord], case: str) -> str:
-    """The paper's layout: noise x Kalman rows, antenna columns; ours beside the paper's."""
-    _, noises, antennas, kalman = grid_axes(records)
+    """The paper's layout: noise x Kalman rows, antenna columns; ours beside the paper's (the
+    paper had no blockage: its figures only in the unblocked rows)."""
+    antennas = grid_axes(records)[2]
     idx = by_key(records)
-    head = ["noise", "Kalman"]
-    for n in antennas:
-        head += [f"{n} ours", f"{n} paper"]
+    head = _head(records, *(f"{n} {who}" for n in antennas for who in ("ours", "paper")))
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for noise in noises:
-        for k in kalman:
-            row = [noise, KALMAN_LABEL[k]]
-            for n in antennas:
-                rec = idx.get(RunKey(case, noise, n, k))
-                ours = summarise(rec).mean_mm if rec else None
-                theirs = (
-                    paper.paper_mean_error(case, noise, _PAPER_KALMAN[k], n)
-                    if k in _PAPER_KALMAN
-                    else None
-                )
-                row += [_fmt(ours), _fmt(theirs, 2)]
-            lines.append("| " + " | ".join(row) + " |")
+    for row, b, noise, k in _rows(records, case):
+        for n in antennas:
+            rec = idx.get(RunKey(case, noise, n, k, b))
+            ours = summarise(rec).mean_mm if rec else None
+            theirs = (
+                paper.paper_mean_error(case, noise, _PAPER_KALMAN[k], n)
+                if k in _PAPER_KALMAN and b == "none"
+                else None
+            )
+            row += [_fmt(ours), _fmt(theirs, 2)]
+        lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
@@ -68,24 +89,22 @@ def metric_table(
     kidnapping)."""
     if metric not in ("p90", "recovery", "relocalisation"):
         raise ValueError(f"unknown metric {metric!r}")
-    _, noises, antennas, kalman = grid_axes(records)
+    antennas = grid_axes(records)[2]
     idx = by_key(records)
-    head = ["noise", "Kalman", *(f"{n} antennas" for n in antennas)]
+    head = _head(records, *(f"{n} antennas" for n in antennas))
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for noise in noises:
-        for k in kalman:
-            row = [noise, KALMAN_LABEL[k]]
-            for n in antennas:
-                rec = idx.get(RunKey(case, noise, n, k))
-                if rec is None:
-                    row.append("—")
-                elif metric == "p90":
-                    row.append(_fmt(summarise(rec).p90_mm))
-                else:
-                    summary = summarise(rec)
-                    s = summary.recovery_s if metric == "recovery" else summary.relocalisation_s
-                    row.append("not recovered" if s is None else f"{s:.2f}")
-            lines.append("| " + " | ".join(row) + " |")
+    for row, b, noise, k in _rows(records, case):
+        for n in antennas:
+            rec = idx.get(RunKey(case, noise, n, k, b))
+            if rec is None:
+                row.append("—")
+            elif metric == "p90":
+                row.append(_fmt(summarise(rec).p90_mm))
+            else:
+                summary = summarise(rec)
+                s = summary.recovery_s if metric == "recovery" else summary.relocalisation_s
+                row.append("not recovered" if s is None else f"{s:.2f}")
+        lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
@@ -173,7 +192,7 @@ def markdown(records: Sequence[RunRecord], context: dict[str, Any], plots: Seque
     """The whole report. ``context`` says where the frames and models came from."""
     cases = grid_axes(records)[0]
     out = _provenance(context) + _routes(records, cases) + _experiments(records, cases)
-    out += _targets(records)
+    out += blockage_section(records) + _targets(records)
     out += [
         "",
         "## Measured /locate latency",

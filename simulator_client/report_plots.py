@@ -24,6 +24,7 @@ _COLOURS = {
     "tuned+odometry": "tab:purple",
     "mcl": "tab:olive",
     "mcl+odometry": "tab:brown",
+    "adaptive": "tab:cyan",
     "true": "tab:blue",
 }
 

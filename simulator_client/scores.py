@@ -13,10 +13,11 @@ as good as before, the second whether it found the robot.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from simulator_client.grid_options import BLOCKAGES
 from simulator_client.records import RunKey, RunRecord
 
 RECOVERY_HOLD = 3
@@ -29,6 +30,7 @@ KALMAN_LABEL = {
     "tuned+odometry": "tuned + odometry",
     "mcl": "mcl",
     "mcl+odometry": "mcl + odometry",
+    "adaptive": "adaptive",
 }
 
 
@@ -94,13 +96,18 @@ def grid_axes(records: Sequence[RunRecord]) -> tuple[list[str], list[str], list[
     """The grid's cases, noise levels, antenna counts and Kalman options, in reading order."""
     order = {"none": 0, "low": 1, "medium": 2, "high": 3}
     order.update({"off": 0, "paper": 1, "tuned": 2, "tuned+odometry": 3, "mcl": 4})
-    order["mcl+odometry"] = 5
+    order.update({"mcl+odometry": 5, "adaptive": 6})
     keys = [r.key for r in records]
     cases = sorted({k.case for k in keys})
     noises = sorted({k.noise for k in keys}, key=lambda n: order.get(n, 9))
     antennas = sorted({k.n_antennas for k in keys})
     kalman = sorted({k.kalman for k in keys}, key=lambda n: order.get(n, 9))
     return cases, noises, antennas, kalman
+
+
+def blockages(records: Sequence[RunRecord]) -> list[str]:
+    """The grid's blockage options, in :data:`~simulator_client.blockage.BLOCKAGES`' order."""
+    return [b for b in BLOCKAGES if any(r.key.blockage == b for r in records)]
 
 
 def tuned_vs_raw(
@@ -113,15 +120,16 @@ def tuned_vs_raw(
     for key, rec in idx.items():
         if key.kalman != option:
             continue
-        raw = idx.get(RunKey(key.case, key.noise, key.n_antennas, "off"))
+        raw = idx.get(replace(key, kalman="off"))
         raw_mm = summarise(raw).mean_mm if raw else float(rec.errors_mm("raw").mean())
         tuned_mm = summarise(rec).mean_mm
         total += 1
         if tuned_mm <= fraction * raw_mm:
             ok += 1
         else:
+            blocked = "" if key.blockage == "none" else f" {key.blockage} blocking"
             misses.append(
-                f"{key.case} {key.noise} {key.n_antennas} antennas: "
+                f"{key.case}{blocked} {key.noise} {key.n_antennas} antennas: "
                 f"{KALMAN_LABEL.get(option, option)} {tuned_mm:.1f} mm vs raw {raw_mm:.1f} mm"
             )
     return ok, total, misses

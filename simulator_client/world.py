@@ -10,7 +10,7 @@ position of the CSI store.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache, cached_property
 from pathlib import Path
 from typing import Any
@@ -88,6 +88,14 @@ class Case:
     kidnap_pose: Pose | None
     avoidance: bool
     path_length_mm_in_paper: float
+    #: Blockage events of the world by name (``person``, ``cabinet``), as the JSON holds them
+    #: (read by :mod:`simulator_client.blockage`).
+    blockage: dict[str, Any] = field(default_factory=dict, hash=False)
+
+    @property
+    def blockages(self) -> tuple[str, ...]:
+        """The blockage options this world can run: ``none`` and its events."""
+        return ("none", *sorted(self.blockage))
 
     @cached_property
     def _boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -198,6 +206,7 @@ def load_case(name: str) -> Case:
         kidnap_pose=Pose.from_json(kidnap) if kidnap else None,
         avoidance=bool(raw["avoidance"]),
         path_length_mm_in_paper=float(raw["path_length_mm_in_paper"]),
+        blockage=dict(raw.get("blockage") or {}),
     )
 
 

@@ -154,3 +154,26 @@ def test_service_errors_reach_the_caller(service_url: str, tiny_store: CsiStore)
             client.session(sid)
         assert gone.value.status == 404
     assert main(["replay", "--csv", "/no/such.csv", "--url", service_url]) == 2
+
+
+def test_simulate_with_blockage_adds_its_blocked_rows(
+    service_url: str, tiny_store: CsiStore, tmp_path: Path
+) -> None:
+    out = tmp_path / "results"
+    argv = ["simulate", "--url", service_url, "--cases", "TC1", "TC2", "--antennas", "8"]
+    argv += ["--noise", "none", "--rate", "2", "--kalman", "off", "tuned"]
+    argv += ["--blockage", "none", "person", "cabinet", "--out", str(out)]
+    assert main(argv) == 0
+    by_key = {r.key: r for r in read_frames_csv(out / "frames.csv")}
+    cells = {(k.case, k.blockage) for k in by_key}
+    assert cells == {("TC1", "none"), ("TC1", "person"), ("TC2", "none")} | {
+        ("TC2", "person"),
+        ("TC2", "cabinet"),
+    }
+    plain, person = (by_key[RunKey("TC1", "none", 8, "off", b)] for b in ("none", "person"))
+    assert plain.blocked is None and person.blocked is not None and person.blocked.any()
+    away = np.abs(person.t_s - 12.0) > 3.0  # the person is in the room from 9 s to 15 s
+    np.testing.assert_allclose(person.raw_xy_m[away], plain.raw_xy_m[away], atol=1e-4)
+    report = (out / "report.md").read_text()
+    assert "| blocked: person | none | tuned |" in report
+    assert "### Blocked by the cabinet" in report and "| TC2 | none | 8 |" in report
