@@ -849,8 +849,9 @@ paths:
   /metrics:
     get:
       summary: Metrics
-      description: Prometheus exposition; an unreachable store is counted (its alert), never a failed
-        scrape.
+      description: 'Prometheus exposition (in a replica of several workers, all of them: its sums); an
+
+        unreachable store is counted (its alert), never a failed scrape.'
       operationId: metrics_metrics_get
       responses:
         '200':
@@ -885,7 +886,8 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '422':
           description: 'A bundle failed (its checksums, its probe frame, a second bundle of its model
-            id): it changed nothing; the others were applied.'
+            id): it changed nothing; the others were applied. Or a worker of the replica could not serve
+            what the reload made current: it is not ready.'
           content:
             application/json:
               schema:
@@ -1266,7 +1268,9 @@ components:
       - verdict
       - limits
       title: LiveCalibration
-      description: The model's latest accepted fixes as the tuned filter saw them (this worker).
+      description: 'This model version''s latest accepted fixes as the tuned filter saw them, each worker''s
+
+        window pooled over the replica''s workers.'
     LocateBatchResponse:
       properties:
         model_id:
@@ -1537,8 +1541,8 @@ components:
           anyOf:
           - $ref: '#/components/schemas/LiveCalibration'
           - type: 'null'
-          description: How the model's latest fixes in this worker fitted what it states, to compare with
-            its test figures (null before the tuned filter accepted any; all its versions together).
+          description: How this version's latest fixes fitted what it states, over the replica's workers,
+            to compare with its test figures (null before the tuned filter accepted any).
       type: object
       required:
       - model_id
@@ -1702,12 +1706,27 @@ components:
             $ref: '#/components/schemas/BundleReload'
           type: array
           title: Bundles
+          description: What the worker answering did.
         current:
           items:
             type: string
           type: array
           title: Current
           description: Each model's current 'id@version', afterwards.
+        generation:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Generation
+          description: 'The replica''s reload generation this reload made, which its other workers follow
+            (null: a server of one worker).'
+        workers:
+          items:
+            $ref: '#/components/schemas/WorkerState'
+          type: array
+          title: Workers
+          description: 'Every live worker of the replica once it followed the reload, or as it was after
+            20 s (empty: a server of one worker).'
       type: object
       required:
       - detail
@@ -1857,6 +1876,38 @@ components:
       additionalProperties: false
       type: object
       title: SessionReset
+    WorkerState:
+      properties:
+        pid:
+          type: integer
+          title: Pid
+        generation:
+          type: integer
+          title: Generation
+          description: The replica's latest reload it has followed.
+        current:
+          items:
+            type: string
+          type: array
+          title: Current
+          description: Each model's current 'id@version' in it.
+        ready:
+          type: boolean
+          title: Ready
+        detail:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Detail
+          description: Why it is not ready.
+      type: object
+      required:
+      - pid
+      - generation
+      - current
+      - ready
+      title: WorkerState
+      description: One uvicorn worker of the replica after the reload.
     CartesianCsi:
       additionalProperties: false
       description: One frame's CSI as real and imaginary parts, each [A][100].

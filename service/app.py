@@ -21,7 +21,7 @@ from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from starlette.requests import ClientDisconnect
 
-from service.api.admin import publish_versions
+from service.api.admin import follow_replica, publish_versions
 from service.api.admin import router as admin_router
 from service.api.admission import AdmissionGate, BodyLimitMiddleware
 from service.api.deps import AppState
@@ -60,10 +60,17 @@ def create_app(settings: Settings | None = None, store: SessionStore | None = No
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         state: AppState = app.state.hynn
         loader = asyncio.create_task(_load_models(state))
+        replica, follower = state.loader.replica, None
+        if replica is not None:  # one of a replica's workers: it follows the others' reloads
+            follower = asyncio.create_task(follow_replica(state, replica))
         try:
             yield
         finally:
             loader.cancel()
+            if follower is not None:
+                follower.cancel()
+            if replica is not None:
+                replica.forget(replica.pid)
             await state.loader.close()
             await state.live.close()  # its pollers read the store
             await state.store.close()
@@ -126,7 +133,7 @@ def create_app_from_env() -> FastAPI:
     """Factory for ``uvicorn --factory`` workers: settings from ``HYNN_*`` variables."""
     import logging.config
 
-    from service.observability import log_config
+    from service.logs import log_config
 
     settings = Settings()
     logging.config.dictConfig(log_config(settings.log_level))

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 _HELP = argparse.ArgumentDefaultsHelpFormatter
@@ -159,13 +161,36 @@ def serve_command(args: argparse.Namespace) -> int:
             if v is not None
         }
     )
+    folder = _replica_folder(args.workers)  # before prometheus_client is imported
+    try:
+        return _run(args)
+    finally:
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
 
+
+def _replica_folder(workers: int) -> Path | None:
+    """A fresh private folder for the replica's workers (:mod:`service.replica`) when there are
+    several, named in the environment they inherit; none for one worker."""
+    from service.replica import MULTIPROC_ENV
+
+    if workers == 1:
+        os.environ.pop(MULTIPROC_ENV, None)
+        return None
+    folder = Path(tempfile.mkdtemp(prefix="hynn-workers-"))
+    os.environ[MULTIPROC_ENV] = str(folder)
+    return folder
+
+
+def _run(args: argparse.Namespace) -> int:
+    """Start uvicorn with the settings the environment now holds."""
     import uvicorn
     from pydantic import ValidationError
 
     from service.api import connections, stream
     from service.api.deps import ApiKeys, ApiKeysError
-    from service.observability import log_config
+    from service.logs import log_config
+    from service.settings import Settings
 
     try:
         settings = Settings()

@@ -1,7 +1,9 @@
-"""Prometheus metrics and structured (JSON-lines) logs.
+"""Prometheus metrics and the access log.
 
-Each app has its own ``CollectorRegistry`` so several apps (tests) never collide; with several
-uvicorn workers each worker exposes its own counters (scrape them per worker or aggregate).
+Each app has its own ``CollectorRegistry`` so several apps (tests) never collide. With several
+uvicorn workers (``hynn serve --workers N``), prometheus_client's multiprocess mode keeps every
+worker's counters and histograms in the replica's folder (:mod:`service.replica`) and a scrape of
+any worker answers the replica's sums.
 """
 
 from __future__ import annotations
@@ -10,10 +12,10 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 from typing import Any
 
-import orjson
 from prometheus_client import (
     CollectorRegistry,
     Counter,
@@ -22,9 +24,12 @@ from prometheus_client import (
     disable_created_metrics,
 )
 from prometheus_client.metrics import MetricWrapperBase
+from prometheus_client.metrics_core import GaugeMetricFamily, Metric
+from prometheus_client.multiprocess import MultiProcessCollector
 from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.replica import ReplicaFolder, replica_folder
 from service.tracking.fixes import CHI2_95, MISFIT_SHARE
 
 log = logging.getLogger("service.access")
@@ -33,7 +38,7 @@ _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 #: The fixes' normalised innovation squared: about the chi-square(2) median (1.39), mean (2),
 #: 95 % and 99 % quantiles (5.99, 9.21), and far beyond for a model that does not fit.
 _NIS_BUCKETS = (0.1, 0.5, 1.0, 1.39, 2.0, 3.0, 4.6, 5.99, 9.21, 13.8, 25.0, 50.0, 100.0, 1000.0)
-#: The latest accepted fixes of a model that its calibration gauges cover (per worker).
+#: The latest accepted fixes of a model version that its calibration covers, per worker.
 CALIBRATION_WINDOW = 1000
 #: What a calibrated model's window shows: the chi-square(2) mean, and 95 % inside.
 EXPECTED_MEAN_NIS, EXPECTED_INSIDE_95 = 2.0, 1.0 - math.exp(-CHI2_95 / 2.0)
@@ -43,14 +48,32 @@ EXPECTED_MEAN_NIS, EXPECTED_INSIDE_95 = 2.0, 1.0 - math.exp(-CHI2_95 / 2.0)
 NIS_DRIFT_RANGE = (1.0, 4.0)
 DRIFT_MIN_INSIDE_95 = 1.0 - MISFIT_SHARE
 DRIFT_MIN_FIXES = 50
+#: A window's sums: (fixes, sum of their NIS, fixes within the 95 % quantile).
+Sums = tuple[int, float, int]
 
 
 class Metrics:
-    """The service's metrics, by route and model."""
+    """The service's metrics, by route and model.
+
+    The calibration of a model version is a window per worker of its latest accepted fixes;
+    a replica's is the pool of its workers' windows (their sums added): each worker sees a
+    share of the replica's robots, and pooling weighs each window by its fixes, so the figures
+    mean what one worker's do, over more fixes. A worker writes its windows into its snapshot
+    in the replica's folder (:meth:`window_sums`, at most a second old) and reads the others'
+    there, for ``/metrics`` and ``GET /models`` alike. The windows of a retired version go
+    with it (:meth:`model_versions`), which a gauge in prometheus_client's multiprocess mode
+    could not do (its files keep every series they ever held): the calibration and the loaded
+    versions are collected on each scrape instead.
+    """
 
     def __init__(self) -> None:
         disable_created_metrics()  # the *_created series only double the scrape
         self.registry = CollectorRegistry()
+        folder = replica_folder()
+        self.replica = ReplicaFolder(folder) if folder is not None else None
+        #: What ``/metrics`` exposes: the registry, or in a replica of several workers every
+        #: worker's counters from the replica's folder.
+        self.exposition = self.registry if folder is None else _replica_exposition(folder)
         r = self.registry
         self.requests = Counter(
             "hynn_http_requests",
@@ -94,7 +117,12 @@ class Metrics:
             ["model"],
             registry=r,
         )
-        self.sessions = Gauge("hynn_sessions_live", "Live robot sessions.", registry=r)
+        self.sessions = Gauge(  # the store's count, the same in every worker: the latest read
+            "hynn_sessions_live",
+            "Live robot sessions.",
+            registry=r,
+            multiprocess_mode="livemostrecent",
+        )
         self.refusals = Counter(
             "hynn_refusals",
             "Requests, frames and connections refused by a limit or an unavailable dependency, "
@@ -113,17 +141,10 @@ class Metrics:
             buckets=_NIS_BUCKETS,
             registry=r,
         )
-        self.calibration = Gauge(
-            "hynn_model_calibration",
-            f"Over the latest {CALIBRATION_WINDOW} fixes of a model the tuned filter accepted: "
-            "mean_nis (about 2 while its stated errors hold) and inside_95 (the share of NIS "
-            "within the 95 % quantile: 0.95 then).",
-            ["model", "figure"],
-            registry=r,
-        )
-        self.versions = _versions_gauge(r)
-        self._windows: dict[str, _NisWindow] = {}
+        self._windows: dict[tuple[str, str], _NisWindow] = {}
+        self._versions: list[tuple[str, str, bool]] = []
         self._children: dict[tuple[MetricWrapperBase, tuple[str, ...]], Any] = {}
+        self.exposition.register(_Collected(self._collect))
 
     def child(self, metric: MetricWrapperBase, *labels: str) -> Any:
         """``metric.labels(*labels)``, remembered: prometheus_client's own lookup takes a lock
@@ -142,42 +163,98 @@ class Metrics:
         self.child(self.batch_size, model_id).observe(batch)
         self.child(self.inference, model_id).observe(seconds)
 
-    def observe_fixes(self, model_id: str, nis: Sequence[float]) -> None:
-        """The NIS of fixes the tuned filter accepted: the histogram and the model's windowed
+    def observe_fixes(self, model_id: str, version: str, nis: Sequence[float]) -> None:
+        """The NIS of fixes the tuned filter accepted: the histogram and the version's windowed
         calibration, a model's health as the filter sees it (docs/deployment.md)."""
         if not nis:
             return
         histogram = self.child(self.fix_nis, model_id)
-        window = self._windows.get(model_id)
+        window = self._windows.get((model_id, version))
         if window is None:
-            window = self._windows[model_id] = _NisWindow(CALIBRATION_WINDOW)
+            window = self._windows[(model_id, version)] = _NisWindow(CALIBRATION_WINDOW)
         for v in nis:
             histogram.observe(v)
             window.add(v)
-        self.child(self.calibration, model_id, "mean_nis").set(window.total / len(window.values))
-        inside = window.inside / len(window.values)
-        self.child(self.calibration, model_id, "inside_95").set(inside)
 
     def model_versions(self, loaded: Sequence[tuple[str, str, bool]]) -> None:
-        """Set ``hynn_model_version`` to the (model id, version, current) of every loaded
-        version, dropping the retired ones."""
-        self.versions.clear()
-        for model_id, version, current in loaded:
-            self.versions.labels(model_id, version).set(1 if current else 0)
+        """The (model id, version, current) of every loaded version (``hynn_model_version``);
+        the windows of the retired ones go."""
+        self._versions = list(loaded)
+        keep = {(model_id, version) for model_id, version, _ in loaded}
+        self._windows = {k: w for k, w in self._windows.items() if k in keep}
 
-    def calibration_of(self, model_id: str) -> dict[str, object] | None:
-        """The model's windowed calibration (``/models``), None before any accepted fix."""
-        window = self._windows.get(model_id)
-        if window is None or not window.values:
+    def window_sums(self) -> list[tuple[str, str, int, float, int]]:
+        """This worker's windows as (model id, version, *:data:`Sums`), for its snapshot."""
+        return [(m, v, len(w.values), w.total, w.inside) for (m, v), w in self._windows.items()]
+
+    def pooled(self) -> dict[tuple[str, str], Sums]:
+        """The windows of this worker and, in a replica, of its other live workers, added."""
+        rows: Iterable[Sequence[Any]] = self.window_sums()
+        if self.replica is not None:
+            peers = self.replica.snapshots()
+            peers.pop(self.replica.pid, None)
+            rows = [*rows, *(row for s in peers.values() for row in s.get("windows", []))]
+        out: dict[tuple[str, str], Sums] = {}
+        for model_id, version, n, total, inside in rows:
+            before = out.get((model_id, version), (0, 0.0, 0))
+            out[(model_id, version)] = (before[0] + n, before[1] + total, before[2] + inside)
+        return out
+
+    def calibration_of(
+        self, model_id: str, version: str, pooled: dict[tuple[str, str], Sums] | None = None
+    ) -> dict[str, object] | None:
+        """The version's windowed calibration (``/models``), None before any accepted fix;
+        ``pooled`` is :meth:`pooled`, read once for several versions."""
+        n, total, inside = (self.pooled() if pooled is None else pooled).get(
+            (model_id, version), (0, 0.0, 0)
+        )
+        if not n:
             return None
-        n = len(window.values)
-        mean, inside = window.total / n, window.inside / n
+        mean, share = total / n, inside / n
         return {
             "fixes": n,
             "mean_nis": mean,
-            "inside_95": inside,
-            "verdict": verdict(n, mean, inside),
+            "inside_95": share,
+            "verdict": verdict(n, mean, share),
         }
+
+    def _collect(self) -> list[Metric]:
+        calibration = GaugeMetricFamily(
+            "hynn_model_calibration",
+            f"Over the latest {CALIBRATION_WINDOW} fixes of a model version the tuned filter "
+            "accepted in each worker, pooled over the replica's workers: fixes, mean_nis (about "
+            "2 while its stated errors hold) and inside_95 (the share of NIS within the 95 % "
+            "quantile: 0.95 then).",
+            labels=["model", "version", "figure"],
+        )
+        for (model_id, version), (n, total, inside) in sorted(self.pooled().items()):
+            if n:
+                for figure, value in (("fixes", n), ("mean_nis", total / n)):
+                    calibration.add_metric([model_id, version, figure], value)
+                calibration.add_metric([model_id, version, "inside_95"], inside / n)
+        versions = GaugeMetricFamily(
+            "hynn_model_version",
+            "The loaded versions of each model (in the worker answering the scrape; a "
+            "replica's workers follow one reload): 1 for the version the model id names, 0 "
+            "for the older ones still serving the sessions pinned to them.",
+            labels=["model", "version"],
+        )
+        for model_id, version, current in self._versions:
+            versions.add_metric([model_id, version], 1 if current else 0)
+        return [calibration, versions]
+
+
+def _replica_exposition(folder: Path) -> CollectorRegistry:
+    registry = CollectorRegistry()
+    MultiProcessCollector(registry, str(folder))
+    return registry
+
+
+class _Collected:
+    """A collector whose families are made on each scrape."""
+
+    def __init__(self, collect: Callable[[], list[Metric]]) -> None:
+        self.collect = collect
 
 
 def verdict(fixes: int, mean_nis: float, inside_95: float) -> str:
@@ -199,16 +276,6 @@ def drift_limits() -> dict[str, object]:
         "min_inside_95": DRIFT_MIN_INSIDE_95,
         "min_fixes": DRIFT_MIN_FIXES,
     }
-
-
-def _versions_gauge(registry: CollectorRegistry) -> Gauge:
-    return Gauge(
-        "hynn_model_version",
-        "The loaded versions of each model: 1 for the version the model id names, 0 for the "
-        "older ones still serving the sessions pinned to them.",
-        ["model", "version"],
-        registry=registry,
-    )
 
 
 class _NisWindow:
@@ -286,42 +353,3 @@ class MetricsMiddleware:
                         "ms": round(seconds * 1000.0, 3),
                     },
                 )
-
-
-_RESERVED = set(vars(logging.makeLogRecord({}))) | {"message", "asctime", "color_message"}
-
-
-class JsonFormatter(logging.Formatter):
-    """One JSON object a line: time, level, logger, process id (which worker), message and any
-    ``extra=`` fields."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        out: dict[str, Any] = {
-            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
-            + f".{int(record.msecs):03d}Z",
-            "level": record.levelname.lower(),
-            "logger": record.name,
-            "pid": record.process,
-            "msg": record.getMessage(),
-        }
-        out.update({k: v for k, v in vars(record).items() if k not in _RESERVED})
-        if record.exc_info:
-            out["exc"] = self.formatException(record.exc_info)
-        return orjson.dumps(out, default=str).decode()
-
-
-def log_config(level: str) -> dict[str, Any]:
-    """A ``logging.config.dictConfig`` for our loggers and uvicorn's, all as JSON lines."""
-    handler = {"class": "logging.StreamHandler", "formatter": "json", "stream": "ext://sys.stderr"}
-    lvl = level.upper()
-    return {
-        "version": 1,
-        "disable_existing_loggers": False,
-        "formatters": {"json": {"()": JsonFormatter}},
-        "handlers": {"default": handler},
-        "loggers": {
-            "service": {"handlers": ["default"], "level": lvl, "propagate": False},
-            "uvicorn": {"handlers": ["default"], "level": lvl, "propagate": False},
-            "uvicorn.access": {"handlers": [], "level": "WARNING", "propagate": False},
-        },
-    }

@@ -18,7 +18,6 @@ import pytest
 import yaml
 
 from service.observability import Metrics
-from service.settings import Settings
 from tests.conftest import need
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -108,9 +107,8 @@ def test_the_scrape_job_finds_every_replica_of_the_compose_file() -> None:
     (dns,) = job["dns_sd_configs"]
     assert dns["names"] == ["locator"] and str(dns["port"]) in locator["expose"]
     assert job["metrics_path"] == "/metrics"
-    # Each of a replica's workers answers its own connections: scraping more often than the
-    # keep-alive keeps one connection, so a replica's series stay one worker's counters.
-    assert float(job["scrape_interval"].removesuffix("s")) < Settings().keep_alive_s
+    # several samples in every rate rule's window (the shortest: 1m)
+    assert float(job["scrape_interval"].removesuffix("s")) * 4 <= 60
     missing = next(r for r in _rules() if r.get("alert") == "HynnReplicasMissing")
     assert f"== 1) < {locator['deploy']['replicas']}" in missing["expr"]
 

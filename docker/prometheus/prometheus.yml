@@ -15,11 +15,10 @@ rule_files:
 
 scrape_configs:
   - job_name: hynn-locator
-    # Each replica runs two uvicorn workers behind one port, each with its own counters: a
-    # scrape reads the worker that holds Prometheus's connection. Scraping more often than the
-    # service's keep-alive (HYNN_KEEP_ALIVE_S, 5 s) keeps that connection, so a replica's
-    # series stay one worker's (monotonic counters); the figures are that worker's share of
-    # the replica's traffic (docs/deployment.md, "Monitoring").
+    # Each replica runs two uvicorn workers behind one port; whichever answers a scrape sums
+    # the counters of both (prometheus_client's multiprocess mode: docs/deployment.md,
+    # "Monitoring"). Every 4 s, so that the 1-minute rates have several samples within the
+    # compose drills' minutes of load.
     scrape_interval: 4s
     scrape_timeout: 3s
     metrics_path: /metrics

@@ -38,9 +38,10 @@ async def readyz(state: State) -> Response:
 
 @router.get("/metrics", response_class=Response)
 async def metrics(state: State) -> Response:
-    """Prometheus exposition; an unreachable store is counted (its alert), never a failed scrape."""
+    """Prometheus exposition (in a replica of several workers, all of them: its sums); an
+    unreachable store is counted (its alert), never a failed scrape."""
     try:
         state.metrics.sessions.set(await state.store.count())
     except StoreUnavailable:
         state.metrics.refused("store_unavailable")
-    return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+    return Response(generate_latest(state.metrics.exposition), media_type=CONTENT_TYPE_LATEST)

@@ -364,9 +364,9 @@ async def locate_batch(request: Request, state: State, caller: Caller) -> Respon
 async def list_models(state: State, caller: Caller) -> list[dict[str, Any]]:
     """Every loaded version of every bundle with its manifest figures (validation covariance,
     test metrics), and whether it is the version its model id names (``current``)."""
-    out = []
+    out, pooled = [], state.metrics.pooled()  # the replica's windows, read once
     for s in state.models.loaded():
-        live = state.metrics.calibration_of(s.model_id)
+        live = state.metrics.calibration_of(s.model_id, s.version, pooled)
         out.append(
             {
                 **s.model.describe(),

@@ -306,7 +306,8 @@ class DriftLimits(BaseModel):
 
 
 class LiveCalibration(BaseModel):
-    """The model's latest accepted fixes as the tuned filter saw them (this worker)."""
+    """This model version's latest accepted fixes as the tuned filter saw them, each worker's
+    window pooled over the replica's workers."""
 
     fixes: int = Field(
         description=f"Accepted fixes in the window (at most {CALIBRATION_WINDOW:,})."
@@ -339,9 +340,8 @@ class ModelInfo(BaseModel):
     training: dict[str, object]
     live_calibration: LiveCalibration | None = Field(
         default=None,
-        description="How the model's latest fixes in this worker fitted what it states, to "
-        "compare with its test figures (null before the tuned filter accepted any; all its "
-        "versions together).",
+        description="How this version's latest fixes fitted what it states, over the replica's "
+        "workers, to compare with its test figures (null before the tuned filter accepted any).",
     )
 
 

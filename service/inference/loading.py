@@ -29,7 +29,8 @@ from typing import Any, Literal
 from csi.bundle import BundleError, BundleManifest
 from service.inference.batcher import InferenceObserver, MicroBatcher
 from service.inference.model import Model, bundle_version, discover_bundles
-from service.inference.registry import ModelRegistry, Served
+from service.inference.registry import ModelRegistry, Served, split_name
+from service.replica import Published, ReplicaFolder, replica_folder
 from service.settings import Settings
 
 log = logging.getLogger("service.inference.loading")
@@ -73,6 +74,11 @@ class Loader:
         self.lock = asyncio.Lock()  # one load at a time: start-up, a reload, a miss
         self._misses: dict[tuple[str, str], asyncio.Task[Served | None]] = {}
         self._read: tuple[float, asyncio.Future[list[_Row]]] | None = None  # misses' reading
+        folder = replica_folder()
+        #: The folder of the replica's workers (None: this worker is the server).
+        self.replica = ReplicaFolder(folder) if folder is not None else None
+        #: The replica's latest reload this worker has followed (0: none yet).
+        self.generation = 0
 
     async def load(self, path: Path) -> Served:
         """Load and verify one bundle (in threads: ONNX Runtime blocks) and start its batcher;
@@ -128,6 +134,37 @@ class Loader:
                     assert model_id is not None and version is not None
                     results.append(await self._one(path, model_id, version))
             return results
+
+    def publish(self) -> int:
+        """Record this worker's reload for the replica's other workers to follow: its
+        generation (:mod:`service.replica`)."""
+        assert self.replica is not None
+        self.generation = self.replica.publish([s.name for s in self.registry.current()])
+        return self.generation
+
+    async def follow(self, published: Published) -> tuple[list[BundleResult], list[str]]:
+        """Follow a reload of another worker of the replica: rescan the folder as it did, then
+        make current here each version it made current, where this worker has it loaded (the
+        answering worker's versions are the replica's: a bundle that it refused and this one
+        verified stays loaded, not current). Returns the rescan's results and the versions
+        this worker could not make current."""
+        results = await self.reload()
+        missing = []
+        async with self.lock:
+            for name in published.current:
+                model_id, version = split_name(name)
+                current = self.registry.get(model_id)
+                if current is not None and current.version == version:
+                    continue
+                served = self.registry.get(model_id, version) if version else None
+                if served is None:
+                    missing.append(name)
+                    continue
+                for old in self.registry.install(served):
+                    await self.retire(old)
+                log.info("model version current as the replica's", extra=_fields(served))
+        self.generation = published.generation
+        return results, missing
 
     async def _one(self, path: Path, model_id: str, version: str) -> BundleResult:
         current = self.registry.get(model_id)

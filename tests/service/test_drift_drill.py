@@ -176,7 +176,7 @@ def test_a_changed_site_drifts_and_a_hot_swapped_bundle_brings_it_back(
         figures.append(("changed site", sent, during))
         assert during["verdict"] == "drifting" and during["mean_nis"] > high
         assert (
-            f'hynn_model_calibration{{figure="mean_nis",model="{KNN}"}}'
+            f'hynn_model_calibration{{figure="mean_nis",model="{KNN}",version="{during["version"]}"}}'
             in client.get("/metrics").text
         )
         health = _health(server)

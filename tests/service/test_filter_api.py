@@ -254,8 +254,11 @@ def test_answers_tell_whether_the_fixes_fit_and_metrics_count_the_misfits(
     assert any(
         ln.startswith('hynn_fix_nis_count{model="ula-16-knn"}') for ln in metrics.split("\n")
     )
-    assert 'hynn_model_calibration{figure="mean_nis",model="ula-16-knn"}' in metrics
     (knn,) = (m for m in client.get("/models").json() if m["model_id"] == "ula-16-knn")
+    series = (
+        f'hynn_model_calibration{{figure="mean_nis",model="ula-16-knn",version="{knn["version"]}"}}'
+    )
+    assert series in metrics
     assert knn["live_calibration"]["fixes"] >= 1 and knn["live_calibration"]["mean_nis"] > 0
 
 
