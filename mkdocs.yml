@@ -24,6 +24,7 @@ nav:
       - decisions/003-training-defaults.md
       - decisions/004-load-generator.md
       - decisions/005-model-versions.md
+      - decisions/006-adaptive-filter.md
       - decisions/007-model-network.md
       - decisions/008-noise-expert.md
       - decisions/009-fix-uncertainty.md

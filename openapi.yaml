@@ -1183,9 +1183,11 @@ components:
           - tuned
           - paper
           - mcl
+          - adaptive
           title: Mode
-          description: '''tuned'' (gated), ''paper'' (the paper''s) or ''mcl'' (a particle filter: Monte
-            Carlo localisation; gate_chi2, reinit_after and jump_chi2 do not apply).'
+          description: '''tuned'' (gated), ''paper'' (the paper''s), ''adaptive'' (tuned with its fix
+            scale and process noise estimated from the session''s innovations) or ''mcl'' (a particle
+            filter: Monte Carlo localisation; gate_chi2, reinit_after and jump_chi2 do not apply).'
           default: tuned
         process_noise:
           type: number

@@ -23,8 +23,9 @@ MSGPACK = ("application/msgpack", "application/x-msgpack")
 OCTET = "application/octet-stream"
 
 #: A session's filter modes (``kalman.mode`` of ``POST /sessions``): the paper's filter, the
-#: tuned EKF, Monte Carlo localisation; ``off`` (no filter) is ``kalman.enabled`` false.
-FILTER_MODES = ("paper", "tuned", "mcl")
+#: tuned EKF, Monte Carlo localisation, the EKF that adapts its noise to the session's fixes;
+#: ``off`` (no filter) is ``kalman.enabled`` false.
+FILTER_MODES = ("paper", "tuned", "mcl", "adaptive")
 
 #: A frame's wheel odometry (a twist and its variances: m/s, rad/s, (m/s)^2, (rad/s)^2), in
 #: JSON bodies by these names.

@@ -73,8 +73,9 @@ class KalmanOptions(Strict):
     )
     mode: KalmanMode = Field(
         default=_KALMAN.mode,
-        description="'tuned' (gated), 'paper' (the paper's) or 'mcl' (a particle filter: "
-        "Monte Carlo localisation; gate_chi2, reinit_after and jump_chi2 do not apply).",
+        description="'tuned' (gated), 'paper' (the paper's), 'adaptive' (tuned with its fix "
+        "scale and process noise estimated from the session's innovations) or 'mcl' (a particle "
+        "filter: Monte Carlo localisation; gate_chi2, reinit_after and jump_chi2 do not apply).",
     )
     process_noise: FiniteFloat = Field(
         default=_KALMAN.process_noise,

@@ -1,6 +1,6 @@
 """How a session's filter is configured: what its user chooses (:class:`KalmanConfig`, the API's
-``kalman`` options), the tuned filter's fixed choices (:class:`FilterTuning`) and the particle
-filter's (:class:`ParticleTuning`)."""
+``kalman`` options), the tuned filter's fixed choices (:class:`FilterTuning`), the particle
+filter's (:class:`ParticleTuning`) and the adaptive filter's (:class:`AdaptiveTuning`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-KalmanMode = Literal["tuned", "paper", "mcl"]
+KalmanMode = Literal["tuned", "paper", "mcl", "adaptive"]
 
 
 @dataclass(frozen=True)
@@ -117,3 +117,26 @@ class ParticleTuning:
     resample_ess: float = 0.5
     #: Points of the cloud the answer carries for the live map.
     cloud_points: int = 64
+
+
+@dataclass(frozen=True)
+class AdaptiveTuning:
+    """The ``adaptive`` mode's fixed choices (:mod:`service.tracking.adaptive`): the windows and
+    bounds of its online estimates, and what it assumes of the model when nothing states it."""
+
+    #: How long (s) a model's fix errors stay alike along a route: consecutive fixes closer in
+    #: time than this err together, and the update weighs them as the fewer independent fixes
+    #: they are worth.
+    correlation_s: float = 1.0
+    #: The fix interval (s) assumed before a session's second fix tells it.
+    interval_s: float = 0.25
+    #: Fixes the estimate of the fixes' covariance scale averages over (its forgetting window).
+    r_window: int = 30
+    r_scale_min: float = 0.1
+    r_scale_max: float = 100.0
+    #: How many fixes the process noise's estimate takes to follow the innovations: few, so
+    #: that a turn raises it within a few fixes.
+    q_window: int = 5
+    #: Bounds of the estimated white-noise acceleration variance, (m/s^2)^2.
+    q_min: float = 2e-3
+    q_max: float = 1.0

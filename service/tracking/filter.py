@@ -1,6 +1,6 @@
 """Per-robot tracking filter over the HyNN fixes, with or without wheel odometry.
 
-Three modes (:class:`~service.tracking.config.KalmanConfig`):
+Four modes (:class:`~service.tracking.config.KalmanConfig`):
 
 - ``tuned`` (ours): without odometry a constant-velocity filter, state ``[x, y, vx, vy]``; from
   the first frame that carries odometry on, a unicycle EKF, state
@@ -20,6 +20,7 @@ Three modes (:class:`~service.tracking.config.KalmanConfig`):
   position never leaves it.
 - ``paper``: the filter of Ballesteros-Jerez et al. reproduced (:mod:`service.tracking.paper`).
 - ``mcl``: Monte Carlo localisation, a particle filter (:mod:`service.tracking.mcl`).
+- ``adaptive``: ``tuned`` weighing fixes as its innovations tell (:mod:`service.tracking.adaptive`).
 
 The filter is rebuilt from a plain :class:`~service.tracking.state.FilterState` on every frame,
 so a session can live in any store (in-process or Redis) and several workers can share it.
@@ -31,9 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.tracking import heading_bank, motion, unicycle
+from service.tracking import adaptive, heading_bank, motion, unicycle
 from service.tracking.area import Area
-from service.tracking.config import FilterTuning, KalmanConfig, ParticleTuning
+from service.tracking.config import AdaptiveTuning, FilterTuning, KalmanConfig, ParticleTuning
 from service.tracking.errors import NotInitialisedError, check_order
 from service.tracking.fixes import (
     FIT_FIXES,
@@ -83,6 +84,7 @@ class TrackFilter:
     area: Area | None = None
     tuning: FilterTuning = field(default_factory=FilterTuning)
     particle: ParticleTuning = field(default_factory=ParticleTuning)
+    adaptation: AdaptiveTuning = field(default_factory=AdaptiveTuning)
 
     def __post_init__(self) -> None:
         self.R = PAPER_R if self.paper else np.asarray(self.R, dtype=float)
@@ -108,6 +110,7 @@ class TrackFilter:
             wheel_scale=self.state.wheel_scale,
             fit=self.state.fit,
             cloud=None if cloud is None else ParticleState(rng=cloud.rng),
+            adaptive=self.state.adaptive,
         )
         if pose is not None and self.config.mode == "mcl":
             self._particles().set_pose([float(v) for v in pose], heading)
@@ -223,10 +226,7 @@ class TrackFilter:
             k, kept = self._misfit_now()
         d2 = motion.mahalanobis2(x, P, z, R)  # kept unscaled: the misfit's evidence
         accepted = motion.mahalanobis2(x, P, z, scaled(k, R)) <= self.config.gate_chi2
-        scale = self.tuning.fix_covariance_scale
-        if self.state.model == "unicycle":
-            scale = self.tuning.odometry_fix_covariance_scale
-        Ru = scaled(max(scale, k), R)
+        Ru = scaled(max(self._fix_scale(), k), R)
         fix = [z[0] - x[0], z[1] - x[1], *R, fix_misfit(d2, P, R)]
         self.state.fit = [*self.state.fit, fix[5]][-FIT_FIXES:]
         window = max(KEPT_FIXES, 4 * self.config.reinit_after)
@@ -238,12 +238,21 @@ class TrackFilter:
             self._relocalise(x, P, *group)
             return self._result(accepted=True, reinitialised=True, d2=d2, reverted=reverted)
         if accepted:
+            if self.config.mode == "adaptive":
+                adaptive.observe(self.state, x, P, z, R, self.config, self.adaptation)
             if self.state.hypotheses:
                 bank, x, P = heading_bank.weigh(self.state.hypotheses, z, Ru, self.tuning)
                 self.state.hypotheses = bank
             else:
                 x, P, _, _ = motion.update(x, P, motion.POSITION, z, Ru)
         return self._finish(x, P, accepted=accepted, reinitialised=False, d2=d2, reverted=reverted)
+
+    def _fix_scale(self) -> float:  # the multiple of a fix's covariance the update weighs
+        if self.config.mode == "adaptive":
+            return adaptive.fix_scale(self.state, self.adaptation)
+        if self.state.model == "unicycle":
+            return self.tuning.odometry_fix_covariance_scale
+        return self.tuning.fix_covariance_scale
 
     def _misfit_now(self) -> tuple[float, list[list[float]]]:
         """The fixes' misfit ``k`` and the kept fixes.
@@ -331,7 +340,7 @@ class TrackFilter:
             return motion.mixture_moments(bank)
         if self.state.model == "unicycle":
             return unicycle.predict(x, P, dt, self.tuning)
-        return motion.cv_predict(x, P, dt, self.config.process_noise)
+        return motion.cv_predict(x, P, dt, adaptive.process_noise(self.state, self.config))
 
     def _apply_odometry(self, x: Vec, P: Mat, odom: Odometry) -> tuple[Vec, Mat]:
         """The twist's update of the unicycle. A constant-velocity track becomes one at once

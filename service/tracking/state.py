@@ -72,6 +72,19 @@ class ParticleState:
 
 
 @dataclass
+class AdaptiveState:
+    """The ``adaptive`` mode's online estimates (:mod:`service.tracking.adaptive`): a property
+    of the model and the site, so they outlive a re-localisation or a reset."""
+
+    #: The fixes' error covariance over the one they state, as their innovations tell it.
+    r_scale: float = 1.0
+    #: The estimated white-noise acceleration variance, (m/s^2)^2; None: ``process_noise``.
+    q: float | None = None
+    fixes: int = 0  # fixes the estimates have seen
+    last_fix_t: float | None = None  # s
+
+
+@dataclass
 class FilterState:
     """Everything needed to resume a filter: plain lists, so it serialises to JSON."""
 
@@ -105,6 +118,8 @@ class FilterState:
     #: The ``mcl`` mode's particles; ``x`` and ``P`` then hold the cloud's moments
     #: ``[x, y, vx, vy]`` (constant-velocity layout, whatever moves the cloud).
     cloud: ParticleState | None = None
+    #: The ``adaptive`` mode's estimates (None: none yet, and in the other modes).
+    adaptive: AdaptiveState | None = None
 
     @property
     def initialised(self) -> bool:
