@@ -144,15 +144,6 @@ services:
       - type: tmpfs
         target: /tmp
         tmpfs: {size: 67108864}
-      # nginx makes its temporary folders at start: they must exist where it cannot write
-      # (a swarm tmpfs takes no owner). Those nginx.conf does not move to /tmp, in the official
-      # image's layout and in Debian's (unused: nothing is sent to FastCGI, uWSGI or SCGI).
-      - {type: tmpfs, target: /var/cache/nginx/fastcgi_temp, tmpfs: {size: 4096}}
-      - {type: tmpfs, target: /var/cache/nginx/uwsgi_temp, tmpfs: {size: 4096}}
-      - {type: tmpfs, target: /var/cache/nginx/scgi_temp, tmpfs: {size: 4096}}
-      - {type: tmpfs, target: /var/lib/nginx/fastcgi, tmpfs: {size: 4096}}
-      - {type: tmpfs, target: /var/lib/nginx/uwsgi, tmpfs: {size: 4096}}
-      - {type: tmpfs, target: /var/lib/nginx/scgi, tmpfs: {size: 4096}}
     ports:
       # On the node that runs the proxy (mode host: a dnsrr service has no routing mesh);
       # swarm binds every address of that node: a firewall or a load balancer in front.

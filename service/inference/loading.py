@@ -14,6 +14,12 @@ loaded and verified the same way, under the same lock, and held as the model's s
 not current: this server's own reload makes it current). Concurrent misses for one version wait
 for one load, and misses read the folder at most once a second (:attr:`Loader.rescan_interval_s`)
 and look in that reading meanwhile, so requests naming a version that is nowhere cost no scans.
+
+Previous versions go in the folder's hidden ``.previous`` folder: ``MODELS/.previous/<name>/`` is
+an older bundle, or a folder of older bundles (a former models folder, such as the previous
+image's ``/models``), of the same model ids, any number of versions each. A miss looks there after
+the folder's own bundles; nothing else does (start-up and a reload skip hidden folders), so such
+a version serves a session pinned to it, as the spare, and is never current.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from csi.bundle import BundleError, BundleManifest
+from csi.bundle import MANIFEST_FILE, BundleError, BundleManifest
 from service.inference.batcher import InferenceObserver, MicroBatcher
 from service.inference.model import Model, bundle_version, discover_bundles
 from service.inference.registry import ModelRegistry, Served, split_name
@@ -38,6 +44,8 @@ log = logging.getLogger("service.inference.loading")
 Outcome = Literal["loaded", "current", "unchanged", "failed"]
 #: A bundle folder as a scan reads it: its path, model id, version and why it cannot serve.
 _Row = tuple[Path, str | None, str | None, str | None]
+#: The models folder's folder of previous versions, which only misses read.
+PREVIOUS = ".previous"
 
 
 @dataclass(frozen=True)
@@ -220,7 +228,9 @@ class Loader:
         that time share one reading)."""
         now = time.monotonic()
         if self._read is None or now - self._read[0] >= self.rescan_interval_s:
-            reading = asyncio.ensure_future(asyncio.to_thread(_scan, self.settings.models))
+            reading = asyncio.ensure_future(
+                asyncio.to_thread(_scan_for_misses, self.settings.models)
+            )
             self._read = (now, reading)
         return await asyncio.shield(self._read[1])
 
@@ -267,17 +277,11 @@ def _fields(served: Served) -> dict[str, str]:
 def _scan(models: Path) -> list[_Row]:
     """Each bundle folder with its model id, its version and why it cannot serve (or None);
     reads the manifests only (loading verifies the files)."""
-    rows: list[_Row] = []
     try:
         paths = discover_bundles(models)
     except BundleError as exc:
         return [(models, None, None, str(exc))]
-    for path in paths:
-        try:
-            manifest = BundleManifest.load(path, verify=False)
-            rows.append((path, manifest.model_id, bundle_version(path), None))
-        except (BundleError, OSError) as exc:
-            rows.append((path, None, None, str(exc)))
+    rows = [_row(path) for path in paths]
     by_id: dict[str, list[str]] = {}
     for path, model_id, _, error in rows:
         if model_id is not None and error is None:
@@ -288,6 +292,30 @@ def _scan(models: Path) -> list[_Row]:
         else (path, model_id, version, error)
         for path, model_id, version, error in rows
     ]
+
+
+def _scan_for_misses(models: Path) -> list[_Row]:
+    """The folder's bundles as :func:`_scan` reads them, then those under ``.previous`` (any
+    number of versions of a model id: no duplicate check there)."""
+    rows = _scan(models)
+    previous = models / PREVIOUS
+    if (models / MANIFEST_FILE).is_file() or not previous.is_dir():
+        return rows
+    for folder in sorted(p for p in previous.iterdir() if p.is_dir()):
+        try:
+            paths = discover_bundles(folder)
+        except BundleError:
+            continue
+        rows += [_row(path) for path in paths]
+    return rows
+
+
+def _row(path: Path) -> _Row:
+    try:
+        manifest = BundleManifest.load(path, verify=False)
+        return (path, manifest.model_id, bundle_version(path), None)
+    except (BundleError, OSError) as exc:
+        return (path, None, None, str(exc))
 
 
 def _duplicate(model_id: str, folders: list[str]) -> str:

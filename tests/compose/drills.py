@@ -79,9 +79,11 @@ def post_frame(
     )
 
 
-def new_session(key: str) -> tuple[str, str]:
-    """A session made through nginx (on whichever replica): its id and model version."""
-    r = httpx.post(f"{URL}/sessions", json=SESSION, headers={"X-API-Key": key}, timeout=10.0)
+def new_session(key: str, n_antennas: int = 8) -> tuple[str, str]:
+    """A session made through nginx (on whichever replica) for the ULA's model of
+    ``n_antennas``: its id and model version."""
+    body = {**SESSION, "n_antennas": n_antennas}
+    r = httpx.post(f"{URL}/sessions", json=body, headers={"X-API-Key": key}, timeout=10.0)
     assert r.status_code == 201, r.text
     return r.json()["session_id"], r.json()["model_version"]
 
@@ -94,10 +96,14 @@ class Load(threading.Thread):
         super().__init__(daemon=True)
         self.key, self.frames = key, frames
         self.sessions: dict[str, list[str]] = {}  # session -> its answers' versions
+        self.routes: dict[str, list[np.ndarray]] = {}  # session -> its frames, when not ours
         self.sent, self.failed = 0, list[str]()
         self.done = threading.Event()
 
-    def join_session(self, session: str) -> None:
+    def join_session(self, session: str, frames: list[np.ndarray] | None = None) -> None:
+        """Send ``session`` frames too: ``frames`` (another model's), else the load's."""
+        if frames is not None:
+            self.routes = {**self.routes, session: frames}
         self.sessions = {**self.sessions, session: []}
 
     def run(self) -> None:
@@ -108,8 +114,8 @@ class Load(threading.Thread):
 
     def _round(self, client: httpx.Client) -> None:
         for session, versions in self.sessions.items():
-            n = len(versions)
-            frame = self.frames[n % len(self.frames)]
+            n, frames = len(versions), self.routes.get(session, self.frames)
+            frame = frames[n % len(frames)]
             self.sent += 1
             try:
                 r = post_frame(frame, n * FRAME_INTERVAL_S, self.key, session, client)

@@ -5,7 +5,8 @@ The bundles reach the replicas in an image: the runtime image with the bundles i
 one tag per set of bundles. ``docker service update --image`` replaces the replicas one at a
 time, each new one healthy (``/readyz``) before an old one stops; one that does not get healthy
 rolls the service back. The module trains tiny bundles, builds three such images (the trained
-bundles, a new version of ula-64, a broken ula-64), deploys the stack and removes it, its
+bundles; a new version of ula-64, carrying the trained ones in /models/.previous for the
+sessions pinned to them; a broken ula-64), deploys the stack and removes it, its
 images and volumes at the end, and leaves the swarm when it joined it. The first test, the stack
 file against the compose file, needs no engine (``make test`` runs it).
 """
@@ -121,7 +122,8 @@ def build_bundle_image(bundles: Path, tag: str) -> None:
 
 def make_bundle_images(work: Path) -> None:
     """Train the compose drills' tiny bundles, then an image of them, of a new version of
-    ula-64 (its manifest declaring one), and of a broken ula-64 (a graph failing its checksum)."""
+    ula-64 (its manifest declaring one) with the trained set as its previous versions, and of a
+    broken ula-64 (a graph failing its checksum)."""
     trained = work / "trained"
     trained.mkdir()
     os.chown(trained, 10001, 10001)  # the train image runs as uid 10001
@@ -138,6 +140,7 @@ def make_bundle_images(work: Path) -> None:
     dataclasses.replace(
         BundleManifest.load(new / "ula-64"), version=f"swarm-{int(time.time())}"
     ).write(new / "ula-64")
+    shutil.copytree(trained, new / ".previous" / "trained")
     build_bundle_image(new, IMAGES["new"])
     graph = broken / "ula-64" / "model.onnx"
     graph.write_bytes(graph.read_bytes()[:-64] + bytes(64))
@@ -235,37 +238,39 @@ def settled() -> dict[str, str] | None:
     return status if status.get("State") in ended else None
 
 
-def loaded(key: str, frames: list[np.ndarray], sessions: int) -> Load:
-    """A load over ``sessions`` new sessions, started."""
+def loaded(key: str, frames: list[np.ndarray], sessions: int, wide: int = 0) -> Load:
+    """A load over ``sessions`` new sessions of ``frames`` (ula-8's) and ``wide`` of ula-64,
+    started."""
     load = Load(key, frames)
     for _ in range(sessions):
         load.join_session(new_session(key)[0])
+    frames64 = route_frames(64)
+    for _ in range(wide):
+        load.join_session(new_session(key, 64)[0], frames64)
     load.start()
     return load
 
 
 @pytest.mark.compose
 def test_a_rolling_update_to_a_new_bundle_image_fails_no_frame(swarm: None) -> None:
-    """ula-64's new version in a new image while ula-8's sessions send frames through nginx:
-    no frame fails, every replica then serves the new ula-64, ula-8's sessions kept their
-    version. A ula-64 session from before is told to reset (its version is in no new replica),
-    and moves to the new version by the reset."""
+    """ula-64's new version in a new image while sessions of ula-8 and of ula-64 send frames
+    through nginx: no frame fails, each session keeps its version (a new replica serves the old
+    ula-64 from /models/.previous), every replica then serves the new ula-64 to new sessions,
+    and a reset naming the model moves an old ula-64 session onto it."""
     key, frames = api_keys()["fleet-a"], route_frames()
     (old,) = current_versions("ula-64")
     (ula8,) = current_versions("ula-8")
-    wide = httpx.post(
-        f"{URL}/sessions",
-        json={"array": "ULA", "n_antennas": 64},
-        headers={"X-API-Key": key},
-        timeout=10.0,
-    ).json()["session_id"]
+    wide, version = new_session(key, 64)
     frame64 = route_frames(64)[0]
-    assert post_frame(frame64, 0.0, key, wide).status_code == 200
-    load = loaded(key, frames, 4)
+    assert version == old and post_frame(frame64, 0.0, key, wide).status_code == 200
+    load = loaded(key, frames, 4, wide=4)
     start = time.monotonic()
     try:
         time.sleep(2.0)
         done = update(IMAGES["new"])
+        fresh = [new_session(key, 64) for _ in range(2)]
+        for session, _ in fresh:
+            load.join_session(session, route_frames(64))
         for _ in range(2):
             load.join_session(new_session(key)[0])
         time.sleep(3.0)
@@ -282,12 +287,20 @@ def test_a_rolling_update_to_a_new_bundle_image_fails_no_frame(swarm: None) -> N
     assert not load.failed, load.failed[:5]
     assert len(now) == 1 and now != {old}
     assert {t["Image"] for t in running_tasks()} == {IMAGES["new"]}
+    assert {version for _, version in fresh} == now
+    new_ids = {session for session, _ in fresh}
     for session, versions in load.sessions.items():
-        assert set(versions) == {ula8} and len(versions) > 3, session
-    stale = post_frame(frame64, FRAME_INTERVAL_S, key, wide)
-    assert stale.status_code == 409 and "reset" in stale.json()["detail"], stale.text
-    reset = httpx.post(f"{URL}/sessions/{wide}/reset", headers={"X-API-Key": key}, timeout=10.0)
-    assert reset.status_code == 200, reset.text
+        kept = now if session in new_ids else {old} if session in load.routes else {ula8}
+        assert set(versions) == kept and len(versions) > 3, (session, set(versions), kept)
+    pinned = post_frame(frame64, FRAME_INTERVAL_S, key, wide)
+    assert pinned.status_code == 200 and pinned.json()["model_version"] == old, pinned.text
+    reset = httpx.post(
+        f"{URL}/sessions/{wide}/reset",
+        json={"model": "ula-64"},
+        headers={"X-API-Key": key},
+        timeout=10.0,
+    )
+    assert reset.status_code == 200 and {reset.json()["model_version"]} == now, reset.text
     moved = post_frame(frame64, 2 * FRAME_INTERVAL_S, key, wide)
     assert moved.status_code == 200 and {moved.json()["model_version"]} == now, moved.text
 

@@ -4,8 +4,10 @@ on an app in this process (k-NN bundles: nothing trained here)."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import shutil
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -252,5 +254,80 @@ def test_a_session_stored_before_versions_is_pinned_at_its_next_frame(models: Pa
             current = app.state.hynn.models.find(KNN).version
             assert r.json()["model_version"] == current
             assert (await store.get(legacy.session_id)).model_version == current
+
+    asyncio.run(run())
+
+
+# --- previous versions: MODELS/.previous, found by a miss only ---------------------------------
+
+
+@contextlib.asynccontextmanager
+async def _pinned_session(
+    models: Path, store: MemorySessionStore
+) -> AsyncIterator[tuple[str, str]]:
+    """A session started on a server of ``models``: its id and version. The server runs on
+    (the memory store lives with it): the next server started is the restarted one."""
+    async with in_process(models, store=store) as (_, client):
+        started = (await client.post("/sessions", json={"model": KNN})).json()
+        assert (await _locate(client, 0.0, session_id=started["session_id"])).status_code == 200
+        yield started["session_id"], started["model_version"]
+
+
+def test_a_restarted_server_serves_a_previous_version_to_its_sessions_only(
+    models: Path, tiny_store: CsiStore, tmp_path: Path
+) -> None:
+    async def run() -> None:
+        store = MemorySessionStore()
+        async with _pinned_session(models, store) as (sid, old):
+            # Restarted with a new version current and the former folder under .previous.
+            shutil.copytree(models, tmp_path / "before")
+            replace_bundle(tiny_store, models / KNN, tmp_path / "v2", seed=1)
+            shutil.move(tmp_path / "before", models / ".previous" / "before")
+            async with in_process(models, store=store, admin_keys=["ops:secret"]) as (_, client):
+                (listed,) = (await client.get("/models")).json()
+                new = listed["version"]
+                assert new != old and listed["current"]
+                answers = [await _locate(client, 0.2 * i, session_id=sid) for i in range(1, 5)]
+                assert [r.status_code for r in answers] == [200] * 4, answers[0].text
+                assert {r.json()["model_version"] for r in answers} == {old}
+                fresh = (await client.post("/sessions", json={"model": KNN})).json()
+                assert fresh["model_version"] == new
+                assert (await _locate(client, 0.0, model=KNN)).json()["model_version"] == new
+                models_now = (await client.get("/models")).json()
+                assert {(m["version"], m["current"]) for m in models_now} == {
+                    (old, False),
+                    (new, True),
+                }
+                # A reload reads the folder's own bundles: the previous version stays spare.
+                r = await client.post("/admin/models/reload", headers=ADMIN)
+                assert [b["outcome"] for b in r.json()["bundles"]] == ["unchanged"]
+                assert r.json()["current"] == [f"{KNN}@{new}"]
+
+    asyncio.run(run())
+
+
+def test_a_previous_version_that_fails_its_checksum_is_a_409_not_a_500(
+    models: Path, tiny_store: CsiStore, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    async def run() -> None:
+        store = MemorySessionStore()
+        async with _pinned_session(models, store) as (sid, old):
+            previous = models / ".previous"
+            shutil.copytree(models / KNN, previous / f"{KNN}-old")  # a bundle itself, this time
+            replace_bundle(tiny_store, models / KNN, tmp_path / "v2", seed=1)
+            with (previous / f"{KNN}-old" / "model.onnx").open("ab") as f:
+                f.write(b"\0")
+            (previous / "junk").mkdir()  # a folder that is no bundle: not read
+            (previous / "torn").mkdir()
+            (previous / "torn" / "manifest.json").write_text("not json")
+            async with in_process(models, store=store) as (app, client):
+                refused = await _locate(client, 0.2, session_id=sid)
+                assert refused.status_code == 409 and "reset the session" in refused.text
+                errors = [str(getattr(r, "error", "")) for r in caplog.records]
+                assert any("sha256" in e and f"{KNN}-old" in e for e in errors), errors
+                assert old not in {s.version for s in app.state.hynn.models.loaded()}
+                reset = await client.post(f"/sessions/{sid}/reset", json={})
+                assert reset.status_code == 200 and reset.json()["model_version"] != old
+                assert (await _locate(client, 0.4, session_id=sid)).status_code == 200
 
     asyncio.run(run())
