@@ -112,11 +112,16 @@ def _tracking(grid: list[dict[str, Any]]) -> dict[int, float]:
     }
 
 
+#: The load test's server configurations that are fp32 with micro-batching: ``hynn demo``'s own
+#: server (``as-running``: ``hynn serve`` with its defaults) and the spawned one of that name.
+FP32_BATCHED = ("as-running", "fp32-batched")
+
+
 def _throughput(loadtest_json: Path) -> dict[int, float]:
     """The best fp32 micro-batched frames/s with binary bodies, per antenna count."""
     best: dict[int, float] = {}
     for p in json.loads(loadtest_json.read_text())["points"]:
-        if p["config"] == "fp32-batched" and p["encoding"] == "binary":
+        if p["config"] in FP32_BATCHED and p["encoding"] == "binary":
             n, rate = p["n_antennas"], p["summary"]["frames_per_s"]
             best[n] = max(best.get(n, 0.0), rate)
     return best

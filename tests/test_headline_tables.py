@@ -133,3 +133,26 @@ hynn_frames_total{model="ula-8"} 9.0
 
 def test_the_mean_nis_pools_a_models_versions_and_skips_models_without_fixes() -> None:
     assert nis_by_model(METRICS) == {"ula-8": {"fixes": 8.0, "mean_nis": 2.0}}
+
+
+def test_throughput_is_the_best_binary_rate_of_an_fp32_batched_server(tmp_path: Path) -> None:
+    from benchmarks.default_bundles import _throughput
+
+    def point(config: str, encoding: str, n: int, rate: float) -> dict[str, Any]:
+        return {
+            "config": config,
+            "encoding": encoding,
+            "n_antennas": n,
+            "summary": {"frames_per_s": rate},
+        }
+
+    points = [
+        point("as-running", "binary", 8, 900.0),
+        point("as-running", "binary", 8, 1400.0),
+        point("as-running", "json", 8, 2000.0),
+        point("int8-batched", "binary", 8, 3000.0),
+        point("fp32-batched", "binary", 64, 700.0),
+    ]
+    path = tmp_path / "loadtest.json"
+    path.write_text(json.dumps({"points": points}))
+    assert _throughput(path) == {8: 1400.0, 64: 700.0}
