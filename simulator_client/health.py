@@ -5,8 +5,10 @@ The live figures are the service's window of the model's latest accepted fixes (
 share inside the 95 % ellipse), and the verdict and its limits are the service's own (the same
 as its NIS-drift alert's); the test figures are the manifest's ``test_metrics.uncertainty``
 (the shares of test rows inside the stated 1- and 2-sigma ellipses) and, after ``hynn
-site-check --record``, its survey's 95 % share. Exit status: 0 when no version drifts (it fits,
-or has too few fixes to tell), 1 when one drifts, 2 when the service cannot be asked.
+site-check --record``, its survey's 95 % share. Exit status: 0 when no current version drifts
+(it fits, or has too few fixes to tell), 1 when one does, 2 when the service cannot be asked. A
+version a swap replaced stays in the table with its last window, but no longer decides the
+status: the version that now serves new sessions does.
 """
 
 from __future__ import annotations
@@ -21,9 +23,11 @@ _COLUMNS = ("model", "current", "fixes", "mean NIS", "inside 95 %", "test", "ver
 
 
 def drifting(models: list[dict[str, Any]]) -> list[str]:
-    """The ``model@version`` of every version whose window drifts."""
+    """The ``model@version`` of every current version whose window drifts."""
     return [
-        _name(m) for m in models if (m.get("live_calibration") or {}).get("verdict") == "drifting"
+        _name(m)
+        for m in models
+        if m.get("current") and (m.get("live_calibration") or {}).get("verdict") == "drifting"
     ]
 
 

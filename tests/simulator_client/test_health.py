@@ -71,14 +71,17 @@ def test_the_table_shows_live_and_test_figures_and_the_limits() -> None:
     assert "38 / 78 % within 1 / 2 sigma (39 / 86 expected)" in lines[2]
     assert "no fixes yet" in lines[3]
     assert lines[-1].startswith("drifting: mean NIS outside [1, 4] (2 while")
-    assert drifting(models) == ["ula-8@v1"]
+    assert drifting(models) == []  # v1 drifts, but a swap made v2 current
+    v2_drifts = [_model("v1", "fits"), _model("v2", "drifting", 6.5)]
+    assert drifting(v2_drifts) == ["ula-8@v2"]
 
 
 @pytest.mark.parametrize(
     ("answer", "code"),
     [
         ([_model("v2", "fits"), _model("v3", "too_few_fixes"), _model("v4", None)], 0),
-        ([_model("v1", "drifting", 0.4), _model("v2", "fits")], 1),
+        ([_model("v1", "drifting", 0.4), _model("v2", "fits")], 0),
+        ([_model("v1", "fits"), _model("v2", "drifting", 0.4)], 1),
         (ServiceError(401, "missing API key", "/models"), 2),
     ],
 )
