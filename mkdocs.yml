@@ -34,6 +34,7 @@ nav:
       - decisions/013-live-map-trail.md
       - decisions/014-synthetic-channel.md
       - decisions/015-scale-out.md
+      - decisions/016-model-health-nis.md
   - Reference:
       - Overview: reference/index.md
       - The wire protocol: reference/wire.md

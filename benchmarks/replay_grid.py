@@ -147,11 +147,15 @@ class Tunings:
 @dataclasses.dataclass(frozen=True)
 class Replayed:
     """One run through the filter: per frame, the filtered position (m), whether the filter
-    re-localised there and whether it went back to the track a re-localisation left."""
+    re-localised there, whether it went back to the track a re-localisation left, and an
+    accepted fix's normalised innovation squared (NaN where none): ``StepResult.fix_nis`` (the
+    service's health figure) and ``mahalanobis2`` (the same, re-localisations included)."""
 
     xy_m: np.ndarray  # [F, 2]
     reinitialised: np.ndarray  # [F] bool
     reverted: np.ndarray  # [F] bool
+    fix_nis: np.ndarray  # [F]
+    mahalanobis2: np.ndarray  # [F]
 
 
 def replay(
@@ -173,7 +177,8 @@ def replay(
     rng = np.random.default_rng([seed, CASES.index(case_name), n_antennas, 99])  # as the grid
     track = wheel_odometry(route, rng)
     n = len(fixes.t_s)
-    out = Replayed(np.full((n, 2), np.nan), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
+    flags, nan = np.zeros(n, dtype=bool), np.full(n, np.nan)
+    out = Replayed(np.full((n, 2), np.nan), flags, flags.copy(), nan, nan.copy())
     for k in range(len(track)) if odometry else sorted(frame_at):
         twist = None
         if odometry:
@@ -190,6 +195,10 @@ def replay(
         step = f.step(fixes.raw_xy_m[i], float(fixes.t_s[i]), twist, fixes.fix_covariance_m2(i))
         out.xy_m[i] = step.x[:2]
         out.reinitialised[i], out.reverted[i] = step.reinitialised, step.reverted
+        if step.fix_nis is not None:
+            out.fix_nis[i] = step.fix_nis
+        if step.accepted and step.mahalanobis2 is not None:
+            out.mahalanobis2[i] = step.mahalanobis2
     return out
 
 

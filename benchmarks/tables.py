@@ -514,12 +514,23 @@ def default_bundles(runs: list[Run]) -> list[str]:
 
 def _grid_nis_run(report: dict[str, Any]) -> list[str]:
     low, high = report["band"]
+    head = ["model", "accepted fixes", "mean NIS", f"in [{low}, {high}]"]
     rows = [
         [m, f"{f['fixes']:,.0f}", f"{f['mean_nis']:.2f}", "yes" if f["in_band"] else "NO"]
         for m, f in sorted(report["models"].items())
     ]
-    out = [f"- the grid: `{report['simulate']}`", ""]
-    return out + _table(["model", "accepted fixes", "mean NIS", f"in [{low}, {high}]"], rows)
+    if "simulate" in report:
+        return [f"- the grid: `{report['simulate']}`", "", *_table(head, rows)]
+    head += ["inside 95 %", "with the re-localisations (how many)", "fixes vs truth"]
+    head += ["lag-1 correlation (least / mean / most)"]
+    for row, (_, f) in zip(rows, sorted(report["models"].items()), strict=True):
+        row += [f"{100 * f['inside_95']:.1f} %"]
+        row += [f"{f['mean_with_relocalisations']:.2f} ({f['relocalisations']:.0f})"]
+        row += [f"{f['fix_nees_vs_truth']:.2f}"]
+        row += [" / ".join(f"{v:.2f}" for v in f["lag1_correlation"])]
+    seeds = " ".join(map(str, report["replay_seeds"]))
+    out = [f"- the grid replayed offline: seeds {seeds}, noise {', '.join(report['noise'])}", ""]
+    return out + _table(head, rows)
 
 
 def grid_nis(runs: list[Run]) -> list[str]:

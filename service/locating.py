@@ -265,7 +265,7 @@ async def locate_frames(
     if rejected:
         state.metrics.child(state.metrics.rejected, model.model_id).inc(rejected)
     if record.kalman_enabled and record.kalman.mode == "tuned":
-        nis = [s.mahalanobis2 for s in new if s.accepted and s.mahalanobis2 is not None]
+        nis = [s.fix_nis for s in new if s.fix_nis is not None]
         state.metrics.observe_fixes(model.model_id, model.version, nis)
     misfits = sum(1 for s in new if misfitting(s.fixes_outside))
     if misfits:

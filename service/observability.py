@@ -40,12 +40,15 @@ _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 _NIS_BUCKETS = (0.1, 0.5, 1.0, 1.39, 2.0, 3.0, 4.6, 5.99, 9.21, 13.8, 25.0, 50.0, 100.0, 1000.0)
 #: The latest accepted fixes of a model version that its calibration covers, per worker.
 CALIBRATION_WINDOW = 1000
-#: What a calibrated model's window shows: the chi-square(2) mean, and 95 % inside.
+#: What a calibrated model's window shows when its fixes err independently from frame to frame:
+#: the chi-square(2) mean, and 95 % inside. Fixes that err alike along a route show less: the
+#: prediction follows their error (docs/decisions/016-model-health-nis.md).
 EXPECTED_MEAN_NIS, EXPECTED_INSIDE_95 = 2.0, 1.0 - math.exp(-CHI2_95 / 2.0)
 #: A window drifts when its mean NIS leaves this range or fewer than this share of its fixes
 #: lie inside their 95 % ellipse (a session's misfit); with fewer fixes it tells nothing yet.
-#: The range and the count are the HynnModelNisDrift alert's (docker/prometheus/rules).
-NIS_DRIFT_RANGE = (1.0, 4.0)
+#: The range and the count are the HynnModelNisDrift alert's (docker/prometheus/rules); the
+#: lower bound is below the default bundles' 0.6-1.2 on the experiment grid.
+NIS_DRIFT_RANGE = (0.5, 4.0)
 DRIFT_MIN_INSIDE_95 = 1.0 - MISFIT_SHARE
 DRIFT_MIN_FIXES = 50
 #: A window's sums: (fixes, sum of their NIS, fixes within the 95 % quantile).
@@ -135,8 +138,8 @@ class Metrics:
         self.fix_nis = Histogram(
             "hynn_fix_nis",
             "Normalised innovation squared of the fixes the tuned filter accepted, against "
-            "the fix's stated covariance plus the prediction's: about 2 on average while the "
-            "model's stated errors hold.",
+            "the fix's stated covariance plus the prediction's (re-localisations left out): "
+            "about 1-2 on average while the model's stated errors hold.",
             ["model"],
             buckets=_NIS_BUCKETS,
             registry=r,

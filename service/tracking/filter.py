@@ -22,8 +22,7 @@ Four modes (:class:`~service.tracking.config.KalmanConfig`):
 - ``mcl``: Monte Carlo localisation, a particle filter (:mod:`service.tracking.mcl`).
 - ``adaptive``: ``tuned`` weighing fixes as its innovations tell (:mod:`service.tracking.adaptive`).
 
-The filter is rebuilt from a plain :class:`~service.tracking.state.FilterState` on every frame,
-so a session can live in any store (in-process or Redis) and several workers can share it.
+Each frame rebuilds it from a plain ``FilterState``, so a session lives in any store, any worker.
 """
 
 from __future__ import annotations
@@ -396,5 +395,6 @@ class TrackFilter:
             heading=self.state.x[2] if unicycle_model else None,
             wheel_scale=self.state.x[motion.SCALE] if unicycle_model else None,
             reverted=reverted,
+            fix_nis=d2 if accepted and not reinitialised and not self.paper else None,
             fixes_outside=None if self.paper else outside_share(self.state.fit),
         )

@@ -174,6 +174,11 @@ class StepResult:
     wheel_scale: float | None = None
     #: the filter went back to the track its latest re-localisation left (:class:`LeftTrack`)
     reverted: bool = False
+    #: the model's health figure of an accepted fix that did not re-localise: its normalised
+    #: innovation squared (``mahalanobis2``); None for any other frame, and in the ``paper`` and
+    #: ``mcl`` modes (a re-localisation's distance tells how far the robot went, not how the
+    #: model errs: docs/decisions/016-model-health-nis.md)
+    fix_nis: float | None = None
     #: the share of the session's fixes outside their stated 95 % ellipse, from how far its
     #: latest ones erred (None: too few; :func:`~service.tracking.fixes.outside_share`)
     fixes_outside: float | None = None

@@ -168,7 +168,7 @@ def test_a_changed_site_drifts_and_a_hot_swapped_bundle_brings_it_back(
         sent = _robots_until_refilled(client, ChannelParams(), seed=1)
         before = _live(client)
         figures.append(("default site", sent, before))
-        assert before["verdict"] == "fits" and low <= before["mean_nis"] <= high
+        assert before["verdict"] == "fits" and low <= before["mean_nis"] <= high, before
         assert _health(server).returncode == 0
 
         sent = _robots_until_refilled(client, CHANGED, seed=2)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from service.tracking import motion
-from service.tracking.config import FilterTuning, KalmanConfig
+from service.tracking.config import FilterTuning, KalmanConfig, KalmanMode
 from service.tracking.filter import TrackFilter
 from service.tracking.state import Odometry
 
@@ -269,3 +269,22 @@ def test_a_kidnapping_that_turns_the_robot_finds_its_heading_with_odometry(turn:
         assert not f.state.hypotheses, seed  # resolved
         assert f.state.x is not None
         assert abs(motion.wrap(f.state.x[2] - heading)) < np.radians(10), seed
+
+
+@pytest.mark.parametrize("mode", ["tuned", "paper"])
+def test_the_health_figure_counts_accepted_fixes_that_do_not_relocalise(mode: KalmanMode) -> None:
+    """``fix_nis`` is an accepted fix's NIS; a re-localisation (its distance tells how far the
+    robot went, not how the model errs) and a rejected fix give none, nor does ``paper``."""
+    f = TrackFilter(KalmanConfig(mode=mode, initial_speed_std=0.1), STATED_M**2 * np.eye(2))
+    f.set_pose([0.0, 0.0], t=0.0)
+    rng = np.random.default_rng(0)
+    steps = [f.step(rng.normal(0.0, STATED_M, 2), 0.2 * k) for k in range(1, 30)]
+    if mode == "paper":
+        assert all(s.fix_nis is None for s in steps)
+        return
+    assert all(s.accepted and s.fix_nis == s.mahalanobis2 for s in steps)
+    assert 0.5 < np.mean([s.fix_nis for s in steps]) < 4.0
+    rejected = f.step(np.array([0.3, 0.0]), 6.2)  # 6 sigma: gated out, no kidnapping yet
+    assert not rejected.accepted and rejected.fix_nis is None
+    jump = f.step(np.array([1.0, 0.8]), 6.4)  # beyond jump_chi2: re-localises at once
+    assert jump.reinitialised and jump.mahalanobis2 is not None and jump.fix_nis is None

@@ -45,17 +45,18 @@ groups:
           summary: "the session store (Redis) fails the locators' calls"
           description: "{{ $value | humanize }} failed store calls a second: session routes answer 503."
 
-      # A calibrated model's mean NIS is about 2; at least 50 accepted fixes in the window.
+      # A calibrated model's mean NIS is about 2, less when its fixes err alike along a route
+      # (0.6-1.2 for the default bundles); at least 50 accepted fixes in the window.
       - alert: HynnModelNisDrift
         expr: >
-          (model:hynn_fix_nis:mean5m < 1 or model:hynn_fix_nis:mean5m > 4)
+          (model:hynn_fix_nis:mean5m < 0.5 or model:hynn_fix_nis:mean5m > 4)
           and on (model) model:hynn_fixes_accepted:rate5m * 300 >= 50
         for: 10m
         labels:
           severity: ticket
         annotations:
-          summary: "{{ $labels.model }}'s mean NIS left [1, 4]"
-          description: "Mean NIS {{ $value | humanize }} over 5 minutes, about 2 while the model's stated errors hold."
+          summary: "{{ $labels.model }}'s mean NIS left [0.5, 4]"
+          description: "Mean NIS {{ $value | humanize }} over 5 minutes, 2 or less while the model's stated errors hold."
 
       # A calibrated model's fixes are rejected about 1 % of the time (the gate is the
       # chi-square(2) 99 % quantile); at least 50 fixes in the window.

@@ -200,7 +200,7 @@ tests:
         alertname: HynnSessionStoreUnavailable
         exp_alerts: []
 
-  # --- mean NIS leaving [1, 4] -----------------------------------------------------------
+  # --- mean NIS leaving [0.5, 4] ---------------------------------------------------------
   - interval: 15s
     input_series:
       # ula-8 calibrated (mean 2), over two replicas and two versions.
@@ -212,13 +212,13 @@ tests:
         values: '0+20x80'
       - series: 'hynn_fix_nis_count{instance="b:8000",model="ula-8",version="v2"}'
         values: '0+10x80'
-      # ula-64 over-confident (mean 8), ula-32 under-confident (mean 0.5).
+      # ula-64 over-confident (mean 8), ula-32 under-confident (mean 0.3).
       - series: 'hynn_fix_nis_sum{instance="a:8000",model="ula-64"}'
         values: '0+80x80'
       - series: 'hynn_fix_nis_count{instance="a:8000",model="ula-64"}'
         values: '0+10x80'
       - series: 'hynn_fix_nis_sum{instance="a:8000",model="ula-32"}'
-        values: '0+5x80'
+        values: '0+3x80'
       - series: 'hynn_fix_nis_count{instance="a:8000",model="ula-32"}'
         values: '0+10x80'
       # ula-16 mean 8 on 20 fixes in 5 min: too few to say.
@@ -237,14 +237,14 @@ tests:
               severity: ticket
               model: ula-32
             exp_annotations:
-              summary: "ula-32's mean NIS left [1, 4]"
-              description: "Mean NIS 500m over 5 minutes, about 2 while the model's stated errors hold."
+              summary: "ula-32's mean NIS left [0.5, 4]"
+              description: "Mean NIS 300m over 5 minutes, 2 or less while the model's stated errors hold."
           - exp_labels:
               severity: ticket
               model: ula-64
             exp_annotations:
-              summary: "ula-64's mean NIS left [1, 4]"
-              description: "Mean NIS 8 over 5 minutes, about 2 while the model's stated errors hold."
+              summary: "ula-64's mean NIS left [0.5, 4]"
+              description: "Mean NIS 8 over 5 minutes, 2 or less while the model's stated errors hold."
 
   - interval: 15s
     input_series:  # drift that clears: mean 8 for 15 min, then 2
@@ -260,8 +260,8 @@ tests:
               severity: ticket
               model: ula-8
             exp_annotations:
-              summary: "ula-8's mean NIS left [1, 4]"
-              description: "Mean NIS 8 over 5 minutes, about 2 while the model's stated errors hold."
+              summary: "ula-8's mean NIS left [0.5, 4]"
+              description: "Mean NIS 8 over 5 minutes, 2 or less while the model's stated errors hold."
       - eval_time: 25m
         alertname: HynnModelNisDrift
         exp_alerts: []
