@@ -538,11 +538,34 @@ def grid_nis(runs: list[Run]) -> list[str]:
     return _each(runs, _grid_nis_run)
 
 
+def _array_ranking_run(report: dict[str, Any]) -> list[str]:
+    arrays = report["arrays"]
+    first = next(iter(arrays.values()))
+    distances, pitches = list(first["near"]), list(first["knn"])
+    head = ["array", *(f"alike at {d} mm" for d in distances), "alike beyond 200 mm (p99)"]
+    head += [f"k-NN, {p} mm grid (mm)" for p in pitches]
+    rows = []
+    for name, f in arrays.items():
+        row = [name, *(f"{f['near'][d]:.3f}" for d in distances), f"{f['far_p99']:.3f}"]
+        rows.append(row + [f"{f['knn'][p]['mean_error_mm']:.1f}" for p in pitches])
+    out = [f"- {report['antennas']} antennas; k-NN on {report['side_mm']:g} mm patches", ""]
+    return out + _table(head, rows)
+
+
+def array_ranking(runs: list[Run]) -> list[str]:
+    """The arrays' fingerprints on the synthetic channel (``benchmarks/array_ranking.py``)."""
+    return _each(runs, _array_ranking_run)
+
+
 #: Each benchmark's directory under ``benchmarks/results/``: its section title and its renderer
 #: (a set's runs, sorted by name, to Markdown lines).
 BENCHMARKS: dict[str, tuple[str, Callable[[list[Run]], list[str]]]] = {
     "default_bundles": ("The default bundles (`benchmarks/default_bundles.py`)", default_bundles),
     "grid_nis": ("The models' NIS on the experiment grid (`benchmarks/grid_nis.py`)", grid_nis),
+    "array_ranking": (
+        "The arrays' fingerprints on the synthetic channel (`benchmarks/array_ranking.py`)",
+        array_ranking,
+    ),
     "bench_channel": ("The synthetic channel (`benchmarks/bench_channel.py`)", bench_channel),
     "bench_kalman": ("The tracking filter a frame (`benchmarks/bench_kalman.py`)", bench_kalman),
     "bench_mcl": ("The particle filter a frame (`benchmarks/bench_mcl.py`)", bench_mcl),
