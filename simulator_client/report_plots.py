@@ -60,6 +60,8 @@ def _legend(fig: Any, ax: Any) -> None:
     """One legend for the figure, each label once."""
     handles, labels = ax.get_legend_handles_labels()
     unique = dict(zip(labels, handles, strict=False))
+    if not unique:
+        return
     fig.legend(unique.values(), unique.keys(), loc="upper center", ncol=len(unique))
 
 
@@ -174,10 +176,13 @@ def plot_routes(records: Sequence[RunRecord], case: str, out: Path) -> Path:
 
 
 def plot_errors(records: Sequence[RunRecord], case: str, out: Path) -> Path:
-    """Error over time, raw and each filter; the kidnapping marked."""
+    """Error over time, raw and each filter; the kidnapping marked. The unblocked runs, or
+    (a grid of blocked runs only) those of the case's first blockage."""
     plt = _pyplot()
     _, noises, antennas, kalman = grid_axes(records)
     idx = by_key(records)
+    blockages = [r.key.blockage for r in records if r.key.case == case]
+    shown = "none" if "none" in blockages else blockages[0]
     fig, axes = plt.subplots(
         len(noises),
         len(antennas),
@@ -188,7 +193,8 @@ def plot_errors(records: Sequence[RunRecord], case: str, out: Path) -> Path:
     for i, noise in enumerate(noises):
         for j, n in enumerate(antennas):
             ax = axes[i][j]
-            runs = [idx[k] for k in (RunKey(case, noise, n, m) for m in kalman) if k in idx]
+            keys = (RunKey(case, noise, n, m, shown) for m in kalman)
+            runs = [idx[k] for k in keys if k in idx]
             if runs:
                 ax.plot(
                     runs[0].t_s,

@@ -3,6 +3,8 @@ parsing, and the report's blocked rows."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -14,7 +16,7 @@ from simulator_client.blockage import blocker_sets, cabinet_of, los_power
 from simulator_client.csi_source import ChannelCsi, DatasetCsi
 from simulator_client.experiment import ExperimentConfig, make_frames
 from simulator_client.records import RunKey, RunRecord
-from simulator_client.report import markdown, mean_error_table
+from simulator_client.report import markdown, mean_error_table, write_report
 from simulator_client.robot import epuck2
 from simulator_client.route import simulate
 from simulator_client.world import load_case
@@ -121,3 +123,12 @@ def test_the_report_has_blocked_rows_and_the_blocked_frames_errors() -> None:
     assert "Tuned filter at or below the raw error in 1 of 1 cells." in text
     plain = mean_error_table(records[:2], "TC1").splitlines()
     assert plain[0].startswith("| noise | Kalman |")  # no blockage column without blockage
+
+
+def test_a_grid_of_blocked_runs_only_is_plotted(tmp_path: Path) -> None:
+    """``hynn simulate --blockage person`` runs no unblocked run: its error plot shows the
+    blocked ones (it had no line to draw, and no legend to make, before)."""
+    records = [_run(k, "person", 0.1, 0.5) for k in ("off", "tuned")]
+    report = write_report(records, tmp_path, {"csi": "SYNTHETIC test frames", "url": "none"})
+    assert (tmp_path / "error_TC1.png").stat().st_size > 0
+    assert "## Blockage events" in report.read_text()
