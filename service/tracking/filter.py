@@ -46,6 +46,7 @@ from service.tracking.fixes import (
 from service.tracking.kidnap import (
     follow_left_track,
     kidnapped,
+    left_track_scale,
     relocalisation,
     weigh_left_track,
 )
@@ -195,7 +196,8 @@ class TrackFilter:
         if odometry is not None:
             x, P = self._apply_odometry(x, P, odometry)
         if self.state.left_track is not None:
-            follow_left_track(self.state.left_track, dt, odometry, self.tuning)
+            q = adaptive.process_noise(self.state, self.config)
+            follow_left_track(self.state.left_track, dt, odometry, self.tuning, q)
         if zv is None:
             return self._finish(x, P, accepted=False, reinitialised=False, d2=None)
         return self._correct(x, P, zv, Rz)
@@ -217,7 +219,7 @@ class TrackFilter:
         k, kept = self._misfit_now()
         left = self.state.left_track
         reverted = left is not None and self._judge_left_track(
-            left, x, P, z, scaled(max(self.tuning.odometry_fix_covariance_scale, k), R)
+            left, x, P, z, scaled(max(left_track_scale(left, self.tuning), k), R)
         )
         if reverted:
             assert left is not None
@@ -301,11 +303,9 @@ class TrackFilter:
         """Restart where the newest ``m`` fixes put the robot (:func:`relocalisation`).
 
         The heading went with the pose: a bank of heading hypotheses (or, without odometry,
-        the constant-velocity track) finds it again from the fixes that follow. An odometry
-        track with a known heading is kept aside (:class:`LeftTrack`) for the fixes to judge."""
-        left = None
-        if self.state.model == "unicycle" and not self.state.hypotheses:
-            left = LeftTrack(x, P, self.state.recent_fixes[:-m])
+        the constant-velocity track) finds it again from the fixes that follow. The track left
+        (not a bank) is kept aside (:class:`LeftTrack`) for the fixes to judge."""
+        left = None if self.state.hypotheses else LeftTrack(x, P, self.state.recent_fixes[:-m])
         recent = self.state.recent_fixes[-m:]
         pose, position_cov, kept = relocalisation(x, recent, k, self.tuning.fix_covariance_scale)
         self._initialise(pose, position_cov=position_cov)
@@ -320,11 +320,9 @@ class TrackFilter:
         after ``revert_fixes`` fixes."""
         weigh_left_track(left, x, P, z, R)
         if left.llr > self.tuning.revert_llr:
-            self._store(left.x, left.P, "unicycle")
-            self.state.hypotheses = []
-            self.state.recent_fixes = left.recent_fixes
-            self.state.rejections = 0
-            self.state.left_track = None
+            self._store(left.x, left.P, "unicycle" if len(left.x) > 4 else "constant_velocity")
+            self.state.hypotheses, self.state.recent_fixes = [], left.recent_fixes
+            self.state.rejections, self.state.left_track = 0, None
             return True
         if left.fixes >= self.tuning.revert_fixes:
             self.state.left_track = None

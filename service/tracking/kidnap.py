@@ -3,10 +3,11 @@ track it left.
 
 Rejected fixes are kept, and the filter re-localises at them only when a group of them agree
 with each other and jumped away from the fixes before (a kidnapped robot: the fixes are
-consistent, the track is not), never after a run of scattered outliers. An odometry track that
-re-localised keeps the track it left (:class:`~service.tracking.state.LeftTrack`),
-dead-reckoned, for a few fixes, and goes back to it when they favour it: two noisy fixes that
-err alike can pass for a kidnapping.
+consistent, the track is not), never after a run of scattered outliers. A track that
+re-localised keeps the track it left (:class:`~service.tracking.state.LeftTrack`), dead-reckoned
+on the odometry or predicted at constant velocity, for a few fixes, and goes back to it when they
+favour it: two noisy fixes that err alike, or a fix made while a body blocked the line of sight,
+can pass for a kidnapping.
 """
 
 from __future__ import annotations
@@ -93,10 +94,26 @@ def relocalisation(
     return pose, position_cov, kept
 
 
+def left_track_scale(left: LeftTrack, tuning: FilterTuning) -> float:
+    """The multiple of a fix's covariance the left track is judged with: its update's."""
+    if len(left.x) > 4:
+        return tuning.odometry_fix_covariance_scale
+    return tuning.fix_covariance_scale
+
+
 def follow_left_track(
-    left: LeftTrack, dt: float, odometry: Odometry | None, tuning: FilterTuning
+    left: LeftTrack,
+    dt: float,
+    odometry: Odometry | None,
+    tuning: FilterTuning,
+    process_noise: float,
 ) -> None:
-    """Dead-reckon the track a re-localisation left on the same odometry."""
+    """Carry the track a re-localisation left to the frame's time: a unicycle dead-reckoned
+    on the same odometry, a constant-velocity track predicted with ``process_noise``."""
+    if len(left.x) == 4:
+        if dt > 0.0:
+            left.x, left.P = motion.cv_predict(left.x, left.P, dt, process_noise)
+        return
     x, P = unicycle.predict(left.x, left.P, dt, tuning) if dt > 0.0 else (left.x, left.P)
     if odometry is not None:
         z, R = unicycle.twist(odometry, tuning)

@@ -41,8 +41,9 @@ class Odometry:
 
 @dataclass
 class LeftTrack:
-    """A unicycle track a re-localisation left: its state, the fixes it held, and how much
-    better than the new track (log-likelihood ratio) the fixes since explained it."""
+    """A track a re-localisation left (a unicycle's 6 states, or a constant-velocity track's
+    4): its state, the fixes it held, and how much better than the new track (log-likelihood
+    ratio) the fixes since explained it."""
 
     x: list[float]
     P: list[list[float]]

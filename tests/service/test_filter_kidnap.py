@@ -136,13 +136,14 @@ def test_one_fix_beyond_jump_chi2_relocalises_at_once(odometry: bool) -> None:
 
 def test_a_single_wild_fix_costs_one_frame() -> None:
     """The price of the single-fix rule: a confident fix 1 m off (20 sigma; the bundles' own
-    fixes never went beyond 12) moves the track, and the next fix moves it back."""
+    fixes never went beyond 12; a body blocking the line of sight can make one) moves the
+    track, and the next fix takes it back to the track it left, without re-localising."""
     at = 200  # a fix step
     i = at // FRAME_EVERY - 1
     for seed in range(3):
         reinit, err, raw = _run(STATED_M, False, kidnapped=False, seed=seed, outlier_at=at)
-        assert [j for j, r in enumerate(reinit) if r] == [i, i + 1], seed
-        assert err[i] > 0.5 and np.all(err[i + 1 : i + 20] < 4 * STATED_M), seed
+        assert [j for j, r in enumerate(reinit) if r] == [i], seed
+        assert err[i] > 0.5 and np.all(err[i + 1 : i + 20] < 2 * STATED_M), seed
 
 
 def test_scattered_outliers_with_odometry_never_relocalise() -> None:
