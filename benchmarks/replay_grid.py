@@ -46,7 +46,7 @@ from service.tracking.area import Area
 from service.tracking.config import AdaptiveTuning, FilterTuning, KalmanConfig
 from service.tracking.filter import TrackFilter
 from service.tracking.state import Odometry
-from simulator_client.csi_source import open_source
+from simulator_client.csi_source import RouteFrames, open_source
 from simulator_client.experiment import ExperimentConfig, arena_polygon, make_frames
 from simulator_client.records import RunKey, RunRecord
 from simulator_client.route import simulate, wheel_odometry
@@ -76,26 +76,39 @@ class Fixes:
 Cell = tuple[str, str, int]  # case, noise level, antennas
 
 
+class Bundle:
+    """One bundle's ONNX graph, as the service runs it: positions, stds and correlations."""
+
+    def __init__(self, path: Path) -> None:
+        self.session = ort_session(path / "model.onnx", threads=0)
+        manifest = json.loads((path / "manifest.json").read_text())
+        self.layout, self.correlated = (
+            manifest["feature_layout"],
+            manifest.get("correlation_output"),
+        )
+
+    def fixes(self, frames: RouteFrames) -> Fixes:
+        x = convert_layout(frames.features, "polar", self.layout)
+        raw = ort_predict(self.session, x) / 1000.0
+        std = ort_predict(self.session, x, output=UNCERTAINTY_OUTPUT_NAME) / 1000.0
+        corr = None
+        if self.correlated:
+            corr = ort_predict(self.session, x, output=CORRELATION_OUTPUT_NAME)[:, 0]
+        return Fixes(frames.t_s, frames.xy_m, raw, std, corr)
+
+
 def grid_fixes(models: Path, store: Path, seed: int, n: int) -> dict[Cell, Fixes]:
     """The fixes of every cell of ``n`` antennas for one seed, as ``hynn simulate --seed SEED``
     would get them."""
     setup = open_source("channel", store, "ULA", seed)
     config = ExperimentConfig(seed=seed)
+    bundle = Bundle(models / f"ula-{n}")
     out = {}
-    session = ort_session(models / f"ula-{n}" / "model.onnx", threads=0)
-    manifest = json.loads((models / f"ula-{n}" / "manifest.json").read_text())
-    layout, correlated = manifest["feature_layout"], manifest.get("correlation_output")
     for case in CASES:
         route = simulate(case)
         for noise in NOISE_LEVELS:
             frames = make_frames(route, setup.source, config, n, noise, setup.noise)
-            x = convert_layout(frames.features, "polar", layout)
-            raw = ort_predict(session, x) / 1000.0
-            std = ort_predict(session, x, output=UNCERTAINTY_OUTPUT_NAME) / 1000.0
-            corr = None
-            if correlated:
-                corr = ort_predict(session, x, output=CORRELATION_OUTPUT_NAME)[:, 0]
-            out[case, noise, n] = Fixes(frames.t_s, frames.xy_m, raw, std, corr)
+            out[case, noise, n] = bundle.fixes(frames)
     return out
 
 

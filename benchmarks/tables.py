@@ -557,11 +557,67 @@ def array_ranking(runs: list[Run]) -> list[str]:
     return _each(runs, _array_ranking_run)
 
 
+def _array_tradeoff_run(report: dict[str, Any]) -> list[str]:
+    head = ["array", "antennas", "HyNN (mm)", "k-NN (mm)", "HyNN / k-NN"]
+    head += ["HyNN, high noise", "k-NN, high noise", "parameters", "ONNX (MB)", "training (s)"]
+    rows = []
+    for r in report["rows"]:
+        clean, high = r["none"], r["high"]
+        row = [r["array"], str(r["antennas"]), f"{clean['hynn_mm']:.1f}", f"{clean['knn_mm']:.1f}"]
+        row += [f"{clean['ratio']:.2f}", f"{high['hynn_mm']:.1f}", f"{high['knn_mm']:.1f}"]
+        row += [f"{r['parameters']:,}", f"{r['onnx_bytes'] / 1e6:.1f}"]
+        rows.append(row + [f"{r['train_seconds']:,.0f} ({r['threads']} threads)"])
+    out = [f"- stage: `{st['command']}` ({st['seconds']:,.0f} s)" for st in report["steps"]]
+    return [*out, "", "Mean error on the spatial split's test ground:", "", *_table(head, rows)]
+
+
+def array_tradeoff(runs: list[Run]) -> list[str]:
+    """The arrays' cost and accuracy (``benchmarks/array_tradeoff.py``)."""
+    return _each(runs, _array_tradeoff_run)
+
+
+def _blockage_grid_run(report: dict[str, Any]) -> list[str]:
+    rows = report["rows"]
+    tuning = " ".join(report["tuning"]) or "the defaults"
+    out = [f"- seeds {' '.join(map(str, report['seeds']))}; tuning: {tuning}"]
+    out += [
+        f"- the tuned filter at or below the raw error in {report['at_or_below_raw']} of "
+        f"{report['cells']} blocked cells; a false re-localisation the unblocked run has not "
+        f"in {report['false_relocalisation_cells']}",
+        "",
+    ]
+    head = ["case", "blockage", "noise", "antennas", "odometry", "blocked frames", "raw (mm)"]
+    head += ["tuned (mm)", "false re-localisations (unblocked)", "taken back"]
+    table = []
+    for r in rows:
+        if (
+            r["at_or_below_raw"]
+            and r["false_relocalisations"] <= r["unblocked_false_relocalisations"]
+        ):
+            continue
+        table.append([r["case"], r["blockage"], r["noise"], str(r["antennas"]),
+                      "yes" if r["odometry"] else "no", f"{r['blocked_frames']} of {r['frames']}",
+                      f"{r['raw_mm']:.1f}", f"{r['tuned_mm']:.1f}",
+                      f"{r['false_relocalisations']} ({r['unblocked_false_relocalisations']})",
+                      str(r["taken_back"])])  # fmt: skip
+    return out + ["The cells above raw or with a false re-localisation:", "", *_table(head, table)]
+
+
+def blockage_grid(runs: list[Run]) -> list[str]:
+    """The blockage events replayed (``benchmarks/blockage_grid.py``)."""
+    return _each(runs, _blockage_grid_run)
+
+
 #: Each benchmark's directory under ``benchmarks/results/``: its section title and its renderer
 #: (a set's runs, sorted by name, to Markdown lines).
 BENCHMARKS: dict[str, tuple[str, Callable[[list[Run]], list[str]]]] = {
     "default_bundles": ("The default bundles (`benchmarks/default_bundles.py`)", default_bundles),
     "grid_nis": ("The models' NIS on the experiment grid (`benchmarks/grid_nis.py`)", grid_nis),
+    "array_tradeoff": (
+        "The arrays' cost and accuracy (`benchmarks/array_tradeoff.py`)",
+        array_tradeoff,
+    ),
+    "blockage_grid": ("Blocked line of sight (`benchmarks/blockage_grid.py`)", blockage_grid),
     "array_ranking": (
         "The arrays' fingerprints on the synthetic channel (`benchmarks/array_ranking.py`)",
         array_ranking,
