@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 
 from benchmarks.grid_nis import nis_by_model
-from benchmarks.tables import README_BEGIN, README_END, main, readme, render
+from benchmarks.tables import README_BEGIN, README_END, main, readme, readme_begin, render
 
 PROVENANCE = {
     "command": ["python", "benchmarks/default_bundles.py"],
@@ -156,3 +156,20 @@ def test_throughput_is_the_best_binary_rate_of_an_fp32_batched_server(tmp_path: 
     path = tmp_path / "loadtest.json"
     path.write_text(json.dumps({"points": points}))
     assert _throughput(path) == {8: 1400.0, 64: 700.0}
+
+
+def test_the_readme_has_the_arrays_trade_off_below_the_default_bundles(tmp_path: Path) -> None:
+    """A second generated table: the newest ``array_tradeoff`` file's spatial-split errors."""
+    results = _results(tmp_path, {"2026-12-24-bbbbbbb": _default_bundles(41.3)})
+    row = {"array": "DIS", "antennas": 16, "none": {"hynn_mm": 73.3, "knn_mm": 261.7}}
+    folder = results / "array_tradeoff" / "2026-12-24-ccccccc"
+    folder.mkdir(parents=True)
+    (folder / "tradeoff.json").write_text(json.dumps({"provenance": PROVENANCE, "rows": [row]}))
+    arrays = readme_begin("array_tradeoff")
+    text = readme(f"{README}{arrays}\n| stale |\n{README_END}\nend\n", results)
+    assert "| random split, no noise | 41.3 | 19.0 |" in text
+    assert text.split(arrays, 1)[1].startswith("\n\n| array | antennas | HyNN (mm) | k-NN (mm) |")
+    assert "| DIS | 16 | 73.3 | 261.7 |" in text and "| stale |" not in text
+    assert text.endswith(f"{README_END}\nend\n") and readme(text, results) == text
+    with pytest.raises(SystemExit, match="array_tradeoff"):
+        readme(README, results)  # a README without the block
