@@ -5,13 +5,18 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 
+from csi.channel import synthesise_store
+from csi.geometry import antenna_indices, array_geometry
 from service.api.ui import ASSETS, STATIC
 from service.store.records import TRAIL_FIELDS, TRAIL_LENGTH
+from tests.service.bundles import write_knn_bundle
 from tests.service.conftest import Redis, Server, ServerFactory, events
 from tests.service.frames import features_bytes, frames_at, straight_route_mm
 
@@ -136,3 +141,24 @@ def test_feed_of_one_server_shows_the_frames_another_served(
             post_frames(ca, session, [0.4])
             (s,) = next_update(stream)["sessions"]
             assert [row[0] for row in s["rows"]] == [3] and s["frames"] == 3
+
+
+def test_the_map_places_a_distributed_arrays_elements_around_the_area(
+    server_factory: ServerFactory, tmp_path: Path
+) -> None:
+    """A DIS bundle's entry in the map: one element of each of the eight sub-arrays around the
+    area, where ``csi.geometry`` (the shared files' positions) puts them, which the page draws
+    and fits its view to."""
+    store = synthesise_store(tmp_path / "dis-100mm", pitch_mm=100.0, array="DIS")
+    models = tmp_path / "models"
+    write_knn_bundle(store, 8, models / "dis-8-knn")
+    server = server_factory(models=models)
+    with server.client() as client, client.stream("GET", "/live") as response:
+        name, world = next(events(response))
+    entry = world["models"]["dis-8-knn"]
+    expected = array_geometry("DIS").positions_mm[list(antenna_indices("DIS", 8)), :2] / 1000
+    assert name == "map" and entry["array"] == "DIS" and entry["n_antennas"] == 8
+    assert np.allclose(entry["antennas"], expected, atol=1e-4)
+    centre = np.array([-0.04, 2.59])  # the four squares' centre (m)
+    bearings = np.degrees(np.arctan2(*(np.array(entry["antennas"]) - centre).T[::-1])) % 360
+    assert np.all(np.diff(np.sort(bearings)) > 20)  # all around it, not on one side
