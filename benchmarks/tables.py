@@ -669,17 +669,17 @@ def render(results: Path) -> str:
 
 
 def array_tradeoff_short(report: dict[str, Any]) -> list[str]:
-    """The README's trade-off table: the spatial split's mean error, HyNN beside k-NN."""
-    rows = [
-        [
-            r["array"],
-            str(r["antennas"]),
-            f"{r['none']['hynn_mm']:.1f}",
-            f"{r['none']['knn_mm']:.1f}",
-        ]
-        for r in report["rows"]
-    ]
-    return _table(["array", "antennas", "HyNN (mm)", "k-NN (mm)"], rows)
+    """The README's trade-off table: per array and antenna count, the spatial split's mean
+    error, HyNN / k-NN."""
+    antennas = sorted({r["antennas"] for r in report["rows"]})
+    cells: dict[str, dict[int, str]] = {}
+    for r in report["rows"]:
+        clean = r["none"]
+        cells.setdefault(r["array"], {})[r["antennas"]] = (
+            f"{clean['hynn_mm']:.1f} / {clean['knn_mm']:.1f}"
+        )
+    rows = [[a, *(c.get(n, "-") for n in antennas)] for a, c in cells.items()]
+    return _table(["HyNN / k-NN (mm)", *(f"{n} antennas" for n in antennas)], rows)
 
 
 #: The README's generated tables: each from its benchmark's newest result file.

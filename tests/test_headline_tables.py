@@ -168,8 +168,8 @@ def test_the_readme_has_the_arrays_trade_off_below_the_default_bundles(tmp_path:
     arrays = readme_begin("array_tradeoff")
     text = readme(f"{README}{arrays}\n| stale |\n{README_END}\nend\n", results)
     assert "| random split, no noise | 41.3 | 19.0 |" in text
-    assert text.split(arrays, 1)[1].startswith("\n\n| array | antennas | HyNN (mm) | k-NN (mm) |")
-    assert "| DIS | 16 | 73.3 | 261.7 |" in text and "| stale |" not in text
+    assert text.split(arrays, 1)[1].startswith("\n\n| HyNN / k-NN (mm) | 16 antennas |")
+    assert "| DIS | 73.3 / 261.7 |" in text and "| stale |" not in text
     assert text.endswith(f"{README_END}\nend\n") and readme(text, results) == text
     with pytest.raises(SystemExit, match="array_tradeoff"):
         readme(README, results)  # a README without the block
