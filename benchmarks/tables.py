@@ -573,7 +573,8 @@ def _array_tradeoff_run(report: dict[str, Any]) -> list[str]:
         row = [r["array"], str(r["antennas"]), f"{clean['hynn_mm']:.1f}", f"{clean['knn_mm']:.1f}"]
         row += [f"{clean['ratio']:.2f}", f"{high['hynn_mm']:.1f}", f"{high['knn_mm']:.1f}"]
         row += [f"{r['parameters']:,}", f"{r['onnx_bytes'] / 1e6:.1f}"]
-        rows.append(row + [f"{r['train_seconds']:,.0f} ({r['threads']} threads)"])
+        threads = f"{r['threads']} thread{'' if r['threads'] == 1 else 's'}"
+        rows.append(row + [f"{r['train_seconds']:,.0f} ({threads})"])
     out = [f"- stage: `{st['command']}` ({st['seconds']:,.0f} s)" for st in report["steps"]]
     return [*out, "", "Mean error on the spatial split's test ground:", "", *_table(head, rows)]
 
