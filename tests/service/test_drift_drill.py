@@ -174,7 +174,7 @@ def test_a_changed_site_drifts_and_a_hot_swapped_bundle_brings_it_back(
         sent = _robots_until_refilled(client, CHANGED, seed=2)
         during = _live(client)
         figures.append(("changed site", sent, during))
-        assert during["verdict"] == "drifting" and during["mean_nis"] > high
+        assert during["verdict"] == "drifting" and during["mean_nis"] > high, during
         assert (
             f'hynn_model_calibration{{figure="mean_nis",model="{KNN}",version="{during["version"]}"}}'
             in client.get("/metrics").text

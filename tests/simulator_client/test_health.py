@@ -15,7 +15,7 @@ from simulator_client.messages import ServiceError
 LIMITS = {
     "expected_mean_nis": 2.0,
     "expected_inside_95": 0.95,
-    "mean_nis_range": [0.5, 4.0],
+    "mean_nis_range": [0.5, 3.0],
     "min_inside_95": 0.5,
     "min_fixes": 50,
 }
@@ -70,7 +70,7 @@ def test_the_table_shows_live_and_test_figures_and_the_limits() -> None:
     assert "ula-8@v2" in lines[2] and "yes" in lines[2] and lines[2].endswith("fits")
     assert "38 / 78 % within 1 / 2 sigma (39 / 86 expected)" in lines[2]
     assert "no fixes yet" in lines[3]
-    assert lines[-1].startswith("drifting: mean NIS outside [0.5, 4] (2 while")
+    assert lines[-1].startswith("drifting: mean NIS outside [0.5, 3] (2 while")
     assert drifting(models) == []  # v1 drifts, but a swap made v2 current
     v2_drifts = [_model("v1", "fits"), _model("v2", "drifting", 6.5)]
     assert drifting(v2_drifts) == ["ula-8@v2"]

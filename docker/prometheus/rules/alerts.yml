@@ -49,13 +49,13 @@ groups:
       # (0.6-1.2 for the default bundles); at least 50 accepted fixes in the window.
       - alert: HynnModelNisDrift
         expr: >
-          (model:hynn_fix_nis:mean5m < 0.5 or model:hynn_fix_nis:mean5m > 4)
+          (model:hynn_fix_nis:mean5m < 0.5 or model:hynn_fix_nis:mean5m > 3)
           and on (model) model:hynn_fixes_accepted:rate5m * 300 >= 50
         for: 10m
         labels:
           severity: ticket
         annotations:
-          summary: "{{ $labels.model }}'s mean NIS left [0.5, 4]"
+          summary: "{{ $labels.model }}'s mean NIS left [0.5, 3]"
           description: "Mean NIS {{ $value | humanize }} over 5 minutes, 2 or less while the model's stated errors hold."
 
       # A calibrated model's fixes are rejected about 1 % of the time (the gate is the

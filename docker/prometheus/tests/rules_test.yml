@@ -200,7 +200,7 @@ tests:
         alertname: HynnSessionStoreUnavailable
         exp_alerts: []
 
-  # --- mean NIS leaving [0.5, 4] ---------------------------------------------------------
+  # --- mean NIS leaving [0.5, 3] ---------------------------------------------------------
   - interval: 15s
     input_series:
       # ula-8 calibrated (mean 2), over two replicas and two versions.
@@ -237,13 +237,13 @@ tests:
               severity: ticket
               model: ula-32
             exp_annotations:
-              summary: "ula-32's mean NIS left [0.5, 4]"
+              summary: "ula-32's mean NIS left [0.5, 3]"
               description: "Mean NIS 300m over 5 minutes, 2 or less while the model's stated errors hold."
           - exp_labels:
               severity: ticket
               model: ula-64
             exp_annotations:
-              summary: "ula-64's mean NIS left [0.5, 4]"
+              summary: "ula-64's mean NIS left [0.5, 3]"
               description: "Mean NIS 8 over 5 minutes, 2 or less while the model's stated errors hold."
 
   - interval: 15s
@@ -260,7 +260,7 @@ tests:
               severity: ticket
               model: ula-8
             exp_annotations:
-              summary: "ula-8's mean NIS left [0.5, 4]"
+              summary: "ula-8's mean NIS left [0.5, 3]"
               description: "Mean NIS 8 over 5 minutes, 2 or less while the model's stated errors hold."
       - eval_time: 25m
         alertname: HynnModelNisDrift
