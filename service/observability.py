@@ -46,9 +46,8 @@ CALIBRATION_WINDOW = 1000
 EXPECTED_MEAN_NIS, EXPECTED_INSIDE_95 = 2.0, 1.0 - math.exp(-CHI2_95 / 2.0)
 #: A window drifts when its mean NIS leaves this range or fewer than this share of its fixes
 #: lie inside their 95 % ellipse (a session's misfit); with fewer fixes it tells nothing yet.
-#: The range and the count are the HynnModelNisDrift alert's (docker/prometheus/rules): the
-#: default bundles show 0.6-1.7 on the experiment grid at every noise level
-#: (docs/decisions/016-model-health-nis.md).
+#: The range and the count are the HynnModelNisDrift alert's (docker/prometheus/rules); the
+#: range spans what healthy bundles show (docs/decisions/016-model-health-nis.md).
 NIS_DRIFT_RANGE = (0.5, 3.0)
 DRIFT_MIN_INSIDE_95 = 1.0 - MISFIT_SHARE
 DRIFT_MIN_FIXES = 50

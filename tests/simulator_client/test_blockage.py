@@ -127,7 +127,7 @@ def test_the_report_has_blocked_rows_and_the_blocked_frames_errors() -> None:
 
 def test_a_grid_of_blocked_runs_only_is_plotted(tmp_path: Path) -> None:
     """``hynn simulate --blockage person`` runs no unblocked run: its error plot shows the
-    blocked ones (it had no line to draw, and no legend to make, before)."""
+    blocked ones, not an empty figure without a legend."""
     records = [_run(k, "person", 0.1, 0.5) for k in ("off", "tuned")]
     report = write_report(records, tmp_path, {"csi": "SYNTHETIC test frames", "url": "none"})
     assert (tmp_path / "error_TC1.png").stat().st_size > 0

@@ -46,7 +46,7 @@ groups:
           description: "{{ $value | humanize }} failed store calls a second: session routes answer 503."
 
       # A calibrated model's mean NIS is about 2, less when its fixes err alike along a route
-      # (0.6-1.2 for the default bundles); at least 50 accepted fixes in the window.
+      # (docs/decisions/016-model-health-nis.md); at least 50 accepted fixes in the window.
       - alert: HynnModelNisDrift
         expr: >
           (model:hynn_fix_nis:mean5m < 0.5 or model:hynn_fix_nis:mean5m > 3)
