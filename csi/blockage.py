@@ -91,3 +91,35 @@ def _screen(
     below = 0.5 - 0.5j  # the screen reaches down to the floor: from minus infinity in v
     passed = 0.5j * (fresnel(u[1]) - fresnel(u[0])) * (fresnel(top) + below)
     return np.where(inside, 1.0 - passed, 1.0)
+
+
+#: How a store's people stand (:func:`people_in_the_way`): each on the line from its position to
+#: one of the array's elements, drawn at random, at a share of the way drawn from ``ALONG``,
+#: sidestepped by up to ``SIDESTEP_M`` (so that some hide only part of the array), their width
+#: and height drawn from ``WIDTH_M`` and ``HEIGHT_M``.
+ALONG = (0.1, 0.9)
+SIDESTEP_M = 0.3
+WIDTH_M = (0.35, 0.6)
+HEIGHT_M = (1.5, 1.9)
+
+
+def people_in_the_way(positions_m: np.ndarray, antennas_m: np.ndarray, seed: int) -> np.ndarray:
+    """[N, 4] ``(x, y, width, height)`` m of a person standing between each of the positions
+    [N, 2] and the array (elements ``antennas_m`` [A, 3]), drawn from ``seed``: the same
+    positions and seed give the same people, so a store's manifest says who stood where."""
+    xy = np.asarray(positions_m, dtype=np.float64)[:, :2]
+    rng = np.random.default_rng([seed, 0xB10C])
+    n = len(xy)
+    element = rng.integers(0, len(antennas_m), n)
+    along, sidestep = rng.uniform(*ALONG, n), rng.uniform(-SIDESTEP_M, SIDESTEP_M, n)
+    width, height = rng.uniform(*WIDTH_M, n), rng.uniform(*HEIGHT_M, n)
+    to_array = np.asarray(antennas_m, dtype=np.float64)[element, :2] - xy
+    unit = to_array / np.linalg.norm(to_array, axis=1, keepdims=True)
+    across = np.stack([-unit[:, 1], unit[:, 0]], axis=1)
+    centre = xy + along[:, None] * to_array + sidestep[:, None] * across
+    return np.column_stack([centre, width, height])
+
+
+def blockers_of(row: np.ndarray) -> tuple[Blocker, ...]:
+    """The blockers of one row of :func:`people_in_the_way` (none for a NaN row)."""
+    return () if np.isnan(row[0]) else (Blocker(*(float(v) for v in row)),)

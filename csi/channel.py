@@ -17,10 +17,9 @@ phasor powers, which is what keeps synthesising a store fast
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
-from pathlib import Path
 
 import numpy as np
 
@@ -32,10 +31,8 @@ from csi.geometry import (
     ArrayName,
     array_geometry,
     grid_positions_mm,
-    in_area,
     subcarrier_frequencies_hz,
 )
-from csi.store import CsiStore, StoreWriter
 
 #: Rows of noise drawn from one seeded generator: output does not depend on the chunk size.
 NOISE_BLOCK = 256
@@ -334,65 +331,3 @@ def _image_operators(p: ChannelParams) -> tuple[np.ndarray, np.ndarray, np.ndarr
     offset = np.array([op[1] for op in ops])
     coef = np.array([op[2] for op in ops])
     return scale, offset, coef
-
-
-def synthesise_store(
-    out: Path | str,
-    *,
-    pitch_mm: float = 20.0,
-    area_mm: tuple[float, float, float, float] | None = None,
-    positions_mm: np.ndarray | None = None,
-    array: ArrayName = "ULA",
-    params: ChannelParams | None = None,
-    seed: int = 0,
-    chunk: int = 1024,
-    overwrite: bool = False,
-    progress: Callable[[int], None] | None = None,
-) -> CsiStore:
-    """Synthesise the CSI of a grid over the four squares into a store (resumable, chunked).
-
-    ``area_mm`` (x min, x max, y min, y max) keeps the grid's positions inside that box: the part
-    of the site the robots drive, so a network for it learns no other square. ``positions_mm``
-    replaces the grid by any set of positions. Memory is bounded by ``chunk``
-    rows, never by the grid; the result depends only on the parameters and ``seed``, not on
-    ``chunk``.
-    """
-    params = params or ChannelParams()
-    model = ChannelModel(array, params)
-    if positions_mm is None:
-        positions = grid_positions_mm(pitch_mm)
-        if area_mm is not None:
-            positions = positions[in_area(positions, area_mm)]
-            if not len(positions):
-                raise ValueError(f"no grid position lies inside the area {area_mm} mm")
-    else:
-        positions = positions_mm
-    chunk = max(NOISE_BLOCK, chunk // NOISE_BLOCK * NOISE_BLOCK)
-    writer = StoreWriter(
-        out,
-        positions,
-        array=array,
-        antennas=range(64),
-        source="synthetic",
-        extra={
-            "grid": {
-                "pitch_mm": pitch_mm if positions_mm is None else None,
-                **({"area_mm": list(area_mm)} if area_mm and positions_mm is None else {}),
-            },
-            "seed": seed,
-            "generator": params.to_dict(),
-        },
-        overwrite=overwrite,
-    )
-    if progress and writer.rows_done:
-        progress(writer.rows_done)
-    for start in range(writer.rows_done, len(positions), chunk):
-        rows = positions[start : start + chunk]
-        h = model.csi(rows)
-        for b in range(0, len(rows), NOISE_BLOCK):
-            block_rng = np.random.default_rng([seed, (start + b) // NOISE_BLOCK])
-            model._measure(h[b : b + NOISE_BLOCK], block_rng)
-        writer.write(start, h)
-        if progress:
-            progress(len(rows))
-    return writer.commit()

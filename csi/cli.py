@@ -69,6 +69,14 @@ def _add_synth(sub: Any) -> None:
         help="a calibrated site channel (hynn data calibrate) instead of the generator's own "
         "site; its array is used, and --snr-db / --no-quantise still apply",
     )
+    p.add_argument(
+        "--blockage-share",
+        type=float,
+        default=0.0,
+        help="share of the positions that get a second row with a person standing in their "
+        "line of sight (0 to 1): a bundle trained on the store states the larger error of a "
+        "blocked frame",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing store")
     p.set_defaults(func=_synth)
 
@@ -193,13 +201,16 @@ def _bar(total: int, unit: str = "pos", desc: str = "") -> Any:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from csi.channel import ChannelParams, synthesise_store
+    from csi.channel import ChannelParams
     from csi.geometry import grid_positions_mm, in_area
     from csi.store import StoreError
+    from csi.synthesis import blocked_twins, synthesise_store
 
     try:
         grid = grid_positions_mm(args.grid_mm)
         n = len(grid) if args.area is None else int(in_area(grid, tuple(args.area)).sum())
+        if args.blockage_share:
+            n += len(blocked_twins(n, args.blockage_share, args.seed))
         params = ChannelParams()
         if args.channel is not None:
             from csi.calibration import read_channel
@@ -217,6 +228,7 @@ def _synth(args: argparse.Namespace) -> int:
                 chunk=args.chunk,
                 overwrite=args.overwrite,
                 progress=bar.update,
+                blockage_share=args.blockage_share,
             )
     except (StoreError, ValueError) as exc:
         return _fail(str(exc))

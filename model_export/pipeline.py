@@ -87,19 +87,31 @@ def _expert_share(model: NoiseGatedLocaliser, raw: np.ndarray) -> float:
 def _test_metrics(
     bundle: Path, prep: Prepared, variants: dict[str, str], model: Localiser
 ) -> dict[str, Any]:
-    """What the served graphs do on the test split: each variant, each noise level, the std."""
+    """What the served graphs do on the test split: each variant, each noise level, the std;
+    and the same on the test positions' blocked rows, in a store that has them."""
     test = prep.split.test
-    truth = prep.xy_mm[test]
-    raw = prep.x[test]
-    out: dict[str, Any] = {}
     sessions = {v: ort_session(bundle / f) for v, f in variants.items()}
-    for variant, session in sessions.items():
-        out[variant] = localisation_metrics(ort_predict(session, raw), truth)
-    fp32 = sessions["fp32"]
-    out["uncertainty"] = _coverage(fp32, raw, truth)
-    out["noise"] = {}
+    out: dict[str, Any] = {
+        variant: localisation_metrics(ort_predict(session, prep.x[test]), prep.xy_mm[test])
+        for variant, session in sessions.items()
+    }
+    out |= _fp32_metrics(sessions["fp32"], prep, test, model)
+    blocked = prep.split.test_blocked
+    if len(blocked):
+        truth = prep.xy_mm[blocked]
+        out["blocked"] = {
+            **localisation_metrics(ort_predict(sessions["fp32"], prep.x[blocked]), truth),
+            **_fp32_metrics(sessions["fp32"], prep, blocked, model),
+        }
+    return out
+
+
+def _fp32_metrics(fp32: Any, prep: Prepared, rows: np.ndarray, model: Localiser) -> dict[str, Any]:
+    """The fp32 graph's std on ``rows``, and its errors and std at each noise level."""
+    truth = prep.xy_mm[rows]
+    out: dict[str, Any] = {"uncertainty": _coverage(fp32, prep.x[rows], truth), "noise": {}}
     for level in NOISE_LEVELS:
-        noisy = noisy_rows(prep, test, level)
+        noisy = noisy_rows(prep, rows, level)
         metrics: dict[str, Any] = dict(localisation_metrics(ort_predict(fp32, noisy), truth))
         metrics["uncertainty"] = _coverage(fp32, noisy, truth)
         if isinstance(model, NoiseGatedLocaliser):
@@ -203,8 +215,8 @@ def train_bundle(
     bundle.mkdir(parents=True, exist_ok=True)
     state_paths = [bundle / TRAINING_STATE_FILE, bundle / EXPERT_STATE_FILE]
     model, result = train_model(prep, profile, config, state_path=state_paths[0])
-    val = prep.split.val
-    uncertainty = fit_std_head(model, prep.x[val], prep.y[val], prep.target_span_mm, config.seed)
+    rows = prep.split.std_rows
+    uncertainty = fit_std_head(model, prep.x[rows], prep.y[rows], prep.target_span_mm, config.seed)
     names = feature_names(n_antennas, layout)
     training: dict[str, Any] = {
         "method": "hynn",

@@ -12,8 +12,8 @@ from typing import TypeVar
 
 import pytest
 
-from csi.channel import synthesise_store
 from csi.store import CsiStore
+from csi.synthesis import synthesise_store
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 #: Fixtures that start a process (a server, Redis, a browser) or train networks (``models_dir``:

@@ -58,6 +58,9 @@ class MethodResult:
     seconds: float
     noise: str = "none"
     detail: dict[str, Any] = field(default_factory=dict)
+    #: The test rows scored: ``clear`` ones, or the ``blocked`` rows of the test positions of a
+    #: store with people in it (:func:`csi.synthesis.synthesise_store`).
+    rows: str = "clear"
     errors: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
 
@@ -101,7 +104,7 @@ def model_inputs(model: LocaliserNet, raw: np.ndarray, batch: int = 1024) -> np.
 def run_method(
     method: str,
     prep: Prepared,
-    test_features: dict[str, np.ndarray],
+    test_features: dict[tuple[str, str], np.ndarray],
     *,
     profile: str,
     config: TrainConfig,
@@ -110,11 +113,11 @@ def run_method(
 ) -> list[MethodResult]:
     """Fit (or load) one method on ``prep``'s train/val rows; score it on each noisy test set.
 
-    ``test_features``: noise level -> raw features of the test rows at that level. The HyNN
+    ``test_features``: (noise level, ``clear`` or ``blocked``) -> raw features of those test
+    rows at that level (:func:`test_sets`). The HyNN
     gets a noise expert on ``noise_expert`` levels, as ``hynn train`` gives it; the one-branch
     ablations (``mlp``, ``cnn``) are single networks.
     """
-    truth = prep.xy_mm[prep.split.test]
     start = time.perf_counter()
     detail: dict[str, Any] = {}
     predict: Predictor
@@ -137,9 +140,10 @@ def run_method(
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     fit_s = time.perf_counter() - start
     results = []
-    for level, raw in test_features.items():
+    for (level, rows), raw in test_features.items():
         t0 = time.perf_counter()
         pred = predict(raw, level)
+        truth = prep.xy_mm[prep.split.test_blocked if rows == "blocked" else prep.split.test]
         results.append(
             MethodResult(
                 method=method,
@@ -150,6 +154,7 @@ def run_method(
                 noise=level,
                 detail=detail,
                 errors=np.linalg.norm(pred - truth, axis=1),
+                rows=rows,
             )
         )
     return results
@@ -254,26 +259,37 @@ def markdown_table(results: Sequence[MethodResult], store: CsiStore) -> str:
         f"({store.manifest.get('source', '?')}, {len(store)} positions).",
         "",
     ]
-    for split, noise in dict.fromkeys((r.split, r.noise) for r in results):
-        lines.append(f"### {split} split, noise {noise}")
+    for split, noise, rows in dict.fromkeys((r.split, r.noise, r.rows) for r in results):
+        blocked = ", blocked line of sight" if rows == "blocked" else ""
+        lines.append(f"### {split} split, noise {noise}{blocked}")
         lines.append("")
         header = ["antennas", *(METHOD_TITLES[m] for m in methods)]
         if split == "random":
             header.append("paper HyNN (REAL data, random split)")
         lines.append("| " + " | ".join(header) + " |")
         lines.append("|" + "---|" * len(header))
-        counts = sorted({r.n_antennas for r in results if (r.split, r.noise) == (split, noise)})
-        for a in counts:
+        here = [r for r in results if (r.split, r.noise, r.rows) == (split, noise, rows)]
+        for a in sorted({r.n_antennas for r in here}):
             row = [str(a)]
             for m in methods:
-                key = (split, noise, a, m)
-                hit = [r for r in results if (r.split, r.noise, r.n_antennas, r.method) == key]
+                hit = [r for r in here if (r.n_antennas, r.method) == (a, m)]
                 row.append(f"{hit[0].metrics['mean_error_mm']:.1f}" if hit else "-")
             if split == "random":
                 row.append(f"{TEST_MEAN_ERROR_MM[a]:.2f}" if a in TEST_MEAN_ERROR_MM else "-")
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
     return "\n".join(lines)
+
+
+def test_sets(prep: Prepared, noise_levels: Sequence[str]) -> dict[tuple[str, str], np.ndarray]:
+    """The test rows at each noise level, clear, and blocked where the store has them."""
+    sets = {"clear": prep.split.test, "blocked": prep.split.test_blocked}
+    return {
+        (level, rows): noisy_rows(prep, index, level)
+        for rows, index in sets.items()
+        if len(index)
+        for level in noise_levels
+    }
 
 
 def evaluate(
@@ -299,7 +315,7 @@ def evaluate(
     jobs = [(s, a) for s in splits for a in antennas]
     for split, n_antennas in tqdm(jobs, desc="evaluate", disable=not config.progress):
         prep = prepare(store, n_antennas, split=split, seed=config.seed, layout=layout)
-        tests = {level: noisy_rows(prep, prep.split.test, level) for level in noise_levels}
+        tests = test_sets(prep, noise_levels)
         every = [
             r
             for m in methods
@@ -314,7 +330,7 @@ def evaluate(
             )
         ]
         results.extend(every)
-        here = [r for r in every if r.noise == noise_levels[0]]
+        here = [r for r in every if (r.noise, r.rows) == (noise_levels[0], "clear")]
         if plots:
             tag = f"{split}-{n_antennas}"
             plot_error_cdf(
@@ -347,6 +363,7 @@ def _write(results: Sequence[MethodResult], store: CsiStore, out_dir: Path, prof
                 "split": r.split,
                 "n_antennas": r.n_antennas,
                 "noise": r.noise,
+                "rows": r.rows,
                 "metrics": r.metrics,
                 "seconds": r.seconds,
                 "detail": r.detail,

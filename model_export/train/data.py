@@ -7,7 +7,7 @@ millimetres away, which flatters any fingerprinting method.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -27,16 +27,53 @@ BLOCK_MM = 250.0
 
 @dataclass(frozen=True)
 class Split:
-    """Row indices of a store for training, validation (early stopping, k, R) and test."""
+    """Row indices of a store for training, validation (early stopping, k, R) and test; in a
+    store with blocked rows, ``train`` holds those of the training positions too, and the
+    validation and test positions' blocked rows are kept apart."""
 
     name: SplitName
     seed: int
     train: np.ndarray
     val: np.ndarray
     test: np.ndarray
+    val_blocked: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    test_blocked: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    train_blocked: int = 0
 
     def sizes(self) -> dict[str, int]:
-        return {"train": len(self.train), "val": len(self.val), "test": len(self.test)}
+        sizes = {"train": len(self.train), "val": len(self.val), "test": len(self.test)}
+        if self.train_blocked or len(self.val_blocked) or len(self.test_blocked):
+            sizes |= {
+                "train_blocked": self.train_blocked,
+                "val_blocked": len(self.val_blocked),
+                "test_blocked": len(self.test_blocked),
+            }
+        return sizes
+
+    @property
+    def std_rows(self) -> np.ndarray:
+        """The rows the std head is fitted and calibrated on: the validation positions, clear
+        and blocked, so that a fix states the larger error of a frame whose line of sight
+        went."""
+        return np.concatenate([self.val, self.val_blocked])
+
+
+def with_blocked_twins(split: Split, xy_mm: np.ndarray, clear_rows: int) -> Split:
+    """``split`` of a store's clear rows (its first ``clear_rows``), with each blocked row after
+    them in the part of the clear row at its position: the networks learn from the training
+    positions' clear and blocked frames; validation (early stopping, the model's covariance)
+    stays on clear rows, and the blocked validation and test rows are kept apart."""
+    index = {tuple(p): i for i, p in enumerate(np.asarray(xy_mm)[:clear_rows])}
+    twin_of = np.array([index[tuple(p)] for p in np.asarray(xy_mm)[clear_rows:]], dtype=np.int64)
+    rows = np.arange(clear_rows, len(xy_mm))
+    train_blocked = rows[np.isin(twin_of, split.train)]
+    return replace(
+        split,
+        train=np.sort(np.concatenate([split.train, train_blocked])),
+        val_blocked=rows[np.isin(twin_of, split.val)],
+        test_blocked=rows[np.isin(twin_of, split.test)],
+        train_blocked=len(train_blocked),
+    )
 
 
 def _block_ids(xy_mm: np.ndarray, block_mm: float) -> np.ndarray:

@@ -107,7 +107,14 @@ def train_noise_expert(
     if clean.std_head is not None and expert.std_head is not None and not clean.std_head.correlated:
         # a bundle from before the correlation output: both networks answer alike
         expert.std_head = StdHead(expert.std_head.linear.in_features, correlated=False)
-    uncertainty = fit_std_head(expert, x_val, prep.y[val], prep.target_span_mm, config.seed)
+    x_std, y_std = x_val, prep.y[val]
+    if len(prep.split.val_blocked):  # the std head learns blocked frames too (Split.std_rows)
+        blocked = prep.split.val_blocked
+        noisy = NoiseAugmenter(prep.layout, span, levels)(
+            prep.x[blocked], np.random.default_rng(config.seed + 2)
+        )
+        x_std, y_std = np.concatenate([x_val, noisy]), prep.y[prep.split.std_rows]
+    uncertainty = fit_std_head(expert, x_std, y_std, prep.target_span_mm, config.seed)
 
     spread, threshold, spreads = fit_gate(prep, levels, config.seed)
     info = {

@@ -14,7 +14,14 @@ import numpy as np
 from csi.features import FEATURE_LAYOUTS, FeatureLayout
 from csi.paper import ANTENNA_COUNTS
 from csi.store import CsiStore
-from model_export.train.data import MinMaxFit, Split, SplitName, load_features, make_split
+from model_export.train.data import (
+    MinMaxFit,
+    Split,
+    SplitName,
+    load_features,
+    make_split,
+    with_blocked_twins,
+)
 
 
 @dataclass
@@ -56,7 +63,12 @@ def prepare(
     start = time.perf_counter()
     x = load_features(store, n_antennas, layout, progress=progress)
     xy = np.asarray(store.xy_mm, dtype=np.float64)
-    parts = make_split(xy, split, seed)
+    blockage = store.manifest.get("blockage")
+    if blockage:  # clear rows first, then blocked ones at some of the same positions
+        clear = int(blockage["clear_rows"])
+        parts = with_blocked_twins(make_split(xy[:clear], split, seed), xy, clear)
+    else:
+        parts = make_split(xy, split, seed)
     target_scaler = MinMaxFit.fit(xy[parts.train])
     return Prepared(
         store=store,

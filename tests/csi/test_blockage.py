@@ -3,11 +3,15 @@ with and without a blocker."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from csi.blockage import Blocker, fresnel, los_factor
+from csi.blockage import Blocker, fresnel, los_factor, people_in_the_way
 from csi.channel import ChannelModel, ChannelParams
+from csi.geometry import grid_positions_mm
+from csi.synthesis import blocked_twins, store_blockers, synthesise_store
 
 USER = np.array([[-0.8, 3.4, 0.5]])  # m, in the back-left square
 ELEMENT = np.array([[0.0, 0.0, 1.0]])  # m, the ULA's height
@@ -72,3 +76,35 @@ def test_a_blocker_lowers_the_power_of_whoever_is_behind_it_only() -> None:
     assert "blockers" not in ChannelParams().to_dict()
     with pytest.raises(ValueError, match="blocker"):
         ChannelParams(blockers=((0.0, 1.0, -0.4, 1.8),))
+
+
+def test_a_store_with_people_keeps_its_clear_rows_and_adds_blocked_ones(tmp_path: Path) -> None:
+    """``blockage_share`` appends a blocked row at a seeded share of the positions: the clear
+    rows are the store made without it, and each blocked row has a person standing between its
+    position and the array, who takes power from the line of sight."""
+    positions = grid_positions_mm(100.0)[:200]
+    clear = synthesise_store(tmp_path / "clear", positions_mm=positions)
+    people = synthesise_store(tmp_path / "people", positions_mm=positions, blockage_share=0.5)
+    twins = blocked_twins(200, 0.5, seed=0)
+    assert 60 < len(twins) < 140 and len(people) == 200 + len(twins)
+    assert people.manifest["blockage"] == {"share": 0.5, "clear_rows": 200}
+    assert "blockage" not in clear.manifest and store_blockers(clear) is None
+    assert np.array_equal(people.frames(slice(0, 200)), clear.frames(slice(None)))
+    assert np.array_equal(people.xy_mm[200:], clear.xy_mm[twins])
+    blockers = store_blockers(people)
+    assert blockers is not None and blockers.shape == (len(people), 4)
+    assert np.isnan(blockers[:200]).all() and not np.isnan(blockers[200:]).any()
+    # each person stands between the position and the array (y = 0), within the sidestep
+    assert np.all((blockers[200:, 1] > 0.0) & (blockers[200:, 1] < people.xy_mm[200:, 1] / 1e3))
+    power = (np.abs(people.frames(slice(200, None))) ** 2).mean(axis=(1, 2))
+    before = (np.abs(clear.frames(twins)) ** 2).mean(axis=(1, 2))
+    assert np.median(power / before) < 0.95 and np.mean(power < before) > 0.8
+
+
+def test_people_are_drawn_from_the_seed_alone() -> None:
+    xy = np.array([[-0.8, 3.4], [0.5, 2.0]])
+    antennas = np.array([[0.0, 0.0, 1.0], [0.5, 0.0, 1.0]])
+    a, b = people_in_the_way(xy, antennas, 0), people_in_the_way(xy, antennas, 0)
+    assert np.array_equal(a, b) and not np.array_equal(a, people_in_the_way(xy, antennas, 1))
+    with pytest.raises(ValueError, match="share"):
+        blocked_twins(10, 0.0, seed=0)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from csi.channel import ChannelModel, ChannelParams, synthesise_store
+from csi.channel import ChannelModel, ChannelParams
 from csi.geometry import SQUARES_MM, grid_positions_mm
 from csi.stats import (
     CORRELATION_OFFSETS_MM,
@@ -11,6 +11,7 @@ from csi.stats import (
     realism_stats,
     reference_track_mm,
 )
+from csi.synthesis import synthesise_store
 
 
 @pytest.fixture(scope="module")

@@ -80,7 +80,7 @@ def test_a_store_the_bundle_was_not_trained_on_is_refused(
     tiny_bundle: Path, tiny_store: CsiStore, tmp_path: Path, capsys
 ):
     other = tmp_path / "other-store"
-    from csi.channel import synthesise_store
+    from csi.synthesis import synthesise_store
 
     synthesise_store(other, pitch_mm=400.0, seed=1)
     csv = tmp_path / "survey.csv"

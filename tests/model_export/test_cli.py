@@ -59,6 +59,26 @@ def test_evaluate_runs_the_likelihood_baseline_at_each_noise_level(
     assert "noise-model likelihood" in (out / "evaluation.md").read_text()
 
 
+def test_evaluate_scores_a_store_s_blocked_rows_apart(tmp_path: Path) -> None:
+    """A store with people in it: each method is also scored on its test positions' blocked
+    rows, a table of their own, where the line of sight's loss costs k-NN accuracy."""
+    from csi.geometry import grid_positions_mm
+    from csi.synthesis import synthesise_store
+
+    store = synthesise_store(
+        tmp_path / "people", positions_mm=grid_positions_mm(50.0), blockage_share=0.5
+    )
+    out = tmp_path / "results"
+    argv = ["evaluate", "--data", str(store.path), "--antennas", "8", "--splits", "random"]
+    assert main([*argv, "--methods", "knn", "--out", str(out), "--no-progress", "--no-plots"]) == 0
+    results = json.loads((out / "evaluation.json").read_text())["results"]
+    by_rows = {r["rows"]: r["metrics"] for r in results}
+    assert set(by_rows) == {"clear", "blocked"}
+    assert by_rows["blocked"]["n"] < by_rows["clear"]["n"]
+    assert by_rows["blocked"]["mean_error_mm"] > by_rows["clear"]["mean_error_mm"]
+    assert "blocked line of sight" in (out / "evaluation.md").read_text()
+
+
 def test_export_rebuilds_and_verifies(tiny_bundle: Path, tmp_path: Path) -> None:
     out = tmp_path / "re"
     assert main(["export", str(tiny_bundle), "--out", str(out)]) == 0

@@ -9,7 +9,13 @@ from csi.geometry import grid_positions_mm
 from csi.noise import PolarNoise
 from model_export.evaluate.baselines import KnnRegressor, NoiseLikelihoodFingerprint
 from model_export.evaluate.metrics import error_covariance_mm2, localisation_metrics
-from model_export.train.data import BLOCK_MM, MinMaxFit, _block_ids, make_split
+from model_export.train.data import (
+    BLOCK_MM,
+    MinMaxFit,
+    _block_ids,
+    make_split,
+    with_blocked_twins,
+)
 
 XY = grid_positions_mm(50.0)[:, :2]
 
@@ -140,3 +146,23 @@ def test_noise_likelihood_finds_the_surveyed_row_under_heavy_noise() -> None:
     assert chunked.select(val, y[:50], 0.3) == pytest.approx(scores)
     err = np.linalg.norm(fp.predict(noise(clean[50:], rng), 0.3) - y[50:], axis=1)
     assert np.median(err) < 1.0  # the row itself (uniform guessing: ~500 mm)
+
+
+@pytest.mark.parametrize("kind", ["random", "spatial"])
+def test_blocked_rows_join_their_positions_part(kind: str) -> None:
+    """A store's blocked rows (after its clear ones, at some of the same positions) go where
+    their position's clear row went: the networks train on both; the blocked validation and
+    test rows are kept apart, so early stopping and the model's covariance see clear rows."""
+    twins = np.arange(0, len(XY), 3)
+    xy = np.concatenate([XY, XY[twins]])
+    clear = make_split(XY, kind, seed=3)  # type: ignore[arg-type]
+    s = with_blocked_twins(clear, xy, len(XY))
+    assert np.array_equal(s.val, clear.val) and np.array_equal(s.test, clear.test)
+    twin_of = dict(zip(range(len(XY), len(xy)), twins, strict=True))
+    trained = [r for r in s.train if r >= len(XY)]
+    assert np.array_equal(s.train[s.train < len(XY)], clear.train)
+    assert {twin_of[r] for r in trained} == set(clear.train) & set(twins)
+    assert {twin_of[r] for r in s.val_blocked} == set(clear.val) & set(twins)
+    assert {twin_of[r] for r in s.test_blocked} == set(clear.test) & set(twins)
+    assert np.array_equal(s.std_rows, np.concatenate([clear.val, s.val_blocked]))
+    assert s.sizes()["train_blocked"] == len(trained) and "val_blocked" not in clear.sizes()

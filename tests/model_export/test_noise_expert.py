@@ -159,7 +159,7 @@ def test_add_noise_expert_to_a_one_network_bundle(tiny_store: CsiStore, tmp_path
 def test_add_noise_expert_refuses_another_store(
     tiny_store: CsiStore, tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> None:
-    from csi.channel import synthesise_store
+    from csi.synthesis import synthesise_store
 
     bundle = train_bundle(
         tiny_store, 8, tmp_path, profile="tiny", epochs=1, progress=False, noise_expert=()

@@ -11,6 +11,7 @@ import torch
 
 from csi.bundle import UNCERTAINTY_OUTPUT_NAME
 from csi.features import convert_layout
+from csi.geometry import grid_positions_mm
 from csi.noise import PolarNoise
 from csi.store import CsiStore
 from model_export.bundle.export import export_onnx, ort_predict, ort_session, verify_bundle
@@ -269,3 +270,27 @@ def test_int8_quantises_learned_weights_and_keeps_the_dfts_exact(
     quantised = {n.name for n in int8.node if n.op_type == "MatMulInteger"}
     assert dfts <= kept
     assert quantised and not any(d in name for name in quantised for d in dfts)
+
+
+@pytest.mark.slow  # synthesises stores and trains
+def test_a_store_with_people_trains_on_both_and_reports_the_blocked_rows_apart(
+    tmp_path: Path,
+) -> None:
+    """A store with blocked rows: the network trains on the training positions' clear and
+    blocked frames, validation stays on the clear rows of the clear store's split, and the
+    manifest reports the blocked test rows apart."""
+    from csi.synthesis import synthesise_store
+
+    positions = grid_positions_mm(100.0)
+    clear = synthesise_store(tmp_path / "clear", positions_mm=positions)
+    people = synthesise_store(tmp_path / "people", positions_mm=positions, blockage_share=0.5)
+    kw = {"profile": "tiny", "epochs": 2, "progress": False, "int8": False, "threads": 1}
+    a = verify_bundle(train_bundle(clear, 8, tmp_path / "a", **kw))  # type: ignore[arg-type]
+    b = verify_bundle(train_bundle(people, 8, tmp_path / "b", **kw))  # type: ignore[arg-type]
+    split = b.training["split"]
+    assert split["train"] == a.training["split"]["train"] + split["train_blocked"]
+    assert split["val"] == a.training["split"]["val"] and split["test_blocked"] > 0
+    blocked = b.test_metrics["blocked"]
+    assert blocked["n"] == split["test_blocked"]
+    assert set(blocked["noise"]) == set(b.test_metrics["noise"])
+    assert 0.0 < blocked["uncertainty"]["within_2_sigma"] <= 1.0

@@ -25,9 +25,10 @@ import numpy as np
 import pytest
 import yaml
 
-from csi.channel import ChannelModel, ChannelParams, synthesise_store
+from csi.channel import ChannelModel, ChannelParams
 from csi.geometry import SQUARES_MM, antenna_indices
 from csi.store import CsiStore
+from csi.synthesis import synthesise_store
 from service.observability import (
     CALIBRATION_WINDOW,
     DRIFT_MIN_FIXES,

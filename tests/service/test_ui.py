@@ -12,8 +12,8 @@ import httpx
 import numpy as np
 import pytest
 
-from csi.channel import synthesise_store
 from csi.geometry import antenna_indices, array_geometry
+from csi.synthesis import synthesise_store
 from service.api.ui import ASSETS, STATIC
 from service.store.records import TRAIL_FIELDS, TRAIL_LENGTH
 from tests.service.bundles import write_knn_bundle
