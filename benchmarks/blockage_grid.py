@@ -119,7 +119,8 @@ def main() -> int:
     caused = sum(r["false_relocalisations"] > r["unblocked_false_relocalisations"] for r in rows)
     print(f"tuned at or below raw in {ok} of {len(rows)} blocked cells; a false re-localisation "
           f"the unblocked run has not in {caused}")  # fmt: skip
-    body = {"seeds": args.seeds, "tuning": args.tuning, "cells": len(rows), "at_or_below_raw": ok}
+    body = {"models": str(args.models), "seeds": args.seeds, "tuning": args.tuning}
+    body |= {"cells": len(rows), "at_or_below_raw": ok}
     write_result(args.out, {**body, "false_relocalisation_cells": caused, "rows": rows})
     return 0
 

@@ -587,28 +587,37 @@ def array_tradeoff(runs: list[Run]) -> list[str]:
 def _blockage_grid_run(report: dict[str, Any]) -> list[str]:
     rows = report["rows"]
     tuning = " ".join(report["tuning"]) or "the defaults"
-    out = [f"- seeds {' '.join(map(str, report['seeds']))}; tuning: {tuning}"]
+    out = [f"- models: `{report['models']}`"] if "models" in report else []
+    out += [f"- seeds {' '.join(map(str, report['seeds']))}; tuning: {tuning}"]
     out += [
         f"- the tuned filter at or below the raw error in {report['at_or_below_raw']} of "
         f"{report['cells']} blocked cells; a false re-localisation the unblocked run has not "
         f"in {report['false_relocalisation_cells']}",
         "",
     ]
-    head = ["case", "blockage", "noise", "antennas", "odometry", "blocked frames", "raw (mm)"]
-    head += ["tuned (mm)", "false re-localisations (unblocked)", "taken back"]
-    table = []
+    groups: dict[tuple[int, str, bool], list[dict[str, Any]]] = {}
     for r in rows:
-        if (
-            r["at_or_below_raw"]
-            and r["false_relocalisations"] <= r["unblocked_false_relocalisations"]
-        ):
-            continue
-        table.append([r["case"], r["blockage"], r["noise"], str(r["antennas"]),
-                      "yes" if r["odometry"] else "no", f"{r['blocked_frames']} of {r['frames']}",
-                      f"{r['raw_mm']:.1f}", f"{r['tuned_mm']:.1f}",
-                      f"{r['false_relocalisations']} ({r['unblocked_false_relocalisations']})",
-                      str(r["taken_back"])])  # fmt: skip
-    return out + ["The cells above raw or with a false re-localisation:", "", *_table(head, table)]
+        groups.setdefault((r["antennas"], r["blockage"], r["odometry"]), []).append(r)
+    head = ["antennas", "blockage", "odometry", "cells", "tuned <= raw"]
+    head += ["with a false re-localisation", "raw on blocked runs (mm)", "tuned (mm)"]
+    summary = [
+        [str(n), blockage, "yes" if odometry else "no", str(len(g)),
+         str(sum(r["at_or_below_raw"] for r in g)),
+         str(sum(r["false_relocalisations"] > r["unblocked_false_relocalisations"] for r in g)),
+         f"{statistics.fmean(r['raw_mm'] for r in g):.1f}",
+         f"{statistics.fmean(r['tuned_mm'] for r in g):.1f}"]
+        for (n, blockage, odometry), g in sorted(groups.items())
+    ]  # fmt: skip
+    misses = [
+        [r["case"], r["blockage"], r["noise"], str(r["antennas"]), "yes" if r["odometry"] else "no",
+         f"{r['blocked_frames']} of {r['frames']}", f"{r['raw_mm']:.1f}", f"{r['tuned_mm']:.1f}"]
+        for r in rows
+        if not r["at_or_below_raw"]
+    ]  # fmt: skip
+    miss_head = ["case", "blockage", "noise", "antennas", "odometry", "blocked frames"]
+    miss_head += ["raw (mm)", "tuned (mm)"]
+    out += ["Per antenna count and event (means over the cells):", "", *_table(head, summary)]
+    return out + ["", "The cells above raw:", "", *_table(miss_head, misses)]
 
 
 def blockage_grid(runs: list[Run]) -> list[str]:
