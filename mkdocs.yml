@@ -35,6 +35,7 @@ nav:
       - decisions/014-synthetic-channel.md
       - decisions/015-scale-out.md
       - decisions/016-model-health-nis.md
+      - decisions/017-people-in-the-store.md
   - Reference:
       - Overview: reference/index.md
       - The wire protocol: reference/wire.md
