@@ -1,15 +1,17 @@
 """The cost/accuracy trade-off of the dataset's three arrays: per array and antenna count, the
-HyNN and k-NN on ground the training never saw (the spatial split), without noise and at the
-paper's 'high', beside the network's size and training time.
+HyNN and k-NN on ground the training never saw (the spatial split; ``--split random`` for the
+paper's), without noise and at the paper's 'high', beside the network's size and training time;
+with ``--blockage-share`` on a store with people in it, the test positions' blocked rows too.
 
     .venv/bin/python benchmarks/array_tradeoff.py --arrays ULA URA DIS --antennas 8 16 \\
         --data data --work results/arrays \\
         --out benchmarks/results/array_tradeoff/SET/tradeoff.json
 
 It runs the project's own commands: ``hynn data synth --array A --grid-mm 20`` for a store
-missing from ``--data`` (``<array>-20mm``), ``hynn train --split spatial`` (every other
-default) for a bundle missing from ``--work/models``, then ``hynn evaluate --splits spatial
---methods hynn knn`` at each noise level; a bundle already there is reused, and its own manifest
+missing from ``--data`` (``<array>-20mm``, or ``<array>-20mm-people`` with
+``--blockage-share``), ``hynn train --split SPLIT`` (every other default) for a bundle missing
+from ``--work/models``, then ``hynn evaluate --splits SPLIT --methods hynn knn`` at each noise
+level; a bundle already there is reused, and its own manifest
 says how it was trained and in how long. The network, and so its cost per frame, depends on the
 antenna count alone: ``/locate``'s frames/s are the default bundles' (``default_bundles.py``).
 """
@@ -44,21 +46,29 @@ def array_rows(
     array: str, antennas: list[int], args: argparse.Namespace, steps: list[Any]
 ) -> list[dict[str, Any]]:
     """Make what is missing for one array, evaluate it, and collect its rows."""
-    store = args.data / f"{array.lower()}-20mm"
+    share = args.blockage_share
+    store = args.data / f"{array.lower()}-20mm{'-people' if share else ''}"
     if not (store / "manifest.json").is_file():
-        _run(["data", "synth", "--array", array, "--grid-mm", "20", "--out", str(store)], steps)
+        synth = ["data", "synth", "--array", array, "--grid-mm", "20", "--out", str(store)]
+        _run([*synth, *(["--blockage-share", str(share)] if share else [])], steps)
+    made = json.loads((store / "manifest.json").read_text()).get("blockage", {}).get("share", 0.0)
+    if made != share:
+        raise SystemExit(f"{store} has a blockage share of {made}, not {share}")
     models = args.work / "models"
     missing = [n for n in antennas if not (models / bundle_name(array, n)).is_dir()]
     if missing:
-        train = ["train", "--data", str(store), "--split", "spatial", "--out", str(models)]
+        train = ["train", "--data", str(store), "--split", args.split, "--out", str(models)]
         _run([*train, "--antennas", *map(str, missing), "--no-progress"], steps)
     out = args.work / f"evaluate-{array.lower()}"
-    evaluate = ["evaluate", "--data", str(store), "--models", str(models), "--splits", "spatial"]
+    evaluate = ["evaluate", "--data", str(store), "--models", str(models), "--splits", args.split]
     evaluate += ["--methods", "hynn", "knn", "--noise", *NOISE, "--no-plots", "--out", str(out)]
     _run([*evaluate, "--antennas", *map(str, antennas), "--no-progress"], steps)
     results = json.loads((out / "evaluation.json").read_text())["results"]
     mean = {
-        (r["method"], r["n_antennas"], r["noise"]): r["metrics"]["mean_error_mm"] for r in results
+        (r["method"], r["n_antennas"], r["noise"], r.get("rows", "clear")): r["metrics"][
+            "mean_error_mm"
+        ]
+        for r in results
     }
     rows = []
     for n in antennas:
@@ -66,8 +76,12 @@ def array_rows(
         training = json.loads((bundle / "manifest.json").read_text())["training"]
         row: dict[str, Any] = {"array": array, "antennas": n}
         for noise in NOISE:
-            hynn, knn = mean["hynn", n, noise], mean["knn", n, noise]
+            hynn, knn = mean["hynn", n, noise, "clear"], mean["knn", n, noise, "clear"]
             row[noise] = {"hynn_mm": hynn, "knn_mm": knn, "ratio": hynn / knn}
+            if ("hynn", n, noise, "blocked") in mean:
+                hynn, knn = mean["hynn", n, noise, "blocked"], mean["knn", n, noise, "blocked"]
+                blocked = row.setdefault("blocked", {})
+                blocked[noise] = {"hynn_mm": hynn, "knn_mm": knn, "ratio": hynn / knn}
         row["parameters"] = training["parameters"]
         row["onnx_bytes"] = (bundle / "model.onnx").stat().st_size
         row["train_seconds"] = training["timings_s"]["train"]
@@ -89,11 +103,19 @@ def main() -> int:
     p.add_argument("--antennas", type=int, nargs="+", choices=(8, 16, 32, 64), default=[8, 16])
     p.add_argument("--data", type=Path, default=Path("data"), help="the stores' folder")
     p.add_argument("--work", type=Path, default=Path("results/arrays"), help="bundles, outputs")
+    p.add_argument("--split", choices=("spatial", "random"), default="spatial")
+    p.add_argument(
+        "--blockage-share",
+        type=float,
+        default=0.0,
+        help="train and test on a store with people in it (hynn data synth --blockage-share)",
+    )
     p.add_argument("--out", type=Path, help="the result file (JSON)")
     args = p.parse_args()
     steps: list[dict[str, Any]] = []
     rows = [row for array in args.arrays for row in array_rows(array, args.antennas, args, steps)]
-    write_result(args.out, {"noise": list(NOISE), "steps": steps, "rows": rows})
+    body = {"split": args.split, "blockage_share": args.blockage_share, "noise": list(NOISE)}
+    write_result(args.out, {**body, "steps": steps, "rows": rows})
     return 0
 
 

@@ -565,18 +565,30 @@ def array_ranking(runs: list[Run]) -> list[str]:
 
 
 def _array_tradeoff_run(report: dict[str, Any]) -> list[str]:
+    blocked = any("blocked" in r for r in report["rows"])
     head = ["array", "antennas", "HyNN (mm)", "k-NN (mm)", "HyNN / k-NN"]
-    head += ["HyNN, high noise", "k-NN, high noise", "parameters", "ONNX (MB)", "training (s)"]
+    head += ["HyNN, high noise", "k-NN, high noise"]
+    head += ["blocked: HyNN / k-NN (mm)", "blocked, high noise"] if blocked else []
+    head += ["parameters", "ONNX (MB)", "training (s)"]
     rows = []
     for r in report["rows"]:
         clean, high = r["none"], r["high"]
         row = [r["array"], str(r["antennas"]), f"{clean['hynn_mm']:.1f}", f"{clean['knn_mm']:.1f}"]
         row += [f"{clean['ratio']:.2f}", f"{high['hynn_mm']:.1f}", f"{high['knn_mm']:.1f}"]
+        if blocked:
+            row += [
+                f"{b['hynn_mm']:.1f} / {b['knn_mm']:.1f} ({b['ratio']:.2f} x)"
+                for b in (r["blocked"]["none"], r["blocked"]["high"])
+            ]
         row += [f"{r['parameters']:,}", f"{r['onnx_bytes'] / 1e6:.1f}"]
         threads = f"{r['threads']} thread{'' if r['threads'] == 1 else 's'}"
         rows.append(row + [f"{r['train_seconds']:,.0f} ({threads})"])
     out = [f"- stage: `{st['command']}` ({st['seconds']:,.0f} s)" for st in report["steps"]]
-    return [*out, "", "Mean error on the spatial split's test ground:", "", *_table(head, rows)]
+    split = report.get("split", "spatial")
+    share = report.get("blockage_share", 0.0)
+    people = f", on a store with people at {share:.0%} of the positions" if share else ""
+    where = f"Mean error on the {split} split's test ground{people}:"
+    return [*out, "", where, "", *_table(head, rows)]
 
 
 def array_tradeoff(runs: list[Run]) -> list[str]:
@@ -699,11 +711,26 @@ README_TABLES: dict[str, Callable[[dict[str, Any]], list[str]]] = {
 }
 
 
+#: Which result files a README table may come from (default: any).
+README_PICK: dict[str, Callable[[dict[str, Any]], bool]] = {
+    # the short table is the three arrays on unsurveyed ground, with a clear line of sight
+    "array_tradeoff": lambda r: (
+        r.get("split", "spatial") == "spatial" and not r.get("blockage_share")
+    ),
+}
+
+
 def readme(text: str, results: Path) -> str:
     """``text`` (the README) with each of :data:`README_TABLES` rendered from the newest file
-    of its ``results/`` folder (a table without files is left as it is)."""
+    of its ``results/`` folder that :data:`README_PICK` takes (a table without files is left
+    as it is)."""
     for benchmark, table_of in README_TABLES.items():
-        files = sorted((results / benchmark).glob("*/*.json"))
+        pick = README_PICK.get(benchmark, lambda _: True)
+        files = [
+            f
+            for f in sorted((results / benchmark).glob("*/*.json"))
+            if pick(json.loads(f.read_text()))
+        ]
         if not files:
             continue
         begin = readme_begin(benchmark)
