@@ -74,8 +74,8 @@ def _add_synth(sub: Any) -> None:
         type=float,
         default=0.0,
         help="share of the positions that get a second row with a person standing in their "
-        "line of sight (0 to 1): a bundle trained on the store states the larger error of a "
-        "blocked frame",
+        "line of sight (0 to 1): a bundle trained on the store learns from blocked frames too, "
+        "and reports them apart",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing store")
     p.set_defaults(func=_synth)
