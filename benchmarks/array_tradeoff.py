@@ -1,7 +1,8 @@
 """The cost/accuracy trade-off of the dataset's three arrays: per array and antenna count, the
 HyNN and k-NN on ground the training never saw (the spatial split; ``--split random`` for the
 paper's), without noise and at the paper's 'high', beside the network's size and training time;
-with ``--blockage-share`` on a store with people in it, the test positions' blocked rows too.
+with ``--blockage-share`` on a store with people in it, the test positions' blocked rows too
+(``--clear-training``: the bundles of the store without people, scored on both).
 
     .venv/bin/python benchmarks/array_tradeoff.py --arrays ULA URA DIS --antennas 8 16 \\
         --data data --work results/arrays \\
@@ -42,26 +43,34 @@ def _run(args: list[str], steps: list[dict[str, Any]]) -> None:
     steps.append({"command": shown, "seconds": round(time.monotonic() - started, 1)})
 
 
-def array_rows(
-    array: str, antennas: list[int], args: argparse.Namespace, steps: list[Any]
-) -> list[dict[str, Any]]:
-    """Make what is missing for one array, evaluate it, and collect its rows."""
-    share = args.blockage_share
-    store = args.data / f"{array.lower()}-20mm{'-people' if share else ''}"
+def _store(array: str, share: float, data: Path, steps: list[Any]) -> Path:
+    """The array's 20 mm store (with people at ``share``), synthesised when missing."""
+    store = data / f"{array.lower()}-20mm{'-people' if share else ''}"
     if not (store / "manifest.json").is_file():
         synth = ["data", "synth", "--array", array, "--grid-mm", "20", "--out", str(store)]
         _run([*synth, *(["--blockage-share", str(share)] if share else [])], steps)
     made = json.loads((store / "manifest.json").read_text()).get("blockage", {}).get("share", 0.0)
     if made != share:
         raise SystemExit(f"{store} has a blockage share of {made}, not {share}")
+    return store
+
+
+def array_rows(
+    array: str, antennas: list[int], args: argparse.Namespace, steps: list[Any]
+) -> list[dict[str, Any]]:
+    """Make what is missing for one array, evaluate it, and collect its rows."""
+    share = args.blockage_share
+    store = _store(array, share, args.data, steps)
+    trained_on = _store(array, 0.0, args.data, steps) if args.clear_training else store
     models = args.work / "models"
     missing = [n for n in antennas if not (models / bundle_name(array, n)).is_dir()]
     if missing:
-        train = ["train", "--data", str(store), "--split", args.split, "--out", str(models)]
+        train = ["train", "--data", str(trained_on), "--split", args.split, "--out", str(models)]
         _run([*train, "--antennas", *map(str, missing), "--no-progress"], steps)
     out = args.work / f"evaluate-{array.lower()}"
     evaluate = ["evaluate", "--data", str(store), "--models", str(models), "--splits", args.split]
     evaluate += ["--methods", "hynn", "knn", "--noise", *NOISE, "--no-plots", "--out", str(out)]
+    evaluate += ["--clear-training"] if args.clear_training else []
     _run([*evaluate, "--antennas", *map(str, antennas), "--no-progress"], steps)
     results = json.loads((out / "evaluation.json").read_text())["results"]
     mean = {
@@ -110,11 +119,19 @@ def main() -> int:
         default=0.0,
         help="train and test on a store with people in it (hynn data synth --blockage-share)",
     )
+    p.add_argument(
+        "--clear-training",
+        action="store_true",
+        help="with --blockage-share: train on the store without people, test on both",
+    )
     p.add_argument("--out", type=Path, help="the result file (JSON)")
     args = p.parse_args()
+    if args.clear_training and not args.blockage_share:
+        p.error("--clear-training needs a --blockage-share")
     steps: list[dict[str, Any]] = []
     rows = [row for array in args.arrays for row in array_rows(array, args.antennas, args, steps)]
     body = {"split": args.split, "blockage_share": args.blockage_share, "noise": list(NOISE)}
+    body["clear_training"] = args.clear_training
     write_result(args.out, {**body, "steps": steps, "rows": rows})
     return 0
 

@@ -14,6 +14,7 @@ re-opened on the same ``.partial`` directory resumes after the last committed ro
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -47,6 +48,17 @@ def sha256_file(path: Path, chunk_bytes: int = 1 << 22) -> str:
     with open(path, "rb") as f:
         while block := f.read(chunk_bytes):
             digest.update(block)
+    return digest.hexdigest()
+
+
+def npy_sha256(array: np.ndarray, chunk_rows: int = 1024) -> str:
+    """The sha256 of the ``.npy`` file :func:`numpy.save` writes for ``array`` (a memory map's
+    rows, say), without writing it: a part of a store checksummed as a store of its own."""
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, np.lib.format.header_data_from_array_1_0(array))
+    digest = hashlib.sha256(header.getvalue())
+    for start in range(0, len(array), chunk_rows):
+        digest.update(np.ascontiguousarray(array[start : start + chunk_rows]).tobytes())
     return digest.hexdigest()
 
 
@@ -150,13 +162,22 @@ class StoreWriter:
         self.rows_done = start + len(block)
         self._save_progress()
 
-    def commit(self) -> CsiStore:
-        """Checksum the files, write the manifest and move the store into place."""
+    def prefix_sha256(self, rows: int) -> dict[str, str]:
+        """The checksums a store of the first ``rows`` rows alone would record."""
+        positions = np.load(self.tmp / POSITIONS_FILE, mmap_mode="r")
+        return {
+            CSI_FILE: npy_sha256(self._csi[:rows]),
+            POSITIONS_FILE: npy_sha256(positions[:rows]),
+        }
+
+    def commit(self, extra: dict[str, Any] | None = None) -> CsiStore:
+        """Checksum the files, write the manifest (with ``extra``, entries known only once every
+        row is in) and move the store into place."""
         if self.rows_done != self.n:
             raise StoreError(f"store incomplete: {self.rows_done} of {self.n} rows written")
         self._csi.flush()
         del self._csi
-        manifest = dict(self._meta)
+        manifest = {**self._meta, **(extra or {})}
         manifest["sha256"] = {
             CSI_FILE: sha256_file(self.tmp / CSI_FILE),
             POSITIONS_FILE: sha256_file(self.tmp / POSITIONS_FILE),

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -90,7 +91,10 @@ def synthesise_store(
         writer.write(start, h)
         if progress:
             progress(len(rows))
-    return writer.commit()
+    if not blockage_share:
+        return writer.commit()
+    clear = {"clear_rows": clear_rows, "clear_sha256": writer.prefix_sha256(clear_rows)}
+    return writer.commit({"blockage": {"share": blockage_share, **clear}})
 
 
 def blocked_twins(n: int, share: float, seed: int) -> np.ndarray:
@@ -106,6 +110,16 @@ def _people(positions_mm: np.ndarray, clear_rows: int, array: ArrayName, seed: i
     out = np.full((len(positions_mm), 4), np.nan)
     out[clear_rows:] = people_in_the_way(positions_mm[clear_rows:] / 1000.0, antennas_m, seed)
     return out
+
+
+def clear_store_manifest(manifest: dict[str, Any]) -> dict[str, Any] | None:
+    """The manifest of the store made without the ``blockage_share`` (the clear rows alone, bit
+    for bit), from that of a store with people in it; None for a store without blocked rows."""
+    blockage = manifest.get("blockage")
+    if not blockage or "clear_sha256" not in blockage:
+        return None
+    clear = {key: value for key, value in manifest.items() if key != "blockage"}
+    return {**clear, "n_positions": blockage["clear_rows"], "sha256": blockage["clear_sha256"]}
 
 
 def store_blockers(store: CsiStore) -> np.ndarray | None:

@@ -223,6 +223,12 @@ def _add_evaluate(subparsers: Any) -> None:
         help="test noise levels (the paper's model, csi.noise), each scored separately",
     )
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--clear-training",
+        action="store_true",
+        help="a store with people in it: train on (and reuse the bundles of) its clear rows "
+        "alone, the store made without people, and score its blocked rows too",
+    )
     p.set_defaults(func=commands.evaluate)
 
 

@@ -165,6 +165,7 @@ def evaluate(args: argparse.Namespace) -> int:
             plots=not args.no_plots,
             noise_levels=args.noise,
             noise_expert=tuple(args.noise_expert),
+            clear_training=args.clear_training,
         )
     except (StoreError, BundleError, ValueError) as exc:
         return _fail("evaluate", str(exc))

@@ -83,7 +83,7 @@ def _matching_bundle(
         and t.get("seed") == seed
         and t.get("profile", {}).get("name") == profile
         and m.feature_layout == prep.layout
-        and t.get("store", {}).get("manifest") == prep.store.manifest
+        and t.get("store", {}).get("manifest") == prep.training_manifest
         and t.get("noise_expert", {}).get("levels", []) == list(noise_expert)
     )
     return bundle if same else None
@@ -306,15 +306,25 @@ def evaluate(
     plots: bool = True,
     noise_levels: Sequence[str] = ("none",),
     noise_expert: Sequence[str] = (),
+    clear_training: bool = False,
 ) -> list[MethodResult]:
     """Every method x split x antenna count x test noise level; writes ``evaluation.md``/``.json``
-    and plots (of the noise-free test set)."""
+    and plots (of the noise-free test set). ``clear_training``: a store with people in it is
+    trained on (and its bundles reused from) its clear rows alone, and its blocked test rows
+    say what a model of the store without people does when someone stands in the way."""
     config = config or TrainConfig()
     out_dir.mkdir(parents=True, exist_ok=True)
     results: list[MethodResult] = []
     jobs = [(s, a) for s in splits for a in antennas]
     for split, n_antennas in tqdm(jobs, desc="evaluate", disable=not config.progress):
-        prep = prepare(store, n_antennas, split=split, seed=config.seed, layout=layout)
+        prep = prepare(
+            store,
+            n_antennas,
+            split=split,
+            seed=config.seed,
+            layout=layout,
+            clear_training=clear_training,
+        )
         tests = test_sets(prep, noise_levels)
         every = [
             r

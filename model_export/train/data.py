@@ -58,15 +58,19 @@ class Split:
         return np.concatenate([self.val, self.val_blocked])
 
 
-def with_blocked_twins(split: Split, xy_mm: np.ndarray, clear_rows: int) -> Split:
+def with_blocked_twins(
+    split: Split, xy_mm: np.ndarray, clear_rows: int, *, train_on_blocked: bool = True
+) -> Split:
     """``split`` of a store's clear rows (its first ``clear_rows``), with each blocked row after
     them in the part of the clear row at its position: the networks learn from the training
     positions' clear and blocked frames; validation (early stopping, the model's covariance)
-    stays on clear rows, and the blocked validation and test rows are kept apart."""
+    stays on clear rows, and the blocked validation and test rows are kept apart.
+    ``train_on_blocked=False`` leaves the training rows clear, as the store without people
+    would give them."""
     index = {tuple(p): i for i, p in enumerate(np.asarray(xy_mm)[:clear_rows])}
     twin_of = np.array([index[tuple(p)] for p in np.asarray(xy_mm)[clear_rows:]], dtype=np.int64)
     rows = np.arange(clear_rows, len(xy_mm))
-    train_blocked = rows[np.isin(twin_of, split.train)]
+    train_blocked = rows[np.isin(twin_of, split.train)] if train_on_blocked else rows[:0]
     return replace(
         split,
         train=np.sort(np.concatenate([split.train, train_blocked])),

@@ -11,7 +11,12 @@ import pytest
 from csi.blockage import Blocker, fresnel, los_factor, people_in_the_way
 from csi.channel import ChannelModel, ChannelParams
 from csi.geometry import grid_positions_mm
-from csi.synthesis import blocked_twins, store_blockers, synthesise_store
+from csi.synthesis import (
+    blocked_twins,
+    clear_store_manifest,
+    store_blockers,
+    synthesise_store,
+)
 
 USER = np.array([[-0.8, 3.4, 0.5]])  # m, in the back-left square
 ELEMENT = np.array([[0.0, 0.0, 1.0]])  # m, the ULA's height
@@ -87,8 +92,12 @@ def test_a_store_with_people_keeps_its_clear_rows_and_adds_blocked_ones(tmp_path
     people = synthesise_store(tmp_path / "people", positions_mm=positions, blockage_share=0.5)
     twins = blocked_twins(200, 0.5, seed=0)
     assert 60 < len(twins) < 140 and len(people) == 200 + len(twins)
-    assert people.manifest["blockage"] == {"share": 0.5, "clear_rows": 200}
+    blockage = people.manifest["blockage"]
+    assert blockage["share"] == 0.5 and blockage["clear_rows"] == 200
+    # the clear rows' checksums are those of the store made without people, file for file
+    assert clear_store_manifest(people.manifest) == clear.manifest
     assert "blockage" not in clear.manifest and store_blockers(clear) is None
+    assert clear_store_manifest(clear.manifest) is None
     assert np.array_equal(people.frames(slice(0, 200)), clear.frames(slice(None)))
     assert np.array_equal(people.xy_mm[200:], clear.xy_mm[twins])
     blockers = store_blockers(people)

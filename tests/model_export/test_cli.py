@@ -79,6 +79,42 @@ def test_evaluate_scores_a_store_s_blocked_rows_apart(tmp_path: Path) -> None:
     assert "blocked line of sight" in (out / "evaluation.md").read_text()
 
 
+def test_evaluate_scores_a_bundle_of_the_clear_store_on_its_blocked_rows(
+    tiny_store: CsiStore, tiny_bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--clear-training``: the bundle trained on the store without people is reused on the
+    store with them, on the same test rows (its clear figure is its manifest's), and its blocked
+    rows are scored too; k-NN, fitted on the same clear rows, agrees with the clear store's."""
+    from csi.synthesis import synthesise_store
+    from model_export.evaluate.evaluation import _matching_bundle
+    from model_export.train.prepare import prepare
+
+    people = synthesise_store(tmp_path / "people", pitch_mm=50.0, seed=0, blockage_share=0.5)
+    argv = ["evaluate", "--antennas", "8", "--profile", "tiny", "--splits", "random"]
+    argv += ["--models", str(tiny_bundle.parent), "--methods", "hynn", "knn", "--no-progress"]
+    argv += ["--no-plots"]
+
+    def run(store: Path, out: Path, *extra: str) -> dict[tuple[str, str], dict]:
+        assert main([*argv, "--data", str(store), "--out", str(out), *extra]) == 0
+        results = json.loads((out / "evaluation.json").read_text())["results"]
+        return {(r["method"], r["rows"]): r for r in results}
+
+    blocked = run(people.path, tmp_path / "blocked", "--clear-training")
+    clear = run(tiny_store.path, tmp_path / "clear")
+    assert blocked["hynn", "clear"]["detail"]["source"] == str(tiny_bundle)
+    expected = BundleManifest.load(tiny_bundle).test_metrics["fp32"]["mean_error_mm"]
+    assert blocked["hynn", "clear"]["metrics"]["mean_error_mm"] == pytest.approx(expected)
+    assert blocked["knn", "clear"]["metrics"] == clear["knn", "clear"]["metrics"]
+    assert blocked["hynn", "blocked"]["metrics"]["n"] == blocked["knn", "blocked"]["metrics"]["n"]
+    knn_blocked = blocked["knn", "blocked"]["metrics"]["mean_error_mm"]
+    assert knn_blocked > blocked["knn", "clear"]["metrics"]["mean_error_mm"]
+    # without the option the store's training rows hold people, and the bundle does not fit it
+    with_people = prepare(people, 8, split="random", seed=0)
+    assert _matching_bundle(tiny_bundle.parent, with_people, 0, "tiny", ()) is None
+    assert main([*argv, "--data", str(tiny_store.path), "--clear-training"]) == 2
+    assert "not a store with people in it" in capsys.readouterr().err
+
+
 def test_export_rebuilds_and_verifies(tiny_bundle: Path, tmp_path: Path) -> None:
     out = tmp_path / "re"
     assert main(["export", str(tiny_bundle), "--out", str(out)]) == 0
