@@ -587,6 +587,8 @@ def _array_tradeoff_run(report: dict[str, Any]) -> list[str]:
     split = report.get("split", "spatial")
     share = report.get("blockage_share", 0.0)
     people = f", on a store with people at {share:.0%} of the positions" if share else ""
+    if report.get("clear_training"):
+        people += " (the bundles and k-NN trained on the store without people)"
     where = f"Mean error on the {split} split's test ground{people}:"
     return [*out, "", where, "", *_table(head, rows)]
 
