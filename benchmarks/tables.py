@@ -692,53 +692,63 @@ def render(results: Path) -> str:
     return "\n".join(lines).rstrip("\n") + "\n"
 
 
-def array_tradeoff_short(report: dict[str, Any]) -> list[str]:
+def array_tradeoff_short(reports: list[dict[str, Any]]) -> list[str]:
     """The README's trade-off table: per array and antenna count, the spatial split's mean
-    error, HyNN / k-NN."""
-    antennas = sorted({r["antennas"] for r in report["rows"]})
+    error without noise, HyNN / k-NN; the clear rows from the newest run on the stores without
+    people, and beside each array its blocked rows from the newest run that trained on its
+    store with people."""
+    clear = [r for r in reports if not r.get("blockage_share")]
     cells: dict[str, dict[int, str]] = {}
-    for r in report["rows"]:
-        clean = r["none"]
-        cells.setdefault(r["array"], {})[r["antennas"]] = (
-            f"{clean['hynn_mm']:.1f} / {clean['knn_mm']:.1f}"
-        )
-    rows = [[a, *(c.get(n, "-") for n in antennas)] for a, c in cells.items()]
+    for r in clear[-1]["rows"] if clear else []:
+        cells.setdefault(r["array"], {})[r["antennas"]] = _ratio_cell(r["none"])
+    blocked: dict[str, dict[int, str]] = {}
+    for report in (r for r in reports if r.get("blockage_share")):
+        for r in report["rows"]:
+            blocked.setdefault(r["array"], {})[r["antennas"]] = _ratio_cell(r["blocked"]["none"])
+    antennas = sorted({n for c in (*cells.values(), *blocked.values()) for n in c})
+    rows = []
+    for array in [*cells, *(a for a in blocked if a not in cells)]:
+        for name, row in ((array, cells.get(array)), (f"{array}, blocked", blocked.get(array))):
+            if row:
+                rows.append([name, *(row.get(n, "-") for n in antennas)])
     return _table(["HyNN / k-NN (mm)", *(f"{n} antennas" for n in antennas)], rows)
 
 
-#: The README's generated tables: each from its benchmark's newest result file.
-README_TABLES: dict[str, Callable[[dict[str, Any]], list[str]]] = {
-    "default_bundles": lambda report: default_bundles_table(report, README_ROWS),
+def _ratio_cell(figures: dict[str, float]) -> str:
+    return f"{figures['hynn_mm']:.1f} / {figures['knn_mm']:.1f}"
+
+
+#: The README's generated tables: each from the result files of its benchmark that
+#: :data:`README_PICK` takes, oldest first (by the date each file records).
+README_TABLES: dict[str, Callable[[list[dict[str, Any]]], list[str]]] = {
+    "default_bundles": lambda reports: default_bundles_table(reports[-1], README_ROWS),
     "array_tradeoff": array_tradeoff_short,
 }
 
 
 #: Which result files a README table may come from (default: any).
 README_PICK: dict[str, Callable[[dict[str, Any]], bool]] = {
-    # the short table is the three arrays on unsurveyed ground, with a clear line of sight
+    # the three arrays on unsurveyed ground: bundles of the store they are scored on
     "array_tradeoff": lambda r: (
-        r.get("split", "spatial") == "spatial" and not r.get("blockage_share")
+        r.get("split", "spatial") == "spatial" and not r.get("clear_training")
     ),
 }
 
 
 def readme(text: str, results: Path) -> str:
-    """``text`` (the README) with each of :data:`README_TABLES` rendered from the newest file
-    of its ``results/`` folder that :data:`README_PICK` takes (a table without files is left
-    as it is)."""
+    """``text`` (the README) with each of :data:`README_TABLES` rendered from the files of its
+    ``results/`` folder that :data:`README_PICK` takes (a table without files is left as it
+    is)."""
     for benchmark, table_of in README_TABLES.items():
         pick = README_PICK.get(benchmark, lambda _: True)
-        files = [
-            f
-            for f in sorted((results / benchmark).glob("*/*.json"))
-            if pick(json.loads(f.read_text()))
-        ]
-        if not files:
+        reports = [json.loads(f.read_text()) for f in (results / benchmark).glob("*/*.json")]
+        reports = sorted(filter(pick, reports), key=lambda r: r["provenance"]["date_utc"])
+        if not reports:
             continue
         begin = readme_begin(benchmark)
         if begin not in text or README_END not in text.split(begin, 1)[-1]:
             raise SystemExit(f"tables: the README lacks the lines {begin!r} ... {README_END!r}")
-        table = table_of(json.loads(files[-1].read_text()))
+        table = table_of(reports)
         before, rest = text.split(begin, 1)
         after = rest.split(README_END, 1)[1]
         text = before + begin + "\n\n" + "\n".join(table) + "\n" + README_END + after

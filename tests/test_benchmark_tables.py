@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from benchmarks.tables import PAGE, RESULTS, main, render
+from benchmarks.tables import PAGE, README_END, RESULTS, main, readme, readme_begin, render
 from loadtest.provenance import write_result
 
 
@@ -210,3 +210,34 @@ def test_a_result_file_carries_the_load_average_at_start_and_end(tmp_path: Path)
     assert p["command"][1:] == ["bench.py", "--out", str(path)]
     assert len(p["load_average"]["start"]) == len(p["load_average"]["end"]) == 3
     write_result(None, {"rows": []})  # no --out: nothing written
+
+
+def test_the_readme_trade_off_table_puts_each_arrays_blocked_row_under_its_clear_one(
+    tmp_path: Path,
+) -> None:
+    """Clear rows from the newest run without people, blocked rows from the newest run with
+    them per array and antenna count; a run scored on bundles of the clear store is left out."""
+
+    def run(date: str, share: float, clear_training: bool, arrays: dict[str, float]) -> None:
+        rows = []
+        for array, mm in arrays.items():
+            figures = {"hynn_mm": mm, "knn_mm": 2 * mm}
+            rows.append(
+                {"array": array, "antennas": 8, "none": figures, "blocked": {"none": figures}}
+            )
+        prov = {**PROVENANCE, "date_utc": date}
+        body = {"provenance": prov, "split": "spatial", "blockage_share": share, "rows": rows}
+        body["clear_training"] = clear_training
+        folder = tmp_path / "array_tradeoff" / date[:10]
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / f"{date[11:13]}.json").write_text(json.dumps(body))
+
+    run("2026-12-24T01:00:00+00:00", 0.0, False, {"ULA": 10.0, "DIS": 20.0})
+    run("2026-12-24T02:00:00+00:00", 0.3, False, {"ULA": 30.0})
+    run("2026-12-24T03:00:00+00:00", 0.3, True, {"ULA": 99.0})  # bundles of the clear store
+    run("2026-12-25T04:00:00+00:00", 0.3, False, {"DIS": 40.0})
+    begin = readme_begin("array_tradeoff")
+    text = readme(f"intro\n{begin}\n{README_END}\nrest\n", tmp_path)
+    assert "| ULA | 10.0 / 20.0 |\n| ULA, blocked | 30.0 / 60.0 |\n| DIS | 20.0 / 40.0 |" in text
+    assert "| DIS, blocked | 40.0 / 80.0 |" in text
+    assert "99.0" not in text and text.endswith("rest\n")
