@@ -11,7 +11,8 @@ run's frame), the bundle's graph gives the fixes and the tuned filter replays th
 with the wheel odometry (``replay_grid.replay``). Per cell: the raw and the filtered mean error,
 the frames the blockage blocked, and the re-localisations outside TC3's kidnapping (those within
 2 s after it are the kidnapping's), beside the unblocked run's, and how many were taken back.
-``--tuning NAME=VALUE`` as in ``replay_grid.py``.
+``--tuning NAME=VALUE`` as in ``replay_grid.py``. ``--cabinet-models`` scores the cabinet's
+cells with the bundles of a site furnished with it (``hynn data synth --furniture``).
 """
 
 from __future__ import annotations
@@ -55,10 +56,12 @@ def cells(args: argparse.Namespace, seed: int) -> list[dict[str, Any]]:
     """Every blocked cell of one seed, with its unblocked run's figures beside."""
     config, tunings = parse_tuning(args.tuning)
     setup = open_source("channel", args.store, "ULA", seed)
-    r_m2 = fix_covariances(args.models, tuple(args.antennas))
+    antennas = tuple(args.antennas)
+    site = {"none": args.models, "cabinet": args.cabinet_models or args.models}
+    r_m2 = {models: fix_covariances(models, antennas) for models in set(site.values())}
     rows = []
     for n in args.antennas:
-        bundle = Bundle(args.models / f"ula-{n}")
+        bundles = {models: Bundle(models / f"ula-{n}") for models in r_m2}
         for case in CASES:
             route, events = simulate(case), sorted(load_case(case).blockage)
             for noise in args.noise:
@@ -66,9 +69,10 @@ def cells(args: argparse.Namespace, seed: int) -> list[dict[str, Any]]:
                 for blockage in ("none", *events):
                     frames = make_frames(route, setup.source, ExperimentConfig(seed=seed), n,
                                          noise, setup.noise, blockage)  # fmt: skip
-                    fx = bundle.fixes(frames)
+                    models = site.get(blockage, args.models)
+                    fx = bundles[models].fixes(frames)
                     for odometry in (False, True):
-                        run = replay(fx, case, n, seed, r_m2[n], config, tunings, odometry)
+                        run = replay(fx, case, n, seed, r_m2[models][n], config, tunings, odometry)
                         errors = 1000.0 * np.linalg.norm(run.xy_m - fx.true_xy_m, axis=1)
                         raw = 1000.0 * np.linalg.norm(fx.raw_xy_m - fx.true_xy_m, axis=1)
                         false = _false_relocalisations(fx.t_s, run.reinitialised, case)
@@ -102,6 +106,13 @@ def main() -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--antennas", type=int, nargs="+", choices=ANTENNAS, default=list(ANTENNAS))
     p.add_argument("--noise", nargs="+", choices=tuple(NOISE_LEVELS), default=list(NOISE_LEVELS))
+    p.add_argument(
+        "--cabinet-models",
+        type=Path,
+        help="bundles of the site with TC2's cabinet standing (a store made with hynn data "
+        "synth --furniture): the cabinet's cells are scored with them, every other cell and "
+        "the unblocked runs with --models",
+    )
     p.add_argument("--tuning", nargs="*", default=[], metavar="NAME=VALUE")
     p.add_argument("--out", type=Path, help="the result file (JSON)")
     args = p.parse_args()
@@ -120,6 +131,7 @@ def main() -> int:
     print(f"tuned at or below raw in {ok} of {len(rows)} blocked cells; a false re-localisation "
           f"the unblocked run has not in {caused}")  # fmt: skip
     body = {"models": str(args.models), "seeds": args.seeds, "tuning": args.tuning}
+    body |= {"cabinet_models": None if args.cabinet_models is None else str(args.cabinet_models)}
     body |= {"cells": len(rows), "at_or_below_raw": ok}
     write_result(args.out, {**body, "false_relocalisation_cells": caused, "rows": rows})
     return 0

@@ -77,6 +77,17 @@ def _add_synth(sub: Any) -> None:
         "line of sight (0 to 1): a bundle trained on the store learns from blocked frames too, "
         "and reports them apart",
     )
+    p.add_argument(
+        "--furniture",
+        type=float,
+        nargs=4,
+        action="append",
+        default=[],
+        metavar=("X_M", "Y_M", "WIDTH_M", "HEIGHT_M"),
+        help="a blocker that stands in the room for good (a cabinet: a screen on the floor at "
+        "x, y in the dataset's frame, m), repeatable: every row is made with it in place, so a "
+        "bundle trained on the store knows the site as it is furnished",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing store")
     p.set_defaults(func=_synth)
 
@@ -217,6 +228,8 @@ def _synth(args: argparse.Namespace) -> int:
 
             args.array, params = read_channel(args.channel)
         params = replace(params, snr_db=args.snr_db, quantise=not args.no_quantise)
+        if args.furniture:
+            params = replace(params, blockers=(*params.blockers, *map(tuple, args.furniture)))
         with _bar(n, desc="synthesising") as bar:
             store = synthesise_store(
                 args.out,

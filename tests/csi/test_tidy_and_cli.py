@@ -104,6 +104,29 @@ def test_store_features_match_the_feature_module(small_store):
     )
 
 
+def test_synth_furnishes_the_site_with_a_cabinet_standing_for_good(small_store, tmp_path, capsys):
+    """--furniture puts a blocker in the room for every row: the manifest's generator lists it,
+    the frames behind it lose power against the unfurnished store's, and a blocker without a
+    width is a clear error."""
+    area = [-1437.0, -187.0, 2779.0, 4029.0]  # the back-left square, behind TC2's cabinet
+    out = tmp_path / "furnished"
+    args = ["data", "synth", "--grid-mm", "100", "--out", str(out), "--area", *map(str, area)]
+    assert main([*args, "--furniture", "-0.75", "2.4", "0.6", "1.9"]) == 0
+    furnished = CsiStore.open(out)
+    assert furnished.manifest["generator"]["blockers"] == [[-0.75, 2.4, 0.6, 1.9]]
+    assert "blockers" not in small_store.manifest["generator"]
+    xy = small_store.xy_mm
+    inside = (xy[:, 0] >= area[0]) & (xy[:, 0] <= area[1]) & (xy[:, 1] >= area[2])
+    inside &= xy[:, 1] <= area[3]
+    np.testing.assert_array_equal(furnished.xy_mm, xy[inside])
+    power = (np.abs(furnished.frames(slice(None))) ** 2).mean(axis=(1, 2))
+    before = (np.abs(small_store.frames(np.flatnonzero(inside))) ** 2).mean(axis=(1, 2))
+    assert np.median(power / before) < 0.97 and np.mean(power < before) > 0.5
+    bad = ["data", "synth", "--grid-mm", "100", "--out", str(tmp_path / "bad")]
+    assert main([*bad, "--furniture", "0", "1", "0", "1.8"]) == 2
+    assert "positive width and height" in capsys.readouterr().err
+
+
 def test_synth_keeps_the_area_asked_for(small_store, tmp_path, capsys):
     """--area keeps the grid's positions inside the box, the same CSI there as the whole grid's
     store, and says so in the store's manifest; a box with no position is a clear error."""
