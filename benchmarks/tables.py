@@ -602,6 +602,8 @@ def _blockage_grid_run(report: dict[str, Any]) -> list[str]:
     rows = report["rows"]
     tuning = " ".join(report["tuning"]) or "the defaults"
     out = [f"- models: `{report['models']}`"] if "models" in report else []
+    if report.get("cabinet_models"):
+        out += [f"- the cabinet's cells: `{report['cabinet_models']}`"]
     out += [f"- seeds {' '.join(map(str, report['seeds']))}; tuning: {tuning}"]
     out += [
         f"- the tuned filter at or below the raw error in {report['at_or_below_raw']} of "
@@ -631,6 +633,8 @@ def _blockage_grid_run(report: dict[str, Any]) -> list[str]:
     miss_head = ["case", "blockage", "noise", "antennas", "odometry", "blocked frames"]
     miss_head += ["raw (mm)", "tuned (mm)"]
     out += ["Per antenna count and event (means over the cells):", "", *_table(head, summary)]
+    if not misses:
+        return out + ["", "No cell above raw."]
     return out + ["", "The cells above raw:", "", *_table(miss_head, misses)]
 
 
