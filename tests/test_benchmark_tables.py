@@ -184,6 +184,38 @@ FIXTURES: dict[str, tuple[dict[str, Any], list[str]]] = {
             "| tuned+odometry | 90 of 96 | 0.5 x raw | 30 of 32 | 31 of 32 | 0.250 |",
         ],
     ),
+    "blockage_grid": (
+        {
+            "models": "people",
+            "cabinet_models": "furnished",
+            "seeds": [3],
+            "tuning": [],
+            "cells": 1,
+            "at_or_below_raw": 1,
+            "false_relocalisation_cells": 0,
+            "rows": [
+                {
+                    "case": "TC2",
+                    "blockage": "cabinet",
+                    "noise": "none",
+                    "antennas": 16,
+                    "odometry": False,
+                    "raw_mm": 40.0,
+                    "tuned_mm": 30.0,
+                    "blocked_frames": 100,
+                    "frames": 160,
+                    "false_relocalisations": 0,
+                    "unblocked_false_relocalisations": 0,
+                    "at_or_below_raw": True,
+                }
+            ],
+        },
+        [
+            "- the cabinet's cells: `furnished`",
+            "| 16 | cabinet | no | 1 | 1 | 0 | 40.0 | 30.0 |",
+            "No cell above raw.",
+        ],
+    ),
 }
 
 
