@@ -56,9 +56,9 @@ def cells(args: argparse.Namespace, seed: int) -> list[dict[str, Any]]:
     """Every blocked cell of one seed, with its unblocked run's figures beside."""
     config, tunings = parse_tuning(args.tuning)
     setup = open_source("channel", args.store, "ULA", seed)
-    antennas = tuple(args.antennas)
-    site = {"none": args.models, "cabinet": args.cabinet_models or args.models}
-    r_m2 = {models: fix_covariances(models, antennas) for models in set(site.values())}
+    cabinet_models = args.cabinet_models or args.models
+    sets = {args.models, cabinet_models}
+    r_m2 = {models: fix_covariances(models, tuple(args.antennas)) for models in sets}
     rows = []
     for n in args.antennas:
         bundles = {models: Bundle(models / f"ula-{n}") for models in r_m2}
@@ -69,7 +69,7 @@ def cells(args: argparse.Namespace, seed: int) -> list[dict[str, Any]]:
                 for blockage in ("none", *events):
                     frames = make_frames(route, setup.source, ExperimentConfig(seed=seed), n,
                                          noise, setup.noise, blockage)  # fmt: skip
-                    models = site.get(blockage, args.models)
+                    models = cabinet_models if blockage == "cabinet" else args.models
                     fx = bundles[models].fixes(frames)
                     for odometry in (False, True):
                         run = replay(fx, case, n, seed, r_m2[models][n], config, tunings, odometry)

@@ -268,8 +268,9 @@ def test_the_readme_trade_off_table_puts_each_arrays_blocked_row_under_its_clear
     run("2026-12-24T02:00:00+00:00", 0.3, False, {"ULA": 30.0})
     run("2026-12-24T03:00:00+00:00", 0.3, True, {"ULA": 99.0})  # bundles of the clear store
     run("2026-12-25T04:00:00+00:00", 0.3, False, {"DIS": 40.0})
+    run("2026-12-25T05:00:00+00:00", 0.3, False, {"DIS": 45.0})  # newer: replaces DIS's row
     begin = readme_begin("array_tradeoff")
     text = readme(f"intro\n{begin}\n{README_END}\nrest\n", tmp_path)
     assert "| ULA | 10.0 / 20.0 |\n| ULA, blocked | 30.0 / 60.0 |\n| DIS | 20.0 / 40.0 |" in text
-    assert "| DIS, blocked | 40.0 / 80.0 |" in text
-    assert "99.0" not in text and text.endswith("rest\n")
+    assert "| DIS, blocked | 45.0 / 90.0 |" in text
+    assert "99.0" not in text and "40.0 / 80.0" not in text and text.endswith("rest\n")
